@@ -28,6 +28,9 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
+            'controller = pd_teleop.nodes.controller:main',
+            'sim_device = pd_teleop.nodes.sim_device:main',
+            'demo = pd_teleop.nodes.demo:main',
             'experiment = pd_teleop.experiment:main',
         ],
     },

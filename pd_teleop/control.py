@@ -151,8 +151,14 @@ class SiteController:
         self._xi_peer_prev = xi_peer
         return xi_peer
 
-    def step(self, q, p_peer=None, xi_peer=None):
-        """One servo sample at joint positions q (n,) [rad]; returns a ``StepResult``."""
+    def step(self, q, p_peer=None, xi_peer=None, scale=1.0):
+        """One servo sample at joint positions q (n,) [rad]; returns a ``StepResult``.
+
+        ``scale`` in [0, 1] multiplies the coupling torque (a soft engage ramps it from 0
+        to 1, so coupling starts without a torque step); 1 is the law as written.
+        """
+        if not 0.0 <= scale <= 1.0:
+            raise ValueError(f'coupling scale must be in [0, 1], got {scale}')
         p, xi, J = self.arm.pose_jacobian(q)
         if self._xi_prev is not None:
             xi = quat.continuous(xi, self._xi_prev)
@@ -166,7 +172,7 @@ class SiteController:
                 raise ValueError(f'peer position must be 3 finite values [m], got {p_peer!r}')
             xi_peer = self._continuous_peer(xi_peer, xi)
             e = quat.pose_error(p, xi, p_peer, xi_peer)
-            tau_c = coupling_torques(J, e, y_dot, xi, self.k, self.d)
+            tau_c = scale * coupling_torques(J, e, y_dot, xi, self.k, self.d)
         else:
             self._xi_peer_prev = None
             xi_peer = np.full(4, np.nan)
@@ -179,17 +185,23 @@ class SiteController:
                           xi_peer=xi_peer, e=e, y_dot=y_dot, coupled=coupled)
 
 
+def coupling_energy(k, p_i, xi_i, p_j, xi_j):
+    """W = 1/2 k |p_i - p_j|^2 + k [(1 - eta~)^2 + |beta~|^2] [J], xi~ = xi_i (x) xi_j*.
+
+    The potential of the coupling spring in the proof of Proposition 1 (k = k_l there).
+    """
+    xt = quat.disparity(xi_i, xi_j)
+    dp = np.asarray(p_i) - np.asarray(p_j)
+    return 0.5 * k * (dp @ dp) + k * ((1.0 - xt[0]) ** 2 + xt[1:] @ xt[1:])
+
+
 def lyapunov_V(k_l, k_r, d_l, d_r, kinetic_l, kinetic_r, y_dot_l, y_dot_r, p_l, xi_l, p_r, xi_r):
     """V = V_l + (k_l/k_r) V_r + W of the proof of Proposition 1 (with u_h = u_e = 0) [J].
 
     V_i = 1/2 (x_dot^T M_i x_dot + d_i |y_dot_i|^2), where x_dot^T M_i x_dot = q_dot^T M_bar q_dot
     is twice the kinetic energy (``kinetic_i`` is that kinetic energy, 1/2 q_dot^T M_bar q_dot,
-    known in simulation only); W = 1/2 k_l |p_l - p_r|^2 + k_l [(1 - eta~)^2 + |beta~|^2] with
-    xi~ = xi_l (x) xi_r*.
+    known in simulation only); W = ``coupling_energy(k_l, p_l, xi_l, p_r, xi_r)``.
     """
-    xt = quat.disparity(xi_l, xi_r)
-    dp = np.asarray(p_l) - np.asarray(p_r)
-    W = 0.5 * k_l * (dp @ dp) + k_l * ((1.0 - xt[0]) ** 2 + xt[1:] @ xt[1:])
     V_l = kinetic_l + 0.5 * d_l * (y_dot_l @ y_dot_l)
     V_r = kinetic_r + 0.5 * d_r * (y_dot_r @ y_dot_r)
-    return V_l + (k_l / k_r) * V_r + W
+    return V_l + (k_l / k_r) * V_r + coupling_energy(k_l, p_l, xi_l, p_r, xi_r)

@@ -1,0 +1,54 @@
+"""The device back-end interface of a site: read joint positions, write joint torques.
+
+A controller owns one back-end (``mujoco`` in-process, ``topic`` for a separate driver
+node, ``phantom`` for the hardware) and calls, from its servo thread only:
+
+    start()                 once, before the first sample
+    read_positions()        -> q (n,) [rad], URDF convention (pd_teleop.phantom)
+    write_torques(tau)      tau (n,) [N m], within ``torque_limit``
+    sync(dt)                end of a servo sample of dt seconds (a simulator advances)
+    stop()                  zero torque, release the device; safe to call twice
+
+``read_positions`` raises ``DeviceError`` when the device cannot give a valid reading
+(not started, no data, stale data, a fault); the controller then commands zero torque and
+stops publishing its pose, so the peer decouples.
+"""
+import numpy as np
+
+
+class DeviceError(RuntimeError):
+    """The device cannot be read or driven (missing, stale, faulted)."""
+
+
+class Device:
+    """Base class of the back-ends; see the module docstring for the call sequence."""
+
+    nq = 6
+    #: (n,) joint torque limits of the actuators [N m]
+    torque_limit = None
+
+    def start(self):
+        pass
+
+    def read_positions(self):
+        raise NotImplementedError
+
+    def write_torques(self, tau):
+        raise NotImplementedError
+
+    def sync(self, dt):
+        pass
+
+    def stop(self):
+        pass
+
+    def kinetic_energy(self):
+        """1/2 q_dot^T M q_dot [J] where the back-end knows it (a simulator), else NaN."""
+        return float('nan')
+
+    def check_torques(self, tau):
+        """tau as a float (n,) array; ValueError on a wrong count or a non-finite value."""
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (self.nq,) or not np.all(np.isfinite(tau)):
+            raise ValueError(f'expected {self.nq} finite joint torques [N m], got {tau!r}')
+        return tau

@@ -1,0 +1,152 @@
+"""ROS glue shared by the nodes: QoS profiles, the simulation's parameter rows, start-up.
+
+QoS of the pose exchange and of joint states: best effort, keep last 1, volatile. A servo
+loop needs the newest sample, never a queue of old ones: a reliable profile would
+retransmit a lost pose after newer ones were published (head-of-line blocking) and a deeper
+history would deliver stale poses in bursts. Publishers and subscribers must agree; a
+``ros2 topic echo`` or recorder subscribes best effort too (a reliable subscriber does not
+match a best-effort publisher).
+"""
+import queue
+import sys
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import WrenchStamped
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..control import ROLES
+from ..parameters import Param, positive, vector
+
+#: the newest sample only (pose exchange, joint states, effort commands, human wrench)
+QOS_LATEST = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
+                        depth=1, durability=DurabilityPolicy.VOLATILE)
+
+#: default initial joint positions of the simulated arms [rad] (the experiment's)
+Q0 = {'local': [0.25, 0.15, 0.10, 0.30, -0.20, 0.10],
+      'remote': [-0.20, 0.35, -0.15, -0.25, 0.25, -0.20]}
+
+
+def role_rows(node):
+    """The ``role`` row; its default is the last namespace element if that is a role."""
+    ns_role = node.get_namespace().rstrip('/').rsplit('/', 1)[-1]
+    return [Param('role', ns_role if ns_role in ROLES else '',
+                  'which site this is; defaults to the namespace (/local, /remote)',
+                  read_only=True, choices=ROLES)]
+
+
+def sim_rows(role):
+    """Parameters of the MuJoCo back-end (controller with device:=mujoco, and sim_device)."""
+    from pd_teleop_sim.models import LOCAL_SCENE, REMOTE_SCENE
+    return [
+        Param('model', LOCAL_SCENE if role == 'local' else REMOTE_SCENE,
+              'MuJoCo scene (file under share/pd_teleop/models)', read_only=True),
+        Param('q0', list(Q0[role]), 'initial joint positions, URDF convention', 'rad',
+              read_only=True, check=vector('q0', 6)),
+        Param('physics_dt', 5e-4, 'MuJoCo time step; the servo period must be a multiple', 's',
+              read_only=True, lo=1e-5, hi=1e-2),
+        Param('friction', True, "the devices' joint damping and Coulomb friction", read_only=True),
+        Param('human', False, 'simulated human: true grasps the stylus now and moves it along '
+              'a scripted path for human_duration; false lets go'),
+        Param('human_duration', 18.0, 'how long the simulated human moves the arm', 's',
+              lo=0.1, hi=3600.0),
+        Param('human_wrench_topic', 'human_wrench',
+              'geometry_msgs/WrenchStamped pushing the end-effector (world frame, at ee)',
+              read_only=True),
+        Param('wall', False, 'stiff wall in the environment (u_e)'),
+        Param('wall_point', [0.06, 0.0, 0.0], 'a point of the wall plane', 'm',
+              check=vector('wall_point', 3)),
+        Param('wall_normal', [-1.0, 0.0, 0.0], 'unit normal of the wall toward the free side',
+              check=vector('wall_normal', 3, unit_norm=True)),
+    ]
+
+
+class SimulatedSurroundings:
+    """Builds the MuJoCo device from the parameters and keeps it in step with them.
+
+    ``changes(values)`` returns a callable applying live changes (human, wall) to the device;
+    the owner runs it in the thread that steps the device. The WrenchStamped subscription
+    validates each message and drops bad ones with a warning (nothing is applied).
+    """
+
+    def __init__(self, node, values, period):
+        from pd_teleop_sim.device import MujocoDevice
+        ratio = period / values['physics_dt']
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(f"servo period {period} s is not a multiple of physics_dt "
+                             f"{values['physics_dt']} s")
+        self.node = node
+        self.device = MujocoDevice(values['model'], values['q0'], physics_dt=values['physics_dt'],
+                                   friction=values['friction'])
+        self.values = dict(values)
+        self.apply(values)()
+        node.create_subscription(WrenchStamped, values['human_wrench_topic'], self._on_wrench,
+                                 QOS_LATEST)
+        self.rejected_wrenches = 0
+
+    def apply(self, changes):
+        self.values.update(changes)
+        v, dev = self.values, self.device
+
+        def run():
+            if 'human' in changes or 'human_duration' in changes:
+                dev.set_human(v['human'], v['human_duration'])
+            if {'wall', 'wall_point', 'wall_normal'} & changes.keys():
+                dev.set_wall(v['wall'], v['wall_point'], v['wall_normal'])
+        return run
+
+    def _on_wrench(self, msg):
+        f, m = msg.wrench.force, msg.wrench.torque
+        w = np.array([f.x, f.y, f.z, m.x, m.y, m.z], dtype=float)
+        if not np.all(np.isfinite(w)):
+            self.rejected_wrenches += 1
+            self.node.get_logger().warn(f'human wrench ignored: non-finite values {w}',
+                                        throttle_duration_sec=1.0)
+            return
+        self.device.set_external_wrench(w)
+
+
+def rate_row(default=1000.0):
+    return Param('rate_hz', default, 'servo loop rate (the filter is discretised at 1/rate_hz)',
+                 'Hz', read_only=True, lo=10.0, hi=10000.0, check=positive('rate_hz'))
+
+
+def drain(pending):
+    """Run every callable waiting in the queue ``pending`` (in the caller's thread)."""
+    while True:
+        try:
+            fn = pending.get_nowait()
+        except queue.Empty:
+            return
+        fn()
+
+
+def spin(node_factory, args=None):
+    """Jazzy entry point: init, build the node, spin, then close the node and shut down.
+
+    A start-up error (bad parameter, missing model or library) is printed as one line and
+    the process exits with status 2, so a wrong ``--ros-args`` is not a traceback.
+    """
+    rclpy.init(args=args)
+    node = None
+    status = 0
+    try:
+        node = node_factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (StartupError, InvalidParameterValueException) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        status = 2
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status if node is None or not getattr(node, 'failed', False) else 1
+
+
+class StartupError(RuntimeError):
+    """A node cannot start (bad parameter value, missing file or library)."""

@@ -1,0 +1,122 @@
+"""``sim_device``: the MuJoCo arm as a standalone driver node (``ros2 run pd_teleop sim_device``).
+
+For a controller started with ``device:=topic`` in another process or on another computer.
+Its physics loop runs in a thread of its own at ``rate_hz``; per period it applies the
+newest effort command (zero torque when none arrived within ``command_timeout``: a lost
+controller leaves the arm to gravity, as a real device's amplifier watchdog does),
+advances the physics by one period and publishes the joint positions.
+
+Topics (in the node's namespace, both best effort, keep last 1):
+    joint_states (out, sensor_msgs/JointState)   positions [rad], URDF convention
+    effort_command (in, sensor_msgs/JointState)  effort [N m] by joint name
+    human_wrench (in, geometry_msgs/WrenchStamped)  pushes the end-effector
+"""
+import queue
+import time
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from ..parameters import Param, ParameterTable
+from ..phantom import JOINT_NAMES
+from ..servo import ServoLoop
+from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, rate_row, role_rows,
+                     sim_rows, spin)
+
+
+def driver_rows():
+    return [
+        rate_row(),
+        Param('joint_states_topic', 'joint_states', 'joint positions out (JointState)',
+              read_only=True),
+        Param('effort_command_topic', 'effort_command', 'joint efforts in (JointState)',
+              read_only=True),
+        Param('command_timeout', 0.05, 'an effort command older than this is dropped (zero '
+              'torque)', 's', lo=0.001, hi=10.0),
+    ]
+
+
+class SimDevice(Node):
+    def __init__(self, **kwargs):
+        super().__init__('sim_device', **kwargs)
+        self.failed = False
+        self.loop = None
+        self.table = ParameterTable(self)
+        role = self.table.declare(role_rows(self))['role']
+        v = self.table.declare(driver_rows())
+        sv = self.table.declare(sim_rows(role))
+        self.dt = 1.0 / v['rate_hz']
+        try:
+            self.surroundings = SimulatedSurroundings(self, sv, self.dt)
+        except (FileNotFoundError, ValueError) as exc:
+            raise StartupError(str(exc)) from exc
+        self.device = self.surroundings.device
+        self.command_timeout = v['command_timeout']
+        self._pending = queue.SimpleQueue()
+        self._command = None         # (tau, monotonic receive time)
+        self.rejected = 0
+        self.table.on_change(self._on_change)
+        self.pub = self.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
+        self.create_subscription(JointState, v['effort_command_topic'], self._on_command, QOS_LATEST)
+        self._msg = JointState(name=list(JOINT_NAMES))
+        self.create_timer(0.5, self._watch)
+        self.device.start()
+        self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-sim', on_error=self._on_error)
+        self.loop.start()
+        self.get_logger().info(f"{role} simulated arm ({sv['model']}) at {v['rate_hz']:.0f} Hz on "
+                               f"{self.pub.topic_name}, efforts from {v['effort_command_topic']}")
+
+    def _on_change(self, ch):
+        self.command_timeout = ch.get('command_timeout', self.command_timeout)
+        self._pending.put(self.surroundings.apply(ch))
+
+    def _on_command(self, msg):
+        if len(msg.effort) != len(msg.name):
+            return self._reject(f'{len(msg.name)} names but {len(msg.effort)} efforts')
+        index = {n: i for i, n in enumerate(msg.name)}
+        missing = [n for n in JOINT_NAMES if n not in index]
+        if missing:
+            return self._reject(f'joints {missing} missing')
+        tau = np.array([msg.effort[index[n]] for n in JOINT_NAMES], dtype=float)
+        if not np.all(np.isfinite(tau)):
+            return self._reject(f'non-finite effort {tau}')
+        self._command = (np.clip(tau, -self.device.torque_limit, self.device.torque_limit),
+                         time.monotonic())
+
+    def _reject(self, why):
+        self.rejected += 1
+        self.get_logger().warn(f'effort command dropped: {why}', throttle_duration_sec=1.0)
+
+    def _tick(self, n, t_ns):
+        drain(self._pending)
+        cmd = self._command
+        fresh = cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout
+        self.device.write_torques(cmd[0] if fresh else np.zeros(self.device.nq))
+        self.device.sync(self.dt)
+        self._msg.header.stamp = self.get_clock().now().to_msg()
+        self._msg.position = self.device.read_positions().tolist()
+        self.pub.publish(self._msg)
+
+    def _on_error(self, exc):
+        if self.context.ok():
+            self.failed = True
+            self.get_logger().fatal(f'simulation stopped: {exc!r}')
+        self.device.stop()
+
+    def _watch(self):
+        if self.failed:
+            raise SystemExit(1)
+
+    def close(self):
+        if self.loop is not None:
+            self.loop.stop()
+            self.device.stop()
+
+
+def main(args=None):
+    return spin(SimDevice, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,131 @@
+"""A fixed-rate servo loop in a thread of its own, with period statistics. No ROS.
+
+The loop wakes at absolute deadlines t0 + n T (``time.monotonic_ns``), so a late wake-up
+does not shift the following ones; a tick that starts more than one period late is an
+overrun: the deadlines it missed are skipped (no burst of catch-up ticks) and counted.
+
+Timing is kept as a histogram of the measured periods (start-to-start, 10 µs bins up to
+50 ms, one overflow bin), so percentiles over a whole session cost O(1) memory, plus a
+window of the last ``window`` periods for "right now" figures.
+
+Python threads share the GIL: a thread that wakes up waits until the running one yields,
+which happens every ``sys.getswitchinterval()`` (5 ms by default). ``ServoLoop.start``
+therefore lowers the switch interval to ``switch_interval`` (0.1 ms by default).
+"""
+import sys
+import threading
+import time
+
+import numpy as np
+
+BIN_NS = 10_000           #: histogram bin width [ns] (10 µs)
+N_BINS = 5_000            #: 50 ms of bins, then one overflow bin
+
+
+class PeriodStats:
+    """Histogram and recent window of loop periods [ns]."""
+
+    def __init__(self, period_ns, window=1000):
+        self.period_ns = int(period_ns)
+        self.hist = np.zeros(N_BINS + 1, dtype=np.int64)
+        self.window = np.zeros(int(window), dtype=np.int64)
+        self.n = 0            #: periods recorded
+        self.max_ns = 0
+        self.overruns = 0     #: ticks that started more than one period late
+        self.missed = 0       #: deadlines skipped because of overruns
+
+    def add(self, period_ns):
+        self.hist[min(period_ns // BIN_NS, N_BINS)] += 1
+        self.window[self.n % self.window.size] = period_ns
+        self.n += 1
+        if period_ns > self.max_ns:
+            self.max_ns = period_ns
+
+    def percentile(self, q):
+        """q-th percentile (0..100) of all periods [s], to the bin width (upper bin edge)."""
+        if self.n == 0:
+            return float('nan')
+        cum = np.cumsum(self.hist)
+        i = int(np.searchsorted(cum, np.ceil(q / 100.0 * self.n)))
+        return min((i + 1) * BIN_NS, self.max_ns) * 1e-9 if i < N_BINS else self.max_ns * 1e-9
+
+    def recent(self):
+        """Periods of the last window [s] (fewer at start-up)."""
+        m = min(self.n, self.window.size)
+        return np.sort(self.window[:m]) * 1e-9 if m else np.zeros(0)
+
+    def summary(self):
+        """Dict of timing figures [s, Hz, counts] over the whole run and the recent window."""
+        recent = self.recent()
+        rate = 1.0 / recent.mean() if recent.size else float('nan')
+        return {
+            'periods': self.n,
+            'rate_hz': rate,
+            'p50_s': self.percentile(50), 'p99_s': self.percentile(99), 'max_s': self.max_ns * 1e-9,
+            'recent_p99_s': float(np.percentile(recent, 99)) if recent.size else float('nan'),
+            'recent_max_s': float(recent[-1]) if recent.size else float('nan'),
+            'overruns': self.overruns, 'missed': self.missed,
+        }
+
+
+class ServoLoop:
+    """Call ``tick(n, t_ns)`` every ``period`` seconds from a dedicated thread.
+
+    ``tick`` gets the tick count n and its start time (monotonic ns). An exception in
+    ``tick`` stops the loop and is kept in ``error`` (then ``on_error(exc)`` is called,
+    if given). ``stop()`` ends the loop after the current tick and joins the thread.
+    """
+
+    def __init__(self, period, tick, name='servo', on_error=None, switch_interval=1e-4):
+        if not (np.isfinite(period) and period > 0):
+            raise ValueError(f'servo period must be > 0 [s], got {period}')
+        self.period_ns = int(round(period * 1e9))
+        self.tick = tick
+        self.on_error = on_error
+        self.switch_interval = switch_interval
+        self.stats = PeriodStats(self.period_ns)
+        self.error = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self):
+        if self.switch_interval is not None and sys.getswitchinterval() > self.switch_interval:
+            sys.setswitchinterval(self.switch_interval)
+        self._thread.start()
+
+    def stop(self, timeout=2.0):
+        self._stop.set()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout)
+
+    @property
+    def running(self):
+        return self._thread.is_alive()
+
+    def _run(self):
+        T = self.period_ns
+        deadline = time.monotonic_ns()
+        last = None
+        n = 0
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic_ns()
+                if deadline - now > 0:
+                    time.sleep((deadline - now) * 1e-9)
+                    now = time.monotonic_ns()
+                if last is not None:
+                    self.stats.add(now - last)
+                last = now
+                self.tick(n, now)
+                n += 1
+                deadline += T
+                late = time.monotonic_ns() - deadline
+                if late > T:                       # this tick overran the next deadline
+                    skipped = late // T
+                    self.stats.overruns += 1
+                    self.stats.missed += int(skipped)
+                    deadline += skipped * T
+        except Exception as exc:  # noqa: BLE001 - kept and reported; the owner decides
+            self.error = exc
+            if self.on_error is not None:
+                self.on_error(exc)
