@@ -1,6 +1,6 @@
 # pd_teleop — set-up and entry points.
 #   make test                 run the test suite (creates .venv on first use)
-#   make demo [OUT=dir]       run the main job on the MuJoCo simulation
+#   make demo [OUT=dir]       the two sites as two processes over DDS, MuJoCo arms, real time
 #   make experiment OUT=dir   replicate the paper's Section IV (no DDS, deterministic)
 #
 # The venv uses Python 3.12: `python3.12` if it runs, else `python3` if it is 3.12
@@ -48,7 +48,7 @@ experiment: venv
 	$(PY) -m pd_teleop.experiment $(if $(OUT),--out $(OUT),)
 
 demo: venv
-	$(PY) -m pd_teleop.experiment $(if $(OUT),--out $(OUT),)
+	$(PY) -m pd_teleop.nodes.demo $(if $(OUT),--out $(OUT),)
 
 clean:
 	rm -rf $(VENV) build install log

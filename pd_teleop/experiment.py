@@ -144,7 +144,13 @@ def run(cfg=None, progress=None):
 
 
 def human_active(rec):
-    """Samples where the human or the environment exerts a wrench."""
+    """Samples where the human or the environment exerts a wrench.
+
+    From ``rec['external']`` when the recording says it directly (the demo, which knows when
+    it let its simulated human act), else from the recorded wrenches ``u_h`` and ``u_e``.
+    """
+    if 'external' in rec:
+        return rec['external']
     return (np.abs(rec['u_h']).sum(axis=1) > 0) | (np.abs(rec['u_e']).sum(axis=1) > 0)
 
 

@@ -16,13 +16,13 @@ N_FILTER = 7  #: [p (3, m); xi (4, unit quaternion)]
 
 
 def as_lambda(Lambda):
-    """Lambda as a (7,) array of positive rates [1/s]: accepts a scalar or 7 values.
+    """Lambda as a (7,) array of positive rates [1/s]: accepts one value (scalar or [x]) or 7.
 
     Raises ValueError on a wrong length, a non-finite or a non-positive entry.
     """
     lam = np.asarray(Lambda, dtype=float)
-    if lam.ndim == 0:
-        lam = np.full(N_FILTER, float(lam))
+    if lam.ndim == 0 or lam.shape == (1,):
+        lam = np.full(N_FILTER, float(lam.reshape(-1)[0]))
     if lam.shape != (N_FILTER,):
         raise ValueError(f'Lambda must be one value or {N_FILTER} values, got shape {lam.shape}')
     if not np.all(np.isfinite(lam)) or np.any(lam <= 0.0):

@@ -12,7 +12,7 @@ import yaml
 from pd_teleop.experiment import ExperimentConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-CONSOLE_SCRIPTS = ['experiment']
+CONSOLE_SCRIPTS = ['controller', 'sim_device', 'demo', 'experiment']
 
 
 def colcon():

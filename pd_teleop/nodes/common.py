@@ -8,6 +8,7 @@ history would deliver stale poses in bursts. Publishers and subscribers must agr
 match a best-effort publisher).
 """
 import queue
+import signal
 import sys
 
 import numpy as np
@@ -15,6 +16,7 @@ import rclpy
 from geometry_msgs.msg import WrenchStamped
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
+from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..control import ROLES
@@ -113,6 +115,36 @@ def rate_row(default=1000.0):
                  'Hz', read_only=True, lo=10.0, hi=10000.0, check=positive('rate_hz'))
 
 
+def servo_node(node):
+    """A node for the servo thread's own topics, ``<name>_servo`` in the same namespace.
+
+    No executor spins it: the servo thread publishes on it and takes its subscriptions'
+    messages with ``take_latest``. It has no parameter services and no rosout; its topics
+    are named by the owner's parameters (command-line remappings do not apply to it).
+    """
+    return rclpy.create_node(node.get_name() + '_servo', namespace=node.get_namespace(),
+                             context=node.context, use_global_arguments=False,
+                             start_parameter_services=False, enable_rosout=False)
+
+
+def take_latest(sub, handle):
+    """Take every message waiting on subscription ``sub`` now (non-blocking), each to handle(msg).
+
+    For subscriptions of a node that no executor spins: a servo thread reads its inputs
+    itself, so they never wait behind the executor's other work.
+    """
+    while True:
+        with sub.handle:
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        if taken is None:
+            return
+        handle(taken[0])
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def drain(pending):
     """Run every callable waiting in the queue ``pending`` (in the caller's thread)."""
     while True:
@@ -128,8 +160,11 @@ def spin(node_factory, args=None):
 
     A start-up error (bad parameter, missing model or library) is printed as one line and
     the process exits with status 2, so a wrong ``--ros-args`` is not a traceback.
+    SIGINT and SIGTERM end the spin with the context still valid, so ``close`` can still
+    publish (a zero effort command) before the shutdown.
     """
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGTERM, _interrupt)
     node = None
     status = 0
     try:

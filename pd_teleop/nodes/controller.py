@@ -29,7 +29,6 @@ import time
 from functools import partial
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
@@ -47,7 +46,7 @@ from ..parameters import Param, ParameterTable, check_lambda, vector
 from ..phantom import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
 from ..resources import data_path
 from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, rate_row, role_rows,
-                     sim_rows, spin)
+                     servo_node, sim_rows, spin, take_latest)
 
 URDF = {'local': 'phantom_premium_1_5.urdf', 'remote': 'phantom_premium_1_5_high_force.urdf'}
 #: the paper's gains (Section IV)
@@ -132,6 +131,9 @@ class Controller(Node):
                                    v['tau_max'], gravity=gravity)
         self.enabled, self.engage_ramp = v['enabled'], v['engage_ramp']
         self.peer_timeout, self.diag_rate = v['peer_timeout'], v['diagnostics_rate_hz']
+        # The pose exchange belongs to the servo thread: its endpoints live on a second node
+        # that no executor spins, and the servo takes the newest peer pose itself each sample.
+        self.io = servo_node(self)
         self.surroundings = None
         if s['device'] == 'mujoco':
             sv = self.table.declare(sim_rows(role))
@@ -139,7 +141,7 @@ class Controller(Node):
             self.device = self.surroundings.device
         elif s['device'] == 'topic':
             from .topic_device import TopicDevice
-            self.device = TopicDevice(self, self.kin.joint_names, self.kin.effort_limit,
+            self.device = TopicDevice(self.io, self.kin.joint_names, self.kin.effort_limit,
                                       s['joint_states_topic'], s['effort_command_topic'],
                                       s['device_timeout'])
         else:
@@ -157,11 +159,6 @@ class Controller(Node):
         self.last = None              # last StepResult
         self._steps = 0
 
-        # The pose exchange belongs to the servo thread: its endpoints live on a second node
-        # that no executor spins, and the servo takes the newest peer pose itself each sample.
-        self.io = rclpy.create_node(self.get_name() + '_servo', namespace=self.get_namespace(),
-                                    context=self.context, use_global_arguments=False,
-                                    start_parameter_services=False, enable_rosout=False)
         self.pub_pose = self.io.create_publisher(PoseStamped, s['pose_topic'], QOS_LATEST)
         self.sub_peer = self.io.create_subscription(PoseStamped, s['peer_pose_topic'],
                                                     self._on_peer, QOS_LATEST)
@@ -187,16 +184,6 @@ class Controller(Node):
             f"{'enabled' if self.enabled else 'disabled'}")
 
     # --- executor side ---------------------------------------------------------------------
-    def _take_peer(self):
-        """Servo thread: take the peer poses waiting (non-blocking) and keep the newest."""
-        sub = self.sub_peer
-        while True:
-            with sub.handle:
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
-            if taken is None:
-                return
-            self._on_peer(taken[0])
-
     def _on_peer(self, msg):
         try:
             p, xi = msg_to_pose(msg)
@@ -242,9 +229,9 @@ class Controller(Node):
             self._lost_device(exc)
             return
         if self._device_error is not None:
-            self.get_logger().info('device back: ' + str(self._device_error))
+            self.get_logger().info(f'device reading again (was: {self._device_error})')
             self._device_error = None
-        self._take_peer()
+        take_latest(self.sub_peer, self._on_peer)
         peer = self._peer
         fresh = peer is not None and time.monotonic() - peer[2] <= self.peer_timeout
         couple = self.enabled and fresh
@@ -289,7 +276,10 @@ class Controller(Node):
 
     def _lost_device(self, exc):
         if self._device_error is None:
-            self.get_logger().error(f'device lost, zero torque, not publishing the pose: {exc}')
+            if self._steps == 0:
+                self.get_logger().info(f'waiting for the device: {exc}')
+            else:
+                self.get_logger().error(f'device lost, zero torque, not publishing the pose: {exc}')
         self._device_error = str(exc)
         self.coupled = False
         try:

@@ -22,7 +22,7 @@ from ..parameters import Param, ParameterTable
 from ..phantom import JOINT_NAMES
 from ..servo import ServoLoop
 from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, rate_row, role_rows,
-                     sim_rows, spin)
+                     servo_node, sim_rows, spin, take_latest)
 
 
 def driver_rows():
@@ -57,8 +57,10 @@ class SimDevice(Node):
         self._command = None         # (tau, monotonic receive time)
         self.rejected = 0
         self.table.on_change(self._on_change)
-        self.pub = self.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
-        self.create_subscription(JointState, v['effort_command_topic'], self._on_command, QOS_LATEST)
+        self.io = servo_node(self)
+        self.pub = self.io.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
+        self.sub = self.io.create_subscription(JointState, v['effort_command_topic'],
+                                               self._on_command, QOS_LATEST)
         self._msg = JointState(name=list(JOINT_NAMES))
         self.create_timer(0.5, self._watch)
         self.device.start()
@@ -90,6 +92,7 @@ class SimDevice(Node):
 
     def _tick(self, n, t_ns):
         drain(self._pending)
+        take_latest(self.sub, self._on_command)
         cmd = self._command
         fresh = cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout
         self.device.write_torques(cmd[0] if fresh else np.zeros(self.device.nq))
@@ -112,6 +115,7 @@ class SimDevice(Node):
         if self.loop is not None:
             self.loop.stop()
             self.device.stop()
+            self.io.destroy_node()
 
 
 def main(args=None):

@@ -3,21 +3,21 @@
     <joint_states_topic>     sensor_msgs/JointState in   positions [rad], URDF convention
     <effort_command_topic>   sensor_msgs/JointState out  effort [N m], names in model order
 
-Both best effort, keep last 1 (``QOS_LATEST``). Joint states are matched by name (any
+Both best effort, keep last 1 (``QOS_LATEST``), on the controller's servo node: the servo
+thread takes the newest joint state itself in ``read_positions``. Joint states are matched by name (any
 order, extra joints ignored); a message without all the arm's joints, with a non-finite
 position or with positions and names of different lengths is dropped with a warning and
 counted. ``read_positions`` raises ``DeviceError`` until a first state arrives and when the
 newest one is older than ``timeout`` seconds (measured on reception, on this computer's
 monotonic clock, so the two computers' clocks need not agree).
 """
-import threading
 import time
 
 import numpy as np
 from sensor_msgs.msg import JointState
 
 from ..device import Device, DeviceError
-from .common import QOS_LATEST
+from .common import QOS_LATEST, take_latest
 
 
 class TopicDevice(Device):
@@ -30,10 +30,11 @@ class TopicDevice(Device):
         self.timeout = float(timeout)
         self.rejected = 0
         self._latest = None          # (q, monotonic receive time)
-        self._lock = threading.Lock()
         self._states_topic = joint_states_topic
         self._pub = node.create_publisher(JointState, effort_command_topic, QOS_LATEST)
-        node.create_subscription(JointState, joint_states_topic, self._on_state, QOS_LATEST)
+        # taken by the servo thread in read_positions (the node is not spun by an executor)
+        self._sub = node.create_subscription(JointState, joint_states_topic, self._on_state,
+                                             QOS_LATEST)
         self._cmd = JointState(name=list(self.joint_names))
 
     def _reject(self, why):
@@ -51,12 +52,11 @@ class TopicDevice(Device):
         q = np.array([msg.position[index[n]] for n in self.joint_names], dtype=float)
         if not np.all(np.isfinite(q)):
             return self._reject(f'non-finite position {q}')
-        with self._lock:
-            self._latest = (q, time.monotonic())
+        self._latest = (q, time.monotonic())
 
     def read_positions(self):
-        with self._lock:
-            latest = self._latest
+        take_latest(self._sub, self._on_state)
+        latest = self._latest
         if latest is None:
             raise DeviceError(f'no joint state received yet on {self._states_topic}')
         age = time.monotonic() - latest[1]

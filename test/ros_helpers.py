@@ -1,0 +1,124 @@
+"""Real-rclpy helpers for the node tests: node processes, a client node, waiting on topics.
+
+Every test module gets its own ROS domain id (``domain`` fixture), so its processes do not
+see other modules' or other users' nodes.
+"""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter_client import AsyncParameterClient
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class NodeProcess:
+    """A pd_teleop node in its own Python process; output kept for failure messages."""
+
+    def __init__(self, module, domain, log_dir, name, ros_args=()):
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
+        env['PYTHONPATH'] = os.pathsep.join(filter(None, [str(ROOT), env.get('PYTHONPATH')]))
+        self.log = Path(log_dir) / f'{name}.log'
+        self._f = open(self.log, 'w')
+        self.proc = subprocess.Popen([sys.executable, '-m', module, '--ros-args', *ros_args],
+                                     stdout=self._f, stderr=subprocess.STDOUT, env=env)
+
+    def output(self):
+        self._f.flush()
+        return self.log.read_text()
+
+    def stop(self, sig=signal.SIGINT, timeout=10):
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._f.close()
+        return self.proc.returncode
+
+
+def controller(domain, log_dir, role, *params, name=None):
+    args = ['-r', f'__ns:=/{role}']
+    for p in params:
+        args += ['-p', p]
+    return NodeProcess('pd_teleop.nodes.controller', domain, log_dir, name or f'{role}_controller', args)
+
+
+def sim_device(domain, log_dir, role, *params):
+    args = ['-r', f'__ns:=/{role}']
+    for p in params:
+        args += ['-p', p]
+    return NodeProcess('pd_teleop.nodes.sim_device', domain, log_dir, f'{role}_sim_device', args)
+
+
+class Client:
+    """A test node in its own rclpy context and domain, spun on demand."""
+
+    def __init__(self, domain):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = Node('test_client', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.latest = {}
+        self.history = {}
+
+    def subscribe(self, msg_type, topic, qos=10, keep=False):
+        def cb(msg):
+            self.latest[topic] = msg
+            if keep:
+                self.history.setdefault(topic, []).append(msg)
+        self.node.create_subscription(msg_type, topic, cb, qos)
+
+    def spin_for(self, seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def wait_for(self, predicate, timeout, what, procs=()):
+        """Spin until predicate() is true; AssertionError naming ``what`` (with logs) if not."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
+            if predicate():
+                return
+            for p in procs:
+                assert p.proc.poll() is None, f'{p.log.name} exited:\n{p.output()}'
+        logs = '\n'.join(f'--- {p.log.name}\n{p.output()[-3000:]}' for p in procs)
+        raise AssertionError(f'timed out after {timeout} s waiting for {what}\n{logs}')
+
+    def call(self, future, timeout=10.0):
+        self.executor.spin_until_future_complete(future, timeout_sec=timeout)
+        assert future.done(), 'service call timed out'
+        return future.result()
+
+    def params(self, node_name):
+        client = AsyncParameterClient(self.node, node_name)
+        assert client.wait_for_services(timeout_sec=20.0), f'no parameter services on {node_name}'
+        return client
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def position_error(msg):
+    """|p~| [m] of a ~/pose_error message."""
+    p = msg.pose.position
+    return float(np.linalg.norm([p.x, p.y, p.z]))
+
+
+def orientation_error(msg):
+    """Angle [rad] of the disparity in a ~/pose_error message."""
+    o = msg.pose.orientation
+    return 2.0 * float(np.arctan2(np.linalg.norm([o.x, o.y, o.z]), abs(o.w)))

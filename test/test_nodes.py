@@ -1,0 +1,194 @@
+"""The nodes with real rclpy over DDS: separate processes, parameter services, topic device."""
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rclpy.parameter import Parameter, parameter_dict_from_yaml_file, parameter_value_to_python
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import SetBool
+
+from pd_teleop.nodes.common import QOS_LATEST
+from pd_teleop.nodes.controller import ENERGY_LABELS
+from ros_helpers import Client, controller, orientation_error, position_error, sim_device
+
+W = ENERGY_LABELS.index('W')
+COUPLED = ENERGY_LABELS.index('coupled')
+
+
+@pytest.fixture(scope='module')
+def domain():
+    return 20 + os.getpid() % 150
+
+
+@pytest.fixture
+def client(domain):
+    c = Client(domain)
+    yield c
+    c.close()
+
+
+def energy(client, site='local'):
+    """The newest ~/energy row of a site, or a row of NaN before the first one."""
+    m = client.latest.get(f'/{site}/controller/energy')
+    return list(m.data) if m is not None else [math.nan] * len(ENERGY_LABELS)
+
+
+def converged(client, topic):
+    m = client.latest.get(topic)
+    return m is not None and position_error(m) < 1e-3 and orientation_error(m) < math.radians(1.0)
+
+
+def test_two_controller_processes_converge_over_dds_and_decouple_when_the_peer_is_lost(
+        domain, client, tmp_path):
+    local = controller(domain, tmp_path, 'local')
+    remote = controller(domain, tmp_path, 'remote')
+    try:
+        client.subscribe(PoseStamped, '/local/controller/pose_error')
+        client.subscribe(Float64MultiArray, '/local/controller/energy')
+        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+        client.wait_for(lambda: '/local/controller/pose_error' in client.latest, 40,
+                        'the first pose error', (local, remote))
+        first = position_error(client.latest['/local/controller/pose_error'])
+        assert first > 0.05                      # the arms start about 0.12 m apart
+        client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 20,
+                        'the arms to agree within 1 mm and 1 deg', (local, remote))
+        assert energy(client)[COUPLED] == 1.0
+        remote.stop(signal.SIGKILL)              # the peer disappears without a word
+        client.wait_for(lambda: energy(client)[COUPLED] == 0.0,
+                        5, 'the local site to decouple', (local,))
+        assert 'decoupled: peer pose' in local.output()
+        client.latest.pop('/local/pose', None)
+        client.wait_for(lambda: '/local/pose' in client.latest, 5, 'the local pose', (local,))
+    finally:
+        assert local.stop() == 0, local.output()
+        remote.stop()
+
+
+def dump(client, node_name):
+    """What ``ros2 param dump`` writes: {node: {ros__parameters: {name: value}}}."""
+    pc = client.params(node_name)
+    names = client.call(pc.list_parameters([], 0)).result.names
+    values = client.call(pc.get_parameters(names)).values
+    params = {n: parameter_value_to_python(v) for n, v in zip(names, values)}
+    params = {n: (list(v) if not isinstance(v, (str, bool, int, float)) else v)
+              for n, v in params.items()}
+    return {node_name: {'ros__parameters': params}}
+
+
+def set_param(client, pc, name, value):
+    return client.call(pc.set_parameters([Parameter(name, value=value)])).results[0]
+
+
+def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
+    # One site, disengaged, with a peer pose published by the test 10 mm away.
+    local = controller(domain, tmp_path, 'local', 'enabled:=false')
+    try:
+        client.subscribe(Float64MultiArray, '/local/controller/energy')
+        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+        client.subscribe(JointState, '/local/controller/joint_state')
+        client.wait_for(lambda: '/local/pose' in client.latest, 40, 'the local pose', (local,))
+        own = client.latest['/local/pose']
+        peer_pub = client.node.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
+        peer = PoseStamped()
+        peer.header.frame_id = 'world'
+        peer.pose.position.x = own.pose.position.x + 0.01
+        peer.pose.position.y, peer.pose.position.z = own.pose.position.y, own.pose.position.z
+        peer.pose.orientation = own.pose.orientation
+
+        def publish_peer():
+            peer.header.stamp = client.node.get_clock().now().to_msg()
+            peer_pub.publish(peer)
+        client.node.create_timer(0.005, publish_peer)
+        client.wait_for(lambda: not math.isnan(energy(client)[W]),
+                        10, 'W with the peer pose', (local,))
+        client.spin_for(0.3)
+        W1 = energy(client)[W]
+        assert W1 == pytest.approx(0.5 * 17.0 * 0.01 ** 2, rel=0.02)   # 1/2 k |p~|^2
+
+        pc = client.params('/local/controller')
+        assert set_param(client, pc, 'k', 34.0).successful
+        client.spin_for(0.3)
+        assert energy(client)[W] == pytest.approx(2 * W1, rel=0.02)
+
+        for name, value, words in (('k', -1.0, 'out of range'), ('k', float('nan'), 'k'),
+                                   ('d', 0.0, 'd must be finite and > 0'), ('Lambda', [1.0, 2.0], '7 values'),
+                                   ('Lambda', [1000.0] * 6 + [-1.0], '> 0'),
+                                   ('tau_max', [100.0] * 6, '<='), ('peer_timeout', 0.0, 'out of range'),
+                                   ('role', 'remote', 'read-only'), ('device', 'topic', 'read-only'),
+                                   ('rate_hz', 500.0, 'read-only')):
+            res = set_param(client, pc, name, value)
+            assert not res.successful, (name, value)
+            assert words in res.reason and name in res.reason, (name, value, res.reason)
+        got = client.call(pc.get_parameters(['k', 'role', 'device'])).values
+        assert [parameter_value_to_python(v) for v in got] == [34.0, 'local', 'mujoco']
+
+        # A one-value Lambda is accepted; the dump/load round trip restores what was set.
+        assert set_param(client, pc, 'Lambda', [500.0]).successful
+        assert set_param(client, pc, 'd', 2.5).successful
+        path = tmp_path / 'local_dump.yaml'
+        path.write_text(yaml.safe_dump(dump(client, '/local/controller')))
+        assert set_param(client, pc, 'k', 10.0).successful
+        assert set_param(client, pc, 'Lambda', [800.0] * 7).successful
+        loaded = parameter_dict_from_yaml_file(str(path))
+        results = client.call(pc.set_parameters(list(loaded.values()))).results
+        by_name = dict(zip(loaded, results))
+        assert all(by_name[n].successful for n in ('k', 'd', 'Lambda', 'tau_max', 'enabled'))
+        assert not by_name['role'].successful and not by_name['device'].successful
+        got = client.call(pc.get_parameters(['k', 'd', 'Lambda'])).values
+        assert [parameter_value_to_python(v) for v in got][:2] == [34.0, 2.5]
+        assert list(parameter_value_to_python(got[2])) == [500.0]
+
+        # Torque limits act live; then engaging moves the arm onto the peer pose.
+        small = [0.3, 0.3, 0.3, 0.05, 0.05, 0.02]
+        assert set_param(client, pc, 'tau_max', small).successful
+        client.spin_for(0.3)
+        client.latest.pop('/local/controller/joint_state')
+        client.wait_for(lambda: '/local/controller/joint_state' in client.latest, 5, 'joint state')
+        effort = np.abs(client.latest['/local/controller/joint_state'].effort)
+        assert np.all(effort <= np.array(small) + 1e-9), effort
+        assert set_param(client, pc, 'tau_max', [1.72, 1.44, 1.44, 0.188, 0.188, 0.048]).successful
+        engage = client.node.create_client(SetBool, '/local/controller/engage')
+        assert engage.wait_for_service(timeout_sec=10)
+        res = client.call(engage.call_async(SetBool.Request(data=True)))
+        assert res.success, res.message
+        client.wait_for(lambda: energy(client)[W] < 0.05 * W1,
+                        10, 'the arm to follow the peer pose', (local,))
+    finally:
+        assert local.stop() == 0, local.output()
+
+
+def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
+    procs = [sim_device(domain, tmp_path, 'local'),
+             controller(domain, tmp_path, 'local', 'device:=topic'),
+             controller(domain, tmp_path, 'remote')]
+    try:
+        client.subscribe(PoseStamped, '/local/controller/pose_error')
+        client.subscribe(JointState, '/local/effort_command', QOS_LATEST)
+        client.subscribe(DiagnosticArray, '/diagnostics')
+        client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 60,
+                        'the arms to agree within 1 mm and 1 deg', procs)
+        tau = np.array(client.latest['/local/effort_command'].effort)
+        assert np.abs(tau).max() > 0.01            # gravity compensation at least
+        assert procs[1].stop() == 0, procs[1].output()   # the controller stops: zero torque
+        client.spin_for(0.3)
+        assert np.all(np.array(client.latest['/local/effort_command'].effort) == 0.0)
+    finally:
+        for p in procs:
+            p.stop()
+
+
+def test_bad_start_up_parameters_are_refused_with_a_reason(domain, tmp_path):
+    for params, words in ((('k:=-2.0',), 'k out of range'), (('device:=phantom',), 'phantom'),
+                          (('Lambda:=[1.0, 2.0]',), '7 values'), (('urdf:=nope.urdf',), 'nope.urdf')):
+        p = controller(domain, tmp_path, 'local', *params, name='bad')
+        p.proc.wait(60)
+        out = p.output()
+        assert p.proc.returncode == 2, out
+        assert words in out and 'Traceback' not in out, out
+        p.stop()
