@@ -1,8 +1,9 @@
 """A fixed-rate servo loop in a thread of its own, with period statistics. No ROS.
 
 The loop wakes at absolute deadlines t0 + n T (``time.monotonic_ns``), so a late wake-up
-does not shift the following ones; a tick that starts more than one period late is an
-overrun: the deadlines it missed are skipped (no burst of catch-up ticks) and counted.
+does not shift the following ones. A tick that ends after the next deadline is an overrun:
+the next tick starts at once, late; deadlines that passed wholly during the overrun are
+skipped (no burst of catch-up ticks) and counted as missed.
 
 Timing is kept as a histogram of the measured periods (start-to-start, 10 µs bins up to
 50 ms, one overflow bin), so percentiles over a whole session cost O(1) memory, plus a
@@ -120,8 +121,8 @@ class ServoLoop:
                 n += 1
                 deadline += T
                 late = time.monotonic_ns() - deadline
-                if late > T:                       # this tick overran the next deadline
-                    skipped = late // T
+                if late > 0:                       # this tick overran the next deadline
+                    skipped = late // T            # deadlines wholly passed are dropped
                     self.stats.overruns += 1
                     self.stats.missed += int(skipped)
                     deadline += skipped * T

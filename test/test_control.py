@@ -203,3 +203,17 @@ def test_storage_rate_cancels_the_coupling_power(rng):
 def test_role_is_checked():
     with pytest.raises(ValueError, match='role'):
         SiteController(PoseArm(), 'master', k=1.0, d=1.0, Lambda=1.0, dt=1e-3, tau_max=np.ones(6))
+
+
+def test_coupling_scale_multiplies_the_coupling_torque_only():
+    def run(scale):
+        arm = PoseArm()
+        c = SiteController(arm, 'local', k=17.0, d=1.5, Lambda=1000.0, dt=1e-3,
+                           tau_max=np.full(6, 10.0))
+        return c.step(np.zeros(6), [0.01, 0.0, 0.0], [1.0, 0, 0, 0], scale=scale).tau
+    g = PoseArm().gravity(None)
+    full = run(1.0)
+    assert_allclose(run(0.0), g)                       # engaging starts at gravity only
+    assert_allclose(run(0.3) - g, 0.3 * (full - g))
+    with pytest.raises(ValueError, match='scale'):
+        run(1.5)

@@ -1,0 +1,78 @@
+"""The parameter table: rows, validation, descriptors and the README table."""
+import math
+
+import pytest
+
+from pd_teleop.nodes.controller import engage_scale, live_rows, structural_rows
+from pd_teleop.nodes.common import sim_rows
+from pd_teleop.parameters import Param, check_lambda, markdown, vector
+
+LIMITS = [1.72, 1.44, 1.44, 0.188, 0.188, 0.048]
+
+
+def rows():
+    return {r.name: r for r in structural_rows('local') + live_rows('local', LIMITS) + sim_rows('local')}
+
+
+def test_defaults_pass_their_own_checks_and_have_descriptions():
+    for r in rows().values():
+        r.validate(r.default)
+        assert r.description and r.descriptor().description.startswith(r.description)
+
+
+@pytest.mark.parametrize('name, value, words', [
+    ('k', 0.0, 'k must be finite and > 0'), ('k', math.nan, 'finite'),
+    ('d', -1.0, 'in [0.0, 10000.0]'), ('Lambda', [1.0, 2.0], '7 values'),
+    ('Lambda', 'fast', 'number'), ('Lambda', [0.0] * 7, '> 0'),
+    ('tau_max', [1.0] * 5, '6 values'), ('tau_max', [2.0] * 6, '<='),
+    ('tau_max', [0.0] * 6, '>='), ('wall_normal', [1.0, 1.0, 0.0], 'unit vector'),
+    ('q0', [0.0, math.inf, 0, 0, 0, 0], 'finite'), ('device', 'serial', 'one of'),
+    ('gravity', 'none', 'one of'), ('engage_ramp', 11.0, 'in [0.0, 10.0]'),
+])
+def test_bad_values_are_refused_with_a_reason(name, value, words):
+    with pytest.raises(ValueError, match=None) as err:
+        rows()[name].validate(value)
+    assert words in str(err.value) and name in str(err.value)
+
+
+def test_good_values():
+    r = rows()
+    r['Lambda'].validate(500.0)
+    r['Lambda'].validate([500.0])
+    r['Lambda'].validate([100.0] * 7)
+    r['tau_max'].validate([0.5] * 3 + [0.01] * 3)
+    check_lambda(2)
+
+
+def test_structural_rows_are_read_only_and_gains_are_live():
+    r = rows()
+    for name in ('device', 'urdf', 'rate_hz', 'gravity', 'model', 'pose_topic'):
+        assert r[name].descriptor().read_only, name
+    for name in ('k', 'd', 'Lambda', 'tau_max', 'enabled', 'peer_timeout', 'human', 'wall'):
+        assert not r[name].descriptor().read_only, name
+    assert r['Lambda'].descriptor().dynamic_typing
+    rng = r['k'].descriptor().floating_point_range[0]
+    assert (rng.from_value, rng.to_value) == (0.0, 1e4)
+
+
+def test_markdown_lists_every_row():
+    table = markdown(list(rows().values()))
+    for name in rows():
+        assert f'| `{name}` |' in table
+
+
+def test_vector_check():
+    vector('x', 3, lo=0.0, hi=[1.0, 2.0, 3.0])([1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match='<='):
+        vector('x', 3, hi=[1.0, 2.0, 3.0])([1.0, 2.5, 3.0])
+    Param('a', 1.0, 'a', lo=0.0, hi=2.0).validate(2.0)
+
+
+def test_engage_ramp_is_smooth_from_zero_to_one():
+    assert engage_scale(0.0, 0.5) == 0.0
+    assert engage_scale(0.25, 0.5) == pytest.approx(0.5)
+    assert engage_scale(0.5, 0.5) == 1.0 and engage_scale(3.0, 0.5) == 1.0
+    assert engage_scale(0.0, 0.0) == 1.0                       # no ramp: the paper's step
+    h = 1e-6                                                   # zero slope at both ends
+    assert engage_scale(h, 0.5) / h < 1e-4
+    assert (1.0 - engage_scale(0.5 - h, 0.5)) / h < 1e-4
