@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -44,6 +45,7 @@ class ExperimentConfig:
     friction: bool = True    #: joint damping and Coulomb friction of the devices
     torque_limits: bool = True  #: the devices' torque limits (controller and actuators)
     gravity: str = 'urdf'    #: gravity compensation: 'urdf' (Pinocchio) or 'paper' (16)
+    delay: int = 0           #: transport delay of the pose exchange, in servo samples
     q0_local: list = field(default_factory=lambda: [0.25, 0.15, 0.10, 0.30, -0.20, 0.10])
     q0_remote: list = field(default_factory=lambda: [-0.20, 0.35, -0.15, -0.25, 0.25, -0.20])
 
@@ -98,14 +100,17 @@ def run(cfg=None, progress=None):
     rec['coupled'] = np.zeros(n, dtype=bool)
     rec['saturated'] = np.zeros(n, dtype=bool)
     rec['at_limit'] = np.zeros(n, dtype=bool)
+    if cfg.delay < 0:
+        raise ValueError(f'delay must be >= 0 samples, got {cfg.delay}')
+    sent = deque(maxlen=cfg.delay + 1)      # (pose_l, pose_r) in flight, oldest first
     wall_t0 = time.perf_counter()
     next_report = 0.0
     for k in range(n):
         t = k * cfg.dt
         q_l, q_r = sim_l.read_positions(), sim_r.read_positions()
         coupled = t >= cfg.t_on - 1e-12
-        p_l, xi_l = kin_l.pose(q_l)
-        p_r, xi_r = kin_r.pose(q_r)
+        sent.append((kin_l.pose(q_l), kin_r.pose(q_r)))
+        (p_l, xi_l), (p_r, xi_r) = sent[0]   # what arrives now: sent ``delay`` samples ago
         res_l = ctrl_l.step(q_l, p_r, xi_r) if coupled else ctrl_l.step(q_l)
         res_r = ctrl_r.step(q_r, p_l, xi_l) if coupled else ctrl_r.step(q_r)
         sim_l.write_torques(res_l.tau)
@@ -230,9 +235,11 @@ def main(argv=None):
     parser.add_argument('--no-human', action='store_true', help='no simulated human')
     parser.add_argument('--no-friction', action='store_true', help='frictionless devices')
     parser.add_argument('--t-end', type=float, default=25.0, help='duration [s] (default 25)')
+    parser.add_argument('--delay', type=int, default=0,
+                        help='transport delay of the pose exchange [servo samples] (default 0)')
     args, _ = parser.parse_known_args(argv)  # ignore --ros-args when started by ros2 run
     cfg = ExperimentConfig(gravity=args.gravity, wall=args.wall, human=not args.no_human,
-                           friction=not args.no_friction, t_end=args.t_end)
+                           friction=not args.no_friction, t_end=args.t_end, delay=args.delay)
     out = args.out or Path('runs') / time.strftime('experiment-%Y%m%d-%H%M%S')
     out.mkdir(parents=True, exist_ok=True)
     print(f'experiment: {cfg.t_end:.0f} s of simulated teleoperation at {1 / cfg.dt:.0f} Hz '

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
 
 from .filter import as_lambda
 
@@ -49,6 +50,9 @@ class Param:
         if self.lo is not None and isinstance(self.default, float):
             d.floating_point_range = [FloatingPointRange(from_value=float(self.lo),
                                                          to_value=float(self.hi), step=0.0)]
+        elif self.lo is not None and isinstance(self.default, int) and not isinstance(self.default, bool):
+            d.integer_range = [IntegerRange(from_value=int(self.lo), to_value=int(self.hi), step=1)]
+        if self.lo is not None:
             d.additional_constraints = f'{self.lo} <= value <= {self.hi}'
         return d
 
@@ -156,6 +160,8 @@ def markdown(rows):
             kind = 'double[]' if not r.default or isinstance(r.default[0], float) else 'string[]'
         elif kind == 'float':
             kind = 'double'
+        elif kind == 'int':
+            kind = 'integer'
         elif kind == 'str':
             kind = 'string'
         text = r.description + (' (one of ' + ', '.join(f'`{c}`' for c in r.choices) + ')'

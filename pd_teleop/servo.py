@@ -13,6 +13,8 @@ Python threads share the GIL: a thread that wakes up waits until the running one
 which happens every ``sys.getswitchinterval()`` (5 ms by default). ``ServoLoop.start``
 therefore lowers the switch interval to ``switch_interval`` (0.1 ms by default).
 """
+import gc
+import os
 import sys
 import threading
 import time
@@ -77,7 +79,8 @@ class ServoLoop:
     if given). ``stop()`` ends the loop after the current tick and joins the thread.
     """
 
-    def __init__(self, period, tick, name='servo', on_error=None, switch_interval=1e-4):
+    def __init__(self, period, tick, name='servo', on_error=None, switch_interval=1e-4,
+                 priority=0):
         if not (np.isfinite(period) and period > 0):
             raise ValueError(f'servo period must be > 0 [s], got {period}')
         self.period_ns = int(round(period * 1e9))
@@ -85,14 +88,20 @@ class ServoLoop:
         self.on_error = on_error
         self.switch_interval = switch_interval
         self.stats = PeriodStats(self.period_ns)
+        self.priority = int(priority)
+        self.scheduling = 'SCHED_OTHER'   #: what the thread got (set when it starts)
         self.error = None
         self._stop = threading.Event()
+        self._started = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self):
+        """Start the thread; returns once it has set its scheduling (see ``scheduling``)."""
         if self.switch_interval is not None and sys.getswitchinterval() > self.switch_interval:
             sys.setswitchinterval(self.switch_interval)
+        gc.freeze()   # start-up objects leave the collector's generations: shorter GC pauses
         self._thread.start()
+        self._started.wait(5.0)
 
     def stop(self, timeout=2.0):
         self._stop.set()
@@ -103,7 +112,19 @@ class ServoLoop:
     def running(self):
         return self._thread.is_alive()
 
+    def _set_priority(self):
+        """SCHED_FIFO at ``priority`` for this thread if permitted (root or CAP_SYS_NICE)."""
+        if self.priority <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            self.scheduling = f'SCHED_FIFO {self.priority}'
+        except (PermissionError, OSError, AttributeError) as exc:
+            self.scheduling = f'SCHED_OTHER (SCHED_FIFO {self.priority} refused: {exc})'
+
     def _run(self):
+        self._set_priority()
+        self._started.set()
         T = self.period_ns
         deadline = time.monotonic_ns()
         last = None

@@ -116,3 +116,24 @@ def test_bad_configuration_is_refused():
         ex.run(ex.ExperimentConfig(dt=1e-3, physics_dt=3e-4, t_end=0.01))
     with pytest.raises(ValueError, match='gravity'):
         ex.run(ex.ExperimentConfig(gravity='none', t_end=0.01))
+
+
+def roll_chatter(**kw):
+    """Spread of the remote gimbal-roll torque over the last second of a free run [N m]."""
+    rec = ex.run(ex.ExperimentConfig(human=False, t_end=4.0, **kw))
+    return rec['tau_r'][-1000:, 5].std(), rec
+
+
+def test_one_sample_of_transport_delay_makes_the_papers_gains_chatter_and_half_gains_do_not():
+    """The README's finding on delay: the gimbal roll limit cycle, and the gains that avoid it."""
+    none, _ = roll_chatter()
+    delayed, rec = roll_chatter(delay=1)
+    third, _ = roll_chatter(delay=1, k_l=6.0, k_r=7.0)
+    assert none < 1e-3 and third < 1e-3
+    assert delayed > 0.05
+    assert rec['saturated'][-1000:].mean() > 0.5          # the roll torque hits its limit
+
+
+def test_delay_must_not_be_negative():
+    with pytest.raises(ValueError, match='delay'):
+        ex.run(ex.ExperimentConfig(delay=-1, t_end=0.01))

@@ -110,6 +110,12 @@ class SimulatedSurroundings:
         self.device.set_external_wrench(w)
 
 
+def priority_row():
+    return Param('servo_priority', 50, 'SCHED_FIFO priority of the servo thread (needs root or '
+                 'CAP_SYS_NICE, else a warning and normal scheduling); 0: normal scheduling',
+                 read_only=True, lo=0, hi=99)
+
+
 def rate_row(default=1000.0):
     return Param('rate_hz', default, 'servo loop rate (the filter is discretised at 1/rate_hz)',
                  'Hz', read_only=True, lo=10.0, hi=10000.0, check=positive('rate_hz'))

@@ -45,7 +45,7 @@ from ..kinematics import ArmKinematics
 from ..parameters import Param, ParameterTable, check_lambda, vector
 from ..phantom import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
 from ..resources import data_path
-from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, rate_row, role_rows,
+from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, priority_row, rate_row, role_rows,
                      servo_node, sim_rows, spin, take_latest)
 
 URDF = {'local': 'phantom_premium_1_5.urdf', 'remote': 'phantom_premium_1_5_high_force.urdf'}
@@ -65,6 +65,7 @@ def structural_rows(role):
         Param('gravity', 'urdf', 'gravity compensation: urdf (Pinocchio) or paper (eq. 16)',
               read_only=True, choices=('urdf', 'paper')),
         rate_row(),
+        priority_row(),
         Param('frame_id', 'world', 'frame of the published poses (the site\'s world)',
               read_only=True),
         Param('pose_topic', 'pose', 'own end-effector pose (PoseStamped, out)', read_only=True),
@@ -176,8 +177,12 @@ class Controller(Node):
 
         from ..servo import ServoLoop
         self.device.start()
-        self.servo = ServoLoop(self.dt, self._tick, name=f'{role}-servo', on_error=self._on_servo_error)
+        self.servo = ServoLoop(self.dt, self._tick, name=f'{role}-servo',
+                               on_error=self._on_servo_error, priority=s['servo_priority'])
         self.servo.start()
+        if 'refused' in self.servo.scheduling:
+            self.get_logger().warn(f'servo thread: {self.servo.scheduling}; running with normal '
+                                   'scheduling (more period jitter)')
         self.get_logger().info(
             f"{role} site: device {s['device']}, {s['rate_hz']:.0f} Hz, k={v['k']}, d={v['d']}, "
             f"Lambda={v['Lambda']}, peer {s['peer_pose_topic']}, "
@@ -341,8 +346,9 @@ class Controller(Node):
             'period_p99_ms': f"{st['p99_s'] * 1e3:.3f}",
             'period_max_ms': f"{st['max_s'] * 1e3:.3f}",
             'period_p99_last_1000_ms': f"{st['recent_p99_s'] * 1e3:.3f}",
+            'period_max_last_1000_ms': f"{st['recent_max_s'] * 1e3:.3f}",
             'overruns': str(st['overruns']), 'missed_deadlines': str(st['missed']),
-            'periods': str(st['periods']),
+            'periods': str(st['periods']), 'scheduling': self.servo.scheduling,
             'coupled': str(self.coupled), 'enabled': str(self.enabled),
             'peer_age_s': f'{time.monotonic() - peer[2]:.4f}' if peer else 'none',
             'rejected_peer_poses': str(self.rejected_peer),

@@ -21,13 +21,15 @@ from sensor_msgs.msg import JointState
 from ..parameters import Param, ParameterTable
 from ..phantom import JOINT_NAMES
 from ..servo import ServoLoop
-from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, rate_row, role_rows,
+from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, priority_row, rate_row,
+                     role_rows,
                      servo_node, sim_rows, spin, take_latest)
 
 
 def driver_rows():
     return [
         rate_row(),
+        priority_row(),
         Param('joint_states_topic', 'joint_states', 'joint positions out (JointState)',
               read_only=True),
         Param('effort_command_topic', 'effort_command', 'joint efforts in (JointState)',
@@ -64,7 +66,8 @@ class SimDevice(Node):
         self._msg = JointState(name=list(JOINT_NAMES))
         self.create_timer(0.5, self._watch)
         self.device.start()
-        self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-sim', on_error=self._on_error)
+        self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-sim', on_error=self._on_error,
+                              priority=v['servo_priority'])
         self.loop.start()
         self.get_logger().info(f"{role} simulated arm ({sv['model']}) at {v['rate_hz']:.0f} Hz on "
                                f"{self.pub.topic_name}, efforts from {v['effort_command_topic']}")
