@@ -192,3 +192,54 @@ def test_bad_start_up_parameters_are_refused_with_a_reason(domain, tmp_path):
         assert p.proc.returncode == 2, out
         assert words in out and 'Traceback' not in out, out
         p.stop()
+
+
+def test_a_wrench_topic_pushes_the_simulated_arm_and_bad_wrenches_are_ignored(domain, client, tmp_path):
+    from geometry_msgs.msg import WrenchStamped
+    local = controller(domain, tmp_path, 'local', 'enabled:=false')
+    try:
+        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+        client.wait_for(lambda: '/local/pose' in client.latest, 40, 'the local pose', (local,))
+        z0 = client.latest['/local/pose'].pose.position.z
+        pub = client.node.create_publisher(WrenchStamped, '/local/human_wrench', QOS_LATEST)
+        w = WrenchStamped()
+        w.wrench.force.z = float('nan')
+        for _ in range(20):
+            pub.publish(w)
+            client.spin_for(0.01)
+        assert abs(client.latest['/local/pose'].pose.position.z - z0) < 1e-4
+        w.wrench.force.z = 1.0                              # 1 N up at the end-effector
+        for _ in range(50):
+            pub.publish(w)
+            client.spin_for(0.01)
+        assert client.latest['/local/pose'].pose.position.z - z0 > 2e-3
+        assert 'human wrench ignored: non-finite' in local.output()
+    finally:
+        assert local.stop() == 0, local.output()
+
+
+def test_topic_device_refuses_bad_joint_states(domain, client, tmp_path):
+    local = controller(domain, tmp_path, 'local', 'device:=topic', 'enabled:=false')
+    try:
+        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+        client.subscribe(JointState, '/local/effort_command', QOS_LATEST)
+        pub = client.node.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
+        names = ['waist', 'shoulder', 'elbow', 'gimbal_yaw', 'gimbal_pitch', 'gimbal_roll']
+        bad = [JointState(name=names[:5], position=[0.0] * 5),
+               JointState(name=names, position=[0.0] * 5 + [float('nan')]),
+               JointState(name=names, position=[0.0] * 4)]
+        client.wait_for(lambda: 'waiting for the device' in local.output(), 40, 'the controller')
+        for m in bad:                                       # warnings are throttled to 1 s
+            for _ in range(55):
+                pub.publish(m)
+                client.spin_for(0.02)
+        assert '/local/pose' not in client.latest          # no valid reading, no pose
+        out = local.output()
+        assert "joints ['gimbal_roll'] missing" in out and 'non-finite position' in out
+        assert '6 names but 4 positions' in out
+        good = JointState(name=list(reversed(names)), position=[0.0, 0, 0, 0, 0.1, 0.0])
+        client.wait_for(lambda: (pub.publish(good), '/local/pose' in client.latest)[1], 10,
+                        'the pose from a valid joint state', (local,))
+        assert np.abs(client.latest['/local/effort_command'].effort).max() > 0.01
+    finally:
+        assert local.stop() == 0, local.output()

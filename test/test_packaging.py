@@ -93,3 +93,23 @@ def test_config_files_hold_the_papers_gains():
         p = params[f'/{site}/controller']['ros__parameters']
         assert (p['role'], p['k'], p['d']) == (site, k, d)
         assert p['Lambda'] == [cfg.Lambda] * 7
+
+
+def test_readme_documents_every_node_parameter_topic_and_service():
+    from pd_teleop.nodes.common import sim_rows
+    from pd_teleop.nodes.controller import live_rows, structural_rows
+    from pd_teleop.nodes.sim_device import driver_rows
+    readme = (ROOT / 'README.md').read_text()
+    rows = (structural_rows('local') + live_rows('local', [1.0] * 6) + sim_rows('local')
+            + driver_rows())
+    for name in ['role'] + [r.name for r in rows]:
+        assert f'| `{name}` |' in readme, name
+    for name in CONSOLE_SCRIPTS:
+        assert f'| `{name}` |' in readme, name
+    for topic in ('`pose`', '`~/pose_error`', '`~/velocity_estimate`', '`~/joint_state`',
+                  '`~/energy`', '`/diagnostics`', '`human_wrench`', '`joint_states`',
+                  '`effort_command`', '`~/engage`'):
+        assert f'| {topic}' in readme, topic
+    for command in ('colcon build', 'ros2 run pd_teleop controller --ros-args',
+                    '--params-file', 'ros2 param set /local/controller k 25.0'):
+        assert command in readme, command

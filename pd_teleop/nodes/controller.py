@@ -84,9 +84,9 @@ def live_rows(role, effort_limit):
     """Changeable at run time (ros2 param set); applied at the next servo sample."""
     k, d = GAINS.get(role, (17.0, 1.5))
     return [
-        Param('k', k, 'stiffness gain k_i of (12)', 'N/m, N m', lo=0.0, hi=1e4,
+        Param('k', k, 'stiffness gain k_i of (12), > 0', 'N/m, N m', lo=0.0, hi=1e4,
               check=lambda v: check_gain('k', v)),
-        Param('d', d, 'damping gain d_i of (12)', 'N s/m, N m s', lo=0.0, hi=1e4,
+        Param('d', d, 'damping gain d_i of (12), > 0', 'N s/m, N m s', lo=0.0, hi=1e4,
               check=lambda v: check_gain('d', v)),
         Param('Lambda', [1000.0] * 7, 'filter (11) rates: 7 values [p; xi] or one for all',
               '1/s', dynamic=True, check=check_lambda),
