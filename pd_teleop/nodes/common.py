@@ -147,7 +147,15 @@ def take_latest(sub, handle):
         handle(taken[0])
 
 
-def _interrupt(signum, frame):
+def handle_signals():
+    """SIGINT and SIGTERM raise KeyboardInterrupt in the main thread (also when started in
+    the background by a shell, which would leave SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, interrupt)
+
+
+def interrupt(signum, frame):
+    """SIGTERM handler: end like Ctrl-C (KeyboardInterrupt), so ``finally`` blocks run."""
     raise KeyboardInterrupt
 
 
@@ -170,7 +178,7 @@ def spin(node_factory, args=None):
     publish (a zero effort command) before the shutdown.
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGTERM, _interrupt)
+    handle_signals()
     node = None
     status = 0
     try:
