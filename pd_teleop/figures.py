@@ -79,3 +79,54 @@ def experiment_figures(rec, out):
     plt.close(fig)
     paths.append(out / 'energy_V.png')
     return paths
+
+
+def gains_figure(rec, path):
+    """k, d and Lambda[0] of both sites over the session, from ``rec['timeline']``."""
+    t_end = float(rec['t'][-1])
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 5))
+    for ax, name in zip(axes, ('k', 'd', 'Lambda')):
+        for site, style in (('local', LOCAL), ('remote', REMOTE)):
+            ts, vs, value = [], [], None
+            for t, changes in rec['timeline'].get(f'/{site}/controller', []):
+                if name in changes:
+                    value = changes[name]
+                    value = float(np.atleast_1d(value)[0]) if value is not None else None
+                    ts.append(max(t, 0.0))
+                    vs.append(value)
+            if ts:
+                ax.step(ts + [t_end], vs + [vs[-1]], where='post', lw=1.2, **style)
+        ax.set_ylabel(name if name != 'Lambda' else 'Lambda[0] [1/s]')
+        _phases(ax, rec['config'])
+    axes[0].legend(loc='upper right', fontsize=8, ncol=2)
+    axes[0].set_title('Gains over the session (start values, then each change)')
+    axes[-1].set_xlabel('t [s]')
+    axes[-1].set_xlim(0, t_end)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def timing_figure(rec, path):
+    """Servo rate and period p99 / max of the last 1000 periods, from /diagnostics."""
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 4.5))
+    for site, style in (('local', LOCAL), ('remote', REMOTE)):
+        d = rec['diagnostics'].get(site, {})
+        if 'rate_hz' in d:
+            axes[0].plot(*d['rate_hz'], marker='.', lw=1, **style)
+        for key, ls in (('period_p99_last_1000_ms', '-'), ('period_max_last_1000_ms', ':')):
+            if key in d:
+                axes[1].plot(*d[key], color=style['color'], ls=ls, marker='.', lw=1,
+                             label=f"{site} {'p99' if 'p99' in key else 'max'}")
+    axes[0].set_ylabel('servo rate [Hz]')
+    axes[1].set_ylabel('period [ms]')
+    axes[1].legend(loc='upper right', fontsize=8, ncol=2)
+    axes[0].set_title('Servo loop timing (/diagnostics, 1 Hz)')
+    axes[-1].set_xlabel('t [s]')
+    for ax in axes:
+        ax.grid(True, lw=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -2,23 +2,21 @@
 
     make demo [OUT=dir]        or        ros2 run pd_teleop demo [--out dir]
 
-Starts the local controller (MuJoCo arm and simulated human) and the remote controller
-(MuJoCo arm) as two processes with ``config/local.yaml`` and ``config/remote.yaml``, both
-disengaged; they talk only over DDS. This process records their topics and drives the
-paper's timeline through the same interfaces a user has: the ``~/engage`` services at
-``t_on`` = 1.5 s, the local ``human`` parameter from 4 s for 18 s, then both arms are free
-until 25 s. It ends with the experiment's summary and figures (computed from the recorded
-topics) in the run folder, with the two sites' logs. Ctrl-C stops both sites and keeps what
-was recorded.
+Starts ``recorder`` (to ``<run>/session.mcap``), then the local controller (MuJoCo arm and
+simulated human) and the remote controller (MuJoCo arm) as separate processes with
+``config/local.yaml`` and ``config/remote.yaml``, both disengaged; they talk only over DDS.
+This process drives the paper's timeline through the same interfaces a user has: the
+``~/engage`` services at ``t_on`` = 1.5 s, the local ``human`` parameter from 4 s for 18 s,
+then both arms are free until 25 s. It ends with ``plot_session`` on the recording: the
+experiment's summary and figures, in the run folder with the processes' logs. Ctrl-C stops
+the sites and the recorder and summarises what was recorded.
 """
 import argparse
 import ctypes
-import json
 import signal
 import subprocess
 import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -29,15 +27,12 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.srv import SetParameters
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
-from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
 
-from ..experiment import ExperimentConfig, print_table, summarize
+from ..experiment import ExperimentConfig, print_table
 from ..resources import data_path
-from .common import servo_node, take_latest
+from .common import QOS_LATEST, handle_signals
 
 SITES = ('local', 'remote')
 
@@ -50,43 +45,47 @@ def _die_with_parent():
         pass
 
 
-def start_site(role, out, extra=()):
-    """Start one controller process; its output goes to out/<role>.log."""
-    cmd = [sys.executable, '-m', 'pd_teleop.nodes.controller', '--ros-args',
-           '-r', f'__ns:=/{role}', '--params-file', str(data_path('config', f'{role}.yaml')),
-           '-p', 'enabled:=false', *extra]
-    log = open(out / f'{role}.log', 'w')
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+def start(module, args, log):
+    """Start ``python -m module args``; its output goes to the file ``log``."""
+    return subprocess.Popen([sys.executable, '-m', module, *args], stdout=open(log, 'w'),
+                            stderr=subprocess.STDOUT, start_new_session=True,
                             preexec_fn=_die_with_parent)
 
 
+def start_site(role, out):
+    """Start one controller process, disengaged; its output goes to out/<role>.log."""
+    return start('pd_teleop.nodes.controller',
+                 ['--ros-args', '-r', f'__ns:=/{role}', '--params-file',
+                  str(data_path('config', f'{role}.yaml')), '-p', 'enabled:=false'],
+                 out / f'{role}.log')
+
+
 class Demo(Node):
-    """Records the two sites' poses, energies and diagnostics; calls their services."""
+    """Watches the two sites (diagnostics, pose error) and calls their services."""
 
     def __init__(self):
         super().__init__('demo')
-        self.poses = {s: [] for s in SITES}      # raw CDR of PoseStamped
-        self.energy = {s: [] for s in SITES}     # (stamp [s], data)
         self.diagnostics = {}
-        # 1 kHz from each site: taken in batches by ``drain`` (no executor round per message)
-        self.io = servo_node(self)
-        best_effort = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT)
-        self.pose_subs = {s: self.io.create_subscription(PoseStamped, f'/{s}/pose', self.poses[s].append,
-                                                         best_effort, raw=True) for s in SITES}
-        for s in SITES:
-            self.create_subscription(Float64MultiArray, f'/{s}/controller/energy',
-                                     lambda m, s=s: self.energy[s].append(
-                                         (self.get_clock().now().nanoseconds * 1e-9, list(m.data))),
-                                     100)
+        self.pose_error = None
         self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        self.create_subscription(PoseStamped, '/local/controller/pose_error',
+                                 lambda m: setattr(self, 'pose_error', m), 10)
+        self.poses = {s: 0 for s in SITES}     # until both sites are up (then unsubscribed)
+        self._pose_subs = [self.create_subscription(
+            PoseStamped, f'/{s}/pose', lambda m, s=s: self.poses.__setitem__(s, self.poses[s] + 1),
+            QOS_LATEST) for s in SITES]
+
+    def sites_up(self):
+        """Both sites publish their poses and offer ~/engage; then stop taking 2 kHz of poses."""
+        up = all(self.poses[s] and self.engage[s].service_is_ready() for s in SITES)
+        if up:
+            for sub in self._pose_subs:
+                self.destroy_subscription(sub)
+            self._pose_subs = []
+        return up
         self.engage = {s: self.create_client(SetBool, f'/{s}/controller/engage') for s in SITES}
         self.set_params = {s: self.create_client(SetParameters, f'/{s}/controller/set_parameters')
                            for s in SITES}
-
-    def drain(self):
-        """Take every pose waiting (raw CDR) into ``poses``."""
-        for s, sub in self.pose_subs.items():
-            take_latest(sub, self.poses[s].append)
 
     def _on_diag(self, msg):
         for st in msg.status:
@@ -113,18 +112,6 @@ class Demo(Node):
         if not res.successful:
             raise RuntimeError(f'{site}: {name} refused: {res.reason}')
 
-    def pose_series(self, site, t0):
-        msgs = [deserialize_message(m, PoseStamped) for m in self.poses[site]]
-        t = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in msgs]) - t0
-        p = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in msgs])
-        xi = np.array([[m.pose.orientation.w, m.pose.orientation.x, m.pose.orientation.y,
-                        m.pose.orientation.z] for m in msgs])
-        return t, p, xi
-
-    def energy_series(self, site, t0):
-        rows = self.energy[site]
-        return np.array([r[0] for r in rows]) - t0, np.array([r[1] for r in rows])
-
 
 def _paper_config(args):
     gains = {s: yaml.safe_load(data_path('config', f'{s}.yaml').read_text())[f'/{s}/controller']
@@ -147,33 +134,35 @@ def main(argv=None):
     cfg = _paper_config(args)
     out = args.out or Path('runs') / time.strftime('demo-%Y%m%d-%H%M%S')
     out.mkdir(parents=True, exist_ok=True)
-    print(f'demo: two sites over DDS, {cfg.t_end:.0f} s in real time; logs in {out}/', flush=True)
+    session = out / 'session.mcap'
+    print(f'demo: two sites over DDS, {cfg.t_end:.0f} s in real time; recording to {session}, '
+          f'logs in {out}/', flush=True)
+    recorder = start('pd_teleop.nodes.recorder', ['-o', str(session)], out / 'recorder.log')
     procs = {s: start_site(s, out) for s in SITES}
     rclpy.init(args=None, signal_handler_options=SignalHandlerOptions.NO)
+    handle_signals()
     node = Demo()
-    t0 = None
     status = 0
     try:
         t0 = _wait_for_sites(node, procs, args.startup_timeout)
         _run_timeline(node, procs, cfg, t0)
     except KeyboardInterrupt:
-        print('\ndemo: interrupted, stopping both sites', flush=True)
+        print('\ndemo: interrupted, stopping the sites and the recorder', flush=True)
         status = 130
     except RuntimeError as exc:
         print(f'demo: error: {exc}', file=sys.stderr, flush=True)
         status = 1
     finally:
+        _stop({'recorder': recorder})          # the sites are still publishing: nothing cut
         _stop(procs)
-    try:
-        if t0 is not None:
-            _report(node, cfg, t0, out)
-    except ValueError as exc:
-        print(f'demo: nothing to summarise: {exc}', file=sys.stderr)
-        status = status or 1
-    finally:
-        node.io.destroy_node()
+        diagnostics = dict(node.diagnostics)
         node.destroy_node()
         rclpy.try_shutdown()
+    try:
+        _report(session, out, diagnostics)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f'demo: nothing to summarise: {exc}', file=sys.stderr)
+        status = status or 1
     return status
 
 
@@ -181,7 +170,7 @@ def _wait_for_sites(node, procs, timeout):
     print('  starting the local and remote controllers (MuJoCo arms, gravity compensation only)',
           flush=True)
     deadline = time.monotonic() + timeout
-    while not all(node.poses[s] and node.engage[s].service_is_ready() for s in SITES):
+    while not node.sites_up():
         for s, p in procs.items():
             if p.poll() is not None:
                 raise RuntimeError(f'the {s} controller exited with status {p.returncode}; '
@@ -189,10 +178,6 @@ def _wait_for_sites(node, procs, timeout):
         if time.monotonic() > deadline:
             raise RuntimeError(f'the sites did not start publishing within {timeout:.0f} s')
         rclpy.spin_once(node, timeout_sec=0.05)
-        node.drain()
-    for s in SITES:
-        node.poses[s].clear()
-        node.energy[s].clear()
     print('  both sites are up and publishing their poses', flush=True)
     return node.get_clock().now().nanoseconds * 1e-9
 
@@ -206,7 +191,7 @@ def _run_timeline(node, procs, cfg, t0):
                        lambda: (node.set_parameter('local', 'human_duration',
                                                    cfg.human_t_off - cfg.human_t_on),
                                 node.set_parameter('local', 'human', True))))
-    next_report = 0.0
+    next_report = 5.0
     while True:
         t = node.get_clock().now().nanoseconds * 1e-9 - t0
         if t >= cfg.t_end:
@@ -216,24 +201,19 @@ def _run_timeline(node, procs, cfg, t0):
             print(f'  t = {t:5.2f} s  {text}', flush=True)
             action()
         if t >= next_report:
-            line = _status_line(node)
-            if line:
-                print(f'  t = {t:5.2f} s  {line}', flush=True)
+            print(f'  t = {t:5.2f} s  {_status_line(node)}', flush=True)
             next_report += 5.0
         for s, p in procs.items():
             if p.poll() is not None:
                 raise RuntimeError(f'the {s} controller exited with status {p.returncode}')
         rclpy.spin_once(node, timeout_sec=0.02)
-        node.drain()
 
 
 def _status_line(node):
     parts = []
-    if node.poses['local'] and node.poses['remote']:
-        pl = deserialize_message(node.poses['local'][-1], PoseStamped).pose.position
-        pr = deserialize_message(node.poses['remote'][-1], PoseStamped).pose.position
-        err = np.linalg.norm([pl.x - pr.x, pl.y - pr.y, pl.z - pr.z])
-        parts.append(f'|p_l - p_r| = {err * 1e3:7.2f} mm')
+    if node.pose_error is not None:
+        p = node.pose_error.pose.position
+        parts.append(f'|p_l - p_r| = {np.linalg.norm([p.x, p.y, p.z]) * 1e3:7.2f} mm')
     for s in SITES:
         d = node.diagnostics.get(s)
         if d:
@@ -250,35 +230,32 @@ def _stop(procs):
         try:
             p.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            print(f'demo: the {s} controller did not stop on SIGINT; killing it', file=sys.stderr)
+            print(f'demo: the {s} process did not stop on SIGINT; killing it', file=sys.stderr)
             p.kill()
             p.wait()
 
 
-def _report(node, cfg, t0, out):
-    from ..figures import experiment_figures
-    from ..session import record
-
-    def external(t):
-        return (t >= cfg.human_t_on) & (t < cfg.human_t_off) if cfg.human else np.zeros(t.size, bool)
-    rec = record(node.pose_series('local', t0), node.pose_series('remote', t0),
-                 node.energy_series('local', t0), node.energy_series('remote', t0),
-                 asdict(cfg), cfg.dt, external)
-    rec['wall_seconds'] = float(rec['t'][-1] - rec['t'][0])
-    summary = summarize(rec)
-    summary['transport'] = 'DDS, one process per site, real time'
-    summary['poses_received'] = {s: len(node.poses[s]) for s in SITES}
-    summary['servo_timing'] = node.diagnostics
-    (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
-    figures = experiment_figures(rec, out)
+def _report(session, out, diagnostics):
+    """plot_session on the recording, and the two sites' last servo timing."""
+    from ..plot_session import load, session_record, write_results
+    messages, metadata, complete = load(session)
+    rec = session_record(messages, metadata)
+    summary = write_results(rec, out, metadata, complete)
     print_table(summary)
     for s in SITES:
-        d = node.diagnostics.get(s)
+        d = diagnostics.get(s)
         if d:
             print(f"  {s} servo loop: {d['rate_hz']} Hz, period p50 {d['period_p50_ms']} ms, "
                   f"p99 {d['period_p99_ms']} ms, max {d['period_max_ms']} ms, "
                   f"{d['overruns']} overruns")
-    print(f'wrote {out / "summary.json"} and {len(figures)} figures to {out}/', flush=True)
+    counts = summary.get('recorder_counts', {})
+    if counts:
+        print(f"  recorder: {sum(counts['received'].values())} messages received, "
+              f"{sum(counts['written'].values())} written, "
+              f"{sum(counts['gaps'].values())} lost in transport")
+    print(f'wrote {out / "summary.json"} and the figures to {out}/ '
+          f'(again: plot_session {session} --out {out})', flush=True)
+
 
 if __name__ == '__main__':
     raise SystemExit(main())

@@ -111,7 +111,8 @@ class Recorder(Node):
         self._subs = {}                      # topic -> subscription (replaced whole)
         self._single_publisher = {}
         self._pending = queue.SimpleQueue()  # writer work from the executor thread
-        self._params = {}                    # node -> {name: value}
+        self._params = {}                    # node -> parameters at first sight (None: asked)
+        self._values = {}                    # node -> current values (snapshot + events)
         self.changes = []
         if self.explicit:
             self._wait_for_explicit(discovery_timeout)
@@ -181,12 +182,13 @@ class Recorder(Node):
             values = {n: _plain(parameter_value_to_python(v))
                       for n, v in zip(names, future.result().values)}
             self._params[node] = values
+            self._values[node] = dict(values, **self._values.get(node, {}))
             files = {}
             if 'urdf' in values:
                 files['urdf'] = file_identity('urdf', values['urdf'])
             if 'model' in values:
                 files['model'] = file_identity('models', values['model'])
-            self._pending.put(('metadata', 'pd_teleop.parameters',
+            self._pending.put(('metadata', f'pd_teleop.parameters {node}',
                                {'node': node, 'time_ns': str(time.time_ns()),
                                 'parameters': values, 'files': files}))
 
@@ -248,13 +250,16 @@ class Recorder(Node):
         from rcl_interfaces.msg import ParameterEvent
         from rclpy.serialization import deserialize_message
         ev = deserialize_message(data, ParameterEvent)
-        current = self._params.get(ev.node) or {}
-        for p in list(ev.new_parameters) + list(ev.changed_parameters):
+        if ev.node not in RECORDED_NODES:
+            return
+        current = self._values.setdefault(ev.node, {})
+        for p in ev.new_parameters:                 # declared (start-up): a value, not a change
+            current[p.name] = _plain(parameter_value_to_python(p.value))
+        for p in ev.changed_parameters:
             new = _plain(parameter_value_to_python(p.value))
-            if ev.node in RECORDED_NODES and current.get(p.name) != new:
-                self.changes.append({'time_ns': info['received_timestamp'], 'node': ev.node,
-                                     'name': p.name, 'old': current.get(p.name), 'new': new})
-                current[p.name] = new
+            self.changes.append({'time_ns': info['received_timestamp'], 'node': ev.node,
+                                 'name': p.name, 'old': current.get(p.name), 'new': new})
+            current[p.name] = new
 
     def close(self):
         """Stop taking, write the counts and the changes, close the file."""

@@ -1,0 +1,235 @@
+"""``plot_session``: the paper's figures and the experiment's summary from a recording.
+
+    plot_session SESSION.mcap [--out DIR]        (ros2 run pd_teleop plot_session ...)
+
+Reads a recording made by ``recorder``, by ``make demo``, or by ``ros2 bag record -s mcap``
+with the same topics (a bag folder or its .mcap file), and writes to DIR (default: next to
+the recording, ``<name>_figures/``):
+
+* Figs 5-9: positions, orientations, pose errors, linear and angular velocities — the
+  velocities differentiated from the recorded poses (the controllers never measure them);
+* ``energy_V.png``: V = V_l + (k_l/k_r) V_r + W from the two sites' ``~/energy``;
+* ``gains.png``: k, d and Lambda of both sites over the session (start values from the
+  recorder's metadata, changes from ``/parameter_events``);
+* ``loop_timing.png``: servo rate and period percentiles from ``/diagnostics``;
+* ``summary.json`` with the experiment's keys, plus the parameter changes and the timing.
+
+The time origin is the first sample both sites' poses cover. The coupling time is the
+first sample at which both sites report being coupled; the human's window comes from the
+local ``human`` / ``human_duration`` parameters as they changed during the session.
+A recording cut short (a killed recorder) is read up to its last complete chunk.
+"""
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .experiment import print_table, summarize
+from .session import record
+
+SITES = ('local', 'remote')
+GAIN_NAMES = ('k', 'd', 'Lambda')
+# rcl_interfaces/ParameterValue type codes -> field
+_PARAM_FIELDS = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
+                 5: 'byte_array_value', 6: 'bool_array_value', 7: 'integer_array_value',
+                 8: 'double_array_value', 9: 'string_array_value'}
+
+
+def parameter_value(v):
+    """Python value of a decoded rcl_interfaces/ParameterValue (None if not set)."""
+    field = _PARAM_FIELDS.get(v.type)
+    if field is None:
+        return None
+    value = getattr(v, field)
+    return list(value) if v.type >= 5 else value
+
+
+def stamp_seconds(header):
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+def pose_series(msgs):
+    """(t [s], p (n, 3), xi (n, 4)) from [(log, publish, PoseStamped)], by header stamp."""
+    t = np.array([stamp_seconds(m.header) for _, _, m in msgs])
+    p = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for _, _, m in msgs])
+    xi = np.array([[m.pose.orientation.w, m.pose.orientation.x, m.pose.orientation.y,
+                    m.pose.orientation.z] for _, _, m in msgs])
+    return t, p, xi
+
+
+def parameter_timeline(messages, metadata):
+    """{node: [(t [s], {name: value})]}: start values, then every change, in time order.
+
+    The recorder's snapshot of a node's parameters holds from the start (t = -inf): a change
+    before it was taken is in it, and the change's own event repeats the same value.
+    """
+    timeline = {}
+    for key, rec in metadata.items():
+        if key.startswith('pd_teleop.parameters'):
+            timeline.setdefault(rec['node'], []).append((-np.inf, json.loads(rec['parameters'])))
+    for log_ns, _, ev in messages.get('/parameter_events', []):
+        changes = {p.name: parameter_value(p.value)
+                   for p in list(ev.new_parameters) + list(ev.changed_parameters)}
+        if changes:
+            timeline.setdefault(ev.node, []).append((stamp_seconds(ev) if ev.stamp.sec else
+                                                     log_ns * 1e-9, changes))
+    for node in timeline:
+        timeline[node].sort(key=lambda x: x[0])
+    return timeline
+
+
+def value_at(timeline, node, name, t, default=None):
+    value = default
+    for ti, changes in timeline.get(node, []):
+        if ti > t:
+            break
+        value = changes.get(name, value)
+    return value
+
+
+def human_windows(timeline, node='/local/controller'):
+    """[(t_on, t_off)] [s] of the simulated human from the ``human`` parameter changes."""
+    windows, duration = [], 18.0
+    for t, changes in timeline.get(node, []):
+        duration = changes.get('human_duration', duration)
+        if changes.get('human') is True:
+            windows.append([t, t + duration])
+        elif changes.get('human') is False and windows and windows[-1][1] > t:
+            windows[-1][1] = t
+    return [tuple(w) for w in windows]
+
+
+def load(path):
+    """Read a recording into (messages, metadata, complete)."""
+    from .recording import read_session
+    path = Path(path)
+    if path.is_dir():                                   # a rosbag2 folder
+        files = sorted(path.glob('*.mcap'))
+        if not files:
+            raise FileNotFoundError(f'no .mcap file in {path}')
+        path = files[0]
+    if not path.is_file():
+        raise FileNotFoundError(f'recording not found: {path}')
+    return read_session(path)
+
+
+def session_record(messages, metadata, dt=1e-3):
+    """The experiment's record dict (and extras) from a decoded recording."""
+    for s in SITES:
+        if not messages.get(f'/{s}/pose'):
+            raise ValueError(f'the recording has no /{s}/pose messages')
+    pose = {s: pose_series(messages[f'/{s}/pose']) for s in SITES}
+    energy = {}
+    for s in SITES:
+        msgs = messages.get(f'/{s}/controller/energy', [])
+        energy[s] = (np.array([pub * 1e-9 for _, pub, _ in msgs]),
+                     np.array([list(m.data) for _, _, m in msgs]).reshape(-1, 5))
+    timeline = parameter_timeline(messages, metadata)
+    t0 = max(pose['local'][0][0], pose['remote'][0][0])
+    gains = {s: {g: value_at(timeline, f'/{s}/controller', g, t0 + 1e9) for g in GAIN_NAMES}
+             for s in SITES}
+    start = {s: {g: value_at(timeline, f'/{s}/controller', g, t0) for g in GAIN_NAMES}
+             for s in SITES}
+    if start['local']['k'] is None or start['remote']['k'] is None:
+        print('plot_session: the recording does not say the gains (no recorder metadata and '
+              'no /parameter_events); V is not computed', file=sys.stderr)
+    windows = [(a - t0, b - t0) for a, b in human_windows(timeline)]
+    lam = start['local']['Lambda']
+    cfg = {
+        'k_l': start['local']['k'] or float('nan'), 'd_l': start['local']['d'] or float('nan'),
+        'k_r': start['remote']['k'] or float('nan'), 'd_r': start['remote']['d'] or float('nan'),
+        'Lambda': float(np.atleast_1d(lam)[0]) if lam is not None else float('nan'),
+        'human': bool(windows), 'human_t_on': windows[0][0] if windows else 0.0,
+        'human_t_off': windows[0][1] if windows else 0.0, 't_on': 0.0,
+    }
+
+    def external(t):
+        mask = np.zeros(t.size, dtype=bool)
+        for a, b in windows:
+            mask |= (t >= a) & (t < b)
+        return mask
+    shift = lambda series: (series[0] - t0,) + tuple(series[1:])  # noqa: E731
+    rec = record(shift(pose['local']), shift(pose['remote']), shift(energy['local']),
+                 shift(energy['remote']), cfg, dt, external)
+    if rec['coupled'].any():
+        rec['config']['t_on'] = float(rec['t'][np.argmax(rec['coupled'])])
+    rec['wall_seconds'] = float(rec['t'][-1] - rec['t'][0])
+    rec['timeline'] = {node: [(t - t0, ch) for t, ch in items] for node, items in timeline.items()}
+    rec['gains_final'] = gains
+    rec['diagnostics'] = diagnostics_series(messages.get('/diagnostics', []), t0)
+    return rec
+
+
+def diagnostics_series(msgs, t0):
+    """{site: {key: (t (n,), values (n,))}} of the numeric diagnostics values."""
+    out = {}
+    for _, _, arr in msgs:
+        t = stamp_seconds(arr.header) - t0
+        for st in arr.status:
+            site = out.setdefault(st.hardware_id, {})
+            for kv in st.values:
+                try:
+                    v = float(kv.value)
+                except ValueError:
+                    continue
+                site.setdefault(kv.key, ([], []))
+                site[kv.key][0].append(t)
+                site[kv.key][1].append(v)
+    return {s: {k: (np.array(a), np.array(b)) for k, (a, b) in d.items()} for s, d in out.items()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog='plot_session', description=__doc__.splitlines()[0])
+    ap.add_argument('recording', type=Path, help='the .mcap file (or a rosbag2 folder)')
+    ap.add_argument('--out', type=Path, default=None, help='output folder')
+    args, _ = ap.parse_known_args(argv)
+    try:
+        messages, metadata, complete = load(args.recording)
+        rec = session_record(messages, metadata)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f'plot_session: error: {exc}', file=sys.stderr)
+        return 2
+    if not complete:
+        print(f'plot_session: {args.recording} ends early (the recorder was killed?); using '
+              f'what was written: {metadata["pd_teleop.read"]["stopped_at"]}', file=sys.stderr)
+    out = args.out or args.recording.with_name(args.recording.stem + '_figures')
+    out.mkdir(parents=True, exist_ok=True)
+    summary = write_results(rec, out, metadata, complete)
+    print_table(summary)
+    print(f'wrote {out / "summary.json"} and the figures to {out}/')
+    return 0
+
+
+def write_results(rec, out, metadata, complete=True):
+    """summary.json and every figure of a session record into ``out``; returns the summary."""
+    from .figures import experiment_figures, gains_figure, timing_figure
+    summary = summarize(rec)
+    summary['recording_complete'] = complete
+    summary['parameter_changes'] = [
+        {'t': t, 'node': node, 'changes': ch} for node, items in rec['timeline'].items()
+        for t, ch in items if t >= 0 and node.rsplit('/', 1)[-1] in ('controller', 'sim_device')]
+    summary['gains_final'] = rec['gains_final']
+    summary['servo_timing'] = {
+        site: {k: float(v[1][-1]) for k, v in d.items() if v[1].size}
+        for site, d in rec['diagnostics'].items()}
+    if 'pd_teleop.counts' in metadata:
+        summary['recorder_counts'] = {k: json.loads(v) for k, v in metadata['pd_teleop.counts'].items()}
+    (out / 'summary.json').write_text(json.dumps(summary, indent=2, default=_json) + '\n')
+    experiment_figures(rec, out)
+    gains_figure(rec, out / 'gains.png')
+    timing_figure(rec, out / 'loop_timing.png')
+    return summary
+
+
+def _json(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x))
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
