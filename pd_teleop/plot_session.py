@@ -80,6 +80,18 @@ def parameter_timeline(messages, metadata):
     return timeline
 
 
+def parameter_changes(messages, timeline):
+    """[(t [s], node, name, old, new)] of the changes (not declarations) on /parameter_events."""
+    out = []
+    for log_ns, _, ev in messages.get('/parameter_events', []):
+        t = stamp_seconds(ev) if ev.stamp.sec else log_ns * 1e-9
+        for p in ev.changed_parameters:
+            out.append((t, ev.node, p.name,
+                        value_at(timeline, ev.node, p.name, np.nextafter(t, -np.inf)),
+                        parameter_value(p.value)))
+    return sorted(out, key=lambda c: c[0])
+
+
 def value_at(timeline, node, name, t, default=None):
     value = default
     for ti, changes in timeline.get(node, []):
@@ -157,6 +169,8 @@ def session_record(messages, metadata, dt=1e-3):
         rec['config']['t_on'] = float(rec['t'][np.argmax(rec['coupled'])])
     rec['wall_seconds'] = float(rec['t'][-1] - rec['t'][0])
     rec['timeline'] = {node: [(t - t0, ch) for t, ch in items] for node, items in timeline.items()}
+    rec['changes'] = [(t - t0, node, name, old, new)
+                      for t, node, name, old, new in parameter_changes(messages, timeline)]
     rec['gains_final'] = gains
     rec['diagnostics'] = diagnostics_series(messages.get('/diagnostics', []), t0)
     return rec
@@ -208,8 +222,9 @@ def write_results(rec, out, metadata, complete=True):
     summary = summarize(rec)
     summary['recording_complete'] = complete
     summary['parameter_changes'] = [
-        {'t': t, 'node': node, 'changes': ch} for node, items in rec['timeline'].items()
-        for t, ch in items if t >= 0 and node.rsplit('/', 1)[-1] in ('controller', 'sim_device')]
+        {'t': t, 'node': node, 'name': name, 'old': old, 'new': new}
+        for t, node, name, old, new in rec['changes']
+        if node.rsplit('/', 1)[-1] in ('controller', 'sim_device')]
     summary['gains_final'] = rec['gains_final']
     summary['servo_timing'] = {
         site: {k: float(v[1][-1]) for k, v in d.items() if v[1].size}

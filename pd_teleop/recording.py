@@ -18,6 +18,7 @@ file cut short (no summary, a partial last chunk) is read sequentially up to the
 complete record.
 """
 import json
+import struct
 import time
 from pathlib import Path
 
@@ -123,6 +124,6 @@ def read_session(path, topics=None):
                     messages.setdefault(ch.topic, []).append(
                         (record.log_time, record.publish_time, decoders[ch.id](record.data)))
             complete = True
-        except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
+        except (McapError, EOFError, ValueError, KeyError, OSError, struct.error) as exc:
             metadata.setdefault('pd_teleop.read', {})['stopped_at'] = repr(exc)
     return messages, metadata, complete

@@ -22,16 +22,18 @@ ROOT = Path(__file__).resolve().parents[1]
 class NodeProcess:
     """A pd_teleop node in its own Python process; output kept for failure messages."""
 
-    def __init__(self, module, domain, log_dir, name, ros_args=()):
+    def __init__(self, module, domain, log_dir, name, ros_args=(), args=(), preexec_fn=None):
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
         env['PYTHONPATH'] = os.pathsep.join(filter(None, [str(ROOT), env.get('PYTHONPATH')]))
         self.log = Path(log_dir) / f'{name}.log'
         self._f = open(self.log, 'w')
-        self.proc = subprocess.Popen([sys.executable, '-m', module, '--ros-args', *ros_args],
-                                     stdout=self._f, stderr=subprocess.STDOUT, env=env)
+        self.proc = subprocess.Popen([sys.executable, '-m', module, *args, '--ros-args', *ros_args],
+                                     stdout=self._f, stderr=subprocess.STDOUT, env=env,
+                                     preexec_fn=preexec_fn)
 
     def output(self):
-        self._f.flush()
+        if not self._f.closed:
+            self._f.flush()
         return self.log.read_text()
 
     def stop(self, sig=signal.SIGINT, timeout=10):
@@ -58,6 +60,11 @@ def sim_device(domain, log_dir, role, *params):
     for p in params:
         args += ['-p', p]
     return NodeProcess('pd_teleop.nodes.sim_device', domain, log_dir, f'{role}_sim_device', args)
+
+
+def recorder(domain, log_dir, path, *topics, name='recorder', preexec_fn=None):
+    return NodeProcess('pd_teleop.nodes.recorder', domain, log_dir, name,
+                       args=['-o', str(path), *topics], preexec_fn=preexec_fn)
 
 
 class Client:

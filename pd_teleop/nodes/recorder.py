@@ -175,8 +175,14 @@ class Recorder(Node):
                 self._fetch_parameters(node)
 
     def _fetch_parameters(self, node):
+        """Ask ``node`` for all its parameters (non-blocking; retried while it has no services)."""
         lister = self.create_client(ListParameters, f'{node}/list_parameters')
         getter = self.create_client(GetParameters, f'{node}/get_parameters')
+        if not (lister.service_is_ready() and getter.service_is_ready()):
+            self.destroy_client(lister)
+            self.destroy_client(getter)
+            self._params.pop(node)                 # again at the next discovery (0.5 s)
+            return
 
         def got_values(names, future):
             values = {n: _plain(parameter_value_to_python(v))
@@ -191,15 +197,13 @@ class Recorder(Node):
             self._pending.put(('metadata', f'pd_teleop.parameters {node}',
                                {'node': node, 'time_ns': str(time.time_ns()),
                                 'parameters': values, 'files': files}))
+            self.get_logger().info(f'parameters of {node} recorded ({len(values)})')
 
         def got_names(future):
             names = list(future.result().result.names)
             getter.call_async(GetParameters.Request(names=names)).add_done_callback(
                 lambda f: got_values(names, f))
-        if lister.wait_for_service(timeout_sec=2.0) and getter.wait_for_service(timeout_sec=2.0):
-            lister.call_async(ListParameters.Request()).add_done_callback(got_names)
-        else:
-            self._params.pop(node)                 # try again at the next discovery
+        lister.call_async(ListParameters.Request()).add_done_callback(got_names)
 
     # --- recording thread --------------------------------------------------------------------
     def _record(self):
