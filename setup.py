@@ -20,7 +20,8 @@ setup(
     # Only what every install has: ROS installs provide pinocchio under another name than
     # PyPI's `pin`, so the simulation stack is an extra (pinned in requirements.txt).
     install_requires=['setuptools', 'numpy'],
-    extras_require={'test': ['pytest', 'pyyaml'], 'sim': ['pin', 'mujoco', 'matplotlib']},
+    extras_require={'test': ['pytest', 'pyyaml', 'rosbags'], 'sim': ['pin', 'mujoco', 'matplotlib'],
+                    'record': ['mcap', 'mcap-ros2-support', 'pyyaml', 'matplotlib']},
     zip_safe=True,
     maintainer='pd_teleop maintainers',
     maintainer_email='maintainers@pd-teleop.invalid',

@@ -82,7 +82,8 @@ def positive(name):
 
 def check_lambda(value):
     """check: Lambda as one value or 7 values, all finite and > 0 [1/s]."""
-    if isinstance(value, (bool, str)):
+    items = value if isinstance(value, (list, tuple)) else [value]
+    if not items or any(isinstance(v, (bool, str)) or not isinstance(v, (int, float)) for v in items):
         raise ValueError(f'Lambda must be a number or a list of 7 numbers, got {value!r}')
     as_lambda(value)
 

@@ -61,6 +61,22 @@ def urdf_to_device(q_urdf) -> np.ndarray:
     return q
 
 
+def urdf_to_device_torque(tau_urdf) -> np.ndarray:
+    """PHANTOM joint torques (device angles) from model joint torques, shape (6,) [N m].
+
+    With q_urdf = A q_device (A = I but A[2, 1] = -1), equal power tau_d . qd_d = tau_u . qd_u
+    gives tau_device = A^T tau_urdf: tau_device[1] = tau_urdf[1] - tau_urdf[2], others equal.
+    Example: model (0, 0.5, 0.2, 0, 0, 0) -> device (0, 0.3, 0.2, 0, 0, 0).
+    """
+    tau = _joint_vector(tau_urdf, 'tau_urdf')
+    tau[_SHOULDER] -= tau[_ELBOW]
+    return tau
+
+
+#: R_world_from_HD: world x, y, z = HD z, x, y (docs/models.md)
+R_WORLD_FROM_HD = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
 @dataclass(frozen=True)
 class GravityParameters:
     """Table I of the paper: segment masses [kg], lengths [m], centres of mass [m]."""

@@ -65,6 +65,8 @@ class MujocoDevice(Device):
         return self.sim.read_positions()
 
     def write_torques(self, tau):
+        if not self._started:
+            raise DeviceError('MuJoCo device stopped: no torque accepted')
         self.sim.write_torques(self.check_torques(tau))
 
     def stop(self):

@@ -23,7 +23,7 @@ COUPLED = ENERGY_LABELS.index('coupled')
 
 @pytest.fixture(scope='module')
 def domain():
-    return 20 + os.getpid() % 150
+    return 1 + 2 * (os.getpid() % 50)          # odd ids in [1, 99]; test_recorder uses even
 
 
 @pytest.fixture
@@ -46,8 +46,8 @@ def converged(client, topic):
 
 def test_two_controller_processes_converge_over_dds_and_decouple_when_the_peer_is_lost(
         domain, client, tmp_path):
-    local = controller(domain, tmp_path, 'local')
-    remote = controller(domain, tmp_path, 'remote')
+    local = controller(domain, tmp_path, 'local', 'enabled:=false')
+    remote = controller(domain, tmp_path, 'remote', 'enabled:=false')
     try:
         client.subscribe(PoseStamped, '/local/controller/pose_error')
         client.subscribe(Float64MultiArray, '/local/controller/energy')
@@ -56,6 +56,10 @@ def test_two_controller_processes_converge_over_dds_and_decouple_when_the_peer_i
                         'the first pose error', (local, remote))
         first = position_error(client.latest['/local/controller/pose_error'])
         assert first > 0.05                      # the arms start about 0.12 m apart
+        for site in ('local', 'remote'):
+            engage = client.node.create_client(SetBool, f'/{site}/controller/engage')
+            assert engage.wait_for_service(timeout_sec=10)
+            assert client.call(engage.call_async(SetBool.Request(data=True))).success
         client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 20,
                         'the arms to agree within 1 mm and 1 deg', (local, remote))
         assert energy(client)[COUPLED] == 1.0
@@ -113,10 +117,10 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
 
         pc = client.params('/local/controller')
         assert set_param(client, pc, 'k', 34.0).successful
-        client.spin_for(0.3)
+        client.spin_for(0.5)                      # k approaches 34 with a 50 ms time constant
         assert energy(client)[W] == pytest.approx(2 * W1, rel=0.02)
 
-        for name, value, words in (('k', -1.0, 'out of range'), ('k', float('nan'), 'k'),
+        for name, value, words in (('k', -1.0, 'out of range'), ('k', float('nan'), 'Parameter k'),
                                    ('d', 0.0, 'd must be finite and > 0'), ('Lambda', [1.0, 2.0], '7 values'),
                                    ('Lambda', [1000.0] * 6 + [-1.0], '> 0'),
                                    ('tau_max', [100.0] * 6, '<='), ('peer_timeout', 0.0, 'out of range'),
@@ -185,7 +189,10 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
 
 def test_bad_start_up_parameters_are_refused_with_a_reason(domain, tmp_path):
     for params, words in ((('k:=-2.0',), 'k out of range'), (('device:=phantom',), 'phantom'),
-                          (('Lambda:=[1.0, 2.0]',), '7 values'), (('urdf:=nope.urdf',), 'nope.urdf')):
+                          (('Lambda:=[1.0, 2.0]',), '7 values'), (('urdf:=nope.urdf',), 'nope.urdf'),
+                          (('k:=20',), 'k'), (('rate_hz:=300.0',), 'not a multiple of physics_dt'),
+                          (('model:=nope.xml',), 'nope.xml'),
+                          (('Lambda:=[true, true, true, true, true, true, true]',), 'Lambda')):
         p = controller(domain, tmp_path, 'local', *params, name='bad')
         p.proc.wait(60)
         out = p.output()
@@ -202,6 +209,7 @@ def test_a_wrench_topic_pushes_the_simulated_arm_and_bad_wrenches_are_ignored(do
         client.wait_for(lambda: '/local/pose' in client.latest, 40, 'the local pose', (local,))
         z0 = client.latest['/local/pose'].pose.position.z
         pub = client.node.create_publisher(WrenchStamped, '/local/human_wrench', QOS_LATEST)
+        client.wait_for(lambda: pub.get_subscription_count() > 0, 10, 'the wrench subscriber')
         w = WrenchStamped()
         w.wrench.force.z = float('nan')
         for _ in range(20):
@@ -238,8 +246,11 @@ def test_topic_device_refuses_bad_joint_states(domain, client, tmp_path):
         assert "joints ['gimbal_roll'] missing" in out and 'non-finite position' in out
         assert '6 names but 4 positions' in out
         good = JointState(name=list(reversed(names)), position=[0.0, 0, 0, 0, 0.1, 0.0])
-        client.wait_for(lambda: (pub.publish(good), '/local/pose' in client.latest)[1], 10,
-                        'the pose from a valid joint state', (local,))
-        assert np.abs(client.latest['/local/effort_command'].effort).max() > 0.01
+
+        def torque_from_good_state():
+            pub.publish(good)
+            m = client.latest.get('/local/effort_command')
+            return '/local/pose' in client.latest and m is not None and np.abs(m.effort).max() > 0.01
+        client.wait_for(torque_from_good_state, 10, 'gravity torque from a valid joint state', (local,))
     finally:
         assert local.stop() == 0, local.output()

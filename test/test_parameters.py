@@ -69,10 +69,15 @@ def test_vector_check():
 
 
 def test_engage_ramp_is_smooth_from_zero_to_one():
-    assert engage_scale(0.0, 0.5) == 0.0
-    assert engage_scale(0.25, 0.5) == pytest.approx(0.5)
-    assert engage_scale(0.5, 0.5) == 1.0 and engage_scale(3.0, 0.5) == 1.0
-    assert engage_scale(0.0, 0.0) == 1.0                       # no ramp: the paper's step
+    assert engage_scale(0.0) == 0.0
+    assert engage_scale(0.5) == pytest.approx(0.5)
+    assert engage_scale(1.0) == 1.0 and engage_scale(3.0) == 1.0 and engage_scale(-1.0) == 0.0
     h = 1e-6                                                   # zero slope at both ends
-    assert engage_scale(h, 0.5) / h < 1e-4
-    assert (1.0 - engage_scale(0.5 - h, 0.5)) / h < 1e-4
+    assert engage_scale(h) / h < 1e-4
+    assert (1.0 - engage_scale(1.0 - h)) / h < 1e-4
+
+
+def test_lambda_elements_must_be_numbers():
+    for bad in ([True] * 7, ['1000'] * 7, [], [1000.0] * 6 + ['x']):
+        with pytest.raises(ValueError, match='Lambda'):
+            check_lambda(bad)

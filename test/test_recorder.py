@@ -21,7 +21,7 @@ SITE_TOPICS = ['/local/pose', '/remote/pose', '/local/controller/energy',
 
 @pytest.fixture(scope='module')
 def domain():
-    return 20 + (os.getpid() + 71) % 150
+    return 2 + 2 * (os.getpid() % 49)          # even ids in [2, 98]; test_nodes uses odd
 
 
 @pytest.fixture(scope='module')

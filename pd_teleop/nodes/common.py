@@ -14,7 +14,7 @@ import sys
 import numpy as np
 import rclpy
 from geometry_msgs.msg import WrenchStamped
-from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -68,18 +68,20 @@ def sim_rows(role):
 class SimulatedSurroundings:
     """Builds the MuJoCo device from the parameters and keeps it in step with them.
 
-    ``changes(values)`` returns a callable applying live changes (human, wall) to the device;
+    ``apply(values)`` returns a callable applying live changes (human, wall) to the device;
     the owner runs it in the thread that steps the device. The WrenchStamped subscription
-    validates each message and drops bad ones with a warning (nothing is applied).
+    validates each message and drops bad ones with a warning (nothing is applied); good ones
+    go through ``pending`` (the owner's queue of work for that thread) too.
     """
 
-    def __init__(self, node, values, period):
+    def __init__(self, node, values, period, pending):
         from pd_teleop_sim.device import MujocoDevice
         ratio = period / values['physics_dt']
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ValueError(f"servo period {period} s is not a multiple of physics_dt "
                              f"{values['physics_dt']} s")
         self.node = node
+        self.pending = pending
         self.device = MujocoDevice(values['model'], values['q0'], physics_dt=values['physics_dt'],
                                    friction=values['friction'])
         self.values = dict(values)
@@ -107,7 +109,7 @@ class SimulatedSurroundings:
             self.node.get_logger().warn(f'human wrench ignored: non-finite values {w}',
                                         throttle_duration_sec=1.0)
             return
-        self.device.set_external_wrench(w)
+        self.pending.put(lambda: self.device.set_external_wrench(w))
 
 
 def priority_row():
@@ -166,7 +168,10 @@ def drain(pending):
             fn = pending.get_nowait()
         except queue.Empty:
             return
-        fn()
+        try:
+            fn()
+        except (ValueError, TypeError) as exc:   # validated before queuing; never stop the loop
+            print(f'pd_teleop: a queued change failed and was skipped: {exc}', file=sys.stderr)
 
 
 def spin(node_factory, args=None):
@@ -186,10 +191,12 @@ def spin(node_factory, args=None):
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (StartupError, InvalidParameterValueException) as exc:
+    except (StartupError, InvalidParameterValueException, InvalidParameterTypeException) as exc:
         print(f'error: {exc}', file=sys.stderr)
         status = 2
     finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)   # a second Ctrl-C must not skip close()
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if node is not None:
             node.close()
             node.destroy_node()

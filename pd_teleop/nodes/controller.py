@@ -77,6 +77,10 @@ def structural_rows(role):
               '(JointState)', read_only=True),
         Param('device_timeout', 0.05, 'device:=topic: joint states older than this are '
               'a lost device', 's', read_only=True, lo=0.001, hi=10.0),
+        Param('device_name', '', 'device:=phantom: OpenHaptics device name (empty: the '
+              'default device)', read_only=True),
+        Param('hd_library', '', 'device:=phantom: path of libHD.so (empty: $PD_TELEOP_HD_LIBRARY, '
+              'else libHD.so from the library path)', read_only=True),
     ]
 
 
@@ -103,11 +107,17 @@ def live_rows(role, effort_limit):
     ]
 
 
-def engage_scale(t, ramp):
-    """Coupling scale s(t) in [0, 1]: 0.5 - 0.5 cos(pi t / ramp), 1 from t >= ramp (C1)."""
-    if ramp <= 0.0 or t >= ramp:
-        return 1.0
-    return 0.5 - 0.5 * np.cos(np.pi * max(t, 0.0) / ramp)
+GAIN_TAU = 0.05   #: time constant with which k and d approach a new value [s]
+
+
+def engage_scale(phase):
+    """Coupling scale in [0, 1] at ramp progress ``phase`` in [0, 1]: 0.5 - 0.5 cos(pi phase).
+
+    The controller advances the phase by dt / engage_ramp per sample, so changing
+    ``engage_ramp`` mid-ramp changes the rate only, never the scale (C1, zero slope at ends).
+    """
+    phase = min(max(phase, 0.0), 1.0)
+    return 0.5 - 0.5 * np.cos(np.pi * phase)
 
 
 class Controller(Node):
@@ -136,9 +146,13 @@ class Controller(Node):
         # that no executor spins, and the servo takes the newest peer pose itself each sample.
         self.io = servo_node(self)
         self.surroundings = None
+        self._pending = queue.SimpleQueue()   # work for the servo thread (parameter changes)
         if s['device'] == 'mujoco':
             sv = self.table.declare(sim_rows(role))
-            self.surroundings = SimulatedSurroundings(self, sv, self.dt)
+            try:
+                self.surroundings = SimulatedSurroundings(self, sv, self.dt, self._pending)
+            except (FileNotFoundError, ValueError) as exc:
+                raise StartupError(f'device mujoco: {exc}') from exc
             self.device = self.surroundings.device
         elif s['device'] == 'topic':
             from .topic_device import TopicDevice
@@ -146,16 +160,23 @@ class Controller(Node):
                                       s['joint_states_topic'], s['effort_command_topic'],
                                       s['device_timeout'])
         else:
-            raise StartupError("device 'phantom': the OpenHaptics back-end is not in this "
-                               "version; use device:=mujoco or device:=topic")
+            from ..device import DeviceError
+            from ..hd import HDLibraryError
+            from ..phantom_device import PhantomDevice
+            try:
+                self.device = PhantomDevice(s['device_name'], self.kin.effort_limit,
+                                            library=s['hd_library'] or None)
+            except (HDLibraryError, DeviceError) as exc:
+                raise StartupError(f'device phantom: {exc}') from exc
         self.table.on_change(self._on_change)
-        self._pending = queue.SimpleQueue()
 
         # state shared with the servo thread (each a single reference, replaced whole)
         self._peer = None             # (p, xi, monotonic receive time, stamp ns)
         self.rejected_peer = 0
+        self.reordered_peer = 0
         self.coupled = False
-        self._engaged_at = 0.0
+        self._phase = 0.0             # engage ramp progress in [0, 1]
+        self._gain_target = (self.ctrl.k, self.ctrl.d)
         self._device_error = None
         self.last = None              # last StepResult
         self._steps = 0
@@ -177,8 +198,9 @@ class Controller(Node):
 
         from ..servo import ServoLoop
         self.device.start()
-        self.servo = ServoLoop(self.dt, self._tick, name=f'{role}-servo',
-                               on_error=self._on_servo_error, priority=s['servo_priority'])
+        loop = getattr(self.device, 'servo_loop', None) or ServoLoop   # the HD scheduler, or ours
+        self.servo = loop(self.dt, self._tick, name=f'{role}-servo',
+                          on_error=self._on_servo_error, priority=s['servo_priority'])
         self.servo.start()
         if 'refused' in self.servo.scheduling:
             self.get_logger().warn(f'servo thread: {self.servo.scheduling}; running with normal '
@@ -197,15 +219,20 @@ class Controller(Node):
             self.get_logger().warn(f'peer pose ignored: {exc}', throttle_duration_sec=1.0)
             return
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        old = self._peer
-        if old is not None and stamp < old[3]:
-            return                      # older than the one we have (reordered)
-        self._peer = (p, xi, time.monotonic(), stamp)
+        old, now = self._peer, time.monotonic()
+        if old is not None and stamp < old[3] and now - old[2] <= self.peer_timeout:
+            # older than the (still fresh) one we have: reordered in transport. A stored pose
+            # that is stale no longer blocks (a peer restarted with its clock behind).
+            self.reordered_peer += 1
+            return
+        self._peer = (p, xi, now, stamp)
 
     def _on_change(self, ch):
-        if {'k', 'd', 'Lambda'} & ch.keys():
-            self._pending.put(lambda: self.ctrl.set_gains(k=ch.get('k'), d=ch.get('d'),
-                                                          Lambda=ch.get('Lambda')))
+        if 'Lambda' in ch:                  # bumpless by construction (filter state rescaled)
+            self._pending.put(lambda: self.ctrl.set_gains(Lambda=ch['Lambda']))
+        if 'k' in ch or 'd' in ch:          # approached over GAIN_TAU: no torque step
+            target = (ch.get('k', self._gain_target[0]), ch.get('d', self._gain_target[1]))
+            self._gain_target = target
         if 'tau_max' in ch:
             self._pending.put(lambda: self.ctrl.set_tau_max(ch['tau_max']))
         if 'enabled' in ch:
@@ -227,9 +254,9 @@ class Controller(Node):
     # --- servo thread ------------------------------------------------------------------------
     def _tick(self, n, t_ns):
         drain(self._pending)
-        t = t_ns * 1e-9
         try:
             q = self.device.read_positions()
+            stamp = self.get_clock().now().to_msg()      # the sample time
         except DeviceError as exc:
             self._lost_device(exc)
             return
@@ -241,16 +268,18 @@ class Controller(Node):
         fresh = peer is not None and time.monotonic() - peer[2] <= self.peer_timeout
         couple = self.enabled and fresh
         if couple and not self.coupled:
-            self._engaged_at = t
+            self._phase = 0.0
         if self.coupled and not couple:
             self.get_logger().warn('decoupled: ' + ('disabled' if not self.enabled else
                                    'peer pose lost' if peer is None else
                                    f'peer pose {time.monotonic() - peer[2]:.3f} s old'))
         self.coupled = couple
+        self._approach_gains()
         try:
             if couple:
-                res = self.ctrl.step(q, peer[0], peer[1], engage_scale(t - self._engaged_at,
-                                                                       self.engage_ramp))
+                res = self.ctrl.step(q, peer[0], peer[1], engage_scale(self._phase))
+                self._phase = min(1.0, self._phase + self.dt / self.engage_ramp
+                                  if self.engage_ramp > 0 else 1.0)
             else:
                 res = self.ctrl.step(q)
             tau = res.tau
@@ -262,13 +291,23 @@ class Controller(Node):
         self.device.write_torques(tau)
         if res is not None:
             self.last = res
-            self.pub_pose.publish(pose_to_msg(res.p, res.xi, self.get_clock().now().to_msg(),
-                                              self.frame_id))
+            self.pub_pose.publish(pose_to_msg(res.p, res.xi, stamp, self.frame_id))
             decimation = max(1, int(round(1.0 / (self.diag_rate * self.dt))))
             if n % decimation == 0:
                 self._publish_state(q, res, peer if fresh else None)
         self._steps += 1
         self.device.sync(self.dt)
+
+    def _approach_gains(self):
+        """k and d move toward their targets with time constant GAIN_TAU (no torque step)."""
+        k_t, d_t = self._gain_target
+        k, d = self.ctrl.k, self.ctrl.d
+        if k != k_t or d != d_t:
+            a = min(1.0, self.dt / GAIN_TAU)
+            k, d = k + a * (k_t - k), d + a * (d_t - d)
+            if abs(k - k_t) <= 1e-9 * k_t and abs(d - d_t) <= 1e-9 * d_t:
+                k, d = k_t, d_t
+            self.ctrl.set_gains(k=k, d=d)
 
     def _gravity_only(self, q):
         try:
@@ -319,12 +358,19 @@ class Controller(Node):
         self.pub_energy.publish(self._energy_msg)
 
     def _on_servo_error(self, exc):
+        """The servo loop failed (its thread, or the HD callback): zero torque, then exit.
+
+        Runs in the failing thread; the device is stopped by ``close`` from the main thread
+        (the 1 Hz watchdog raises SystemExit), never from inside the HD callback.
+        """
+        try:
+            self.device.write_torques(np.zeros(self.kin.nq))
+        except Exception:  # noqa: BLE001 - the device may be what failed
+            pass
         if not self.context.ok():      # shutting down (Ctrl-C): publishing failed, not a fault
-            self.device.stop()
             return
         self.failed = True
-        self.get_logger().fatal(f'servo loop stopped: {exc!r}; zero torque')
-        self.device.stop()
+        self.get_logger().fatal(f'servo loop failed: {exc}; zero torque, stopping')
 
     # --- diagnostics and shutdown --------------------------------------------------------------
     def _publish_diagnostics(self):
@@ -352,6 +398,7 @@ class Controller(Node):
             'coupled': str(self.coupled), 'enabled': str(self.enabled),
             'peer_age_s': f'{time.monotonic() - peer[2]:.4f}' if peer else 'none',
             'rejected_peer_poses': str(self.rejected_peer),
+            'reordered_peer_poses': str(self.reordered_peer),
             'saturated': str(self.last.saturated) if self.last else 'n/a',
         }
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]

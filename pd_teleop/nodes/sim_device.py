@@ -49,13 +49,13 @@ class SimDevice(Node):
         v = self.table.declare(driver_rows())
         sv = self.table.declare(sim_rows(role))
         self.dt = 1.0 / v['rate_hz']
+        self._pending = queue.SimpleQueue()
         try:
-            self.surroundings = SimulatedSurroundings(self, sv, self.dt)
+            self.surroundings = SimulatedSurroundings(self, sv, self.dt, self._pending)
         except (FileNotFoundError, ValueError) as exc:
             raise StartupError(str(exc)) from exc
         self.device = self.surroundings.device
         self.command_timeout = v['command_timeout']
-        self._pending = queue.SimpleQueue()
         self._command = None         # (tau, monotonic receive time)
         self.rejected = 0
         self.table.on_change(self._on_change)

@@ -72,7 +72,10 @@ class TopicDevice(Device):
         self._pub.publish(self._cmd)
 
     def stop(self):
-        try:
-            self.write_torques(np.zeros(self.nq))
-        except Exception:  # noqa: BLE001 - the context may already be shut down
-            pass
+        """Publish a zero effort command (three times: the topic is best effort)."""
+        for _ in range(3):
+            try:
+                self.write_torques(np.zeros(self.nq))
+            except Exception:  # noqa: BLE001 - the context may already be shut down
+                return
+            time.sleep(0.002)
