@@ -31,6 +31,7 @@ setup(
         'console_scripts': [
             'controller = pd_teleop.nodes.controller:main',
             'sim_device = pd_teleop.nodes.sim_device:main',
+            'phantom_device = pd_teleop.nodes.phantom_device:main',
             'demo = pd_teleop.nodes.demo:main',
             'recorder = pd_teleop.nodes.recorder:main',
             'plot_session = pd_teleop.plot_session:main',

@@ -17,3 +17,17 @@ def rng():
 def random_unit_quaternion(rng):
     q = rng.normal(size=4)
     return q / np.linalg.norm(q)
+
+
+@pytest.fixture(scope='session')
+def libhd(tmp_path_factory):
+    """The libHD.so test double (test/hd_double/hd_double.c), built with the system compiler."""
+    import shutil
+    import subprocess
+    cc = shutil.which('cc') or shutil.which('gcc')
+    assert cc, 'a C compiler (cc) is needed to build the libHD.so test double'
+    out = tmp_path_factory.mktemp('hd') / 'libHD.so'
+    source = Path(__file__).with_name('hd_double') / 'hd_double.c'
+    subprocess.run([cc, '-O2', '-Wall', '-Werror', '-shared', '-fPIC', '-pthread', '-o', str(out),
+                    str(source), '-lm'], check=True, capture_output=True, text=True)
+    return out

@@ -188,7 +188,7 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
 
 
 def test_bad_start_up_parameters_are_refused_with_a_reason(domain, tmp_path):
-    for params, words in ((('k:=-2.0',), 'k out of range'), (('device:=phantom',), 'phantom'),
+    for params, words in ((('k:=-2.0',), 'k out of range'),
                           (('Lambda:=[1.0, 2.0]',), '7 values'), (('urdf:=nope.urdf',), 'nope.urdf'),
                           (('k:=20',), 'k'), (('rate_hz:=300.0',), 'not a multiple of physics_dt'),
                           (('model:=nope.xml',), 'nope.xml'),
@@ -254,3 +254,40 @@ def test_topic_device_refuses_bad_joint_states(domain, client, tmp_path):
         client.wait_for(torque_from_good_state, 10, 'gravity torque from a valid joint state', (local,))
     finally:
         assert local.stop() == 0, local.output()
+
+
+def test_controller_and_driver_on_the_libhd_test_double(domain, client, tmp_path, libhd):
+    """device:=phantom in the controller, and phantom_device + device:=topic, on the double."""
+    from ros_helpers import NodeProcess
+    local = controller(domain, tmp_path, 'local', 'device:=phantom', f'hd_library:={libhd}',
+                       'enabled:=false', 'device_name:=left')
+    try:
+        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+        client.subscribe(DiagnosticArray, '/diagnostics')
+        client.wait_for(lambda: '/local/pose' in client.latest and '/diagnostics' in client.latest,
+                        40, 'the pose and diagnostics from the HD scheduler', (local,))
+        values = {kv.key: kv.value for kv in client.latest['/diagnostics'].status[0].values}
+        assert values['scheduling'].startswith('HD scheduler')
+    finally:
+        assert local.stop() == 0, local.output()
+    driver = NodeProcess('pd_teleop.nodes.phantom_device', domain, tmp_path, 'driver',
+                         ['-r', '__ns:=/remote', '-p', f'hd_library:={libhd}'])
+    remote = controller(domain, tmp_path, 'remote', 'device:=topic', 'enabled:=false')
+    try:
+        client.subscribe(PoseStamped, '/remote/pose', QOS_LATEST)
+        client.subscribe(JointState, '/remote/joint_states', QOS_LATEST)
+        client.wait_for(lambda: '/remote/pose' in client.latest, 40,
+                        'the remote pose from phantom_device joint states', (driver, remote))
+        assert len(client.latest['/remote/joint_states'].position) == 6
+    finally:
+        assert remote.stop() == 0, remote.output()
+        assert driver.stop() == 0, driver.output()
+
+
+def test_phantom_without_the_library_is_one_clear_line(domain, tmp_path):
+    p = controller(domain, tmp_path, 'local', 'device:=phantom', 'hd_library:=/nonexistent/libHD.so',
+                   name='nolib')
+    p.proc.wait(60)
+    out = p.output()
+    assert p.proc.returncode == 2 and 'HD library not loaded' in out and 'Traceback' not in out, out
+    p.stop()

@@ -12,7 +12,8 @@ import yaml
 from pd_teleop.experiment import ExperimentConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-CONSOLE_SCRIPTS = ['controller', 'sim_device', 'demo', 'experiment']
+CONSOLE_SCRIPTS = ['controller', 'sim_device', 'phantom_device', 'demo', 'recorder',
+                   'plot_session', 'experiment']
 
 
 def colcon():

@@ -1,0 +1,118 @@
+"""``phantom_device``: one PHANTOM as a driver node (``ros2 run pd_teleop phantom_device``).
+
+For a controller started with ``device:=topic`` (in another process or on another
+computer). Its loop is the HD scheduler's 1 kHz callback: each frame it publishes the joint
+positions (URDF convention) and applies the newest effort command, clamped; zero torque
+when none arrived within ``command_timeout``, on a device error and on shutdown
+(``pd_teleop.phantom_device``).
+
+Topics (in the node's namespace, best effort, keep last 1):
+    joint_states (out, sensor_msgs/JointState)   positions [rad], URDF convention
+    effort_command (in, sensor_msgs/JointState)  effort [N m] by joint name, URDF convention
+"""
+import time
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from ..device import DeviceError
+from ..hd import HDLibraryError
+from ..kinematics import ArmKinematics
+from ..parameters import Param, ParameterTable
+from ..phantom import JOINT_NAMES
+from ..phantom_device import PhantomDevice
+from ..resources import data_path
+from .common import QOS_LATEST, StartupError, role_rows, servo_node, spin, take_latest
+from .controller import URDF
+
+
+def driver_rows(role):
+    return [
+        Param('device_name', '', 'OpenHaptics device name (empty: the default device)',
+              read_only=True),
+        Param('hd_library', '', 'path of libHD.so (empty: $PD_TELEOP_HD_LIBRARY, else libHD.so '
+              'from the library path)', read_only=True),
+        Param('urdf', URDF.get(role, ''), 'URDF whose effort limits clamp the torques',
+              read_only=True),
+        Param('joint_states_topic', 'joint_states', 'joint positions out (JointState)',
+              read_only=True),
+        Param('effort_command_topic', 'effort_command', 'joint efforts in (JointState)',
+              read_only=True),
+        Param('command_timeout', 0.05, 'an effort command older than this is dropped (zero '
+              'torque)', 's', lo=0.001, hi=10.0),
+    ]
+
+
+class PhantomDriver(Node):
+    def __init__(self, **kwargs):
+        super().__init__('phantom_device', **kwargs)
+        self.failed = False
+        self.device = self.loop = None
+        self.table = ParameterTable(self)
+        role = self.table.declare(role_rows(self))['role']
+        v = self.table.declare(driver_rows(role))
+        try:
+            limits = ArmKinematics(data_path('urdf', v['urdf'])).effort_limit
+            self.device = PhantomDevice(v['device_name'], limits, library=v['hd_library'] or None)
+        except (FileNotFoundError, HDLibraryError, DeviceError) as exc:
+            raise StartupError(f'phantom_device: {exc}') from exc
+        self.command_timeout = v['command_timeout']
+        self.table.on_change(lambda ch: setattr(self, 'command_timeout',
+                                                ch.get('command_timeout', self.command_timeout)))
+        self._command = None
+        self.io = servo_node(self)
+        self.pub = self.io.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
+        self.sub = self.io.create_subscription(JointState, v['effort_command_topic'],
+                                               self._on_command, QOS_LATEST)
+        self._msg = JointState(name=list(JOINT_NAMES))
+        self.create_timer(0.5, self._watch)
+        self.loop = self.device.servo_loop(1e-3, self._tick, on_error=self._on_error)
+        self.loop.start()
+        self.get_logger().info(f"PHANTOM {v['device_name'] or '(default)'} at 1 kHz (HD scheduler) "
+                               f"on {self.pub.topic_name}")
+
+    def _on_command(self, msg):
+        index = {n: i for i, n in enumerate(msg.name)}
+        if len(msg.effort) != len(msg.name) or any(n not in index for n in JOINT_NAMES):
+            self.get_logger().warn('effort command dropped: names and efforts do not match the '
+                                   f'joints {JOINT_NAMES}', throttle_duration_sec=1.0)
+            return
+        tau = np.array([msg.effort[index[n]] for n in JOINT_NAMES], dtype=float)
+        if not np.all(np.isfinite(tau)):
+            self.get_logger().warn(f'effort command dropped: non-finite {tau}', throttle_duration_sec=1.0)
+            return
+        self._command = (tau, time.monotonic())
+
+    def _tick(self, n, t_ns):
+        q = self.device.read_positions()
+        take_latest(self.sub, self._on_command)
+        cmd = self._command
+        if cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout:
+            self.device.write_torques(cmd[0])        # not writing = zero torque (stale)
+        self._msg.header.stamp = self.get_clock().now().to_msg()
+        self._msg.position = q.tolist()
+        self.pub.publish(self._msg)
+
+    def _on_error(self, exc):
+        if self.context.ok():
+            self.get_logger().error(f'PHANTOM: {exc}; zero torque')
+            if isinstance(exc, DeviceError):
+                self.failed = True
+
+    def _watch(self):
+        if self.failed:
+            raise SystemExit(1)
+
+    def close(self):
+        if self.device is not None:
+            self.device.stop()
+            self.io.destroy_node()
+
+
+def main(args=None):
+    return spin(PhantomDriver, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,151 @@
+"""The PHANTOM back-end against a test double of libHD.so built here with the system compiler."""
+import ctypes
+import time
+
+import numpy as np
+import pytest
+
+from pd_teleop import hd
+from pd_teleop.device import DeviceError
+from pd_teleop.kinematics import ArmKinematics
+from pd_teleop.phantom import R_WORLD_FROM_HD
+from pd_teleop.phantom_device import PhantomDevice
+from pd_teleop_sim.models import LOCAL_URDF, urdf_path
+
+LIMITS = np.array([1.72, 1.44, 1.44, 0.188, 0.188, 0.048])
+ON = [10.0, 0.0, 10.0, 10.0, 10.0, 10.0]         # 0.01 N m on every model joint, in mN m
+
+
+@pytest.fixture
+def double(libhd):
+    lib = hd.load(str(libhd))
+    lib.hdDoubleReset()
+    return lib
+
+
+def c6(values):
+    return (ctypes.c_double * 6)(*values)
+
+
+def applied(lib, h=0):
+    out = (ctypes.c_double * 6)()
+    lib.hdDoubleGetApplied(h, out)
+    return np.array(out)
+
+
+def run(dev, tick, seconds=0.05):
+    loop = dev.servo_loop(1e-3, tick)
+    loop.start()
+    time.sleep(seconds)
+    return loop
+
+
+def test_a_missing_or_foreign_library_is_a_clear_error(tmp_path):
+    with pytest.raises(hd.HDLibraryError, match='nope/libHD.so.*hd_library'):
+        hd.load(str(tmp_path / 'nope' / 'libHD.so'))
+    with pytest.raises(hd.HDLibraryError, match='is not the OpenHaptics HD API'):
+        hd.load('libm.so.6')
+
+
+def test_every_call_has_its_signature_declared(double):
+    for name, (restype, argtypes) in hd.SIGNATURES.items():
+        fn = getattr(double, name)
+        assert fn.restype is restype and fn.argtypes == argtypes, name
+
+
+def test_missing_device_and_calibration_are_refused_with_the_reason(double, libhd):
+    double.hdDoubleSetMissing(1)
+    with pytest.raises(DeviceError, match="'left' not found or busy.*Communication error"):
+        PhantomDevice('left', LIMITS, library=str(libhd))
+    double.hdDoubleSetMissing(0)
+    double.hdDoubleSetCalibration(hd.HD_CALIBRATION_NEEDS_MANUAL_INPUT)
+    with pytest.raises(DeviceError, match='needs calibrating.*reset position'):
+        PhantomDevice('left', LIMITS, library=str(libhd))
+    double.hdDoubleSetCalibration(hd.HD_CALIBRATION_NEEDS_UPDATE)   # updated automatically
+    PhantomDevice('right', LIMITS, library=str(libhd)).stop()
+
+
+def test_units_conventions_and_clamping(double, libhd):
+    dev = PhantomDevice('left', LIMITS, library=str(libhd))
+    double.hdDoubleSetAngles(0, c6([0.1, 0.2, 0.5, 0.3, -0.2, 0.1]))   # joint 3 absolute
+    seen = []
+    tau = np.array([0.01, 0.5, 0.2, 0.01, 0.02, 0.005])
+
+    def tick(n, t):
+        seen.append(dev.read_positions())
+        dev.write_torques(tau if n < 20 else 100 * np.array([1.0, 2.0, 1.0, 1.0, 1.0, 1.0]))
+    loop = run(dev, tick, 0.01)
+    first = seen[0]
+    np.testing.assert_allclose(first, [0.1, 0.2, 0.3, 0.3, -0.2, 0.1])   # relative elbow
+    # mN m on the device's joints: tau_dev = A^T tau_urdf (shoulder carries -elbow)
+    np.testing.assert_allclose(applied(double), 1e3 * np.array([0.01, 0.3, 0.2, 0.01, 0.02, 0.005]))
+    time.sleep(0.03)
+    np.testing.assert_allclose(applied(double), 1e3 * LIMITS)            # clamped
+    assert double.hdDoubleNonzeroWithoutForce(0) == 0                   # output only once valid
+    loop.stop()
+    np.testing.assert_array_equal(applied(double), np.zeros(6))          # zero on stop
+    dev.stop()
+
+
+def test_transform_agrees_with_the_urdf_kinematics(double, libhd):
+    dev = PhantomDevice('left', LIMITS, library=str(libhd))
+    kin = ArmKinematics(urdf_path(LOCAL_URDF))
+    got = []
+
+    def tick(n, t):
+        got.append((dev.read_positions(), dev.position_hd.copy()))
+    for q in ([0.0, 0.1, 0.3, 0, 0, 0], [0.4, -0.2, 0.5, 0.2, 0.1, -0.3]):
+        double.hdDoubleSetAngles(0, c6(q))
+        got.clear()
+        loop = run(dev, tick, 0.01)
+        loop.stop()
+        if q[0] == 0.0:
+            (q_a, hd_a) = got[0]
+        else:
+            (q_b, hd_b) = got[0]
+    (p_a, _), (p_b, _) = kin.pose(q_a), kin.pose(q_b)
+    np.testing.assert_allclose(hd_b - hd_a, p_b - p_a, atol=1e-9)        # world axes, metres
+    assert R_WORLD_FROM_HD @ [0, 0, 1] == pytest.approx([1, 0, 0])        # HD z = world x
+    dev.stop()
+
+
+def test_stale_commands_exceptions_and_faults_give_zero_torque(double, libhd):
+    dev = PhantomDevice('left', LIMITS, library=str(libhd))
+    errors = []
+    mode = {'write': True, 'raise': False}
+
+    def tick(n, t):
+        dev.read_positions()
+        if mode['raise']:
+            raise RuntimeError('bug in the tick')
+        if mode['write']:
+            dev.write_torques(np.full(6, 0.01))        # device: (10, 0, 10, 10, 10, 10) mN m
+    loop = dev.servo_loop(1e-3, tick, on_error=errors.append)
+    loop.start()
+    time.sleep(0.02)
+    np.testing.assert_allclose(applied(double), ON)
+    mode['write'] = False                                  # the tick stops writing: stale
+    time.sleep(0.01)
+    assert np.all(applied(double) == 0.0)
+    time.sleep(0.01)
+    mode.update(write=True, **{'raise': True})
+    time.sleep(0.01)
+    assert np.all(applied(double) == 0.0) and isinstance(errors[0], RuntimeError)
+    mode['raise'] = False
+    time.sleep(0.01)
+    np.testing.assert_allclose(applied(double), ON)                 # served again
+    double.hdDoubleInjectFault(0x0300)                      # HD_DEVICE_FAULT after a frame
+    time.sleep(0.02)
+    assert np.all(applied(double) == 0.0) and not double.hdDoubleForceOutput(0)
+    with pytest.raises(DeviceError, match='Device fault'):
+        dev.read_positions()
+    assert any('Device fault' in str(e) for e in errors)
+    loop.stop()
+    dev.stop()
+
+
+def test_only_1khz(double, libhd):
+    dev = PhantomDevice('left', LIMITS, library=str(libhd))
+    with pytest.raises(ValueError, match='1 kHz'):
+        dev.servo_loop(2e-3, lambda n, t: None)
+    dev.stop()
