@@ -22,6 +22,8 @@ Safety, all inside the callback:
   error text, until the device is opened again), and on ``stop``.
 """
 import ctypes
+import gc
+import sys
 import threading
 import time
 
@@ -31,6 +33,8 @@ from . import hd
 from .device import Device, DeviceError
 from .phantom import R_WORLD_FROM_HD, device_to_urdf, urdf_to_device_torque
 from .servo import PeriodStats
+
+SWITCH_INTERVAL = 1e-4   #: interpreter thread switch interval while the HD callback runs [s]
 
 
 class PhantomDevice(Device):
@@ -172,6 +176,11 @@ class HDServoLoop:
         self._reported = set()
 
     def start(self):
+        # The callback takes the GIL from whichever thread holds it: a short switch interval
+        # bounds that wait (benchmarks/hd_callback_jitter.py), as in ServoLoop.
+        if sys.getswitchinterval() > SWITCH_INTERVAL:
+            sys.setswitchinterval(SWITCH_INTERVAL)
+        gc.freeze()
         lib = self.device.lib
         self.device._loop = self
         lib.hdStartScheduler()

@@ -39,7 +39,7 @@ def tick(node, n=1):
 def test_a_gain_change_reaches_the_new_value_without_a_torque_step(node):
     node.device.sync = lambda dt: None                # the arm held still: only k changes tau
     tick(node, 5)
-    p, xi = node.last.p, node.last.xi
+    p = node.last.p
     node._on_peer(peer_msg(p + [0.01, 0.0, 0.0], time.time_ns()))
     node._phase = 1.0
     node.coupled = True

@@ -163,3 +163,24 @@ def test_a_full_disk_stops_the_recording_and_keeps_what_was_written(domain, tmp_
     finally:
         rec.stop()
         site.stop()
+
+
+def test_the_demo_runs_both_sites_records_and_summarises(domain, tmp_path):
+    """make demo's program, shortened: recorder, two controllers, the timeline, plot_session."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain + 1 if domain < 98 else 3),
+               PYTHONPATH=str(root))
+    out = subprocess.run([sys.executable, '-m', 'pd_teleop.nodes.demo', '--out', str(tmp_path),
+                          '--t-end', '7'], env=env, capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stdout + out.stderr
+    for text in ('engaging the coupling', 'the simulated human grasps', 'final position error',
+                 'servo loop', 'recorder:', 'wrote'):
+        assert text in out.stdout, (text, out.stdout)
+    summary = json.loads((tmp_path / 'summary.json').read_text())
+    assert summary['recording_complete'] and summary['V_at_coupling'] > 1.0
+    assert {c['name'] for c in summary['parameter_changes']} >= {'enabled', 'human'}
+    assert (tmp_path / 'session.mcap').stat().st_size > 100_000
+    assert (tmp_path / 'fig7_pose_errors.png').is_file()

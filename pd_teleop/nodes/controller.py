@@ -100,7 +100,7 @@ def live_rows(role, effort_limit):
         Param('enabled', True, 'coupling engaged (also set by the ~/engage service)'),
         Param('engage_ramp', 0.5, 'coupling torque ramps from 0 to full over this time '
               'when engaging (0: a step, as in the paper)', 's', lo=0.0, hi=10.0),
-        Param('peer_timeout', 0.1, 'a peer pose older than this decouples the arms', 's',
+        Param('peer_timeout', 0.25, 'a peer pose older than this decouples the arms', 's',
               lo=0.001, hi=10.0),
         Param('diagnostics_rate_hz', 100.0, 'rate of ~/pose_error, ~/velocity_estimate, '
               '~/joint_state, ~/energy', 'Hz', lo=1.0, hi=10000.0),

@@ -74,6 +74,9 @@ class Demo(Node):
         self._pose_subs = [self.create_subscription(
             PoseStamped, f'/{s}/pose', lambda m, s=s: self.poses.__setitem__(s, self.poses[s] + 1),
             QOS_LATEST) for s in SITES]
+        self.engage = {s: self.create_client(SetBool, f'/{s}/controller/engage') for s in SITES}
+        self.set_params = {s: self.create_client(SetParameters, f'/{s}/controller/set_parameters')
+                           for s in SITES}
 
     def sites_up(self):
         """Both sites publish their poses and offer ~/engage; then stop taking 2 kHz of poses."""
@@ -83,9 +86,6 @@ class Demo(Node):
                 self.destroy_subscription(sub)
             self._pose_subs = []
         return up
-        self.engage = {s: self.create_client(SetBool, f'/{s}/controller/engage') for s in SITES}
-        self.set_params = {s: self.create_client(SetParameters, f'/{s}/controller/set_parameters')
-                           for s in SITES}
 
     def _on_diag(self, msg):
         for st in msg.status:
@@ -160,7 +160,7 @@ def main(argv=None):
         rclpy.try_shutdown()
     try:
         _report(session, out, diagnostics)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, IndexError) as exc:
         print(f'demo: nothing to summarise: {exc}', file=sys.stderr)
         status = status or 1
     return status

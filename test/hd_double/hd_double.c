@@ -10,6 +10,7 @@
  */
 #include <math.h>
 #include <pthread.h>
+#include <sched.h>
 #include <stdio.h>
 #include <string.h>
 #include <time.h>
@@ -209,6 +210,9 @@ static double now_s(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t
 
 static void *scheduler(void *arg) {
     (void)arg;
+    /* like the HD scheduler: a real-time thread where permitted (root, CAP_SYS_NICE) */
+    struct sched_param sp = {.sched_priority = 80};
+    pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
     struct timespec next; clock_gettime(CLOCK_MONOTONIC, &next);
     double last = now_s();
     long step = (long)(1e9 / rate);
