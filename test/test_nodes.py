@@ -244,7 +244,7 @@ def test_topic_device_refuses_bad_joint_states(domain, client, tmp_path):
         assert '/local/pose' not in client.latest          # no valid reading, no pose
         out = local.output()
         assert "joints ['gimbal_roll'] missing" in out and 'non-finite position' in out
-        assert '6 names but 4 positions' in out
+        assert '6 names but 4 position values' in out
         good = JointState(name=list(reversed(names)), position=[0.0, 0, 0, 0, 0.1, 0.0])
 
         def torque_from_good_state():
@@ -276,7 +276,8 @@ def test_controller_and_driver_on_the_libhd_test_double(domain, client, tmp_path
     try:
         client.subscribe(PoseStamped, '/remote/pose', QOS_LATEST)
         client.subscribe(JointState, '/remote/joint_states', QOS_LATEST)
-        client.wait_for(lambda: '/remote/pose' in client.latest, 40,
+        client.wait_for(lambda: '/remote/pose' in client.latest
+                        and '/remote/joint_states' in client.latest, 40,
                         'the remote pose from phantom_device joint states', (driver, remote))
         assert len(client.latest['/remote/joint_states'].position) == 6
     finally:

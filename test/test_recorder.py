@@ -72,12 +72,15 @@ def test_every_topic_type_and_count_read_back_by_rosbags(session):
 
 
 def test_values_match_what_was_published(session):
-    from mcap_ros2.reader import read_ros2_messages
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
     path, _, received, _ = session
     def key(values):                      # NaN (W before the peer is known) compares by repr
         return tuple(repr(float(v)) for v in values)
-    recorded = {key(m.ros_msg.data) for m in read_ros2_messages(
-        str(path), topics=['/local/controller/energy'])}
+    with open(path, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        recorded = {key(msg.data) for _, _, _, msg in reader.iter_decoded_messages(
+            topics=['/local/controller/energy'])}
     got = [key(m.data) for m in received]
     # the recorder subscribes when it discovers the topic: from its first message on,
     # everything the test node received is in the file

@@ -123,6 +123,26 @@ def rate_row(default=1000.0):
                  'Hz', read_only=True, lo=10.0, hi=10000.0, check=positive('rate_hz'))
 
 
+def joint_values(msg, field, names):
+    """A JointState field ('position' or 'effort') as an array in the order ``names``.
+
+    Joints are matched by name (any order, extra joints ignored). ValueError with the
+    reason if the field and the names differ in length, a joint is missing or a value is
+    not finite.
+    """
+    values = getattr(msg, field)
+    if len(values) != len(msg.name):
+        raise ValueError(f'{len(msg.name)} names but {len(values)} {field} values')
+    index = {n: i for i, n in enumerate(msg.name)}
+    missing = [n for n in names if n not in index]
+    if missing:
+        raise ValueError(f'joints {missing} missing (got {list(msg.name)})')
+    out = np.array([values[index[n]] for n in names], dtype=float)
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f'non-finite {field} {out}')
+    return out
+
+
 def servo_node(node):
     """A node for the servo thread's own topics, ``<name>_servo`` in the same namespace.
 

@@ -12,7 +12,6 @@ Topics (in the node's namespace, best effort, keep last 1):
 """
 import time
 
-import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
@@ -23,7 +22,8 @@ from ..parameters import Param, ParameterTable
 from ..phantom import JOINT_NAMES
 from ..phantom_device import PhantomDevice
 from ..resources import data_path
-from .common import QOS_LATEST, StartupError, role_rows, servo_node, spin, take_latest
+from .common import (QOS_LATEST, StartupError, joint_values, role_rows, servo_node, spin,
+                     take_latest)
 from .controller import URDF
 
 
@@ -73,14 +73,10 @@ class PhantomDriver(Node):
                                f"on {self.pub.topic_name}")
 
     def _on_command(self, msg):
-        index = {n: i for i, n in enumerate(msg.name)}
-        if len(msg.effort) != len(msg.name) or any(n not in index for n in JOINT_NAMES):
-            self.get_logger().warn('effort command dropped: names and efforts do not match the '
-                                   f'joints {JOINT_NAMES}', throttle_duration_sec=1.0)
-            return
-        tau = np.array([msg.effort[index[n]] for n in JOINT_NAMES], dtype=float)
-        if not np.all(np.isfinite(tau)):
-            self.get_logger().warn(f'effort command dropped: non-finite {tau}', throttle_duration_sec=1.0)
+        try:
+            tau = joint_values(msg, 'effort', JOINT_NAMES)
+        except ValueError as exc:
+            self.get_logger().warn(f'effort command dropped: {exc}', throttle_duration_sec=1.0)
             return
         self._command = (tau, time.monotonic())
 

@@ -21,9 +21,8 @@ from sensor_msgs.msg import JointState
 from ..parameters import Param, ParameterTable
 from ..phantom import JOINT_NAMES
 from ..servo import ServoLoop
-from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, priority_row, rate_row,
-                     role_rows,
-                     servo_node, sim_rows, spin, take_latest)
+from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, joint_values,
+                     priority_row, rate_row, role_rows, servo_node, sim_rows, spin, take_latest)
 
 
 def driver_rows():
@@ -77,15 +76,10 @@ class SimDevice(Node):
         self._pending.put(self.surroundings.apply(ch))
 
     def _on_command(self, msg):
-        if len(msg.effort) != len(msg.name):
-            return self._reject(f'{len(msg.name)} names but {len(msg.effort)} efforts')
-        index = {n: i for i, n in enumerate(msg.name)}
-        missing = [n for n in JOINT_NAMES if n not in index]
-        if missing:
-            return self._reject(f'joints {missing} missing')
-        tau = np.array([msg.effort[index[n]] for n in JOINT_NAMES], dtype=float)
-        if not np.all(np.isfinite(tau)):
-            return self._reject(f'non-finite effort {tau}')
+        try:
+            tau = joint_values(msg, 'effort', JOINT_NAMES)
+        except ValueError as exc:
+            return self._reject(str(exc))
         self._command = (np.clip(tau, -self.device.torque_limit, self.device.torque_limit),
                          time.monotonic())
 

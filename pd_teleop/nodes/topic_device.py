@@ -17,7 +17,7 @@ import numpy as np
 from sensor_msgs.msg import JointState
 
 from ..device import Device, DeviceError
-from .common import QOS_LATEST, take_latest
+from .common import QOS_LATEST, joint_values, take_latest
 
 
 class TopicDevice(Device):
@@ -43,15 +43,10 @@ class TopicDevice(Device):
                                     throttle_duration_sec=1.0)
 
     def _on_state(self, msg):
-        if len(msg.position) != len(msg.name):
-            return self._reject(f'{len(msg.name)} names but {len(msg.position)} positions')
-        index = {n: i for i, n in enumerate(msg.name)}
-        missing = [n for n in self.joint_names if n not in index]
-        if missing:
-            return self._reject(f'joints {missing} missing (got {list(msg.name)})')
-        q = np.array([msg.position[index[n]] for n in self.joint_names], dtype=float)
-        if not np.all(np.isfinite(q)):
-            return self._reject(f'non-finite position {q}')
+        try:
+            q = joint_values(msg, 'position', self.joint_names)
+        except ValueError as exc:
+            return self._reject(str(exc))
         self._latest = (q, time.monotonic())
 
     def read_positions(self):
