@@ -264,10 +264,22 @@ def test_controller_and_driver_on_the_libhd_test_double(domain, client, tmp_path
     try:
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
         client.subscribe(DiagnosticArray, '/diagnostics')
-        client.wait_for(lambda: '/local/pose' in client.latest and '/diagnostics' in client.latest,
-                        40, 'the pose and diagnostics from the HD scheduler', (local,))
-        values = {kv.key: kv.value for kv in client.latest['/diagnostics'].status[0].values}
+        def diag():
+            m = client.latest.get('/diagnostics')
+            return {kv.key: kv.value for kv in m.status[0].values} if m else {}
+        client.wait_for(lambda: '/local/pose' in client.latest
+                        and int(diag().get('periods', 0)) > 1500, 40,
+                        'the pose and a second diagnostics from the HD scheduler', (local,))
+        values = diag()
+        # the double's arm has no gravity: compensating it moves the arm far from its start
+        from pd_teleop.kinematics import ArmKinematics
+        from pd_teleop.phantom import device_to_urdf
+        from pd_teleop_sim.models import LOCAL_URDF, urdf_path
+        p0, _ = ArmKinematics(urdf_path(LOCAL_URDF)).pose(device_to_urdf([0, 0.1, 0.3, 0, 0, 0]))
+        p = client.latest['/local/pose'].pose.position
+        assert np.linalg.norm([p.x - p0[0], p.y - p0[1], p.z - p0[2]]) > 0.01
         assert values['scheduling'].startswith('HD scheduler')
+        assert float(values['hd_transform_mismatch_mm']) < 0.01    # the double's FK = the URDF's
     finally:
         assert local.stop() == 0, local.output()
     driver = NodeProcess('pd_teleop.nodes.phantom_device', domain, tmp_path, 'driver',

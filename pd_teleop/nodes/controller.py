@@ -108,6 +108,7 @@ def live_rows(role, effort_limit):
 
 
 GAIN_TAU = 0.05   #: time constant with which k and d approach a new value [s]
+TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
 
 
 def engage_scale(phase):
@@ -179,6 +180,7 @@ class Controller(Node):
         self._gain_target = (self.ctrl.k, self.ctrl.d)
         self._device_error = None
         self.last = None              # last StepResult
+        self._transform_ref = None
         self._steps = 0
 
         self.pub_pose = self.io.create_publisher(PoseStamped, s['pose_topic'], QOS_LATEST)
@@ -291,6 +293,8 @@ class Controller(Node):
         self.device.write_torques(tau)
         if res is not None:
             self.last = res
+            if self._transform_ref is None and getattr(self.device, 'position_hd', None) is not None:
+                self._transform_ref = (self.device.position_hd.copy(), res.p.copy())
             self.pub_pose.publish(pose_to_msg(res.p, res.xi, stamp, self.frame_id))
             decimation = max(1, int(round(1.0 / (self.diag_rate * self.dt))))
             if n % decimation == 0:
@@ -401,10 +405,26 @@ class Controller(Node):
             'reordered_peer_poses': str(self.reordered_peer),
             'saturated': str(self.last.saturated) if self.last else 'n/a',
         }
+        mismatch = self._transform_mismatch()
+        if mismatch is not None:
+            values['hd_transform_mismatch_mm'] = f'{mismatch * 1e3:.2f}'
+            if mismatch > TRANSFORM_TOLERANCE and status.level == DiagnosticStatus.OK:
+                status.level = DiagnosticStatus.WARN
+                status.message = (f'HD transform and URDF kinematics disagree by '
+                                  f'{mismatch * 1e3:.1f} mm (device_name, URDF or conventions?)')
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)
+
+    def _transform_mismatch(self):
+        """device:=phantom: |(p_HD - p_HD,0) - (p - p_0)| [m], the device's own wrist point
+        (HD_CURRENT_TRANSFORM) against the URDF kinematics, both displacements since the first
+        sample (the HD origin is the device's); None for other devices."""
+        p_hd, last = getattr(self.device, 'position_hd', None), self.last
+        if p_hd is None or last is None or self._transform_ref is None:
+            return None
+        return float(np.linalg.norm((p_hd - self._transform_ref[0]) - (last.p - self._transform_ref[1])))
 
     def close(self):
         """Stop the servo loop and leave zero torque on the device."""
