@@ -35,6 +35,11 @@ from .phantom import R_WORLD_FROM_HD, device_to_urdf, urdf_to_device_torque
 from .servo import PeriodStats
 
 SWITCH_INTERVAL = 1e-4   #: interpreter thread switch interval while the HD callback runs [s]
+MAX_BAD_FRAMES = 10      #: consecutive frames without valid angles that latch a fault
+#: hdGetError codes that latch the device faulted: force errors (0x02xx: warm motors, max
+#: force or velocity exceeded) and device/communication errors (0x03xx)
+LATCHING = frozenset(range(0x0200, 0x0400))
+_schedulers = {'running': 0}  # users of this process's HD scheduler (one per process)
 
 
 class PhantomDevice(Device):
@@ -45,10 +50,12 @@ class PhantomDevice(Device):
     name : the device name of the OpenHaptics configuration (``Phantom Configuration``).
     torque_limit : (6,) joint torque limits [N m] (device convention).
     library : path of libHD.so (see ``pd_teleop.hd.load``).
-    calibration_style : passed to hdUpdateCalibration when the device asks for an update.
+    update_calibration : when the device asks for a calibration update, call
+        hdUpdateCalibration(calibration_style) (only with the arm in its reset position);
+        otherwise refuse to open it with a message saying what to do.
     """
 
-    def __init__(self, name, torque_limit, library=None,
+    def __init__(self, name, torque_limit, library=None, update_calibration=False,
                  calibration_style=hd.HD_CALIBRATION_ENCODER_RESET):
         self.lib = lib = hd.load(library)
         self.name = name
@@ -63,16 +70,19 @@ class PhantomDevice(Device):
         self.handle = handle
         lib.hdMakeCurrentDevice(handle)
         state = lib.hdCheckCalibration()
-        if state == hd.HD_CALIBRATION_NEEDS_UPDATE:
-            lib.hdUpdateCalibration(calibration_style)
+        if state == hd.HD_CALIBRATION_NEEDS_UPDATE and update_calibration:
+            lib.hdUpdateCalibration(calibration_style)   # the arm is in its reset position
             state = lib.hdCheckCalibration()
         if state != hd.HD_CALIBRATION_OK:
             lib.hdDisableDevice(handle)
+            what = 'an update' if state == hd.HD_CALIBRATION_NEEDS_UPDATE else 'manual input'
             raise DeviceError(
-                f'PHANTOM {name or "(default)"!r} needs calibrating (hdCheckCalibration = '
-                f'0x{state:04x}): put the arm in its reset position (Premium: the reset arm '
-                f'fixture; with an inkwell, the stylus in the inkwell) and start again')
+                f'PHANTOM {name or "(default)"!r} needs calibrating ({what}, hdCheckCalibration '
+                f'= 0x{state:04x}): put the arm in its reset position (Premium: the reset arm '
+                f'fixture; with an inkwell, the stylus in the inkwell) and start again with '
+                f"hd_update_calibration:=true, or calibrate with the vendor's tool")
         self.fault = None
+        self._bad = 0                # consecutive frames without valid angles
         self._q = None               # URDF q of the current frame
         self._tau = None             # URDF torque written in the current frame
         self._force_on = False
@@ -124,29 +134,40 @@ class PhantomDevice(Device):
                 q_dev = np.array(list(ja) + list(ga))
                 if np.all(np.isfinite(q_dev)):
                     self._q = device_to_urdf(q_dev)
+                    self._bad = 0
                     m = self._transform
                     self.position_hd = R_WORLD_FROM_HD @ (np.array([m[12], m[13], m[14]]) * 1e-3)
                     if not self._force_on:           # force output after the first valid reading
                         lib.hdEnable(hd.HD_FORCE_OUTPUT)
                         self._force_on = True
+                else:                                # no valid reading: no torque this frame
+                    self._q = None
+                    self._bad += 1
+                    if self._bad >= MAX_BAD_FRAMES:
+                        self.fault = f'{self._bad} frames in a row without valid angles {q_dev}'
             self._tau = None
             try:
                 tick(n, t_ns)
             except Exception as exc:  # noqa: BLE001 - zero torque this frame; the owner decides
                 failure = exc
             tau = np.zeros(6)
-            if failure is None and self._tau is not None and self.fault is None and self._force_on:
+            if (failure is None and self._tau is not None and self.fault is None and self._force_on
+                    and self._q is not None):
                 tau = np.clip(urdf_to_device_torque(self._tau), -self.torque_limit, self.torque_limit)
             self._send(tau)
         finally:
             lib.hdEndFrame(h)
         try:
             hd.check(lib, 'the servo frame')
-        except hd.HDError as exc:                    # latch: zero torque from now on
-            self.fault = str(exc)
+        except hd.HDError as exc:
+            if exc.code in LATCHING:                 # force or device errors: latch at zero torque
+                self.fault = str(exc)
+            else:                                    # function/frame/scheduler: this frame only
+                failure = failure or exc
+        if self.fault is not None and self._force_on:
             lib.hdDisable(hd.HD_FORCE_OUTPUT)
             self._force_on = False
-            failure = failure or DeviceError(f'PHANTOM fault: {exc}')
+            failure = failure or DeviceError(f'PHANTOM fault: {self.fault}')
         return failure
 
     def _send(self, tau):
@@ -185,6 +206,7 @@ class HDServoLoop:
         self.device._loop = self
         lib.hdStartScheduler()
         hd.check(lib, 'hdStartScheduler')
+        _schedulers['running'] += 1
         self._handle = lib.hdScheduleAsynchronous(self._callback, None, hd.HD_MAX_SCHEDULER_PRIORITY)
 
     @property
@@ -192,6 +214,18 @@ class HDServoLoop:
         return self._handle is not None and not self._stopped.is_set()
 
     def _run(self, data):
+        """The HD callback: never lets an exception out (ctypes would return garbage)."""
+        try:
+            return self._serve()
+        except BaseException as exc:  # noqa: BLE001 - zero torque, keep the scheduler sane
+            try:
+                self.device._send(np.zeros(6))
+            except Exception:  # noqa: BLE001
+                pass
+            self.error = exc
+            return hd.HD_CALLBACK_CONTINUE
+
+    def _serve(self):
         now = time.monotonic_ns()
         if self._last is not None:
             self.stats.add(now - self._last)
@@ -205,8 +239,8 @@ class HDServoLoop:
             return hd.HD_CALLBACK_DONE
         failure = dev._frame(self.tick, self._n, now)
         self._n += 1
-        if failure is not None and type(failure).__name__ not in self._reported:
-            self._reported.add(type(failure).__name__)   # report each kind once; keep serving
+        if failure is not None and str(failure) not in self._reported:
+            self._reported.add(str(failure))          # report each distinct error once
             self.error = failure
             if self.on_error is not None:
                 self.on_error(failure)
@@ -219,4 +253,6 @@ class HDServoLoop:
         self._stopped.wait(timeout)
         lib = self.device.lib
         lib.hdUnschedule(self._handle)
-        lib.hdStopScheduler()
+        _schedulers['running'] -= 1
+        if _schedulers['running'] == 0:              # the last user of the process's scheduler
+            lib.hdStopScheduler()

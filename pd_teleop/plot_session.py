@@ -30,6 +30,9 @@ from .experiment import print_table, summarize
 from .session import record
 
 SITES = ('local', 'remote')
+#: what plot_session reads (anything else in the recording is skipped, not decoded)
+TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in ('pose', 'controller/energy')) + (
+    '/diagnostics', '/parameter_events')
 GAIN_NAMES = ('k', 'd', 'Lambda')
 # rcl_interfaces/ParameterValue type codes -> field
 _PARAM_FIELDS = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
@@ -124,7 +127,7 @@ def load(path):
         path = files[0]
     if not path.is_file():
         raise FileNotFoundError(f'recording not found: {path}')
-    return read_session(path)
+    return read_session(path, topics=TOPICS)
 
 
 def session_record(messages, metadata, dt=1e-3):
@@ -231,11 +234,27 @@ def write_results(rec, out, metadata, complete=True):
         for site, d in rec['diagnostics'].items()}
     if 'pd_teleop.counts' in metadata:
         summary['recorder_counts'] = {k: json.loads(v) for k, v in metadata['pd_teleop.counts'].items()}
-    (out / 'summary.json').write_text(json.dumps(summary, indent=2, default=_json) + '\n')
+    (out / 'summary.json').write_text(json.dumps(_finite(summary), indent=2, default=_json,
+                                                 allow_nan=False) + '\n')
     experiment_figures(rec, out)
     gains_figure(rec, out / 'gains.png')
     timing_figure(rec, out / 'loop_timing.png')
     return summary
+
+
+def _finite(x):
+    """The summary with NaN and infinities as null (strict JSON)."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, np.ndarray):
+        return _finite(x.tolist())
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
 
 
 def _json(x):

@@ -99,11 +99,15 @@ def read_session(path, topics=None):
     messages: {topic: [(log_time_ns, publish_time_ns, decoded message)]} for ``topics``
     (all if None); metadata: {name: {key: value}}; complete: False if the file ended early
     (a crash), in which case everything up to the last complete record is returned.
+    Channels that cannot be decoded here (no schema, or an encoding other than ros2msg,
+    e.g. rosbag2's ros2idl) and messages that fail to decode are skipped and counted in
+    ``metadata['pd_teleop.read']``; they do not end the reading.
     """
     from mcap_ros2.decoder import DecoderFactory
     factory = DecoderFactory()
     schemas, channels, decoders = {}, {}, {}
     messages, metadata = {}, {}
+    skipped = {}
     complete = False
     with open(path, 'rb') as f:
         try:
@@ -115,15 +119,26 @@ def read_session(path, topics=None):
                 elif isinstance(record, Metadata):
                     metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, Message):
-                    ch = channels[record.channel_id]
-                    if topics is not None and ch.topic not in topics:
+                    ch = channels.get(record.channel_id)
+                    if ch is None or (topics is not None and ch.topic not in topics):
                         continue
                     if ch.id not in decoders:
-                        decoders[ch.id] = factory.decoder_for(ch.message_encoding,
-                                                              schemas[ch.schema_id])
+                        schema = schemas.get(ch.schema_id)
+                        decoders[ch.id] = (factory.decoder_for(ch.message_encoding, schema)
+                                           if schema is not None else None)
+                    decode = decoders[ch.id]
+                    try:
+                        if decode is None:
+                            raise ValueError('no ros2msg schema')
+                        msg = decode(record.data)
+                    except Exception:  # noqa: BLE001 - one bad message does not end the file
+                        skipped[ch.topic] = skipped.get(ch.topic, 0) + 1
+                        continue
                     messages.setdefault(ch.topic, []).append(
-                        (record.log_time, record.publish_time, decoders[ch.id](record.data)))
+                        (record.log_time, record.publish_time, msg))
             complete = True
-        except (McapError, EOFError, ValueError, KeyError, OSError, struct.error) as exc:
+        except (McapError, EOFError, ValueError, OSError, struct.error) as exc:
             metadata.setdefault('pd_teleop.read', {})['stopped_at'] = repr(exc)
+    if skipped:
+        metadata.setdefault('pd_teleop.read', {})['skipped'] = json.dumps(skipped)
     return messages, metadata, complete

@@ -33,10 +33,19 @@ def applied(lib, h=0):
     return np.array(out)
 
 
-def run(dev, tick, seconds=0.05):
-    loop = dev.servo_loop(1e-3, tick)
+def frames(lib, n=5, timeout=5.0):
+    """Wait until the double has served n more frames (a deadline, not a fixed sleep)."""
+    start = lib.hdDoubleFrames(0)
+    end = time.monotonic() + timeout
+    while lib.hdDoubleFrames(0) < start + n:
+        assert time.monotonic() < end, 'the HD scheduler stopped serving frames'
+        time.sleep(0.001)
+
+
+def run(dev, tick, lib, n=5, on_error=None):
+    loop = dev.servo_loop(1e-3, tick, on_error=on_error)
     loop.start()
-    time.sleep(seconds)
+    frames(lib, n)
     return loop
 
 
@@ -47,10 +56,16 @@ def test_a_missing_or_foreign_library_is_a_clear_error(tmp_path):
         hd.load('libm.so.6')
 
 
-def test_every_call_has_its_signature_declared(double):
-    for name, (restype, argtypes) in hd.SIGNATURES.items():
-        fn = getattr(double, name)
-        assert fn.restype is restype and fn.argtypes == argtypes, name
+def test_the_error_struct_comes_back_by_value_with_its_text(double):
+    double.hdMakeCurrentDevice(99)                        # no such handle: HD_BAD_HANDLE
+    with pytest.raises(hd.HDError, match='0x0104 .Bad handle') as err:
+        hd.check(double, 'a test')
+    assert err.value.code == 0x0104 and 'during a test' in str(err.value)
+    hd.check(double)                                      # hdGetError cleared it
+    assert double.hdInitDevice(b'left') != hd.HD_INVALID_HANDLE  # unsigned handles, by name
+    assert double.hdInitDevice(b'left') == hd.HD_INVALID_HANDLE  # busy: 0xFFFFFFFF, not 0x104
+    with pytest.raises(hd.HDError, match='0x0301'):
+        hd.check(double)
 
 
 def test_missing_device_and_calibration_are_refused_with_the_reason(double, libhd):
@@ -61,25 +76,28 @@ def test_missing_device_and_calibration_are_refused_with_the_reason(double, libh
     double.hdDoubleSetCalibration(hd.HD_CALIBRATION_NEEDS_MANUAL_INPUT)
     with pytest.raises(DeviceError, match='needs calibrating.*reset position'):
         PhantomDevice('left', LIMITS, library=str(libhd))
-    double.hdDoubleSetCalibration(hd.HD_CALIBRATION_NEEDS_UPDATE)   # updated automatically
-    PhantomDevice('right', LIMITS, library=str(libhd)).stop()
+    double.hdDoubleSetCalibration(hd.HD_CALIBRATION_NEEDS_UPDATE)
+    with pytest.raises(DeviceError, match='needs calibrating .an update'):
+        PhantomDevice('left', LIMITS, library=str(libhd))
+    PhantomDevice('right', LIMITS, library=str(libhd), update_calibration=True).stop()
 
 
 def test_units_conventions_and_clamping(double, libhd):
     dev = PhantomDevice('left', LIMITS, library=str(libhd))
     double.hdDoubleSetAngles(0, c6([0.1, 0.2, 0.5, 0.3, -0.2, 0.1]))   # joint 3 absolute
     seen = []
-    tau = np.array([0.01, 0.5, 0.2, 0.01, 0.02, 0.005])
+    tau = {'now': np.array([0.01, 0.5, 0.2, 0.01, 0.02, 0.005])}
 
     def tick(n, t):
         seen.append(dev.read_positions())
-        dev.write_torques(tau if n < 20 else 100 * np.array([1.0, 2.0, 1.0, 1.0, 1.0, 1.0]))
-    loop = run(dev, tick, 0.01)
+        dev.write_torques(tau['now'])
+    loop = run(dev, tick, double)
     first = seen[0]
     np.testing.assert_allclose(first, [0.1, 0.2, 0.3, 0.3, -0.2, 0.1])   # relative elbow
     # mN m on the device's joints: tau_dev = A^T tau_urdf (shoulder carries -elbow)
     np.testing.assert_allclose(applied(double), 1e3 * np.array([0.01, 0.3, 0.2, 0.01, 0.02, 0.005]))
-    time.sleep(0.03)
+    tau['now'] = 100 * np.array([1.0, 2.0, 1.0, 1.0, 1.0, 1.0])
+    frames(double)
     np.testing.assert_allclose(applied(double), 1e3 * LIMITS)            # clamped
     assert double.hdDoubleNonzeroWithoutForce(0) == 0                   # output only once valid
     loop.stop()
@@ -97,7 +115,7 @@ def test_transform_agrees_with_the_urdf_kinematics(double, libhd):
     for q in ([0.0, 0.1, 0.3, 0, 0, 0], [0.4, -0.2, 0.5, 0.2, 0.1, -0.3]):
         double.hdDoubleSetAngles(0, c6(q))
         got.clear()
-        loop = run(dev, tick, 0.01)
+        loop = run(dev, tick, double)
         loop.stop()
         if q[0] == 0.0:
             (q_a, hd_a) = got[0]
@@ -120,26 +138,52 @@ def test_stale_commands_exceptions_and_faults_give_zero_torque(double, libhd):
             raise RuntimeError('bug in the tick')
         if mode['write']:
             dev.write_torques(np.full(6, 0.01))        # device: (10, 0, 10, 10, 10, 10) mN m
-    loop = dev.servo_loop(1e-3, tick, on_error=errors.append)
-    loop.start()
-    time.sleep(0.02)
+    loop = run(dev, tick, double, on_error=errors.append)
     np.testing.assert_allclose(applied(double), ON)
     mode['write'] = False                                  # the tick stops writing: stale
-    time.sleep(0.01)
+    frames(double)
     assert np.all(applied(double) == 0.0)
-    time.sleep(0.01)
     mode.update(write=True, **{'raise': True})
-    time.sleep(0.01)
+    frames(double)
     assert np.all(applied(double) == 0.0) and isinstance(errors[0], RuntimeError)
     mode['raise'] = False
-    time.sleep(0.01)
+    frames(double)
     np.testing.assert_allclose(applied(double), ON)                 # served again
+    double.hdDoubleSetAngles(0, c6([0.0, np.nan, 0.3, 0, 0, 0]))    # a short glitch
+    frames(double, 2)
+    double.hdDoubleSetAngles(0, c6([0.0, 0.1, 0.3, 0, 0, 0]))
+    frames(double)
+    np.testing.assert_allclose(applied(double), ON)                 # a glitch is not a fault
     double.hdDoubleInjectFault(0x0300)                      # HD_DEVICE_FAULT after a frame
-    time.sleep(0.02)
+    frames(double)
     assert np.all(applied(double) == 0.0) and not double.hdDoubleForceOutput(0)
     with pytest.raises(DeviceError, match='Device fault'):
         dev.read_positions()
     assert any('Device fault' in str(e) for e in errors)
+    loop.stop()
+    dev.stop()
+
+
+def test_readings_that_stay_invalid_latch_a_fault_at_zero_torque(double, libhd):
+    dev = PhantomDevice('left', LIMITS, library=str(libhd))
+    ok = []
+
+    def tick(n, t):
+        try:
+            dev.read_positions()
+            ok.append(n)
+        except DeviceError:
+            pass
+        dev.write_torques(np.full(6, 0.01))            # a careless owner keeps writing
+    loop = run(dev, tick, double)
+    np.testing.assert_allclose(applied(double), ON)
+    double.hdDoubleSetAngles(0, c6([np.nan] * 6))
+    frames(double, 3)
+    assert np.all(applied(double) == 0.0)              # no valid reading: no torque
+    frames(double, 12)
+    with pytest.raises(DeviceError, match='without valid angles'):
+        dev.read_positions()
+    assert not double.hdDoubleForceOutput(0)
     loop.stop()
     dev.stop()
 

@@ -1,4 +1,6 @@
 """Message definitions, the MCAP session writer and the crash-tolerant reader (no ROS graph)."""
+import json
+
 import pytest
 
 from pd_teleop.msgdef import SEPARATOR, DefinitionNotFound, definition, dependencies
@@ -91,3 +93,24 @@ def test_a_file_cut_short_keeps_the_chunks_already_written(tmp_path):
 def test_an_unwritable_path_is_a_clear_error(tmp_path):
     with pytest.raises(OSError, match='cannot write the recording'):
         SessionWriter(tmp_path / 'no' / 'such' / 'dir' / 's.mcap')
+
+
+def test_channels_that_cannot_be_decoded_are_skipped_not_fatal(tmp_path):
+    from mcap.writer import Writer
+    path = tmp_path / 'mixed.mcap'
+    with open(path, 'wb') as f:
+        w = Writer(f)
+        w.start(profile='ros2')
+        good = w.register_channel('/a', 'cdr', w.register_schema(
+            'std_msgs/msg/String', 'ros2msg', definition('std_msgs/msg/String').encode()))
+        idl = w.register_channel('/b', 'cdr', w.register_schema(
+            'std_msgs/msg/String', 'ros2idl', b'module std_msgs { };'))
+        none = w.register_channel('/c', 'cdr', 0)                  # no schema at all
+        for i in range(30):
+            for ch in (good, idl, none):
+                w.add_message(ch, log_time=i, data=HI, publish_time=i)
+        w.add_message(good, log_time=99, data=b'\x00\x01', publish_time=99)   # truncated CDR
+        w.finish()
+    messages, metadata, complete = read_session(path)
+    assert complete and len(messages['/a']) == 30 and '/b' not in messages
+    assert json.loads(metadata['pd_teleop.read']['skipped']) == {'/a': 1, '/b': 30, '/c': 30}

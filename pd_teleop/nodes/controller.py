@@ -81,6 +81,8 @@ def structural_rows(role):
               'default device)', read_only=True),
         Param('hd_library', '', 'device:=phantom: path of libHD.so (empty: $PD_TELEOP_HD_LIBRARY, '
               'else libHD.so from the library path)', read_only=True),
+        Param('hd_update_calibration', False, 'device:=phantom: call hdUpdateCalibration when '
+              'the device asks for it (only with the arm in its reset position)', read_only=True),
     ]
 
 
@@ -164,9 +166,13 @@ class Controller(Node):
             from ..device import DeviceError
             from ..hd import HDLibraryError
             from ..phantom_device import PhantomDevice
+            if abs(s['rate_hz'] - 1000.0) > 1e-9:
+                raise StartupError(f"device phantom: the HD scheduler runs at 1 kHz; rate_hz must "
+                                   f"be 1000.0, got {s['rate_hz']}")
             try:
                 self.device = PhantomDevice(s['device_name'], self.kin.effort_limit,
-                                            library=s['hd_library'] or None)
+                                            library=s['hd_library'] or None,
+                                            update_calibration=s['hd_update_calibration'])
             except (HDLibraryError, DeviceError) as exc:
                 raise StartupError(f'device phantom: {exc}') from exc
         self.table.on_change(self._on_change)
@@ -201,9 +207,13 @@ class Controller(Node):
         from ..servo import ServoLoop
         self.device.start()
         loop = getattr(self.device, 'servo_loop', None) or ServoLoop   # the HD scheduler, or ours
-        self.servo = loop(self.dt, self._tick, name=f'{role}-servo',
-                          on_error=self._on_servo_error, priority=s['servo_priority'])
-        self.servo.start()
+        try:
+            self.servo = loop(self.dt, self._tick, name=f'{role}-servo',
+                              on_error=self._on_servo_error, priority=s['servo_priority'])
+            self.servo.start()
+        except (ValueError, RuntimeError) as exc:      # e.g. an HDError starting the scheduler
+            self.device.stop()
+            raise StartupError(f"device {s['device']}: the servo loop did not start: {exc}") from exc
         if 'refused' in self.servo.scheduling:
             self.get_logger().warn(f'servo thread: {self.servo.scheduling}; running with normal '
                                    'scheduling (more period jitter)')

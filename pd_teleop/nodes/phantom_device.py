@@ -33,6 +33,8 @@ def driver_rows(role):
               read_only=True),
         Param('hd_library', '', 'path of libHD.so (empty: $PD_TELEOP_HD_LIBRARY, else libHD.so '
               'from the library path)', read_only=True),
+        Param('hd_update_calibration', False, 'call hdUpdateCalibration when the device asks '
+              'for it (only with the arm in its reset position)', read_only=True),
         Param('urdf', URDF.get(role, ''), 'URDF whose effort limits clamp the torques',
               read_only=True),
         Param('joint_states_topic', 'joint_states', 'joint positions out (JointState)',
@@ -54,7 +56,8 @@ class PhantomDriver(Node):
         v = self.table.declare(driver_rows(role))
         try:
             limits = ArmKinematics(data_path('urdf', v['urdf'])).effort_limit
-            self.device = PhantomDevice(v['device_name'], limits, library=v['hd_library'] or None)
+            self.device = PhantomDevice(v['device_name'], limits, library=v['hd_library'] or None,
+                                        update_calibration=v['hd_update_calibration'])
         except (FileNotFoundError, HDLibraryError, DeviceError) as exc:
             raise StartupError(f'phantom_device: {exc}') from exc
         self.command_timeout = v['command_timeout']
@@ -81,7 +84,12 @@ class PhantomDriver(Node):
         self._command = (tau, time.monotonic())
 
     def _tick(self, n, t_ns):
-        q = self.device.read_positions()
+        try:
+            q = self.device.read_positions()
+        except DeviceError:
+            if self.device.fault is not None:
+                raise                                  # latched: reported, the node exits
+            return                                     # no valid reading: zero torque, no state
         take_latest(self.sub, self._on_command)
         cmd = self._command
         if cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout:
@@ -93,7 +101,7 @@ class PhantomDriver(Node):
     def _on_error(self, exc):
         if self.context.ok():
             self.get_logger().error(f'PHANTOM: {exc}; zero torque')
-            if isinstance(exc, DeviceError):
+            if self.device.fault is not None:
                 self.failed = True
 
     def _watch(self):

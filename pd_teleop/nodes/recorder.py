@@ -26,6 +26,7 @@ import hashlib
 import importlib
 import os
 import queue
+import signal
 import sys
 import threading
 import time
@@ -108,7 +109,8 @@ class Recorder(Node):
         self.io = servo_node(self)
         self.error = None
         self.received, self.gaps, self._last_seq = {}, {}, {}
-        self._subs = {}                      # topic -> subscription (replaced whole)
+        self._subs = {}                      # topic -> subscription (recording thread only)
+        self._asked, self._refused = set(), set()
         self._single_publisher = {}
         self._pending = queue.SimpleQueue()  # writer work from the executor thread
         self._params = {}                    # node -> parameters at first sight (None: asked)
@@ -149,7 +151,7 @@ class Recorder(Node):
     def _discover(self):
         known = dict(self.get_topic_names_and_types())
         for topic in self.wanted:
-            if topic in self._subs or topic not in known:
+            if topic in self._asked or topic in self._refused or topic not in known:
                 continue
             infos = self.get_publishers_info_by_topic(topic)
             if not infos:
@@ -159,15 +161,19 @@ class Recorder(Node):
                 text = definition(type_name)
                 cls = message_class(type_name)
             except (DefinitionNotFound, RecorderError) as exc:
-                self.get_logger().error(f'not recording {topic}: {exc}', once=True)
+                self._refused.add(topic)
+                self.get_logger().error(f'not recording {topic}: {exc}')
                 continue
             profiles, sub_qos = offered_qos(infos)
-            self._pending.put(('channel', topic, type_name, text, profiles))
             self._single_publisher[topic] = len(infos) == 1
             self.received[topic], self.gaps[topic] = 0, 0
             sub = self.io.create_subscription(cls, topic, lambda m: None, sub_qos, raw=True)
-            self._subs = dict(self._subs, **{topic: sub})
+            # the recording thread registers the channel, then starts taking from it
+            self._pending.put(('channel', topic, type_name, text, profiles, sub))
+            self._asked.add(topic)
             self.get_logger().info(f'recording {topic} [{type_name}]')
+        for topic in self._asked:                   # more publishers: sequence gaps mean nothing
+            self._single_publisher[topic] = len(self.get_publishers_info_by_topic(topic)) == 1
         names = {f"{ns.rstrip('/')}/{n}" for n, ns in self.get_node_names_and_namespaces()}
         for node in RECORDED_NODES:
             if node in names and node not in self._params:
@@ -215,6 +221,9 @@ class Recorder(Node):
         except OSError as exc:
             self.error = f'write to {self.writer.path} failed: {exc}'
             self.get_logger().error(f'recording stopped: {self.error}')
+        except Exception as exc:  # noqa: BLE001 - never stop silently
+            self.error = f'recording stopped by an unexpected error: {exc!r}'
+            self.get_logger().error(self.error)
 
     def _take_all(self):
         while True:
@@ -223,7 +232,8 @@ class Recorder(Node):
             except queue.Empty:
                 break
             if work[0] == 'channel':
-                self.writer.add_channel(*work[1:])
+                self.writer.add_channel(*work[1:5])
+                self._subs[work[1]] = work[5]
             else:
                 self.writer.metadata(work[1], work[2])
         n = 0
@@ -269,6 +279,9 @@ class Recorder(Node):
         """Stop taking, write the counts and the changes, close the file."""
         self._stop.set()
         self._thread.join(5.0)
+        if self._thread.is_alive():
+            self.error = self.error or 'the recording thread did not stop; the file is left unclosed'
+            return
         try:
             if not self.writer.closed:
                 self.writer.metadata('pd_teleop.parameter_changes', {'changes': self.changes})
@@ -322,6 +335,8 @@ def main(argv=None):
         print(f'recorder: error: {exc}', file=sys.stderr)
         status = 2
     finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)    # a second Ctrl-C must not cut close()
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if node is not None:
             node.close()
             node.report()

@@ -113,16 +113,21 @@ double hdDoubleMaxPeriod(void) { return periods_max; }
 /* ---- devices --------------------------------------------------------------------------- */
 HHD hdInitDevice(const char *name) {
     const char *n = name ? name : "Default PHANToM";
-    if (missing || n_dev >= MAX_DEV) { set_error(HD_COMM_ERROR, -1); return HD_INVALID_HANDLE; }
-    for (int i = 0; i < n_dev; ++i)
+    int slot = -1;
+    for (int i = 0; i < n_dev; ++i) {
         if (dev[i].open && strcmp(dev[i].name, n) == 0) { set_error(HD_DEVICE_ALREADY_INITIATED, 0); return HD_INVALID_HANDLE; }
-    Device *d = &dev[n_dev];
+        if (!dev[i].open && slot < 0) slot = i;       /* a disabled device's handle is reused */
+    }
+    if (slot < 0) slot = n_dev;
+    if (missing || slot >= MAX_DEV) { set_error(HD_COMM_ERROR, -1); return HD_INVALID_HANDLE; }
+    Device *d = &dev[slot];
     memset(d, 0, sizeof *d);
     snprintf(d->name, sizeof d->name, "%s", n);
     d->open = 1;
     d->q[1] = 0.1; d->q[2] = 0.3;   /* a pose away from the home singularity */
-    current = n_dev;
-    return (HHD)n_dev++;
+    current = slot;
+    if (slot == n_dev) n_dev++;
+    return (HHD)slot;
 }
 void hdDisableDevice(HHD h) { if (h < (HHD)n_dev) { dev[h].open = 0; dev[h].force_output = 0; } }
 void hdMakeCurrentDevice(HHD h) { if (h >= (HHD)n_dev || !dev[h].open) set_error(HD_BAD_HANDLE, 0); else current = (int)h; }
