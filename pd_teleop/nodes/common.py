@@ -65,6 +65,18 @@ def sim_rows(role):
     ]
 
 
+def driver_topic_rows():
+    """The topics and command timeout of a driver node (sim_device, phantom_device)."""
+    return [
+        Param('joint_states_topic', 'joint_states', 'joint positions out (JointState)',
+              read_only=True),
+        Param('effort_command_topic', 'effort_command', 'joint efforts in (JointState)',
+              read_only=True),
+        Param('command_timeout', 0.05, 'an effort command older than this is dropped (zero '
+              'torque)', 's', lo=0.001, hi=10.0),
+    ]
+
+
 class SimulatedSurroundings:
     """Builds the MuJoCo device from the parameters and keeps it in step with them.
 
@@ -176,6 +188,20 @@ def handle_signals():
     signal.signal(signal.SIGTERM, interrupt)
 
 
+def ignore_signals():
+    """SIGINT and SIGTERM ignored from now on (while a node brings its device to rest)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def watch_failure(node, period=0.5):
+    """A timer that ends the spin (SystemExit 1) once ``node.failed`` is set by a loop thread."""
+    def check():
+        if node.failed:
+            raise SystemExit(1)
+    return node.create_timer(period, check)
+
+
 def interrupt(signum, frame):
     """SIGTERM handler: end like Ctrl-C (KeyboardInterrupt), so ``finally`` blocks run."""
     raise KeyboardInterrupt
@@ -215,8 +241,7 @@ def spin(node_factory, args=None):
         print(f'error: {exc}', file=sys.stderr)
         status = 2
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)   # a second Ctrl-C must not skip close()
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        ignore_signals()                                 # a second Ctrl-C must not skip close()
         if node is not None:
             node.close()
             node.destroy_node()

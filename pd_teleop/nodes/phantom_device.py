@@ -22,8 +22,8 @@ from ..parameters import Param, ParameterTable
 from ..phantom import JOINT_NAMES
 from ..phantom_device import PhantomDevice
 from ..resources import data_path
-from .common import (QOS_LATEST, StartupError, joint_values, role_rows, servo_node, spin,
-                     take_latest)
+from .common import (QOS_LATEST, driver_topic_rows, StartupError, joint_values, role_rows, servo_node, spin,
+                     take_latest, watch_failure)
 from .controller import URDF
 
 
@@ -37,13 +37,7 @@ def driver_rows(role):
               'for it (only with the arm in its reset position)', read_only=True),
         Param('urdf', URDF.get(role, ''), 'URDF whose effort limits clamp the torques',
               read_only=True),
-        Param('joint_states_topic', 'joint_states', 'joint positions out (JointState)',
-              read_only=True),
-        Param('effort_command_topic', 'effort_command', 'joint efforts in (JointState)',
-              read_only=True),
-        Param('command_timeout', 0.05, 'an effort command older than this is dropped (zero '
-              'torque)', 's', lo=0.001, hi=10.0),
-    ]
+    ] + driver_topic_rows()
 
 
 class PhantomDriver(Node):
@@ -69,7 +63,7 @@ class PhantomDriver(Node):
         self.sub = self.io.create_subscription(JointState, v['effort_command_topic'],
                                                self._on_command, QOS_LATEST)
         self._msg = JointState(name=list(JOINT_NAMES))
-        self.create_timer(0.5, self._watch)
+        watch_failure(self)
         self.loop = self.device.servo_loop(1e-3, self._tick, on_error=self._on_error)
         self.loop.start()
         self.get_logger().info(f"PHANTOM {v['device_name'] or '(default)'} at 1 kHz (HD scheduler) "
@@ -103,10 +97,6 @@ class PhantomDriver(Node):
             self.get_logger().error(f'PHANTOM: {exc}; zero torque')
             if self.device.fault is not None:
                 self.failed = True
-
-    def _watch(self):
-        if self.failed:
-            raise SystemExit(1)
 
     def close(self):
         if self.device is not None:

@@ -26,7 +26,6 @@ import hashlib
 import importlib
 import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -43,7 +42,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ..msgdef import DefinitionNotFound, definition
 from ..recording import INFINITE, SessionWriter
 from ..resources import data_path
-from .common import handle_signals, servo_node
+from .common import handle_signals, ignore_signals, servo_node
 
 SITES = ('local', 'remote')
 SITE_TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in (
@@ -335,8 +334,7 @@ def main(argv=None):
         print(f'recorder: error: {exc}', file=sys.stderr)
         status = 2
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)    # a second Ctrl-C must not cut close()
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        ignore_signals()                                 # a second Ctrl-C must not cut close()
         if node is not None:
             node.close()
             node.report()

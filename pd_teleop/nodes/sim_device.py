@@ -18,24 +18,19 @@ import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from ..parameters import Param, ParameterTable
+from ..parameters import ParameterTable
 from ..phantom import JOINT_NAMES
 from ..servo import ServoLoop
-from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, joint_values,
-                     priority_row, rate_row, role_rows, servo_node, sim_rows, spin, take_latest)
+from .common import (QOS_LATEST, driver_topic_rows, SimulatedSurroundings, StartupError, drain, joint_values,
+                     priority_row, rate_row, role_rows, servo_node, sim_rows, spin, take_latest,
+                     watch_failure)
 
 
 def driver_rows():
     return [
         rate_row(),
         priority_row(),
-        Param('joint_states_topic', 'joint_states', 'joint positions out (JointState)',
-              read_only=True),
-        Param('effort_command_topic', 'effort_command', 'joint efforts in (JointState)',
-              read_only=True),
-        Param('command_timeout', 0.05, 'an effort command older than this is dropped (zero '
-              'torque)', 's', lo=0.001, hi=10.0),
-    ]
+    ] + driver_topic_rows()
 
 
 class SimDevice(Node):
@@ -63,7 +58,7 @@ class SimDevice(Node):
         self.sub = self.io.create_subscription(JointState, v['effort_command_topic'],
                                                self._on_command, QOS_LATEST)
         self._msg = JointState(name=list(JOINT_NAMES))
-        self.create_timer(0.5, self._watch)
+        watch_failure(self)
         self.device.start()
         self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-sim', on_error=self._on_error,
                               priority=v['servo_priority'])
@@ -103,10 +98,6 @@ class SimDevice(Node):
             self.failed = True
             self.get_logger().fatal(f'simulation stopped: {exc!r}')
         self.device.stop()
-
-    def _watch(self):
-        if self.failed:
-            raise SystemExit(1)
 
     def close(self):
         if self.loop is not None:
