@@ -23,9 +23,10 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from pd_teleop.nodes.common import QOS_LATEST
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pd_teleop.nodes.common import QOS_LATEST  # noqa: E402
 
 
 def main():

@@ -143,7 +143,7 @@ def session_record(messages, metadata, dt=1e-3):
                      np.array([list(m.data) for _, _, m in msgs]).reshape(-1, 5))
     timeline = parameter_timeline(messages, metadata)
     t0 = max(pose['local'][0][0], pose['remote'][0][0])
-    gains = {s: {g: value_at(timeline, f'/{s}/controller', g, t0 + 1e9) for g in GAIN_NAMES}
+    gains = {s: {g: value_at(timeline, f'/{s}/controller', g, np.inf) for g in GAIN_NAMES}
              for s in SITES}
     start = {s: {g: value_at(timeline, f'/{s}/controller', g, t0) for g in GAIN_NAMES}
              for s in SITES}
