@@ -22,6 +22,7 @@ from . import quaternion as quat
 from .control import SiteController, lyapunov_V
 from .kinematics import ArmKinematics
 from .phantom import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
+from pd_teleop_sim.models import Q0
 
 @dataclass
 class ExperimentConfig:
@@ -46,8 +47,8 @@ class ExperimentConfig:
     torque_limits: bool = True  #: the devices' torque limits (controller and actuators)
     gravity: str = 'urdf'    #: gravity compensation: 'urdf' (Pinocchio) or 'paper' (16)
     delay: int = 0           #: transport delay of the pose exchange, in servo samples
-    q0_local: list = field(default_factory=lambda: [0.25, 0.15, 0.10, 0.30, -0.20, 0.10])
-    q0_remote: list = field(default_factory=lambda: [-0.20, 0.35, -0.15, -0.25, 0.25, -0.20])
+    q0_local: list = field(default_factory=lambda: list(Q0['local']))
+    q0_remote: list = field(default_factory=lambda: list(Q0['remote']))
 
 
 def _site(role, cfg):

@@ -22,8 +22,6 @@ Safety, all inside the callback:
   error text, until the device is opened again), and on ``stop``.
 """
 import ctypes
-import gc
-import sys
 import threading
 import time
 
@@ -32,9 +30,8 @@ import numpy as np
 from . import hd
 from .device import Device, DeviceError
 from .phantom import R_WORLD_FROM_HD, device_to_urdf, urdf_to_device_torque
-from .servo import PeriodStats
+from .servo import PeriodStats, prepare_interpreter
 
-SWITCH_INTERVAL = 1e-4   #: interpreter thread switch interval while the HD callback runs [s]
 MAX_BAD_FRAMES = 10      #: consecutive frames without valid angles that latch a fault
 #: hdGetError codes that latch the device faulted: force errors (0x02xx: warm motors, max
 #: force or velocity exceeded) and device/communication errors (0x03xx)
@@ -199,9 +196,7 @@ class HDServoLoop:
     def start(self):
         # The callback takes the GIL from whichever thread holds it: a short switch interval
         # bounds that wait (benchmarks/hd_callback_jitter.py), as in ServoLoop.
-        if sys.getswitchinterval() > SWITCH_INTERVAL:
-            sys.setswitchinterval(SWITCH_INTERVAL)
-        gc.freeze()
+        prepare_interpreter()
         lib = self.device.lib
         self.device._loop = self
         lib.hdStartScheduler()

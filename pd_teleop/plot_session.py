@@ -165,7 +165,8 @@ def session_record(messages, metadata, dt=1e-3):
         for a, b in windows:
             mask |= (t >= a) & (t < b)
         return mask
-    shift = lambda series: (series[0] - t0,) + tuple(series[1:])  # noqa: E731
+    def shift(series):                               # time origin: the first common pose
+        return (series[0] - t0,) + tuple(series[1:])
     rec = record(shift(pose['local']), shift(pose['remote']), shift(energy['local']),
                  shift(energy['remote']), cfg, dt, external)
     if rec['coupled'].any():

@@ -25,6 +25,20 @@ BIN_NS = 10_000           #: histogram bin width [ns] (10 µs)
 N_BINS = 5_000            #: 50 ms of bins, then one overflow bin
 
 
+SWITCH_INTERVAL = 1e-4  #: interpreter thread switch interval for a servo loop [s]
+
+
+def prepare_interpreter(switch_interval=SWITCH_INTERVAL):
+    """Before a servo loop starts: lower the thread switch interval, freeze the heap.
+
+    A thread that wakes up waits for the GIL up to the switch interval; ``gc.freeze()``
+    moves the start-up objects out of the collector's generations (shorter GC pauses).
+    """
+    if switch_interval is not None and sys.getswitchinterval() > switch_interval:
+        sys.setswitchinterval(switch_interval)
+    gc.freeze()
+
+
 class PeriodStats:
     """Histogram and recent window of loop periods [ns]."""
 
@@ -79,7 +93,7 @@ class ServoLoop:
     if given). ``stop()`` ends the loop after the current tick and joins the thread.
     """
 
-    def __init__(self, period, tick, name='servo', on_error=None, switch_interval=1e-4,
+    def __init__(self, period, tick, name='servo', on_error=None, switch_interval=SWITCH_INTERVAL,
                  priority=0):
         if not (np.isfinite(period) and period > 0):
             raise ValueError(f'servo period must be > 0 [s], got {period}')
@@ -97,9 +111,7 @@ class ServoLoop:
 
     def start(self):
         """Start the thread; returns once it has set its scheduling (see ``scheduling``)."""
-        if self.switch_interval is not None and sys.getswitchinterval() > self.switch_interval:
-            sys.setswitchinterval(self.switch_interval)
-        gc.freeze()   # start-up objects leave the collector's generations: shorter GC pauses
+        prepare_interpreter(self.switch_interval)
         self._thread.start()
         self._started.wait(5.0)
 

@@ -12,6 +12,8 @@ measure them): v = dp/dt and omega = 2 U(xi)^T dxi/dt (world frame, from (8)).
 """
 import numpy as np
 
+from . import quaternion as quat
+
 ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
 
 
@@ -57,7 +59,6 @@ def record(pose_l, pose_r, energy_l, energy_r, config, dt, external=None):
     The grid spans the time both sites' poses cover, on the stamps' own time origin. V = V_l + (k_l/k_r) V_r + W, with
     V_i = kinetic_i + filter_i and W from the local site (NaN where a site could not tell).
     """
-    from . import quaternion as quat
     t0 = max(pose_l[0][0], pose_r[0][0])
     t1 = min(pose_l[0][-1], pose_r[0][-1])
     if not t1 > t0:

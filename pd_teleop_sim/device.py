@@ -67,7 +67,7 @@ class MujocoDevice(Device):
     def write_torques(self, tau):
         if not self._started:
             raise DeviceError('MuJoCo device stopped: no torque accepted')
-        self.sim.write_torques(self.check_torques(tau))
+        self.sim.write_torques(tau)                  # validates count and finiteness
 
     def stop(self):
         self.sim.data.ctrl[:] = 0.0

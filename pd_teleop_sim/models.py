@@ -33,6 +33,13 @@ REMOTE_SCENE = 'scene_remote.xml'
 
 EE_FRAME = 'ee'
 
+#: per role: the URDF, the MuJoCo scene, and the simulation's initial joint angles [rad]
+URDF = {'local': LOCAL_URDF, 'remote': REMOTE_URDF}
+SCENE = {'local': LOCAL_SCENE, 'remote': REMOTE_SCENE}
+Q0 = {'local': (0.25, 0.15, 0.10, 0.30, -0.20, 0.10),
+      'remote': (-0.20, 0.35, -0.15, -0.25, 0.25, -0.20)}
+
+
 def model_path(name: str) -> Path:
     """Absolute path of MuJoCo model file ``name`` (e.g. ``LOCAL_SCENE``)."""
     return data_path('models', name)

@@ -4,9 +4,8 @@ import pytest
 
 from pd_teleop.device import DeviceError
 from pd_teleop.kinematics import ArmKinematics
-from pd_teleop.nodes.common import Q0
 from pd_teleop_sim.device import MujocoDevice
-from pd_teleop_sim.models import LOCAL_SCENE, LOCAL_URDF, REMOTE_SCENE, urdf_path
+from pd_teleop_sim.models import LOCAL_SCENE, LOCAL_URDF, Q0, REMOTE_SCENE, urdf_path
 
 
 @pytest.fixture

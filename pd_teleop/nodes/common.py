@@ -11,7 +11,6 @@ import queue
 import signal
 import sys
 
-import numpy as np
 import rclpy
 from geometry_msgs.msg import WrenchStamped
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
@@ -20,16 +19,12 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..control import ROLES
+from ..conversions import msg_to_wrench
 from ..parameters import Param, positive, vector
 
 #: the newest sample only (pose exchange, joint states, effort commands, human wrench)
 QOS_LATEST = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
                         depth=1, durability=DurabilityPolicy.VOLATILE)
-
-#: default initial joint positions of the simulated arms [rad] (the experiment's)
-Q0 = {'local': [0.25, 0.15, 0.10, 0.30, -0.20, 0.10],
-      'remote': [-0.20, 0.35, -0.15, -0.25, 0.25, -0.20]}
-
 
 def role_rows(node):
     """The ``role`` row; its default is the last namespace element if that is a role."""
@@ -41,9 +36,9 @@ def role_rows(node):
 
 def sim_rows(role):
     """Parameters of the MuJoCo back-end (controller with device:=mujoco, and sim_device)."""
-    from pd_teleop_sim.models import LOCAL_SCENE, REMOTE_SCENE
+    from pd_teleop_sim.models import Q0, SCENE
     return [
-        Param('model', LOCAL_SCENE if role == 'local' else REMOTE_SCENE,
+        Param('model', SCENE[role],
               'MuJoCo scene (file under share/pd_teleop/models)', read_only=True),
         Param('q0', list(Q0[role]), 'initial joint positions, URDF convention', 'rad',
               read_only=True, check=vector('q0', 6)),
@@ -114,12 +109,11 @@ class SimulatedSurroundings:
         return run
 
     def _on_wrench(self, msg):
-        f, m = msg.wrench.force, msg.wrench.torque
-        w = np.array([f.x, f.y, f.z, m.x, m.y, m.z], dtype=float)
-        if not np.all(np.isfinite(w)):
+        try:
+            w = msg_to_wrench(msg)
+        except ValueError as exc:
             self.rejected_wrenches += 1
-            self.node.get_logger().warn(f'human wrench ignored: non-finite values {w}',
-                                        throttle_duration_sec=1.0)
+            self.node.get_logger().warn(f'human wrench ignored: {exc}', throttle_duration_sec=1.0)
             return
         self.pending.put(lambda: self.device.set_external_wrench(w))
 
@@ -133,26 +127,6 @@ def priority_row():
 def rate_row(default=1000.0):
     return Param('rate_hz', default, 'servo loop rate (the filter is discretised at 1/rate_hz)',
                  'Hz', read_only=True, lo=10.0, hi=10000.0, check=positive('rate_hz'))
-
-
-def joint_values(msg, field, names):
-    """A JointState field ('position' or 'effort') as an array in the order ``names``.
-
-    Joints are matched by name (any order, extra joints ignored). ValueError with the
-    reason if the field and the names differ in length, a joint is missing or a value is
-    not finite.
-    """
-    values = getattr(msg, field)
-    if len(values) != len(msg.name):
-        raise ValueError(f'{len(msg.name)} names but {len(values)} {field} values')
-    index = {n: i for i, n in enumerate(msg.name)}
-    missing = [n for n in names if n not in index]
-    if missing:
-        raise ValueError(f'joints {missing} missing (got {list(msg.name)})')
-    out = np.array([values[index[n]] for n in names], dtype=float)
-    if not np.all(np.isfinite(out)):
-        raise ValueError(f'non-finite {field} {out}')
-    return out
 
 
 def servo_node(node):

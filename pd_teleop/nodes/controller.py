@@ -37,20 +37,23 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import SetBool
 
+from pd_teleop_sim.models import URDF
+
 from .. import quaternion as quat
 from ..control import SiteController, check_gain, coupling_energy, limit_torques
-from ..conversions import msg_to_pose, pose_to_msg
+from ..conversions import msg_to_pose, pose_to_msg, twist_to_msg
 from ..device import DeviceError
+from ..experiment import ExperimentConfig
 from ..kinematics import ArmKinematics
 from ..parameters import Param, ParameterTable, check_lambda, vector
 from ..phantom import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
 from ..resources import data_path
-from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, priority_row, rate_row, role_rows,
-                     servo_node, sim_rows, spin, take_latest)
+from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, priority_row,
+                     rate_row, role_rows, servo_node, sim_rows, spin, take_latest)
 
-URDF = {'local': 'phantom_premium_1_5.urdf', 'remote': 'phantom_premium_1_5_high_force.urdf'}
 #: the paper's gains (Section IV)
-GAINS = {'local': (17.0, 1.5), 'remote': (20.0, 7.0)}
+PAPER = ExperimentConfig()
+GAINS = {'local': (PAPER.k_l, PAPER.d_l), 'remote': (PAPER.k_r, PAPER.d_r)}
 DEVICES = ('mujoco', 'topic', 'phantom')
 ENERGY_LABELS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
 
@@ -60,7 +63,7 @@ def structural_rows(role):
     peer = 'remote' if role == 'local' else 'local'
     return [
         Param('device', 'mujoco', 'device back-end', read_only=True, choices=DEVICES),
-        Param('urdf', URDF.get(role, ''), 'URDF of the arm (file under share/pd_teleop/urdf, '
+        Param('urdf', URDF[role], 'URDF of the arm (file under share/pd_teleop/urdf, '
               'or an absolute path)', read_only=True),
         Param('gravity', 'urdf', 'gravity compensation: urdf (Pinocchio) or paper (eq. 16)',
               read_only=True, choices=('urdf', 'paper')),
@@ -88,13 +91,13 @@ def structural_rows(role):
 
 def live_rows(role, effort_limit):
     """Changeable at run time (ros2 param set); applied at the next servo sample."""
-    k, d = GAINS.get(role, (17.0, 1.5))
+    k, d = GAINS[role]
     return [
         Param('k', k, 'stiffness gain k_i of (12), > 0', 'N/m, N m', lo=0.0, hi=1e4,
               check=lambda v: check_gain('k', v)),
         Param('d', d, 'damping gain d_i of (12), > 0', 'N s/m, N m s', lo=0.0, hi=1e4,
               check=lambda v: check_gain('d', v)),
-        Param('Lambda', [1000.0] * 7, 'filter (11) rates: 7 values [p; xi] or one for all',
+        Param('Lambda', [float(PAPER.Lambda)] * 7, 'filter (11) rates: 7 values [p; xi] or one for all',
               '1/s', dynamic=True, check=check_lambda),
         Param('tau_max', [float(x) for x in effort_limit], 'joint torque limits, at most the '
               "URDF's effort limits", 'N m',
@@ -144,7 +147,8 @@ class Controller(Node):
         self.ctrl = SiteController(self.kin, role, v['k'], v['d'], v['Lambda'], self.dt,
                                    v['tau_max'], gravity=gravity)
         self.enabled, self.engage_ramp = v['enabled'], v['engage_ramp']
-        self.peer_timeout, self.diag_rate = v['peer_timeout'], v['diagnostics_rate_hz']
+        self.peer_timeout = v['peer_timeout']
+        self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         # The pose exchange belongs to the servo thread: its endpoints live on a second node
         # that no executor spins, and the servo takes the newest peer pose itself each sample.
         self.io = servo_node(self)
@@ -163,7 +167,6 @@ class Controller(Node):
                                       s['joint_states_topic'], s['effort_command_topic'],
                                       s['device_timeout'])
         else:
-            from ..device import DeviceError
             from ..hd import HDLibraryError
             from ..phantom_device import PhantomDevice
             if abs(s['rate_hz'] - 1000.0) > 1e-9:
@@ -187,6 +190,7 @@ class Controller(Node):
         self._device_error = None
         self.last = None              # last StepResult
         self._transform_ref = None
+        self._hd_device = hasattr(self.device, 'position_hd')   # device:=phantom
         self._steps = 0
 
         self.pub_pose = self.io.create_publisher(PoseStamped, s['pose_topic'], QOS_LATEST)
@@ -251,7 +255,8 @@ class Controller(Node):
             self.enabled = bool(ch['enabled'])
         self.engage_ramp = ch.get('engage_ramp', self.engage_ramp)
         self.peer_timeout = ch.get('peer_timeout', self.peer_timeout)
-        self.diag_rate = ch.get('diagnostics_rate_hz', self.diag_rate)
+        if 'diagnostics_rate_hz' in ch:
+            self._decimation = self._decimation_for(ch['diagnostics_rate_hz'])
         if self.surroundings is not None:
             self._pending.put(self.surroundings.apply(ch))
         self.get_logger().info('parameters changed: ' + ', '.join(f'{k}={v}' for k, v in ch.items()))
@@ -303,14 +308,17 @@ class Controller(Node):
         self.device.write_torques(tau)
         if res is not None:
             self.last = res
-            if self._transform_ref is None and getattr(self.device, 'position_hd', None) is not None:
+            if self._hd_device and self._transform_ref is None and self.device.position_hd is not None:
                 self._transform_ref = (self.device.position_hd.copy(), res.p.copy())
             self.pub_pose.publish(pose_to_msg(res.p, res.xi, stamp, self.frame_id))
-            decimation = max(1, int(round(1.0 / (self.diag_rate * self.dt))))
-            if n % decimation == 0:
+            if n % self._decimation == 0:
                 self._publish_state(q, res, peer if fresh else None)
         self._steps += 1
         self.device.sync(self.dt)
+
+    def _decimation_for(self, rate_hz):
+        """Servo samples per published diagnostics sample at ``rate_hz``."""
+        return max(1, int(round(1.0 / (rate_hz * self.dt))))
 
     def _approach_gains(self):
         """k and d move toward their targets with time constant GAIN_TAU (no torque step)."""
@@ -357,11 +365,7 @@ class Controller(Node):
         lam = self.ctrl.filter.Lambda
         v_hat = lam[:3] * res.y_dot[:3]
         w_hat = 2.0 * quat.U(res.xi).T @ (lam[3:] * res.y_dot[3:])
-        tw = TwistStamped()
-        tw.header.stamp, tw.header.frame_id = stamp, self.frame_id
-        tw.twist.linear.x, tw.twist.linear.y, tw.twist.linear.z = (float(x) for x in v_hat)
-        tw.twist.angular.x, tw.twist.angular.y, tw.twist.angular.z = (float(x) for x in w_hat)
-        self.pub_twist.publish(tw)
+        self.pub_twist.publish(twist_to_msg(np.concatenate((v_hat, w_hat)), stamp, self.frame_id))
         self._joint_msg.header.stamp = stamp
         self._joint_msg.position = q.tolist()
         self._joint_msg.effort = res.tau.tolist()

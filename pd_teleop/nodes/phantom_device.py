@@ -15,6 +15,9 @@ import time
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
+from pd_teleop_sim.models import URDF
+
+from ..conversions import joint_values
 from ..device import DeviceError
 from ..hd import HDLibraryError
 from ..kinematics import ArmKinematics
@@ -22,9 +25,8 @@ from ..parameters import Param, ParameterTable
 from ..phantom import JOINT_NAMES
 from ..phantom_device import PhantomDevice
 from ..resources import data_path
-from .common import (QOS_LATEST, driver_topic_rows, StartupError, joint_values, role_rows, servo_node, spin,
+from .common import (QOS_LATEST, StartupError, driver_topic_rows, role_rows, servo_node, spin,
                      take_latest, watch_failure)
-from .controller import URDF
 
 
 def driver_rows(role):
@@ -35,7 +37,7 @@ def driver_rows(role):
               'from the library path)', read_only=True),
         Param('hd_update_calibration', False, 'call hdUpdateCalibration when the device asks '
               'for it (only with the arm in its reset position)', read_only=True),
-        Param('urdf', URDF.get(role, ''), 'URDF whose effort limits clamp the torques',
+        Param('urdf', URDF[role], 'URDF whose effort limits clamp the torques',
               read_only=True),
     ] + driver_topic_rows()
 

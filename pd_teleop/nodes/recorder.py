@@ -32,17 +32,16 @@ import time
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-import rclpy
 from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
-from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..msgdef import DefinitionNotFound, definition
+from ..parameters import plain
 from ..recording import INFINITE, SessionWriter
 from ..resources import data_path
-from .common import handle_signals, ignore_signals, servo_node
+from .common import StartupError, servo_node, spin, watch_failure
 
 SITES = ('local', 'remote')
 SITE_TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in (
@@ -53,7 +52,7 @@ RECORDED_NODES = tuple(f'/{s}/{n}' for s in SITES for n in ('controller', 'sim_d
 DEPTH = 1000      #: transport history per topic: ~0.5 s of a 1 kHz topic between batches
 
 
-class RecorderError(RuntimeError):
+class RecorderError(StartupError):
     """The recording cannot start or continue; the message says why."""
 
 
@@ -117,7 +116,10 @@ class Recorder(Node):
         self.changes = []
         if self.explicit:
             self._wait_for_explicit(discovery_timeout)
-        self.writer = SessionWriter(path)
+        try:
+            self.writer = SessionWriter(path)
+        except OSError as exc:
+            raise RecorderError(str(exc)) from exc
         self.writer.metadata('pd_teleop.session', {
             'start_time': time.strftime('%Y-%m-%dT%H:%M:%S%z'), 'start_time_ns': str(time.time_ns()),
             'package_version': _package_version(), 'ros_distro': os.environ.get('ROS_DISTRO', 'jazzy'),
@@ -127,6 +129,12 @@ class Recorder(Node):
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._record, name='recorder', daemon=True)
         self._thread.start()
+        watch_failure(self, 0.1)
+
+    @property
+    def failed(self):
+        """The recording stopped (a write failed); ``spin`` then ends with status 1."""
+        return self.error is not None
 
     # --- executor thread: discovery, parameters --------------------------------------------
     def _wait_for_explicit(self, timeout):
@@ -190,7 +198,7 @@ class Recorder(Node):
             return
 
         def got_values(names, future):
-            values = {n: _plain(parameter_value_to_python(v))
+            values = {n: plain(parameter_value_to_python(v))
                       for n, v in zip(names, future.result().values)}
             self._params[node] = values
             self._values[node] = dict(values, **self._values.get(node, {}))
@@ -267,15 +275,21 @@ class Recorder(Node):
             return
         current = self._values.setdefault(ev.node, {})
         for p in ev.new_parameters:                 # declared (start-up): a value, not a change
-            current[p.name] = _plain(parameter_value_to_python(p.value))
+            current[p.name] = plain(parameter_value_to_python(p.value))
         for p in ev.changed_parameters:
-            new = _plain(parameter_value_to_python(p.value))
+            new = plain(parameter_value_to_python(p.value))
             self.changes.append({'time_ns': info['received_timestamp'], 'node': ev.node,
                                  'name': p.name, 'old': current.get(p.name), 'new': new})
             current[p.name] = new
 
     def close(self):
-        """Stop taking, write the counts and the changes, close the file."""
+        """Stop taking, write the counts and the changes, close the file, print the report."""
+        self._finish()
+        self.report()
+        if self.error:
+            print(f'recorder: error: {self.error}', file=sys.stderr)
+
+    def _finish(self):
         self._stop.set()
         self._thread.join(5.0)
         if self._thread.is_alive():
@@ -301,10 +315,6 @@ class Recorder(Node):
             print(f'  {len(self.changes)} parameter changes', file=stream)
 
 
-def _plain(v):
-    return list(v) if hasattr(v, 'tolist') or type(v).__name__ == 'array' else v
-
-
 def _package_version():
     try:
         return version('pd_teleop')
@@ -321,29 +331,8 @@ def main(argv=None):
                     help='seconds to wait for the publishers of explicit topics (default 5)')
     args, ros_args = ap.parse_known_args(argv if argv is not None else sys.argv[1:])
     path = args.output or Path(time.strftime('session-%Y%m%d-%H%M%S.mcap'))
-    rclpy.init(args=['recorder', *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    handle_signals()
-    node, status = None, 0
-    try:
-        node = Recorder(path, args.topics, args.discovery_timeout)
-        while rclpy.ok() and node.error is None:
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except KeyboardInterrupt:
-        pass
-    except (RecorderError, OSError) as exc:
-        print(f'recorder: error: {exc}', file=sys.stderr)
-        status = 2
-    finally:
-        ignore_signals()                                 # a second Ctrl-C must not cut close()
-        if node is not None:
-            node.close()
-            node.report()
-            if node.error:
-                print(f'recorder: error: {node.error}', file=sys.stderr)
-                status = 1
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
+    return spin(lambda: Recorder(path, args.topics, args.discovery_timeout),
+                ['recorder', *ros_args])
 
 
 if __name__ == '__main__':

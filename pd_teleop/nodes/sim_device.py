@@ -18,10 +18,11 @@ import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
+from ..conversions import joint_values
 from ..parameters import ParameterTable
 from ..phantom import JOINT_NAMES
 from ..servo import ServoLoop
-from .common import (QOS_LATEST, driver_topic_rows, SimulatedSurroundings, StartupError, drain, joint_values,
+from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, driver_topic_rows,
                      priority_row, rate_row, role_rows, servo_node, sim_rows, spin, take_latest,
                      watch_failure)
 

@@ -16,8 +16,9 @@ import time
 import numpy as np
 from sensor_msgs.msg import JointState
 
+from ..conversions import joint_values
 from ..device import Device, DeviceError
-from .common import QOS_LATEST, joint_values, take_latest
+from .common import QOS_LATEST, take_latest
 
 
 class TopicDevice(Device):
