@@ -26,10 +26,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pd_teleop import hd  # noqa: E402
+from pd_teleop.devices import hd_api as hd  # noqa: E402
 from pd_teleop.control import SiteController  # noqa: E402
 from pd_teleop.kinematics import ArmKinematics  # noqa: E402
-from pd_teleop.phantom_device import PhantomDevice  # noqa: E402
+from pd_teleop.devices.openhaptics import PhantomDevice  # noqa: E402
 from pd_teleop_sim.models import LOCAL_URDF, urdf_path  # noqa: E402
 
 

@@ -26,7 +26,7 @@ from rclpy.node import Node
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pd_teleop.nodes.common import QOS_LATEST  # noqa: E402
+from pd_teleop.ros.qos import QOS_LATEST  # noqa: E402
 
 
 def main():

@@ -15,6 +15,7 @@ therefore lowers the switch interval to ``switch_interval`` (0.1 ms by default).
 """
 import gc
 import os
+import queue
 import sys
 import threading
 import time
@@ -163,3 +164,21 @@ class ServoLoop:
             self.error = exc
             if self.on_error is not None:
                 self.on_error(exc)
+
+
+def drain(pending):
+    """Run every callable waiting in the queue ``pending`` (in the caller's thread).
+
+    The executor queues work for the servo thread (parameter changes); the servo thread
+    runs it at the start of its next sample. A callable that raises is skipped with a line
+    on stderr (the values were validated before queuing; the loop never stops for it).
+    """
+    while True:
+        try:
+            fn = pending.get_nowait()
+        except queue.Empty:
+            return
+        try:
+            fn()
+        except (ValueError, TypeError) as exc:
+            print(f'pd_teleop: a queued change failed and was skipped: {exc}', file=sys.stderr)

@@ -10,7 +10,8 @@ site's world frame (the URDF's ``base_link``).
 import mujoco
 import numpy as np
 
-from pd_teleop.phantom import JOINT_NAMES
+from pd_teleop.devices.base import check_torques
+from pd_teleop.phantom_model import JOINT_NAMES
 
 from .models import model_path
 
@@ -71,10 +72,7 @@ class MujocoArm:
 
     def write_torques(self, tau):
         """Command joint torques tau (6,) [N m]; refused (ValueError) unless finite."""
-        tau = np.asarray(tau, dtype=float)
-        if tau.shape != (self.nq,) or not np.all(np.isfinite(tau)):
-            raise ValueError(f'expected {self.nq} finite joint torques, got {tau!r}')
-        self.data.ctrl[:] = tau
+        self.data.ctrl[:] = check_torques(tau, self.nq)
 
     def apply_ee_wrench(self, wrench):
         """Apply an external wrench [f; m] (6,) [N, N m], world frame, at the ``ee`` point.

@@ -6,14 +6,14 @@ The two devices (docs/models.md):
 * remote: PHANTOM Premium 1.5 High Force (6DOF), ``REMOTE_URDF`` / ``REMOTE_SCENE``.
 
 The URDF and MJCF models are serial chains whose joints, in order, are
-``pd_teleop.phantom.JOINT_NAMES`` (the
+``pd_teleop.phantom_model.JOINT_NAMES`` (the
 same names for URDF joints, MJCF joints and MJCF actuators). Their elbow angle is RELATIVE
 to the upper arm, while the PHANTOM reports the ABSOLUTE parallelogram angle q3 [rad]::
 
     q_urdf[2] = q_device[2] - q_device[1]          (elbow = q3 - q2)
     q_urdf[i] = q_device[i]                        (every other joint)
 
-``device_to_urdf`` and ``urdf_to_device`` (defined in ``pd_teleop.phantom``) are the one
+``device_to_urdf`` and ``urdf_to_device`` (defined in ``pd_teleop.phantom_model``) are the one
 place this relation lives. The MuJoCo
 joint angles equal the URDF's.
 
@@ -23,19 +23,13 @@ the wrist point with the stylus orientation (a URDF link and an MJCF site).
 """
 from pathlib import Path
 
-
+from pd_teleop.defaults import EE_FRAME, SCENE, URDF  # noqa: F401 - the names' one home
 from pd_teleop.resources import data_path
 
-LOCAL_URDF = 'phantom_premium_1_5.urdf'
-REMOTE_URDF = 'phantom_premium_1_5_high_force.urdf'
-LOCAL_SCENE = 'scene_local.xml'
-REMOTE_SCENE = 'scene_remote.xml'
+LOCAL_URDF, REMOTE_URDF = URDF['local'], URDF['remote']
+LOCAL_SCENE, REMOTE_SCENE = SCENE['local'], SCENE['remote']
 
-EE_FRAME = 'ee'
-
-#: per role: the URDF, the MuJoCo scene, and the simulation's initial joint angles [rad]
-URDF = {'local': LOCAL_URDF, 'remote': REMOTE_URDF}
-SCENE = {'local': LOCAL_SCENE, 'remote': REMOTE_SCENE}
+#: per role: the simulation's initial joint angles [rad] (URDF convention)
 Q0 = {'local': (0.25, 0.15, 0.10, 0.30, -0.20, 0.10),
       'remote': (-0.20, 0.35, -0.15, -0.25, 0.25, -0.20)}
 

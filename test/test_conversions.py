@@ -3,7 +3,7 @@ from builtin_interfaces.msg import Time
 from numpy.testing import assert_allclose
 
 from pd_teleop import quaternion as quat
-from pd_teleop.conversions import msg_to_pose, pose_to_msg
+from pd_teleop.ros.conversions import msg_to_pose, pose_to_msg
 
 
 def test_round_trip_keeps_order_and_fields():

@@ -5,7 +5,7 @@ from numpy.testing import assert_allclose
 
 from pd_teleop import quaternion as quat
 from pd_teleop.kinematics import ArmKinematics
-from pd_teleop.phantom import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
+from pd_teleop.phantom_model import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
 from pd_teleop.resources import data_path
 
 URDFS = {'local': 'phantom_premium_1_5.urdf', 'remote': 'phantom_premium_1_5_high_force.urdf'}

@@ -17,7 +17,7 @@ import pinocchio as pin
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from pd_teleop.phantom import JOINT_NAMES, device_to_urdf, urdf_to_device
+from pd_teleop.phantom_model import JOINT_NAMES, device_to_urdf, urdf_to_device
 from pd_teleop_sim.models import (EE_FRAME, LOCAL_SCENE, LOCAL_URDF, REMOTE_SCENE, REMOTE_URDF,
                                   model_path, urdf_path)
 

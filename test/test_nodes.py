@@ -13,7 +13,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
 
-from pd_teleop.nodes.common import QOS_LATEST
+from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.nodes.controller import ENERGY_LABELS
 from ros_helpers import Client, controller, orientation_error, position_error, sim_device
 
@@ -273,7 +273,7 @@ def test_controller_and_driver_on_the_libhd_test_double(domain, client, tmp_path
         values = diag()
         # the double's arm has no gravity: compensating it moves the arm far from its start
         from pd_teleop.kinematics import ArmKinematics
-        from pd_teleop.phantom import device_to_urdf
+        from pd_teleop.phantom_model import device_to_urdf
         from pd_teleop_sim.models import LOCAL_URDF, urdf_path
         p0, _ = ArmKinematics(urdf_path(LOCAL_URDF)).pose(device_to_urdf([0, 0.1, 0.3, 0, 0, 0]))
         p = client.latest['/local/pose'].pose.position

@@ -97,7 +97,7 @@ def test_config_files_hold_the_papers_gains():
 
 
 def test_readme_documents_every_node_parameter_topic_and_service():
-    from pd_teleop.nodes.common import sim_rows
+    from pd_teleop.ros.rows import sim_rows
     from pd_teleop.nodes.controller import live_rows, structural_rows
     from pd_teleop.nodes.sim_device import driver_rows
     readme = (ROOT / 'README.md').read_text()

@@ -4,8 +4,8 @@ import math
 import pytest
 
 from pd_teleop.nodes.controller import engage_scale, live_rows, structural_rows
-from pd_teleop.nodes.common import sim_rows
-from pd_teleop.parameters import Param, check_lambda, markdown, vector
+from pd_teleop.ros.rows import sim_rows
+from pd_teleop.ros.parameters import Param, check_lambda, markdown, vector
 
 LIMITS = [1.72, 1.44, 1.44, 0.188, 0.188, 0.048]
 

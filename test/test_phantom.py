@@ -5,11 +5,11 @@ import time
 import numpy as np
 import pytest
 
-from pd_teleop import hd
-from pd_teleop.device import DeviceError
+from pd_teleop.devices import hd_api as hd
+from pd_teleop.devices import DeviceError
 from pd_teleop.kinematics import ArmKinematics
-from pd_teleop.phantom import R_WORLD_FROM_HD
-from pd_teleop.phantom_device import PhantomDevice
+from pd_teleop.phantom_model import R_WORLD_FROM_HD
+from pd_teleop.devices.openhaptics import PhantomDevice
 from pd_teleop_sim.models import LOCAL_URDF, urdf_path
 
 LIMITS = np.array([1.72, 1.44, 1.44, 0.188, 0.188, 0.048])

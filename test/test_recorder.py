@@ -9,8 +9,8 @@ import pytest
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
-from pd_teleop.plot_session import main as plot_session
-from pd_teleop.recording import read_session
+from pd_teleop.recording.plot_session import main as plot_session
+from pd_teleop.recording.mcap_session import read_session
 from ros_helpers import Client, controller, recorder
 
 SITE_TOPICS = ['/local/pose', '/remote/pose', '/local/controller/energy',

@@ -3,8 +3,8 @@ import json
 
 import pytest
 
-from pd_teleop.msgdef import SEPARATOR, DefinitionNotFound, definition, dependencies
-from pd_teleop.recording import SessionWriter, read_session
+from pd_teleop.recording.msgdef import SEPARATOR, DefinitionNotFound, definition, dependencies
+from pd_teleop.recording.mcap_session import SessionWriter, read_session
 
 # CDR of std_msgs/String 'hi' (encapsulation header, length 3, bytes, padding)
 HI = b'\x00\x01\x00\x00\x03\x00\x00\x00hi\x00'

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from pd_teleop import quaternion as quat
-from pd_teleop.session import record, resample, twist, unwrap
+from pd_teleop.recording.session_arrays import record, resample, twist, unwrap
 
 
 def rotation_series(t, omega):

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from pd_teleop.device import DeviceError
+from pd_teleop.devices import DeviceError
 from pd_teleop.kinematics import ArmKinematics
-from pd_teleop_sim.device import MujocoDevice
+from pd_teleop.devices.mujoco_sim import MujocoDevice
 from pd_teleop_sim.models import LOCAL_SCENE, LOCAL_URDF, Q0, REMOTE_SCENE, urdf_path
 
 

@@ -20,7 +20,7 @@ Topics (relative names resolve in the namespace; ``~`` is the node's own):
     ~/pose_error (PoseStamped)       position p_i - p_j, orientation xi~ = xi_i (x) xi_j*
     ~/velocity_estimate (TwistStamped)  [v; omega] estimated from the filter output
     ~/joint_state (JointState)       measured q [rad], commanded effort tau [N m]
-    ~/energy (Float64MultiArray)     [kinetic, filter, W, coupled, saturated] (see ENERGY_LABELS)
+    ~/energy (Float64MultiArray)     [kinetic, filter, W, coupled, saturated] (see ENERGY_COLUMNS)
     /diagnostics (DiagnosticArray)   loop timing, coupling state, device state, 1 Hz
 Service: ~/engage (std_srvs/SetBool) sets ``enabled``.
 """
@@ -55,7 +55,7 @@ from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, pri
 PAPER = ExperimentConfig()
 GAINS = {'local': (PAPER.k_l, PAPER.d_l), 'remote': (PAPER.k_r, PAPER.d_r)}
 DEVICES = ('mujoco', 'topic', 'phantom')
-ENERGY_LABELS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
+ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
 
 
 def structural_rows(role):
@@ -206,7 +206,7 @@ class Controller(Node):
         self._joint_msg = JointState(name=list(self.kin.joint_names))
         self._energy_msg = Float64MultiArray()
         self._energy_msg.layout.dim = [MultiArrayDimension(
-            label=','.join(ENERGY_LABELS), size=len(ENERGY_LABELS), stride=len(ENERGY_LABELS))]
+            label=','.join(ENERGY_COLUMNS), size=len(ENERGY_LABELS), stride=len(ENERGY_LABELS))]
 
         from ..servo import ServoLoop
         self.device.start()

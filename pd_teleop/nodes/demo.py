@@ -30,9 +30,10 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import SetBool
 
-from ..experiment import ExperimentConfig, print_table
-from ..resources import data_path
-from .common import QOS_LATEST, handle_signals
+from pd_teleop.experiment import ExperimentConfig, print_table
+from pd_teleop.resources import data_path
+from pd_teleop.ros.qos import QOS_LATEST
+from pd_teleop.ros.startup import handle_signals
 
 SITES = ('local', 'remote')
 
@@ -237,7 +238,7 @@ def _stop(procs):
 
 def _report(session, out, diagnostics):
     """plot_session on the recording, and the two sites' last servo timing."""
-    from ..plot_session import load, session_record, write_results
+    from pd_teleop.recording.plot_session import load, session_record, write_results
     messages, metadata, complete = load(session)
     rec = session_record(messages, metadata)
     summary = write_results(rec, out, metadata, complete)

@@ -15,18 +15,19 @@ import time
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from pd_teleop_sim.models import URDF
-
-from ..conversions import joint_values
-from ..device import DeviceError
-from ..hd import HDLibraryError
-from ..kinematics import ArmKinematics
-from ..parameters import Param, ParameterTable
-from ..phantom import JOINT_NAMES
-from ..phantom_device import PhantomDevice
-from ..resources import data_path
-from .common import (QOS_LATEST, StartupError, driver_topic_rows, role_rows, servo_node, spin,
-                     take_latest, watch_failure)
+from pd_teleop.ros.conversions import joint_values
+from pd_teleop.devices import DeviceError
+from pd_teleop.devices.hd_api import HDLibraryError
+from pd_teleop.kinematics import ArmKinematics
+from pd_teleop.ros.parameters import Param, ParameterTable
+from pd_teleop.phantom_model import JOINT_NAMES
+from pd_teleop.devices.openhaptics import PhantomDevice
+from pd_teleop.defaults import URDF
+from pd_teleop.resources import data_path
+from pd_teleop.ros.qos import QOS_LATEST
+from pd_teleop.ros.rows import driver_topic_rows, role_rows
+from pd_teleop.ros.servo_io import servo_node, take_latest
+from pd_teleop.ros.startup import StartupError, spin, watch_failure
 
 
 def driver_rows(role):

@@ -37,11 +37,12 @@ from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..msgdef import DefinitionNotFound, definition
-from ..parameters import plain
-from ..recording import INFINITE, SessionWriter
-from ..resources import data_path
-from .common import StartupError, servo_node, spin, watch_failure
+from pd_teleop.recording.msgdef import DefinitionNotFound, definition
+from pd_teleop.ros.parameters import plain
+from pd_teleop.recording.mcap_session import INFINITE, SessionWriter
+from pd_teleop.resources import data_path
+from pd_teleop.ros.servo_io import servo_node
+from pd_teleop.ros.startup import StartupError, spin, watch_failure
 
 SITES = ('local', 'remote')
 SITE_TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in (

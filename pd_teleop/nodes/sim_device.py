@@ -18,13 +18,15 @@ import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from ..conversions import joint_values
-from ..parameters import ParameterTable
-from ..phantom import JOINT_NAMES
-from ..servo import ServoLoop
-from .common import (QOS_LATEST, SimulatedSurroundings, StartupError, drain, driver_topic_rows,
-                     priority_row, rate_row, role_rows, servo_node, sim_rows, spin, take_latest,
-                     watch_failure)
+from pd_teleop.ros.conversions import joint_values
+from pd_teleop.ros.parameters import ParameterTable
+from pd_teleop.phantom_model import JOINT_NAMES
+from pd_teleop.servo import ServoLoop, drain
+from pd_teleop.ros.qos import QOS_LATEST
+from pd_teleop.ros.rows import driver_topic_rows, priority_row, rate_row, role_rows, sim_rows
+from pd_teleop.ros.servo_io import servo_node, take_latest
+from pd_teleop.ros.startup import StartupError, spin, watch_failure
+from pd_teleop.ros.surroundings import SimulatedSurroundings
 
 
 def driver_rows():

@@ -18,7 +18,7 @@ import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 
-from .filter import as_lambda
+from pd_teleop.filter import as_lambda
 
 
 @dataclass(frozen=True)

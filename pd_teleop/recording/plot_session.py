@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .experiment import print_table, summarize
-from .session import record
+from pd_teleop.experiment import print_table, summarize
+from pd_teleop.recording.session_arrays import record
 
 SITES = ('local', 'remote')
 #: what plot_session reads (anything else in the recording is skipped, not decoded)
@@ -118,7 +118,7 @@ def human_windows(timeline, node='/local/controller'):
 
 def load(path):
     """Read a recording into (messages, metadata, complete)."""
-    from .recording import read_session
+    from pd_teleop.recording.mcap_session import read_session
     path = Path(path)
     if path.is_dir():                                   # a rosbag2 folder
         files = sorted(path.glob('*.mcap'))
@@ -222,7 +222,7 @@ def main(argv=None):
 
 def write_results(rec, out, metadata, complete=True):
     """summary.json and every figure of a session record into ``out``; returns the summary."""
-    from .figures import experiment_figures, gains_figure, timing_figure
+    from pd_teleop.figures import experiment_figures, gains_figure, timing_figure
     summary = summarize(rec)
     summary['recording_complete'] = complete
     summary['parameter_changes'] = [

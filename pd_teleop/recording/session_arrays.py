@@ -12,7 +12,7 @@ measure them): v = dp/dt and omega = 2 U(xi)^T dxi/dt (world frame, from (8)).
 """
 import numpy as np
 
-from . import quaternion as quat
+from pd_teleop import quaternion as quat
 
 ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
 

@@ -4,7 +4,7 @@ A controller owns one back-end (``mujoco`` in-process, ``topic`` for a separate 
 node, ``phantom`` for the hardware) and calls, from its servo thread only:
 
     start()                 once, before the first sample
-    read_positions()        -> q (n,) [rad], URDF convention (pd_teleop.phantom)
+    read_positions()        -> q (n,) [rad], URDF convention (pd_teleop.phantom_model)
     write_torques(tau)      tau (n,) [N m], within ``torque_limit``
     sync(dt)                end of a servo sample of dt seconds (a simulator advances)
     stop()                  zero torque, release the device; safe to call twice
@@ -47,8 +47,13 @@ class Device:
         return float('nan')
 
     def check_torques(self, tau):
-        """tau as a float (n,) array; ValueError on a wrong count or a non-finite value."""
-        tau = np.asarray(tau, dtype=float)
-        if tau.shape != (self.nq,) or not np.all(np.isfinite(tau)):
-            raise ValueError(f'expected {self.nq} finite joint torques [N m], got {tau!r}')
-        return tau
+        """tau as a float (nq,) array; ValueError on a wrong count or a non-finite value."""
+        return check_torques(tau, self.nq)
+
+
+def check_torques(tau, n):
+    """tau as a float (n,) array [N m]; ValueError on a wrong count or a non-finite value."""
+    tau = np.asarray(tau, dtype=float)
+    if tau.shape != (n,) or not np.all(np.isfinite(tau)):
+        raise ValueError(f'expected {n} finite joint torques [N m], got {tau!r}')
+    return tau

@@ -9,7 +9,7 @@ missing joint raises ValueError naming the field, and nothing is normalised sile
 import numpy as np
 from geometry_msgs.msg import PoseStamped, TwistStamped
 
-from . import quaternion as quat
+from pd_teleop import quaternion as quat
 
 
 def pose_to_msg(p, xi, stamp, frame_id):

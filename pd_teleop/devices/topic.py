@@ -16,9 +16,10 @@ import time
 import numpy as np
 from sensor_msgs.msg import JointState
 
-from ..conversions import joint_values
-from ..device import Device, DeviceError
-from .common import QOS_LATEST, take_latest
+from pd_teleop.ros.conversions import joint_values
+from pd_teleop.devices.base import Device, DeviceError, check_torques
+from pd_teleop.ros.qos import QOS_LATEST
+from pd_teleop.ros.servo_io import take_latest
 
 
 class TopicDevice(Device):

@@ -27,10 +27,10 @@ import time
 
 import numpy as np
 
-from . import hd
-from .device import Device, DeviceError
-from .phantom import R_WORLD_FROM_HD, device_to_urdf, urdf_to_device_torque
-from .servo import PeriodStats, prepare_interpreter
+from pd_teleop.devices import hd_api as hd
+from pd_teleop.devices.base import Device, DeviceError, check_torques
+from pd_teleop.phantom_model import R_WORLD_FROM_HD, device_to_urdf, urdf_to_device_torque
+from pd_teleop.servo import PeriodStats, prepare_interpreter
 
 MAX_BAD_FRAMES = 10      #: consecutive frames without valid angles that latch a fault
 #: hdGetError codes that latch the device faulted: force errors (0x02xx: warm motors, max

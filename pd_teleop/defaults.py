@@ -1,0 +1,37 @@
+"""The package's fixed facts, each defined once: the two roles, the paper's gains, model files.
+
+* ``ROLES``: the two sites, ``local`` (held by the person) and ``remote`` (follows).
+* ``PAPER_GAINS``: Section IV of the paper, k_l = 17, d_l = 1.5, k_r = 20, d_r = 7,
+  Lambda_i = 1000 I_7. ``config/local.yaml`` and ``config/remote.yaml`` hold the same
+  values (``test/test_packaging.py`` keeps them equal).
+* ``URDF`` and ``SCENE``: the model files of each role's device (``urdf/`` and
+  ``pd_teleop_sim/models/``): local = PHANTOM Premium 1.5, remote = PHANTOM Premium 1.5
+  High Force.
+"""
+from types import MappingProxyType
+
+ROLES = ('local', 'remote')
+
+#: per role: (k [N/m, N m], d [N s/m, N m s]) of (12), the paper's Section IV
+PAPER_GAINS = MappingProxyType({'local': (17.0, 1.5), 'remote': (20.0, 7.0)})
+#: filter (11) rate of every channel, both sites [1/s] (Lambda_i = 1000 I_7)
+PAPER_LAMBDA = 1000.0
+
+#: per role: the URDF (under share/pd_teleop/urdf) and the MuJoCo scene (share/pd_teleop/models)
+URDF = MappingProxyType({'local': 'phantom_premium_1_5.urdf',
+                         'remote': 'phantom_premium_1_5_high_force.urdf'})
+SCENE = MappingProxyType({'local': 'scene_local.xml', 'remote': 'scene_remote.xml'})
+#: name of the end-effector frame (URDF link and MJCF site): the wrist point, stylus axes
+EE_FRAME = 'ee'
+
+
+def check_role(role):
+    """role if it is 'local' or 'remote', else ValueError naming the value."""
+    if role not in ROLES:
+        raise ValueError(f'role must be one of {ROLES}, got {role!r}')
+    return role
+
+
+def peer_of(role):
+    """The other site: peer_of('local') == 'remote'."""
+    return ROLES[1 - ROLES.index(check_role(role))]

@@ -1,0 +1,1 @@
+"""Session files: MCAP writing and reading, ROS message definitions, session -> arrays."""

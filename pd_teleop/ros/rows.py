@@ -1,0 +1,60 @@
+"""Parameter rows shared by several nodes: role, servo rate and priority, MuJoCo, driver topics."""
+from pd_teleop.defaults import ROLES, SCENE
+from pd_teleop.ros.parameters import Param, positive, vector
+
+
+def role_rows(node):
+    """The ``role`` row; its default is the last namespace element if that is a role."""
+    ns_role = node.get_namespace().rstrip('/').rsplit('/', 1)[-1]
+    return [Param('role', ns_role if ns_role in ROLES else '',
+                  'which site this is; defaults to the namespace (/local, /remote)',
+                  read_only=True, choices=ROLES)]
+
+
+def rate_row(default=1000.0):
+    return Param('rate_hz', default, 'servo loop rate (the filter is discretised at 1/rate_hz)',
+                 'Hz', read_only=True, lo=10.0, hi=10000.0, check=positive('rate_hz'))
+
+
+def priority_row():
+    return Param('servo_priority', 50, 'SCHED_FIFO priority of the servo thread (needs root or '
+                 'CAP_SYS_NICE, else a warning and normal scheduling); 0: normal scheduling',
+                 read_only=True, lo=0, hi=99)
+
+
+def sim_rows(role):
+    """Parameters of the MuJoCo back-end (controller with device:=mujoco, and sim_device)."""
+    from pd_teleop_sim.models import Q0
+    return [
+        Param('model', SCENE[role],
+              'MuJoCo scene (file under share/pd_teleop/models)', read_only=True),
+        Param('q0', list(Q0[role]), 'initial joint positions, URDF convention', 'rad',
+              read_only=True, check=vector('q0', 6)),
+        Param('physics_dt', 5e-4, 'MuJoCo time step; the servo period must be a multiple', 's',
+              read_only=True, lo=1e-5, hi=1e-2),
+        Param('friction', True, "the devices' joint damping and Coulomb friction", read_only=True),
+        Param('human', False, 'simulated human: true grasps the stylus now and moves it along '
+              'a scripted path for human_duration; false lets go'),
+        Param('human_duration', 18.0, 'how long the simulated human moves the arm', 's',
+              lo=0.1, hi=3600.0),
+        Param('human_wrench_topic', 'human_wrench',
+              'geometry_msgs/WrenchStamped pushing the end-effector (world frame, at ee)',
+              read_only=True),
+        Param('wall', False, 'stiff wall in the environment (u_e)'),
+        Param('wall_point', [0.06, 0.0, 0.0], 'a point of the wall plane', 'm',
+              check=vector('wall_point', 3)),
+        Param('wall_normal', [-1.0, 0.0, 0.0], 'unit normal of the wall toward the free side',
+              check=vector('wall_normal', 3, unit_norm=True)),
+    ]
+
+
+def driver_topic_rows():
+    """The topics and command timeout of a driver node (sim_device, phantom_device)."""
+    return [
+        Param('joint_states_topic', 'joint_states', 'joint positions out (JointState)',
+              read_only=True),
+        Param('effort_command_topic', 'effort_command', 'joint efforts in (JointState)',
+              read_only=True),
+        Param('command_timeout', 0.05, 'an effort command older than this is dropped (zero '
+              'torque)', 's', lo=0.001, hi=10.0),
+    ]
