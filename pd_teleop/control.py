@@ -28,9 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import quaternion as quat
+from .defaults import check_role
 from .filter import VelocityFilter, as_lambda
 
-ROLES = ('local', 'remote')
 
 
 def Psi(xi):
@@ -41,14 +41,37 @@ def Psi(xi):
     return out
 
 
-def coupling_torques(J, e_ij, y_dot, xi, k, d):
-    """Coupling part of the actuator torques, J^T(-k e_ij - d Psi(xi) y_dot) [N m], shape (n,).
+def law_12(role, e_ij, y_dot, xi, k, d, g=None):
+    """The controller (12) exactly as the paper writes it: u_i (6,) [N; N m].
 
-    J (6, n) world-aligned Jacobian of (2); e_ij (6,) pose error (10) [m; -];
-    y_dot (7,) filter output (11); xi (4,) own orientation; k > 0 [N/m, N m],
-    d > 0 [N s/m, N m s].
+        u_l =  k_l e_lr + d_l Psi_l y_dot_l - g_l        (role 'local')
+        u_r = -k_r e_rl - d_r Psi_r y_dot_r + g_r        (role 'remote')
+
+    e_ij (6,) pose error (10) [m; -]; y_dot (7,) filter output (11); xi (4,) own orientation;
+    k > 0 [N/m, N m], d > 0 [N s/m, N m s]; g (6,) the operational-space gravity g_i of (5)
+    (None: zero). The actuators apply -u_l at the local site and +u_r at the remote one
+    (module docstring), so both apply ``coupling_wrench`` when g = 0.
     """
-    return J.T @ (-k * e_ij - d * (Psi(xi) @ y_dot))
+    u = coupling_wrench(e_ij, y_dot, xi, k, d)
+    if g is not None:
+        u = u + np.asarray(g, dtype=float)
+    return -u if check_role(role) == 'local' else u
+
+
+def coupling_wrench(e_ij, y_dot, xi, k, d):
+    """The wrench the actuators of either site apply, -k e_ij - d Psi(xi) y_dot (6,) [N; N m].
+
+    The coupling part of (12) with the actuator sign (``law_12``); world frame, at ``ee``.
+    """
+    return -k * e_ij - d * (Psi(xi) @ y_dot)
+
+
+def coupling_torques(J, e_ij, y_dot, xi, k, d):
+    """Coupling part of the actuator torques (3), J^T(-k e_ij - d Psi(xi) y_dot) [N m], (n,).
+
+    J (6, n) world-aligned Jacobian of (2); the other arguments as in ``coupling_wrench``.
+    """
+    return J.T @ coupling_wrench(e_ij, y_dot, xi, k, d)
 
 
 def limit_torques(tau_c, g_bar, tau_max):
@@ -101,10 +124,11 @@ class StepResult:
 class SiteController:
     """One site's controller: filter (11), law (12)-(13), torque limits. No ROS, no velocity.
 
-    ``step(q, p_peer, xi_peer)`` runs one servo sample: pose and Jacobian from q, the
-    sign-continuous quaternions, the filter, the torques. With ``p_peer=None`` (no peer pose,
-    or coupling off) it returns gravity compensation only while the filter keeps running, so
-    the coupling can be switched on later without resetting it.
+    A servo sample is ``sense(q)`` (pose, Jacobian, sign-continuous quaternion, filter,
+    gravity; returns the pose to send to the peer) then ``act(p_peer, xi_peer)`` (law and
+    limits); ``step`` does both. With ``p_peer=None`` (no peer pose, or coupling off) the
+    torque is gravity compensation only while the filter keeps running, so the coupling can
+    be switched on later without resetting it.
 
     Parameters
     ----------
@@ -116,10 +140,8 @@ class SiteController:
     """
 
     def __init__(self, arm, role, k, d, Lambda, dt, tau_max, gravity=None):
-        if role not in ROLES:
-            raise ValueError(f'role must be one of {ROLES}, got {role!r}')
         self.arm = arm
-        self.role = role
+        self.role = check_role(role)
         self.k = check_gain('k', k)
         self.d = check_gain('d', d)
         self.filter = VelocityFilter(Lambda, dt)
@@ -127,6 +149,7 @@ class SiteController:
         self.gravity = gravity if gravity is not None else arm.gravity
         self._xi_prev = None
         self._xi_peer_prev = None
+        self._sensed = None        # (p, xi, J, y_dot, g_bar) of the sample being computed
 
     def set_tau_max(self, tau_max):
         tau_max = np.asarray(tau_max, dtype=float)
@@ -151,20 +174,35 @@ class SiteController:
         self._xi_peer_prev = xi_peer
         return xi_peer
 
-    def step(self, q, p_peer=None, xi_peer=None, scale=1.0):
-        """One servo sample at joint positions q (n,) [rad]; returns a ``StepResult``.
+    def sense(self, q):
+        """The measurement half of a sample at joint positions q (n,) [rad].
 
-        ``scale`` in [0, 1] multiplies the coupling torque (a soft engage ramps it from 0
-        to 1, so coupling starts without a torque step); 1 is the law as written.
+        Pose and Jacobian (2) from q, the sign-continuous quaternion, the filter (11) and the
+        gravity torques; kept for ``act``. Returns the pose (p (3,) [m], xi (4,)) that the
+        site sends to its peer. Raises ValueError on a wrong joint count or a non-finite q.
         """
-        if not 0.0 <= scale <= 1.0:
-            raise ValueError(f'coupling scale must be in [0, 1], got {scale}')
         p, xi, J = self.arm.pose_jacobian(q)
         if self._xi_prev is not None:
             xi = quat.continuous(xi, self._xi_prev)
         self._xi_prev = xi
         y_dot = self.filter.update(np.concatenate((p, xi)))
-        g_bar = self.gravity(q)
+        self._sensed = (p, xi, J, y_dot, self.gravity(q))
+        return p, xi
+
+    def act(self, p_peer=None, xi_peer=None, scale=1.0):
+        """The torque half of the sample ``sense`` measured: law (12)-(13) and limits.
+
+        With ``p_peer=None`` (no peer pose, or coupling off) the torque is gravity
+        compensation only. ``scale`` in [0, 1] multiplies the coupling torque (a soft engage
+        ramps it from 0 to 1, so coupling starts without a torque step); 1 is the law as
+        written. Returns a ``StepResult``.
+        """
+        if self._sensed is None:
+            raise ValueError('act() needs a sense() of the same sample first')
+        p, xi, J, y_dot, g_bar = self._sensed
+        self._sensed = None
+        if not 0.0 <= scale <= 1.0:
+            raise ValueError(f'coupling scale must be in [0, 1], got {scale}')
         coupled = p_peer is not None
         if coupled:
             p_peer = np.asarray(p_peer, dtype=float)
@@ -183,6 +221,21 @@ class SiteController:
         tau, alpha = limit_torques(tau_c, g_bar, self.tau_max)
         return StepResult(tau=tau, tau_raw=tau_c + g_bar, alpha=alpha, p=p, xi=xi,
                           xi_peer=xi_peer, e=e, y_dot=y_dot, coupled=coupled)
+
+    def step(self, q, p_peer=None, xi_peer=None, scale=1.0):
+        """One whole servo sample, ``sense(q)`` then ``act(p_peer, xi_peer, scale)``."""
+        self.sense(q)
+        return self.act(p_peer, xi_peer, scale)
+
+    def gravity_only(self, q):
+        """Fallback torque: gravity g_bar(q) within the limits, or zeros if even that fails."""
+        try:
+            tau, _ = limit_torques(np.zeros(self.arm.nq), self.gravity(q), self.tau_max)
+            if np.all(np.isfinite(tau)):
+                return tau
+        except (ValueError, FloatingPointError):
+            pass
+        return np.zeros(self.arm.nq)
 
 
 def coupling_energy(k, p_i, xi_i, p_j, xi_j):

@@ -9,34 +9,38 @@ Run as ``ros2 run pd_teleop experiment`` or ``python -m pd_teleop.experiment --o
 Writes ``summary.json`` and the figures (Figs 5-9 of the paper, plus the energy V) to DIR.
 """
 import argparse
+import heapq
 import json
 import sys
 import time
-from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import quaternion as quat
-from .control import SiteController, lyapunov_V
+from .control import lyapunov_V
+from .defaults import PAPER_GAINS, PAPER_LAMBDA, ROLES, SCENE, URDF
 from .kinematics import ArmKinematics
-from .phantom import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
+from .resources import data_path
+from .site import SiteCore
 from pd_teleop_sim.models import Q0
+
 
 @dataclass
 class ExperimentConfig:
     """Everything that defines a run; the defaults are the paper's experiment."""
 
-    k_l: float = 17.0        #: local stiffness gain [N/m, N m]
-    d_l: float = 1.5         #: local damping gain
-    k_r: float = 20.0        #: remote stiffness gain
-    d_r: float = 7.0         #: remote damping gain
-    Lambda: float = 1000.0   #: filter rates, both sites [1/s]
+    k_l: float = PAPER_GAINS['local'][0]    #: local stiffness gain [N/m, N m]
+    d_l: float = PAPER_GAINS['local'][1]    #: local damping gain [N s/m, N m s]
+    k_r: float = PAPER_GAINS['remote'][0]   #: remote stiffness gain
+    d_r: float = PAPER_GAINS['remote'][1]   #: remote damping gain
+    Lambda: float = PAPER_LAMBDA  #: filter rates, both sites [1/s]
     dt: float = 1e-3         #: servo period [s]
     physics_dt: float = 5e-4  #: MuJoCo time step [s] (dt must be a multiple)
     t_on: float = 1.5        #: controllers switched on at [s]
     t_end: float = 25.0      #: end of the run [s]
+    engage_ramp: float = 0.0  #: coupling ramp at t_on [s] (0: the paper's step)
     human: bool = True       #: simulated human on the local arm (4 s to 22 s)
     human_t_on: float = 4.0
     human_t_off: float = 22.0
@@ -46,51 +50,83 @@ class ExperimentConfig:
     friction: bool = True    #: joint damping and Coulomb friction of the devices
     torque_limits: bool = True  #: the devices' torque limits (controller and actuators)
     gravity: str = 'urdf'    #: gravity compensation: 'urdf' (Pinocchio) or 'paper' (16)
-    delay: int = 0           #: transport delay of the pose exchange, in servo samples
+    delay: int = 0           #: transport delay of the pose exchange, each way [servo samples]
+    jitter: int = 0          #: extra delay, uniform in 0..jitter [servo samples]
+    loss: float = 0.0        #: probability that a pose is lost, each way
+    seed: int = 0            #: of the link's random jitter and loss (deterministic runs)
     q0_local: list = field(default_factory=lambda: list(Q0['local']))
     q0_remote: list = field(default_factory=lambda: list(Q0['remote']))
 
 
+class Link:
+    """One direction of the pose exchange, counted in servo samples: delay, jitter, loss.
+
+    ``send(k, item)`` at sample k; ``deliver(k)`` returns the items that arrive by sample k,
+    in arrival order (a jittered item can overtake an older one: the receiving site sees
+    it reordered). Deterministic for a given ``rng``.
+    """
+
+    def __init__(self, delay=0, jitter=0, loss=0.0, rng=None):
+        if delay < 0 or jitter < 0 or not 0.0 <= loss < 1.0:
+            raise ValueError(f'link needs delay >= 0 and jitter >= 0 samples and loss in [0, 1), '
+                             f'got {delay}, {jitter}, {loss}')
+        self.delay, self.jitter, self.loss = int(delay), int(jitter), float(loss)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self._queue = []
+        self._n = 0
+        self.lost = 0
+
+    def send(self, k, item):
+        if self.loss and self.rng.random() < self.loss:
+            self.lost += 1
+            return
+        extra = int(self.rng.integers(0, self.jitter + 1)) if self.jitter else 0
+        heapq.heappush(self._queue, (k + self.delay + extra, self._n, item))
+        self._n += 1
+
+    def deliver(self, k):
+        out = []
+        while self._queue and self._queue[0][0] <= k:
+            out.append(heapq.heappop(self._queue)[2])
+        return out
+
+
 def _site(role, cfg):
-    from pd_teleop_sim.arm import MujocoArm
-    from pd_teleop_sim.models import LOCAL_SCENE, LOCAL_URDF, REMOTE_SCENE, REMOTE_URDF, urdf_path
-    scene, urdf, table = ((LOCAL_SCENE, LOCAL_URDF, TABLE_I_LOCAL) if role == 'local'
-                          else (REMOTE_SCENE, REMOTE_URDF, TABLE_I_REMOTE))
-    sim = MujocoArm(scene, timestep=cfg.physics_dt, friction=cfg.friction,
-                    torque_limits=cfg.torque_limits)
-    kin = ArmKinematics(urdf_path(urdf))
-    if cfg.gravity == 'urdf':
-        gravity = kin.gravity
-    elif cfg.gravity == 'paper':
-        def gravity(q, table=table):
-            return gravity_eq16_urdf(q, table)
-    else:
-        raise ValueError(f"gravity must be 'urdf' or 'paper', got {cfg.gravity!r}")
+    """(device, core) of one site: the MuJoCo device and the node's ``SiteCore``."""
+    from .devices.mujoco_sim import MujocoDevice
+    q0 = cfg.q0_local if role == 'local' else cfg.q0_remote
+    device = MujocoDevice(SCENE[role], q0, physics_dt=cfg.physics_dt, friction=cfg.friction,
+                          torque_limits=cfg.torque_limits)
+    kin = ArmKinematics(data_path('urdf', URDF[role]))
     k, d = (cfg.k_l, cfg.d_l) if role == 'local' else (cfg.k_r, cfg.d_r)
-    tau_max = sim.torque_limit if cfg.torque_limits else np.full(6, 1e6)
-    ctrl = SiteController(kin, role, k=k, d=d, Lambda=cfg.Lambda, dt=cfg.dt, tau_max=tau_max,
-                          gravity=gravity)
-    q0 = np.asarray(cfg.q0_local if role == 'local' else cfg.q0_remote, dtype=float)
-    sim.set_positions(q0)
-    return sim, kin, ctrl
+    tau_max = device.torque_limit if cfg.torque_limits else np.full(6, 1e6)
+    core = SiteCore(device, kin, role, k, d, cfg.Lambda, cfg.dt, tau_max, gravity=cfg.gravity,
+                    enabled=False, engage_ramp=cfg.engage_ramp, peer_timeout=max(0.25, 10 * cfg.dt))
+    device.start()
+    return device, core
 
 
 def run(cfg=None, progress=None):
     """Run the experiment; returns a dict of recorded arrays (one row per servo sample).
 
-    ``progress``: callable(t_sim) called about every simulated second (or None).
+    Two ``SiteCore`` s (the controller node's code path) on two MuJoCo devices, in lock
+    step on simulated time, exchanging poses through two ``Link`` s. ``progress``:
+    callable(t_sim) called about every simulated second (or None).
     """
-    from pd_teleop_sim.human import HandParameters, SimulatedHand, Wall
     cfg = cfg or ExperimentConfig()
     if not (cfg.t_end > 0 and cfg.dt > 0 and cfg.physics_dt > 0):
         raise ValueError(f't_end, dt and physics_dt must be > 0, got {cfg.t_end}, {cfg.dt}, {cfg.physics_dt}')
     ratio = cfg.dt / cfg.physics_dt
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         raise ValueError(f'dt={cfg.dt} must be a multiple of physics_dt={cfg.physics_dt}')
-    sim_l, kin_l, ctrl_l = _site('local', cfg)
-    sim_r, kin_r, ctrl_r = _site('remote', cfg)
-    hand = SimulatedHand(HandParameters(t_on=cfg.human_t_on, t_off=cfg.human_t_off)) if cfg.human else None
-    wall = Wall(point=cfg.wall_point, normal=cfg.wall_normal) if cfg.wall else None
+    if cfg.delay < 0:
+        raise ValueError(f'delay must be >= 0 samples, got {cfg.delay}')
+    dev_l, core_l = _site('local', cfg)
+    dev_r, core_r = _site('remote', cfg)
+    rng = np.random.default_rng(cfg.seed)
+    to_r, to_l = (Link(cfg.delay, cfg.jitter, cfg.loss, rng) for _ in ROLES)
+    if cfg.wall:
+        dev_r.set_wall(True, cfg.wall_point, cfg.wall_normal)
 
     n = int(round(cfg.t_end / cfg.dt))
     rec = {name: np.full((n, width), np.nan) for name, width in (
@@ -98,54 +134,56 @@ def run(cfg=None, progress=None):
         ('y_dot_l', 7), ('y_dot_r', 7), ('tau_l', 6), ('tau_r', 6), ('u_h', 6), ('u_e', 6))}
     rec['t'] = np.arange(n) * cfg.dt
     rec['V'] = np.full(n, np.nan)
-    rec['coupled'] = np.zeros(n, dtype=bool)
-    rec['saturated'] = np.zeros(n, dtype=bool)
-    rec['at_limit'] = np.zeros(n, dtype=bool)
-    if cfg.delay < 0:
-        raise ValueError(f'delay must be >= 0 samples, got {cfg.delay}')
-    sent = deque(maxlen=cfg.delay + 1)      # (pose_l, pose_r) in flight, oldest first
+    for flag in ('coupled', 'saturated', 'at_limit', 'ramping'):
+        rec[flag] = np.zeros(n, dtype=bool)
     wall_t0 = time.perf_counter()
     next_report = 0.0
+    human_on = False
     for k in range(n):
         t = k * cfg.dt
-        q_l, q_r = sim_l.read_positions(), sim_r.read_positions()
-        coupled = t >= cfg.t_on - 1e-12
-        sent.append((kin_l.pose(q_l), kin_r.pose(q_r)))
-        (p_l, xi_l), (p_r, xi_r) = sent[0]   # what arrives now: sent ``delay`` samples ago
-        res_l = ctrl_l.step(q_l, p_r, xi_r) if coupled else ctrl_l.step(q_l)
-        res_r = ctrl_r.step(q_r, p_l, xi_l) if coupled else ctrl_r.step(q_r)
-        sim_l.write_torques(res_l.tau)
-        sim_r.write_torques(res_r.tau)
-        tw_l, tw_r = sim_l.ee_twist(), sim_r.ee_twist()
-        u_h = hand.wrench(t, res_l.p, res_l.xi, tw_l) if hand else np.zeros(6)
-        u_e = wall.u_e(res_r.p, tw_r) if wall else np.zeros(6)
-        sim_l.apply_ee_wrench(u_h)
-        sim_r.apply_ee_wrench(-u_e)
+        if t >= cfg.t_on - 1e-12 and not core_l.enabled:
+            core_l.set_enabled(True)
+            core_r.set_enabled(True)
+        if cfg.human and not human_on and t >= cfg.human_t_on - 1e-12:
+            dev_l.set_human(True, cfg.human_t_off - cfg.human_t_on)
+            human_on = True
+        stamp = int(round(t * 1e9))
+        to_r.send(k, (core_l.sense(t), stamp))
+        to_l.send(k, (core_r.sense(t), stamp))
+        for core, link in ((core_l, to_l), (core_r, to_r)):
+            for pose, s in link.deliver(k):
+                if pose is not None:
+                    core.offer_peer(pose[0], pose[1], s, t)
+        res_l, res_r = core_l.act(t), core_r.act(t)
+        tw_l, tw_r = dev_l.sim.ee_twist(), dev_r.sim.ee_twist()
+        coupled = res_l.coupled and res_r.coupled
         if coupled:
-            rec['V'][k] = lyapunov_V(cfg.k_l, cfg.k_r, cfg.d_l, cfg.d_r,
-                                     sim_l.kinetic_energy(), sim_r.kinetic_energy(),
+            rec['V'][k] = lyapunov_V(core_l.ctrl.k, core_r.ctrl.k, core_l.ctrl.d, core_r.ctrl.d,
+                                     dev_l.kinetic_energy(), dev_r.kinetic_energy(),
                                      res_l.y_dot, res_r.y_dot, res_l.p, res_l.xi,
                                      res_r.p, res_l.xi_peer)
-        for name, value in (('p_l', res_l.p), ('xi_l', res_l.xi), ('p_r', res_r.p),
-                            ('xi_r', res_r.xi), ('twist_l', tw_l), ('twist_r', tw_r),
-                            ('y_dot_l', res_l.y_dot), ('y_dot_r', res_r.y_dot),
-                            ('tau_l', res_l.tau), ('tau_r', res_r.tau), ('u_h', u_h), ('u_e', u_e)):
-            rec[name][k] = value
-        # The pose error e_lr as the local controller sees it; before coupling, the same
-        # error on the short way round.
-        rec['e'][k] = res_l.e if coupled else quat.pose_error(
+        # The pose error e_lr as the local controller sees it; decoupled, the same error on
+        # the short way round.
+        rec['e'][k] = res_l.e if res_l.coupled else quat.pose_error(
             res_l.p, res_l.xi, res_r.p, quat.continuous(res_r.xi, res_l.xi))
         rec['coupled'][k] = coupled
         rec['saturated'][k] = res_l.saturated or res_r.saturated
-        rec['at_limit'][k] = sim_l.at_joint_limit() or sim_r.at_joint_limit()
-        sim_l.step(cfg.dt)
-        sim_r.step(cfg.dt)
+        rec['ramping'][k] = core_l.ramping or core_r.ramping or core_l.slewing or core_r.slewing
+        rec['at_limit'][k] = dev_l.sim.at_joint_limit() or dev_r.sim.at_joint_limit()
+        core_l.sync()
+        core_r.sync()
+        for name, value in (('p_l', res_l.p), ('xi_l', res_l.xi), ('p_r', res_r.p),
+                            ('xi_r', res_r.xi), ('twist_l', tw_l), ('twist_r', tw_r),
+                            ('y_dot_l', res_l.y_dot), ('y_dot_r', res_r.y_dot),
+                            ('tau_l', res_l.tau), ('tau_r', res_r.tau),
+                            ('u_h', dev_l.u_h), ('u_e', dev_r.u_e)):
+            rec[name][k] = value
         if progress is not None and t >= next_report:
             progress(t)
             next_report += 1.0
     rec['wall_seconds'] = time.perf_counter() - wall_t0
     rec['config'] = asdict(cfg)
-    rec['arms'] = (kin_l, kin_r, sim_l, sim_r)
+    rec['lost_poses'] = to_l.lost + to_r.lost
     return rec
 
 
@@ -160,19 +198,31 @@ def human_active(rec):
     return (np.abs(rec['u_h']).sum(axis=1) > 0) | (np.abs(rec['u_e']).sum(axis=1) > 0)
 
 
-def lyapunov_max_increase(rec, include_saturated=False):
-    """Largest one-sample increase of V [J] under the proof's conditions.
+def proof_conditions(rec, include_saturated=False):
+    """Mask of samples where Proposition 1's conditions hold, so V must not increase.
 
-    Counted over consecutive samples that are coupled, with u_h = u_e = 0, with the law (12)
-    applied as written (no torque limit scaling it, unless ``include_saturated``) and no
+    Coupled, u_h = u_e = 0, the law (12) applied as written (not torque-limited unless
+    ``include_saturated``, not inside an engage ramp or a gain slew, when recorded) and no
     joint at its range limit (the limit constraint stores energy that V does not count).
     """
     ok = rec['coupled'] & ~human_active(rec) & ~rec['at_limit']
+    if 'ramping' in rec:
+        ok &= ~rec['ramping']
     if not include_saturated:
         ok &= ~rec['saturated']
+    return ok
+
+
+def lyapunov_max_increase(rec, include_saturated=False):
+    """Largest one-sample increase of V [J] over consecutive samples under ``proof_conditions``.
+
+    NaN when no pair of consecutive samples qualifies (nothing was checked); 0 when V never
+    rose where it was checked.
+    """
+    ok = proof_conditions(rec, include_saturated)
     both = ok[1:] & ok[:-1]
     dV = np.diff(rec['V'])[both]
-    return float(max(0.0, dV.max())) if dV.size else 0.0
+    return float(max(0.0, dV.max())) if dV.size else float('nan')
 
 
 def dissipation(rec):
@@ -193,12 +243,15 @@ def summarize(rec):
     ori_err = orientation_error(rec)
     t = rec['t']
     human = (t >= cfg['human_t_on']) & (t < cfg['human_t_off']) if cfg['human'] else np.zeros_like(t, bool)
+    qualifying = proof_conditions(rec)
     return {
         'final_position_error_m': float(pos_err[-1]),
         'final_orientation_error_rad': float(ori_err[-1]),
-        'max_position_error_m': float(pos_err[human].max()) if human.any() else 0.0,
-        'max_orientation_error_rad': float(ori_err[human].max()) if human.any() else 0.0,
+        'max_position_error_m': float(pos_err[human].max()) if human.any() else None,
+        'max_orientation_error_rad': float(ori_err[human].max()) if human.any() else None,
         'lyapunov_max_increase': lyapunov_max_increase(rec),
+        'lyapunov_samples': int(qualifying.sum()),
+        'lyapunov_fraction': float(qualifying.mean()),
         'lyapunov_max_increase_with_saturation': lyapunov_max_increase(rec, include_saturated=True),
         'V_at_coupling': float(rec['V'][rec['coupled']][0]) if rec['coupled'].any() else None,
         'V_final': float(rec['V'][-1]) if rec['coupled'].any() else None,
@@ -212,17 +265,25 @@ def summarize(rec):
 
 def print_table(summary, stream=None):
     stream = stream or sys.stdout
+
+    def scaled(key, factor):
+        value = summary.get(key)
+        return 'no human phase' if value is None else value * factor
+    checked = summary.get('lyapunov_samples')
     rows = [('final position error', summary['final_position_error_m'] * 1e3, 'mm'),
             ('final orientation error', np.degrees(summary['final_orientation_error_rad']), 'deg'),
-            ('max position error (human)', summary['max_position_error_m'] * 1e3, 'mm'),
-            ('max orientation error (human)', np.degrees(summary['max_orientation_error_rad']), 'deg'),
+            ('max position error (human)', scaled('max_position_error_m', 1e3), 'mm'),
+            ('max orientation error (human)', scaled('max_orientation_error_rad', 180 / np.pi), 'deg'),
             ('largest step increase of V (free)', summary['lyapunov_max_increase'], 'J'),
+            ('  ... samples under the proof\'s conditions',
+             f"{checked} ({summary['lyapunov_fraction']:.1%})" if checked is not None else 'n/a', ''),
             ('  ... including torque-limited steps', summary['lyapunov_max_increase_with_saturation'], 'J'),
             ('V at coupling -> final', f"{summary['V_at_coupling']:.4g} -> {summary['V_final']:.4g}"
              if summary['V_at_coupling'] is not None else 'not coupled', 'J'),
             ('simulated / wall time', f"{summary['sim_seconds']:.1f} / {summary['wall_seconds']:.1f}", 's')]
     for name, value, unit in rows:
         v = f'{value:.4g}' if isinstance(value, float) else value
+        unit = '' if value == 'no human phase' else unit
         print(f'  {name:<36} {v:>18} {unit}', file=stream)
 
 

@@ -1,4 +1,9 @@
-"""The controller node in-process, its servo thread stopped and ticked by hand (real rclpy)."""
+"""The controller node in-process, its servo thread stopped and ticked by hand (real rclpy).
+
+Everything goes through the node's own paths: peer poses through the subscription callback,
+parameter changes through ``set_parameters`` (validated by the executor side, applied by the
+servo thread at its next tick), samples through ``_tick``.
+"""
 import time
 
 import numpy as np
@@ -7,7 +12,8 @@ import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.parameter import Parameter
 
-from pd_teleop.nodes.controller import GAIN_TAU, Controller
+from pd_teleop.nodes.controller import Controller
+from pd_teleop.site import GAIN_TAU, engage_scale
 
 
 @pytest.fixture
@@ -17,6 +23,7 @@ def node():
     n = Controller(namespace='/local', context=ctx,
                    parameter_overrides=[Parameter('servo_priority', value=0)])
     n.servo.stop()
+    n.device.sync = lambda dt: None                   # the arm held still: only the law changes tau
     yield n
     n.close()
     n.destroy_node()
@@ -26,33 +33,34 @@ def node():
 def peer_msg(p, stamp_ns):
     m = PoseStamped()
     m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    m.header.frame_id = 'world'
     m.pose.position.x, m.pose.position.y, m.pose.position.z = p
     m.pose.orientation.w = 1.0
     return m
 
 
-def tick(node, n=1):
+def tick(node, n=1, peer=None):
+    """n servo samples; with ``peer`` (a position), a fresh peer pose before each."""
     for _ in range(n):
-        node._tick(node._steps, time.monotonic_ns())
+        if peer is not None:
+            node._on_peer(peer_msg(peer, time.time_ns()))
+        node._tick(node.core.samples, time.monotonic_ns())
 
 
 def test_a_gain_change_reaches_the_new_value_without_a_torque_step(node):
-    node.device.sync = lambda dt: None                # the arm held still: only k changes tau
     tick(node, 5)
-    p = node.last.p
-    node._on_peer(peer_msg(p + [0.01, 0.0, 0.0], time.time_ns()))
-    node._phase = 1.0
-    node.coupled = True
-    tick(node, 5)
+    peer = node.core.last.p + [0.01, 0.0, 0.0]
+    assert node.set_parameters([Parameter('engage_ramp', value=0.0)])[0].successful
+    tick(node, 5, peer)
+    assert node.core.coupled
     taus = []
     assert node.set_parameters([Parameter('k', value=200.0)])[0].successful
     for _ in range(int(5 * GAIN_TAU / node.dt)):
-        node._on_peer(peer_msg(p + [0.01, 0.0, 0.0], time.time_ns()))
-        tick(node)
-        taus.append(node.last.tau_raw)
+        tick(node, 1, peer)
+        taus.append(node.core.last.tau_raw)
     steps = np.abs(np.diff(taus, axis=0)).max()
     total = np.abs(taus[-1] - taus[0]).max()
-    assert node.ctrl.k == pytest.approx(200.0, rel=0.01)
+    assert node.core.ctrl.k == pytest.approx(200.0, rel=0.01)
     assert total > 0.1 and steps < 0.025 * total      # dt / GAIN_TAU = 1/50 of it per sample
 
 
@@ -60,16 +68,53 @@ def test_reordered_peer_poses_are_dropped_but_a_stale_one_does_not_block(node):
     now = time.time_ns()
     node._on_peer(peer_msg([0.0, 0.0, 0.0], now))
     node._on_peer(peer_msg([0.1, 0.0, 0.0], now - 1_000_000))      # older: reordered
-    assert node._peer[0][0] == 0.0 and node.reordered_peer == 1
+    assert node.core.peer.p[0] == 0.0 and node.core.reordered_peer == 1
     node._on_peer(peer_msg([0.0, 0.0, 0.0], now + 10 ** 12))       # one stamp in the future
-    time.sleep(node.peer_timeout + 0.02)
+    deadline = time.monotonic() + 5.0
+    while node.core.peer_age(time.monotonic()) <= node.core.peer_timeout:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
     node._on_peer(peer_msg([0.2, 0.0, 0.0], now))                  # accepted: the stored one is stale
-    assert node._peer[0][0] == 0.2
+    assert node.core.peer.p[0] == 0.2
 
 
-def test_changing_the_engage_ramp_mid_ramp_does_not_step_the_scale(node):
-    node._phase = 0.3
-    from pd_teleop.nodes.controller import engage_scale
-    before = engage_scale(node._phase)
+def test_a_malformed_peer_pose_is_counted_and_changes_nothing(node):
+    m = peer_msg([0.0, 0.0, 0.0], time.time_ns())
+    m.pose.orientation.w = 0.5                                     # not a unit quaternion
+    node._on_peer(m)
+    assert node.rejected_peer == 1 and node.core.peer is None
+
+
+def test_setting_the_engage_ramp_to_zero_mid_ramp_does_not_step_the_coupling(node):
+    """The ramp under way keeps its rate; the new ramp time applies from the next engagement."""
+    tick(node, 3)
+    peer = node.core.last.p + [0.01, 0.0, 0.0]
+    tick(node, 100, peer)                                          # 0.1 s into the 0.5 s ramp
+    assert node.core.ramping
+    coupling = []
     assert node.set_parameters([Parameter('engage_ramp', value=0.0)])[0].successful
-    assert engage_scale(node._phase) == before
+    for _ in range(20):
+        tick(node, 1, peer)
+        coupling.append(node.core.last.tau_raw - node.core.ctrl.gravity(node.core.q))
+    coupling = np.array(coupling)
+    assert node.core.ramping                                       # still ramping, not at 1
+    assert np.abs(np.diff(coupling, axis=0)).max() < 0.02 * np.abs(coupling).max()
+    assert node.core.engage_ramp == 0.0
+    # The next engagement uses the new value: a step, as in the paper.
+    assert node.set_parameters([Parameter('enabled', value=False)])[0].successful
+    tick(node, 2, peer)
+    assert not node.core.coupled
+    assert node.set_parameters([Parameter('enabled', value=True)])[0].successful
+    tick(node, 2, peer)
+    assert node.core.coupled and not node.core.ramping
+
+
+def test_the_engage_ramp_starts_from_zero_coupling_torque(node):
+    tick(node, 3)
+    gravity = node.core.last.tau.copy()
+    peer = node.core.last.p + [0.02, 0.0, 0.0]
+    tick(node, 1, peer)
+    first = node.core.last
+    assert first.coupled and np.allclose(first.tau, gravity, atol=1e-9)   # scale 0 at the start
+    tick(node, int(node.core.engage_ramp / node.dt) + 5, peer)
+    assert not node.core.ramping and engage_scale(1.0) == 1.0

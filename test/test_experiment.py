@@ -100,9 +100,12 @@ def test_wall_pushes_back_and_only_when_touched():
 def test_main_writes_summary_and_figures(tmp_path, capsys):
     assert ex.main(['--out', str(tmp_path), '--t-end', '2', '--no-human']) == 0
     s = json.loads((tmp_path / 'summary.json').read_text())
-    for key in ('final_position_error_m', 'final_orientation_error_rad', 'max_position_error_m',
+    for key in ('final_position_error_m', 'final_orientation_error_rad',
                 'lyapunov_max_increase', 'sim_seconds', 'wall_seconds'):
         assert isinstance(s[key], float)
+    # no human phase: no error "under the human" (not 0 mm); the proof's samples are counted
+    assert s['max_position_error_m'] is None and s['max_orientation_error_rad'] is None
+    assert s['lyapunov_samples'] > 0 and 0 < s['lyapunov_fraction'] < 1
     assert s['sim_seconds'] == pytest.approx(2.0)
     names = sorted(p.name for p in tmp_path.glob('*.png'))
     assert names == ['energy_V.png', 'fig5_positions.png', 'fig6_orientations.png',
@@ -137,3 +140,27 @@ def test_one_sample_of_transport_delay_makes_the_papers_gains_chatter_and_half_g
 def test_delay_must_not_be_negative():
     with pytest.raises(ValueError, match='delay'):
         ex.run(ex.ExperimentConfig(delay=-1, t_end=0.01))
+
+
+def test_lyapunov_check_is_nan_when_no_sample_qualifies():
+    """Every coupled sample torque-limited: nothing was checked, so no '0 J' (NaN, count 0)."""
+    rec = ex.run(ex.ExperimentConfig(human=False, t_end=1.6))
+    rec['saturated'][:] = True
+    s = ex.summarize(rec)
+    assert np.isnan(s['lyapunov_max_increase']) and s['lyapunov_samples'] == 0
+
+
+def test_link_delays_drops_and_reorders_deterministically():
+    rng = np.random.default_rng(1)
+    link = ex.Link(delay=2, jitter=3, loss=0.2, rng=rng)
+    got = []
+    for k in range(2000):
+        link.send(k, k)
+        got += [(k, item) for item in link.deliver(k)]
+    arrived = [item for _, item in got]
+    assert all(k - item >= 2 and k - item <= 5 for k, item in got)      # delay + jitter
+    assert 0.15 < link.lost / 2000 < 0.25 and len(arrived) + link.lost <= 2000
+    assert any(b < a for a, b in zip(arrived, arrived[1:]))              # jitter reorders
+    again = ex.Link(delay=2, jitter=3, loss=0.2, rng=np.random.default_rng(1))
+    assert [again.send(k, k) or again.deliver(k) for k in range(50)] == \
+        [[item for kk, item in got if kk == k] for k in range(50)]

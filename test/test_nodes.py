@@ -14,7 +14,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
 
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.nodes.controller import ENERGY_LABELS
+from pd_teleop.site import ENERGY_COLUMNS as ENERGY_LABELS
 from ros_helpers import Client, controller, orientation_error, position_error, sim_device
 
 W = ENERGY_LABELS.index('W')
@@ -237,14 +237,13 @@ def test_topic_device_refuses_bad_joint_states(domain, client, tmp_path):
                JointState(name=names, position=[0.0] * 5 + [float('nan')]),
                JointState(name=names, position=[0.0] * 4)]
         client.wait_for(lambda: 'waiting for the device' in local.output(), 40, 'the controller')
-        for m in bad:                                       # warnings are throttled to 1 s
-            for _ in range(55):
+        why = ("joints ['gimbal_roll'] missing", 'non-finite position', '6 names but 4 position values')
+        for m, text in zip(bad, why):                       # warnings are throttled to 1 s
+            def refused(m=m, text=text):
                 pub.publish(m)
-                client.spin_for(0.02)
+                return text in local.output()
+            client.wait_for(refused, 20, f'the warning {text!r}')
         assert '/local/pose' not in client.latest          # no valid reading, no pose
-        out = local.output()
-        assert "joints ['gimbal_roll'] missing" in out and 'non-finite position' in out
-        assert '6 names but 4 position values' in out
         good = JointState(name=list(reversed(names)), position=[0.0, 0, 0, 0, 0.1, 0.0])
 
         def torque_from_good_state():

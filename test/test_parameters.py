@@ -3,7 +3,8 @@ import math
 
 import pytest
 
-from pd_teleop.nodes.controller import engage_scale, live_rows, structural_rows
+from pd_teleop.nodes.controller import live_rows, structural_rows
+from pd_teleop.site import engage_scale
 from pd_teleop.ros.rows import sim_rows
 from pd_teleop.ros.parameters import Param, check_lambda, markdown, vector
 

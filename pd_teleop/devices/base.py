@@ -9,6 +9,15 @@ node, ``phantom`` for the hardware) and calls, from its servo thread only:
     sync(dt)                end of a servo sample of dt seconds (a simulator advances)
     stop()                  zero torque, release the device; safe to call twice
 
+and declares what it can do beyond that (defaults here, overridden where it can):
+
+    servo_loop(period, tick, ...)  the loop that calls tick each sample: a
+                                   ``pd_teleop.servo.ServoLoop`` thread, or the device's
+                                   own scheduler (the PHANTOM's HD servo callback)
+    kinetic_energy()        1/2 q_dot^T M q_dot [J] (a simulator knows it), else NaN
+    reference_position()    the device's own end-effector point [m], world axes, to check
+                            the URDF kinematics against (the PHANTOM's HD transform), else None
+
 ``read_positions`` raises ``DeviceError`` when the device cannot give a valid reading
 (not started, no data, stale data, a fault); the controller then commands zero torque and
 stops publishing its pose, so the peer decouples.
@@ -42,9 +51,18 @@ class Device:
     def stop(self):
         pass
 
+    def servo_loop(self, period, tick, name='servo', on_error=None, priority=0):
+        """The loop that calls ``tick(n, t_ns)`` every ``period`` seconds (not started)."""
+        from pd_teleop.servo import ServoLoop
+        return ServoLoop(period, tick, name=name, on_error=on_error, priority=priority)
+
     def kinetic_energy(self):
         """1/2 q_dot^T M q_dot [J] where the back-end knows it (a simulator), else NaN."""
         return float('nan')
+
+    def reference_position(self):
+        """The device's own measurement of the end-effector point (3,) [m], or None."""
+        return None
 
     def check_torques(self, tau):
         """tau as a float (nq,) array; ValueError on a wrong count or a non-finite value."""

@@ -36,10 +36,13 @@ class MujocoDevice(Device):
     physics_dt : MuJoCo time step [s]; the servo period must be a multiple of it.
     friction : keep the devices' damping and Coulomb friction.
     external_timeout : an external wrench older than this (simulated time) is dropped [s].
+    torque_limits : keep the actuators' torque ranges (False: unlimited, for analysis).
     """
 
-    def __init__(self, scene, q0, physics_dt=5e-4, friction=True, external_timeout=0.1):
-        self.sim = MujocoArm(scene, timestep=physics_dt, friction=friction)
+    def __init__(self, scene, q0, physics_dt=5e-4, friction=True, external_timeout=0.1,
+                 torque_limits=True):
+        self.sim = MujocoArm(scene, timestep=physics_dt, friction=friction,
+                             torque_limits=torque_limits)
         self.nq = self.sim.nq
         self.torque_limit = self.sim.torque_limit.copy()
         self.sim.set_positions(q0)

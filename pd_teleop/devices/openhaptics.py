@@ -100,6 +100,10 @@ class PhantomDevice(Device):
     def write_torques(self, tau):
         self._tau = self.check_torques(tau)
 
+    def reference_position(self):
+        """The wrist point from HD_CURRENT_TRANSFORM (3,) [m], world axes (None before a frame)."""
+        return self.position_hd
+
     def servo_loop(self, period, tick, name='servo', on_error=None, priority=0):
         """The HD scheduler as the servo loop (``ServoLoop``'s interface); period must be 1 kHz."""
         if abs(period - 1e-3) > 1e-9:

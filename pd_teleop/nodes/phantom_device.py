@@ -25,19 +25,13 @@ from pd_teleop.devices.openhaptics import PhantomDevice
 from pd_teleop.defaults import URDF
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.ros.rows import driver_topic_rows, role_rows
+from pd_teleop.ros.rows import driver_topic_rows, phantom_rows, role_rows
 from pd_teleop.ros.servo_io import servo_node, take_latest
 from pd_teleop.ros.startup import StartupError, spin, watch_failure
 
 
 def driver_rows(role):
-    return [
-        Param('device_name', '', 'OpenHaptics device name (empty: the default device)',
-              read_only=True),
-        Param('hd_library', '', 'path of libHD.so (empty: $PD_TELEOP_HD_LIBRARY, else libHD.so '
-              'from the library path)', read_only=True),
-        Param('hd_update_calibration', False, 'call hdUpdateCalibration when the device asks '
-              'for it (only with the arm in its reset position)', read_only=True),
+    return phantom_rows(prefix='') + [
         Param('urdf', URDF[role], 'URDF whose effort limits clamp the torques',
               read_only=True),
     ] + driver_topic_rows()

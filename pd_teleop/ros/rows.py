@@ -58,3 +58,27 @@ def driver_topic_rows():
         Param('command_timeout', 0.05, 'an effort command older than this is dropped (zero '
               'torque)', 's', lo=0.001, hi=10.0),
     ]
+
+
+def phantom_rows(prefix='device:=phantom: '):
+    """The OpenHaptics device of ``device:=phantom`` (controller) and of ``phantom_device``."""
+    return [
+        Param('device_name', '', prefix + 'OpenHaptics device name (empty: the default device)',
+              read_only=True),
+        Param('hd_library', '', prefix + 'path of libHD.so (empty: $PD_TELEOP_HD_LIBRARY, else '
+              'libHD.so from the library path)', read_only=True),
+        Param('hd_update_calibration', False, prefix + 'call hdUpdateCalibration when the device '
+              'asks for it (only with the arm in its reset position)', read_only=True),
+    ]
+
+
+def topic_device_rows():
+    """The driver node's topics of ``device:=topic`` (controller side)."""
+    return [
+        Param('joint_states_topic', 'joint_states', 'device:=topic: joint positions in '
+              '(JointState)', read_only=True),
+        Param('effort_command_topic', 'effort_command', 'device:=topic: joint efforts out '
+              '(JointState)', read_only=True),
+        Param('device_timeout', 0.05, 'device:=topic: joint states older than this are '
+              'a lost device', 's', read_only=True, lo=0.001, hi=10.0),
+    ]

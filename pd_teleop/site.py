@@ -1,0 +1,326 @@
+"""One site's servo sample, apart from ROS: the code path of the node and of the experiment.
+
+A ``SiteCore`` owns what happens at one site in one servo sample of ``dt`` seconds. The
+owner (the ``controller`` node's servo thread, or ``pd_teleop.experiment``) calls, per sample
+at time t [s] of its own clock:
+
+    pose = core.sense(t)          device read -> q -> pose, Jacobian, filter (11), gravity;
+                                  the pose (p, xi) to send to the peer, or None when the
+                                  device cannot be read (zero torque is written at once)
+    core.offer_peer(p, xi, stamp_ns, t)   whenever a peer pose arrives (any number per sample)
+    sample = core.act(t)          peer freshness -> engage ramp and gain slew -> law (12)
+                                  -> limits -> fallbacks -> write tau; a ``StepResult``
+    core.sync()                   end of the sample (a simulated device advances by dt)
+
+Rules, in the order ``act`` applies them:
+
+* **Device.** A ``DeviceError`` on reading makes the sample zero-torque with no pose sent
+  (the peer then decouples too); the site reports it once and again when readings resume.
+* **Peer.** The coupling is applied while ``enabled`` and the newest peer pose arrived at
+  most ``peer_timeout`` seconds ago (reception time on the owner's clock, so the two sites'
+  clocks need not agree). A pose stamped older than the (still fresh) one held is a
+  reordered one and is dropped; a held pose that is stale no longer blocks newer stamps
+  (a peer restarted with its clock behind).
+* **Engage.** On each (re)coupling the coupling torque ramps from 0 to full with
+  0.5 - 0.5 cos(pi s), s from 0 to 1 over ``engage_ramp`` seconds (0: the paper's step).
+  The ramp's rate is fixed when it starts: a change of ``engage_ramp`` applies from the
+  next engagement, so it never steps the torque mid-ramp.
+* **Gains.** k and d approach a new target with time constant ``gain_tau`` (a step in k
+  would step the torque by dk J^T e); Lambda changes at once, bumplessly (the filter
+  rescales its state); tau_max at once.
+* **Fallback.** A law that fails (a non-finite value, a bad peer pose) gives gravity
+  compensation only for that sample, within the limits.
+
+State read by other threads (diagnostics) is replaced whole, never mutated in place.
+"""
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import quaternion as quat
+from .control import SiteController, coupling_energy, lyapunov_V  # noqa: F401 - lyapunov_V re-exported
+from .defaults import check_role
+from .devices.base import DeviceError
+from .phantom_model import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
+
+#: columns of the energy row (``SiteCore.energy_row``, the node's ``~/energy``)
+ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
+GAIN_TAU = 0.05   #: time constant with which k and d approach a new value [s]
+GRAVITY_MODELS = ('urdf', 'paper')
+
+
+def engage_scale(phase):
+    """Coupling scale in [0, 1] at ramp progress ``phase`` in [0, 1]: 0.5 - 0.5 cos(pi phase).
+
+    C1, with zero slope at both ends. engage_scale(0) = 0, engage_scale(0.5) = 0.5,
+    engage_scale(1) = 1.
+    """
+    phase = min(max(phase, 0.0), 1.0)
+    return 0.5 - 0.5 * math.cos(math.pi * phase)
+
+
+def gravity_model(kin, role, which):
+    """The gravity compensation g_bar(q) (n,) [N m] of a site: 'urdf' (Pinocchio) or 'paper' (16)."""
+    if which == 'urdf':
+        return kin.gravity
+    if which == 'paper':
+        table = TABLE_I_LOCAL if check_role(role) == 'local' else TABLE_I_REMOTE
+
+        def gravity(q):
+            return gravity_eq16_urdf(q, table)
+        return gravity
+    raise ValueError(f'gravity must be one of {GRAVITY_MODELS}, got {which!r}')
+
+
+@dataclass(frozen=True)
+class PeerPose:
+    """A peer pose as accepted: p (3,) [m], xi (4,), reception time [s], stamp [ns]."""
+
+    p: np.ndarray
+    xi: np.ndarray
+    received: float
+    stamp_ns: int
+
+
+def _quiet(level, text):
+    """Default log sink of a core: nothing."""
+
+
+class SiteCore:
+    """One site: a device, its kinematics, the controller and the rules of the module docstring.
+
+    Parameters
+    ----------
+    device : a ``pd_teleop.devices.base.Device`` (started by the owner).
+    kin : ``ArmKinematics`` of the device's URDF.
+    role : 'local' or 'remote'.
+    k, d, Lambda, dt, tau_max : as ``SiteController`` (gains of (12), filter rates [1/s],
+        sample time [s], joint torque limits (n,) [N m]).
+    gravity : 'urdf' or 'paper' (``gravity_model``).
+    enabled : coupling wanted (``set_enabled``). engage_ramp [s], peer_timeout [s], gain_tau [s].
+    log : callable(level, text) with level 'info', 'warn' or 'error' for the site's events.
+    """
+
+    def __init__(self, device, kin, role, k, d, Lambda, dt, tau_max, gravity='urdf',
+                 enabled=True, engage_ramp=0.5, peer_timeout=0.25, gain_tau=GAIN_TAU, log=None):
+        self.device = device
+        self.kin = kin
+        self.role = check_role(role)
+        self.dt = float(dt)
+        self.ctrl = SiteController(kin, role, k, d, Lambda, dt, tau_max,
+                                   gravity=gravity_model(kin, role, gravity))
+        self.log = log or _quiet
+        self.enabled = bool(enabled)
+        self.engage_ramp = float(engage_ramp)
+        self.peer_timeout = float(peer_timeout)
+        self.gain_tau = float(gain_tau)
+        self._gain_target = (self.ctrl.k, self.ctrl.d)
+        self.peer = None              #: newest accepted ``PeerPose`` (or None)
+        self.reordered_peer = 0       #: peer poses dropped as older than the held one
+        self.coupled = False          #: the coupling was applied in the last sample
+        self.device_error = None      #: text of the device's failure, None while it reads
+        self.last = None              #: ``StepResult`` of the last sample that computed one
+        self.q = None                 #: joint positions of the last sample read [rad]
+        self.samples = 0              #: samples sensed
+        self._phase = 0.0             # engage ramp progress in [0, 1]
+        self._rate = 1.0              # ramp progress per sample of the running ramp
+        self._sensed = False
+        self._reference = None        # (device reference position, model position) at start
+
+    # --- configuration (owner's thread between samples) --------------------------------------
+    def set_enabled(self, enabled):
+        self.enabled = bool(enabled)
+
+    def set_gain_targets(self, k=None, d=None):
+        """New targets for k and/or d (validated now), approached over ``gain_tau``."""
+        from .control import check_gain
+        k_t = self._gain_target[0] if k is None else check_gain('k', k)
+        d_t = self._gain_target[1] if d is None else check_gain('d', d)
+        self._gain_target = (k_t, d_t)
+
+    @property
+    def gain_target(self):
+        """(k, d) the gains approach [N/m, N m; N s/m, N m s]."""
+        return self._gain_target
+
+    def set_lambda(self, Lambda):
+        self.ctrl.set_gains(Lambda=Lambda)
+
+    def set_tau_max(self, tau_max):
+        self.ctrl.set_tau_max(tau_max)
+
+    def set_engage_ramp(self, seconds):
+        """Ramp time of the next engagement [s] (the running ramp keeps its rate)."""
+        if not (math.isfinite(seconds) and seconds >= 0.0):
+            raise ValueError(f'engage_ramp must be finite and >= 0 [s], got {seconds}')
+        self.engage_ramp = float(seconds)
+
+    def set_peer_timeout(self, seconds):
+        if not (math.isfinite(seconds) and seconds > 0.0):
+            raise ValueError(f'peer_timeout must be finite and > 0 [s], got {seconds}')
+        self.peer_timeout = float(seconds)
+
+    # --- the peer --------------------------------------------------------------------------------
+    def offer_peer(self, p, xi, stamp_ns, t):
+        """A peer pose received at time t [s] (p (3,) [m], unit xi (4,), its stamp [ns]).
+
+        Returns None if accepted, else the reason it was dropped ('reordered').
+        """
+        old = self.peer
+        if old is not None and stamp_ns < old.stamp_ns and t - old.received <= self.peer_timeout:
+            self.reordered_peer += 1
+            return 'reordered'
+        self.peer = PeerPose(p, xi, t, int(stamp_ns))
+        return None
+
+    def peer_age(self, t):
+        """Seconds since the held peer pose arrived (None without one)."""
+        peer = self.peer
+        return None if peer is None else t - peer.received
+
+    # --- the sample ------------------------------------------------------------------------------
+    def sense(self, t):
+        """Read the device and measure; the pose (p, xi) to send, or None (device failed)."""
+        self._sensed = False
+        try:
+            q = self.device.read_positions()
+        except DeviceError as exc:
+            self._device_lost(exc)
+            return None
+        if self.device_error is not None:
+            self.log('info', f'device reading again (was: {self.device_error})')
+            self.device_error = None
+        self.q = q
+        self.samples += 1
+        try:
+            pose = self.ctrl.sense(q)
+        except (ValueError, FloatingPointError) as exc:
+            self.log('error', f'measurement failed, gravity only: {exc}')
+            return None
+        self._sensed = True
+        return pose
+
+    def act(self, t):
+        """Compute and write this sample's torque; the ``StepResult`` (None without one)."""
+        if self.device_error is not None:
+            return None
+        if not self._sensed:                       # q read but not measured: gravity only
+            self.coupled = False
+            self.device.write_torques(self.ctrl.gravity_only(self.q))
+            return None
+        self._sensed = False
+        peer = self.peer
+        fresh = peer is not None and t - peer.received <= self.peer_timeout
+        couple = self.enabled and fresh
+        if couple and not self.coupled:
+            self._phase = 0.0
+            self._rate = self.dt / self.engage_ramp if self.engage_ramp > 0 else 1.0
+            self.log('info', 'coupled' + (f' (engage ramp {self.engage_ramp:g} s)'
+                                          if self.engage_ramp > 0 else ''))
+        elif self.coupled and not couple:
+            self.log('warn', 'decoupled: ' + ('disabled' if not self.enabled else
+                                              'peer pose lost' if peer is None else
+                                              f'peer pose {t - peer.received:.3f} s old'))
+        self.coupled = couple
+        self._approach_gains()
+        try:
+            if couple:
+                res = self.ctrl.act(peer.p, peer.xi, engage_scale(self._phase))
+                self._phase = min(1.0, self._phase + self._rate)
+            else:
+                res = self.ctrl.act()
+        except (ValueError, FloatingPointError) as exc:
+            self.log('error', f'servo step failed, gravity only: {exc}')
+            self.coupled = False
+            self.device.write_torques(self.ctrl.gravity_only(self.q))
+            return None
+        self.device.write_torques(res.tau)
+        self.last = res
+        if self._reference is None:
+            ref = self.device.reference_position()
+            if ref is not None:
+                self._reference = (ref.copy(), res.p.copy())
+        return res
+
+    def sync(self):
+        """End of the sample: the device advances by dt (a simulator) or does nothing."""
+        self.device.sync(self.dt)
+
+    def zero_torque(self):
+        """Command zero torque now (shutdown, a failed loop); errors are the device's."""
+        self.coupled = False
+        self.device.write_torques(np.zeros(self.kin.nq))
+
+    @property
+    def ramping(self):
+        """True while an engage ramp runs (the torque is not yet the law's)."""
+        return self.coupled and self._phase < 1.0
+
+    @property
+    def slewing(self):
+        """True while k or d still approach their targets."""
+        return (self.ctrl.k, self.ctrl.d) != self._gain_target
+
+    def _approach_gains(self):
+        k_t, d_t = self._gain_target
+        k, d = self.ctrl.k, self.ctrl.d
+        if k != k_t or d != d_t:
+            a = min(1.0, self.dt / self.gain_tau)
+            k, d = k + a * (k_t - k), d + a * (d_t - d)
+            if abs(k - k_t) <= 1e-9 * k_t and abs(d - d_t) <= 1e-9 * d_t:
+                k, d = k_t, d_t
+            self.ctrl.set_gains(k=k, d=d)
+
+    def _device_lost(self, exc):
+        if self.device_error is None:
+            self.log('info' if self.samples == 0 else 'error',
+                     f'waiting for the device: {exc}' if self.samples == 0 else
+                     f'device lost, zero torque, not sending the pose: {exc}')
+        self.device_error = str(exc)
+        self.coupled = False
+        try:
+            self.device.write_torques(np.zeros(self.kin.nq))
+        except Exception as err:  # noqa: BLE001 - the device is already failing
+            self.log('error', f'zero torque could not be written: {err}')
+
+    # --- what the site reports -------------------------------------------------------------------
+    def velocity_estimate(self, res):
+        """[v; omega] (6,) [m/s, rad/s], world frame, from the filter output of ``res``.
+
+        y_dot ~ [v; xi_dot] / lambda below lambda (11), and omega = 2 U(xi)^T xi_dot (8).
+        """
+        lam = self.ctrl.filter.Lambda
+        v = lam[:3] * res.y_dot[:3]
+        w = 2.0 * quat.U(res.xi).T @ (lam[3:] * res.y_dot[3:])
+        return np.concatenate((v, w))
+
+    def peer_orientation(self, res):
+        """The peer orientation of ``res`` as the law used it (or the held one, sign-matched)."""
+        if res.coupled:
+            return res.xi_peer
+        return None if self.peer is None else quat.continuous(self.peer.xi, res.xi)
+
+    def energy_row(self, res):
+        """[kinetic, filter, W, coupled, saturated] (``ENERGY_COLUMNS``) of ``res`` [J, J, J, -, -].
+
+        kinetic: 1/2 q_dot^T M q_dot where the device knows it (NaN otherwise); filter:
+        1/2 d |y_dot|^2; W: the coupling potential of the proof with the live k (NaN
+        without a peer pose).
+        """
+        xi_peer = self.peer_orientation(res)
+        W = (coupling_energy(self.ctrl.k, res.p, res.xi, self.peer.p, xi_peer)
+             if xi_peer is not None else float('nan'))
+        return [float(self.device.kinetic_energy()),
+                float(0.5 * self.ctrl.d * res.y_dot @ res.y_dot), float(W),
+                float(res.coupled), float(res.saturated)]
+
+    def kinematics_mismatch(self):
+        """|(p_dev - p_dev,0) - (p - p_0)| [m]: the device's own wrist point against the URDF
+        kinematics, both as displacements since the first sample (None if the device has no
+        reference position, e.g. anything but the PHANTOM's HD transform)."""
+        ref, last = self._reference, self.last
+        now = self.device.reference_position()
+        if ref is None or last is None or now is None:
+            return None
+        return float(np.linalg.norm((now - ref[0]) - (last.p - ref[1])))
