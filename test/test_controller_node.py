@@ -118,3 +118,10 @@ def test_the_engage_ramp_starts_from_zero_coupling_torque(node):
     assert first.coupled and np.allclose(first.tau, gravity, atol=1e-9)   # scale 0 at the start
     tick(node, int(node.core.engage_ramp / node.dt) + 5, peer)
     assert not node.core.ramping and engage_scale(1.0) == 1.0
+
+
+def test_a_site_is_one_node_in_the_graph(node):
+    """No helper node: `ros2 param list` has no node without parameter services to wait for."""
+    names = {(n, ns) for n, ns in node.get_node_names_and_namespaces()}
+    assert ('controller', '/local') in names
+    assert not any(n.endswith('_servo') for n, _ in names)

@@ -3,7 +3,7 @@
     <joint_states_topic>     sensor_msgs/JointState in   positions [rad], URDF convention
     <effort_command_topic>   sensor_msgs/JointState out  effort [N m], names in model order
 
-Both best effort, keep last 1 (``QOS_LATEST``), on the controller's servo node: the servo
+Both best effort, keep last 1 (``QOS_LATEST``), on the controller's node; the servo
 thread takes the newest joint state itself in ``read_positions``. Joint states are matched by name (any
 order, extra joints ignored); a message without all the arm's joints, with a non-finite
 position or with positions and names of different lengths is dropped with a warning and
@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState
 from pd_teleop.ros.conversions import joint_values
 from pd_teleop.devices.base import Device, DeviceError, check_torques
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.ros.servo_io import take_latest
+from pd_teleop.ros.servo_io import servo_subscription, take_latest
 
 
 class TopicDevice(Device):
@@ -34,9 +34,9 @@ class TopicDevice(Device):
         self._latest = None          # (q, monotonic receive time)
         self._states_topic = joint_states_topic
         self._pub = node.create_publisher(JointState, effort_command_topic, QOS_LATEST)
-        # taken by the servo thread in read_positions (the node is not spun by an executor)
-        self._sub = node.create_subscription(JointState, joint_states_topic, self._on_state,
-                                             QOS_LATEST)
+        # taken by the servo thread in read_positions (the executor never runs it)
+        self._sub = servo_subscription(node, JointState, joint_states_topic, self._on_state,
+                                       QOS_LATEST)
         self._cmd = JointState(name=list(self.joint_names))
 
     def _reject(self, why):
@@ -52,7 +52,7 @@ class TopicDevice(Device):
         self._latest = (q, time.monotonic())
 
     def read_positions(self):
-        take_latest(self._sub, self._on_state)
+        take_latest(self._sub)
         latest = self._latest
         if latest is None:
             raise DeviceError(f'no joint state received yet on {self._states_topic}')

@@ -7,8 +7,8 @@ thread of its own, apart from the executor (or in the PHANTOM's HD scheduler); p
 
     core.sense -> publish the own pose -> take the newest peer pose -> core.act -> core.sync
 
-The pose exchange belongs to the servo thread: its endpoints live on a second node,
-``<name>_servo``, that no executor spins (``pd_teleop.ros.servo_io``). Parameter changes
+The pose exchange belongs to the servo thread: the executor never runs its subscription
+(``pd_teleop.ros.servo_io``); the servo thread takes the newest peer pose itself. Parameter changes
 are validated by the executor and applied by the servo thread at the start of its next
 sample.
 
@@ -43,7 +43,7 @@ from pd_teleop.ros.conversions import msg_to_pose, pose_to_msg, twist_to_msg
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import phantom_rows, priority_row, rate_row, role_rows, topic_device_rows
-from pd_teleop.ros.servo_io import servo_node, take_latest
+from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, spin
 from pd_teleop.servo import drain
 from pd_teleop.site import ENERGY_COLUMNS, GRAVITY_MODELS, SiteCore
@@ -99,7 +99,6 @@ class Controller(Node):
         self.failed = False
         self.servo = None
         self.device = None
-        self.io = None
         self.table = ParameterTable(self)
         role = self.table.declare(role_rows(self))['role']
         s = self.table.declare(structural_rows(role))
@@ -113,18 +112,17 @@ class Controller(Node):
         self.role, self.dt, self.frame_id = role, 1.0 / s['rate_hz'], s['frame_id']
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         self.rejected_peer = 0
-        self.io = servo_node(self)
         self._pending = queue.SimpleQueue()   # work for the servo thread (parameter changes)
-        self.device, self.surroundings = open_device(self, self.io, s, kin, self.dt, self._pending)
+        self.device, self.surroundings = open_device(self, s, kin, self.dt, self._pending)
         self.core = SiteCore(self.device, kin, role, v['k'], v['d'], v['Lambda'], self.dt,
                              v['tau_max'], gravity=s['gravity'], enabled=v['enabled'],
                              engage_ramp=v['engage_ramp'], peer_timeout=v['peer_timeout'],
                              log=self._log)
         self.table.on_change(self._on_change)
 
-        self.pub_pose = self.io.create_publisher(PoseStamped, s['pose_topic'], QOS_LATEST)
-        self.sub_peer = self.io.create_subscription(PoseStamped, s['peer_pose_topic'],
-                                                    self._on_peer, QOS_LATEST)
+        self.pub_pose = self.create_publisher(PoseStamped, s['pose_topic'], QOS_LATEST)
+        self.sub_peer = servo_subscription(self, PoseStamped, s['peer_pose_topic'], self._on_peer,
+                                           QOS_LATEST)
         self.pub_error = self.create_publisher(PoseStamped, '~/pose_error', 100)
         self.pub_twist = self.create_publisher(TwistStamped, '~/velocity_estimate', 100)
         self.pub_joint = self.create_publisher(JointState, '~/joint_state', 100)
@@ -212,7 +210,7 @@ class Controller(Node):
         if pose is not None:
             stamp = self.get_clock().now().to_msg()      # the sample time
             self.pub_pose.publish(pose_to_msg(pose[0], pose[1], stamp, self.frame_id))
-        take_latest(self.sub_peer, self._on_peer)
+        take_latest(self.sub_peer)
         res = core.act(now)
         if res is not None and n % self._decimation == 0:
             self._publish_state(res)
@@ -302,8 +300,6 @@ class Controller(Node):
             self.servo.stop()
         if self.device is not None:
             self.device.stop()
-        if self.io is not None:
-            self.io.destroy_node()
 
 
 def main(args=None):

@@ -26,7 +26,7 @@ from pd_teleop.defaults import URDF
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import driver_topic_rows, phantom_rows, role_rows
-from pd_teleop.ros.servo_io import servo_node, take_latest
+from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, spin, watch_failure
 
 
@@ -55,10 +55,9 @@ class PhantomDriver(Node):
         self.table.on_change(lambda ch: setattr(self, 'command_timeout',
                                                 ch.get('command_timeout', self.command_timeout)))
         self._command = None
-        self.io = servo_node(self)
-        self.pub = self.io.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
-        self.sub = self.io.create_subscription(JointState, v['effort_command_topic'],
-                                               self._on_command, QOS_LATEST)
+        self.pub = self.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
+        self.sub = servo_subscription(self, JointState, v['effort_command_topic'],
+                                      self._on_command, QOS_LATEST)
         self._msg = JointState(name=list(JOINT_NAMES))
         watch_failure(self)
         self.loop = self.device.servo_loop(1e-3, self._tick, on_error=self._on_error)
@@ -81,7 +80,7 @@ class PhantomDriver(Node):
             if self.device.fault is not None:
                 raise                                  # latched: reported, the node exits
             return                                     # no valid reading: zero torque, no state
-        take_latest(self.sub, self._on_command)
+        take_latest(self.sub)
         cmd = self._command
         if cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout:
             self.device.write_torques(cmd[0])        # not writing = zero torque (stale)
@@ -98,7 +97,6 @@ class PhantomDriver(Node):
     def close(self):
         if self.device is not None:
             self.device.stop()
-            self.io.destroy_node()
 
 
 def main(args=None):

@@ -24,7 +24,7 @@ from pd_teleop.phantom_model import JOINT_NAMES
 from pd_teleop.servo import ServoLoop, drain
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import driver_topic_rows, priority_row, rate_row, role_rows, sim_rows
-from pd_teleop.ros.servo_io import servo_node, take_latest
+from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, spin, watch_failure
 from pd_teleop.ros.surroundings import SimulatedSurroundings
 
@@ -56,10 +56,9 @@ class SimDevice(Node):
         self._command = None         # (tau, monotonic receive time)
         self.rejected = 0
         self.table.on_change(self._on_change)
-        self.io = servo_node(self)
-        self.pub = self.io.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
-        self.sub = self.io.create_subscription(JointState, v['effort_command_topic'],
-                                               self._on_command, QOS_LATEST)
+        self.pub = self.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
+        self.sub = servo_subscription(self, JointState, v['effort_command_topic'],
+                                      self._on_command, QOS_LATEST)
         self._msg = JointState(name=list(JOINT_NAMES))
         watch_failure(self)
         self.device.start()
@@ -87,7 +86,7 @@ class SimDevice(Node):
 
     def _tick(self, n, t_ns):
         drain(self._pending)
-        take_latest(self.sub, self._on_command)
+        take_latest(self.sub)
         cmd = self._command
         fresh = cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout
         self.device.write_torques(cmd[0] if fresh else np.zeros(self.device.nq))
@@ -106,7 +105,6 @@ class SimDevice(Node):
         if self.loop is not None:
             self.loop.stop()
             self.device.stop()
-            self.io.destroy_node()
 
 
 def main(args=None):

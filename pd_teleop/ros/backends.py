@@ -6,11 +6,11 @@ from pd_teleop.ros.startup import StartupError
 DEVICES = ('mujoco', 'topic', 'phantom')
 
 
-def open_device(node, io, values, kin, dt, pending):
+def open_device(node, values, kin, dt, pending):
     """(device, surroundings) for ``values['device']``; StartupError (one line) on failure.
 
-    node: the controller (declares the simulation's rows for ``mujoco``); io: the servo
-    thread's node (the ``topic`` device's endpoints); values: the structural parameters;
+    node: the controller (declares the simulation's rows for ``mujoco``, holds the ``topic``
+    device's endpoints); values: the structural parameters;
     kin: the arm's ``ArmKinematics`` (joint names and effort limits); dt: servo period [s];
     pending: the queue of work for the servo thread. ``surroundings`` is the MuJoCo
     back-end's ``SimulatedSurroundings`` (None for the others).
@@ -26,7 +26,7 @@ def open_device(node, io, values, kin, dt, pending):
         return surroundings.device, surroundings
     if kind == 'topic':
         from pd_teleop.devices.topic import TopicDevice
-        return TopicDevice(io, kin.joint_names, kin.effort_limit, values['joint_states_topic'],
+        return TopicDevice(node, kin.joint_names, kin.effort_limit, values['joint_states_topic'],
                            values['effort_command_topic'], values['device_timeout']), None
     if kind == 'phantom':
         from pd_teleop.devices.hd_api import HDLibraryError
