@@ -7,6 +7,14 @@ import pytest
 from pd_teleop.servo import BIN_NS, PeriodStats, ServoLoop
 
 
+def wait_until(predicate, timeout, what):
+    """Poll predicate() until true; fail naming ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f'timed out waiting for {what}'
+        time.sleep(0.001)
+
+
 def test_percentiles_of_known_periods():
     s = PeriodStats(1_000_000, window=10)
     for p in [1_000_000] * 98 + [3_000_000, 9_000_000]:
@@ -33,11 +41,16 @@ def test_loop_ticks_at_its_rate_and_counts_overruns():
             time.sleep(0.0105)          # one tick that overruns ten deadlines
     loop = ServoLoop(0.002, tick)
     loop.start()
-    time.sleep(0.5)
+    wait_until(lambda: len(ticks) >= 200, 10.0, '200 ticks')
     loop.stop()
     assert loop.error is None and not loop.running
+    ticks = ticks[:200]
     periods = np.diff(ticks) * 1e-9
-    assert 180 < len(ticks) < 260       # 0.5 s / 2 ms = 250, minus the skipped deadlines
+    # tick i starts at (or just after) t0 + (i + deadlines skipped before it) T: the span of
+    # 200 ticks is 199 periods plus the skipped ones, plus the last tick's wake-up latency
+    span = (ticks[-1] - ticks[0]) * 1e-9
+    grid = (199 + loop.stats.missed) * 0.002
+    assert grid - 1e-4 <= span <= grid + 0.005
     assert np.median(periods) == pytest.approx(0.002, abs=3e-4)
     assert loop.stats.overruns >= 1 and loop.stats.missed >= 4
     # ticks stay on the grid t0 + n T, before and after the overrun (no catch-up burst)
@@ -54,8 +67,7 @@ def test_an_exception_in_the_tick_stops_the_loop_and_is_reported():
             raise ValueError('boom')
     loop = ServoLoop(0.001, tick, on_error=seen.append)
     loop.start()
-    time.sleep(0.1)
-    assert not loop.running
+    wait_until(lambda: not loop.running, 5.0, 'the loop to stop')
     assert isinstance(loop.error, ValueError) and seen == [loop.error]
 
 

@@ -20,7 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from pd_teleop import quaternion as quat
-from pd_teleop.devices.base import Device, DeviceError, check_torques
+from pd_teleop.devices.base import Device, DeviceError
 
 from pd_teleop_sim.arm import MujocoArm
 from pd_teleop_sim.human import HandParameters, SimulatedHand, Wall

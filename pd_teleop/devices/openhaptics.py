@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 from pd_teleop.devices import hd_api as hd
-from pd_teleop.devices.base import Device, DeviceError, check_torques
+from pd_teleop.devices.base import Device, DeviceError
 from pd_teleop.phantom_model import R_WORLD_FROM_HD, device_to_urdf, urdf_to_device_torque
 from pd_teleop.servo import PeriodStats, prepare_interpreter
 

@@ -17,7 +17,7 @@ import numpy as np
 from sensor_msgs.msg import JointState
 
 from pd_teleop.ros.conversions import joint_values
-from pd_teleop.devices.base import Device, DeviceError, check_torques
+from pd_teleop.devices.base import Device, DeviceError
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 
