@@ -258,3 +258,14 @@ def lyapunov_V(k_l, k_r, d_l, d_r, kinetic_l, kinetic_r, y_dot_l, y_dot_r, p_l, 
     V_l = kinetic_l + 0.5 * d_l * (y_dot_l @ y_dot_l)
     V_r = kinetic_r + 0.5 * d_r * (y_dot_r @ y_dot_r)
     return V_l + (k_l / k_r) * V_r + coupling_energy(k_l, p_l, xi_l, p_r, xi_r)
+
+
+def check_torques(tau, n):
+    """tau as a float (n,) array [N m]; ValueError on a wrong count or a non-finite value.
+
+    The one check of a torque command, used by every device back-end before it applies one.
+    """
+    tau = np.asarray(tau, dtype=float)
+    if tau.shape != (n,) or not np.all(np.isfinite(tau)):
+        raise ValueError(f'expected {n} finite joint torques [N m], got {tau!r}')
+    return tau

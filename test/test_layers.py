@@ -51,7 +51,7 @@ def test_the_hardware_path_does_not_import_the_simulation():
     """The controller and phantom_device with device:=phantom need neither MuJoCo nor pd_teleop_sim."""
     code = ('import sys\n'
             'import pd_teleop.nodes.controller, pd_teleop.nodes.phantom_device\n'
-            'import pd_teleop.devices.openhaptics, pd_teleop.ros.backends, pd_teleop.site\n'
+            'import pd_teleop.devices.openhaptics, pd_teleop.devices.from_parameters, pd_teleop.site\n'
             "print(sorted(m for m in sys.modules if m.split('.')[0] in "
             "('pd_teleop_sim', 'mujoco', 'matplotlib')))\n")
     out = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True, text=True,

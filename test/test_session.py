@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from pd_teleop import quaternion as quat
-from pd_teleop.recording.session_arrays import record, resample, twist, unwrap
+from pd_teleop.recording.session_arrays import experiment_record, resample, twist, unwrap
 
 
 def rotation_series(t, omega):
@@ -55,7 +55,7 @@ def test_record_builds_the_experiments_arrays():
     rows_r = np.column_stack([np.full(te.size, 0.3), np.full(te.size, 0.4), np.full(te.size, 0.5),
                               te >= 1.0, np.zeros(te.size)])
     cfg = dict(k_l=10.0, k_r=20.0, t_on=1.0, human=False, human_t_on=4.0, human_t_off=22.0)
-    rec = record((t, p_l, xi), (t + 5e-4, p_r, xi), (te, rows_l), (te, rows_r), cfg, 1e-3)
+    rec = experiment_record((t, p_l, xi), (t + 5e-4, p_r, xi), (te, rows_l), (te, rows_r), cfg, 1e-3)
     assert rec['t'][0] == pytest.approx(5e-4) and rec['p_l'].shape == (rec['t'].size, 3)
     np.testing.assert_allclose(rec['e'][:, 0], 0.01)
     assert not rec['coupled'][rec['t'] < 0.99].any() and rec['coupled'][rec['t'] > 1.01].all()
@@ -71,4 +71,4 @@ def test_record_refuses_recordings_that_do_not_overlap():
     late = (t + 5.0, np.zeros((t.size, 3)), xi)
     e = (np.zeros(0), np.zeros((0, 5)))
     with pytest.raises(ValueError, match='overlap'):
-        record(pose, late, e, e, dict(k_l=1.0, k_r=1.0), 1e-3)
+        experiment_record(pose, late, e, e, dict(k_l=1.0, k_r=1.0), 1e-3)

@@ -22,7 +22,7 @@ and declares what it can do beyond that (defaults here, overridden where it can)
 (not started, no data, stale data, a fault); the controller then commands zero torque and
 stops publishing its pose, so the peer decouples.
 """
-import numpy as np
+from pd_teleop.control import check_torques
 
 
 class DeviceError(RuntimeError):
@@ -68,10 +68,3 @@ class Device:
         """tau as a float (nq,) array; ValueError on a wrong count or a non-finite value."""
         return check_torques(tau, self.nq)
 
-
-def check_torques(tau, n):
-    """tau as a float (n,) array [N m]; ValueError on a wrong count or a non-finite value."""
-    tau = np.asarray(tau, dtype=float)
-    if tau.shape != (n,) or not np.all(np.isfinite(tau)):
-        raise ValueError(f'expected {n} finite joint torques [N m], got {tau!r}')
-    return tau

@@ -38,7 +38,7 @@ from pd_teleop.control import check_gain
 from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, URDF, peer_of
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.resources import data_path
-from pd_teleop.ros.backends import DEVICES, open_device
+from pd_teleop.devices.from_parameters import DEVICES, open_device
 from pd_teleop.ros.conversions import msg_to_pose, pose_to_msg, twist_to_msg
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.qos import QOS_LATEST

@@ -26,7 +26,7 @@ from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import driver_topic_rows, priority_row, rate_row, role_rows, sim_rows
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, spin, watch_failure
-from pd_teleop.ros.surroundings import SimulatedSurroundings
+from pd_teleop.devices.from_parameters import SimulatedSurroundings
 
 
 def driver_rows():

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from pd_teleop.experiment import print_table, summarize
-from pd_teleop.recording.session_arrays import record
+from pd_teleop.recording.session_arrays import experiment_record
 
 SITES = ('local', 'remote')
 #: what plot_session reads (anything else in the recording is skipped, not decoded)
@@ -167,7 +167,7 @@ def session_record(messages, metadata, dt=1e-3):
         return mask
     def shift(series):                               # time origin: the first common pose
         return (series[0] - t0,) + tuple(series[1:])
-    rec = record(shift(pose['local']), shift(pose['remote']), shift(energy['local']),
+    rec = experiment_record(shift(pose['local']), shift(pose['remote']), shift(energy['local']),
                  shift(energy['remote']), cfg, dt, external)
     if rec['coupled'].any():
         rec['config']['t_on'] = float(rec['t'][np.argmax(rec['coupled'])])

@@ -5,7 +5,7 @@ Input is what the sites publish, as time series (stamps in seconds of one clock)
 * each site's pose (``pose``, every servo sample): t (n,), p (n, 3) [m], xi (n, 4);
 * each site's ``~/energy`` (decimated): t (m,), rows [kinetic, filter, W, coupled, saturated].
 
-``record`` resamples both sites on one uniform grid and returns the dict that
+``experiment_record`` resamples both sites on one uniform grid and returns the dict that
 ``pd_teleop.experiment.summarize`` and ``pd_teleop.figures.experiment_figures`` read. The
 velocities (Figs 8-9) are differentiated from the recorded poses (the controllers never
 measure them): v = dp/dt and omega = 2 U(xi)^T dxi/dt (world frame, from (8)).
@@ -13,8 +13,8 @@ measure them): v = dp/dt and omega = 2 U(xi)^T dxi/dt (world frame, from (8)).
 import numpy as np
 
 from pd_teleop import quaternion as quat
+from pd_teleop.site import ENERGY_COLUMNS
 
-ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
 
 
 def unwrap(xi):
@@ -50,14 +50,15 @@ def twist(t, p, xi):
     return np.hstack((v, omega))
 
 
-def record(pose_l, pose_r, energy_l, energy_r, config, dt, external=None):
+def experiment_record(pose_l, pose_r, energy_l, energy_r, config, dt, external=None):
     """The experiment's record dict from two sites' time series.
 
     pose_* = (t, p, xi); energy_* = (t, rows (m, 5)); config: the experiment's config keys
     (k_l, k_r, t_on, human, human_t_on, human_t_off, dt, ...); dt: grid step [s];
     external: callable(grid) -> bool mask of samples with a human or environment wrench.
-    The grid spans the time both sites' poses cover, on the stamps' own time origin. V = V_l + (k_l/k_r) V_r + W, with
-    V_i = kinetic_i + filter_i and W from the local site (NaN where a site could not tell).
+    The grid spans the time both sites' poses cover, on the stamps' own time origin.
+    V = V_l + (k_l/k_r) V_r + W, with V_i = kinetic_i + filter_i and W from the local site
+    (NaN where a site could not tell).
     """
     t0 = max(pose_l[0][0], pose_r[0][0])
     t1 = min(pose_l[0][-1], pose_r[0][-1])
@@ -81,7 +82,8 @@ def record(pose_l, pose_r, energy_l, energy_r, config, dt, external=None):
 
     V_l = column(energy_l, 'kinetic') + column(energy_l, 'filter')
     V_r = column(energy_r, 'kinetic') + column(energy_r, 'filter')
-    coupled = (column(energy_l, 'coupled', 'previous') > 0.5) & (column(energy_r, 'coupled', 'previous') > 0.5)
+    coupled = ((column(energy_l, 'coupled', 'previous') > 0.5)
+               & (column(energy_r, 'coupled', 'previous') > 0.5))
     V = np.where(coupled, V_l + config['k_l'] / config['k_r'] * V_r + column(energy_l, 'W'), np.nan)
     rec = {
         't': grid, 'p_l': p_l, 'xi_l': xi_l, 'p_r': p_r, 'xi_r': xi_r, 'e': e,
