@@ -2,8 +2,12 @@
 
 * ``ROLES``: the two sites, ``local`` (held by the person) and ``remote`` (follows).
 * ``PAPER_GAINS``: Section IV of the paper, k_l = 17, d_l = 1.5, k_r = 20, d_r = 7,
-  Lambda_i = 1000 I_7. ``config/local.yaml`` and ``config/remote.yaml`` hold the same
-  values (``test/test_packaging.py`` keeps them equal).
+  Lambda_i = 1000 I_7: the replication's (``experiment``) gains.
+* ``SHIPPED_GAINS``, ``SHIPPED_LAMBDA``: the gains the package ships (``config/local.yaml``,
+  ``config/remote.yaml``, the controller node's defaults, the demo; ``test/test_packaging.py``
+  keeps them equal). The paper's gains are unstable on a continuous plant held over 1 ms
+  samples (the gimbals' relative roll mode); these are stable with a gain margin of at least
+  2 for round trips up to 10 ms (``pd_teleop.stability``; docs/stability.md).
 * ``URDF`` and ``SCENE``: the model files of each role's device (``urdf/`` and
   ``pd_teleop_sim/models/``): local = PHANTOM Premium 1.5, remote = PHANTOM Premium 1.5
   High Force.
@@ -16,6 +20,10 @@ ROLES = ('local', 'remote')
 PAPER_GAINS = MappingProxyType({'local': (17.0, 1.5), 'remote': (20.0, 7.0)})
 #: filter (11) rate of every channel, both sites [1/s] (Lambda_i = 1000 I_7)
 PAPER_LAMBDA = 1000.0
+#: per role: (k, d) of (12) shipped (config/*.yaml, controller defaults, demo); see stability.py
+SHIPPED_GAINS = MappingProxyType({'local': (10.0, 64.0), 'remote': (10.0, 64.0)})
+#: filter (11) rate of every channel, both sites, shipped [1/s]
+SHIPPED_LAMBDA = 2000.0
 
 #: per role: the URDF (under share/pd_teleop/urdf) and the MuJoCo scene (share/pd_teleop/models)
 URDF = MappingProxyType({'local': 'phantom_premium_1_5.urdf',

@@ -1,0 +1,664 @@
+"""Stability of the sampled, delayed two-site loop: (11) and (12) on a continuous plant.
+
+The paper's Proposition 1 is proved for continuous time without delay. The loop that runs is
+sampled every ``dt`` (the torque held constant over a sample: a zero-order hold) and the
+peer's pose arrives ``delay`` samples late. This module linearises that loop about a
+configuration of each arm at rest, with both end-effectors at one common pose, and gives the
+spectral radius of its transition matrix (stable if < 1).
+
+Model (both sites i, j in {l, r}, i != j; joint space, SI units, world frame of each site):
+
+* Plant, continuous: M_i(q0_i) dq_i'' = tau_i - D_i dq_i'. M_i is Pinocchio's ``crba`` of the
+  URDF plus the rotor inertia (``armature``, which the URDF cannot hold: it is read from the
+  MJCF twin), D_i the URDF's joint damping. Gravity compensation by the URDF model cancels
+  gravity (no residual stiffness); Coulomb friction is left out (it only helps at rest).
+  Discretised exactly with a zero-order hold over dt (``zoh``), or, for comparison, as
+  MuJoCo's ``implicitfast`` integrator with n substeps (``mujoco_substeps``).
+* Sensing: p_i = p0 + Jv_i dq_i; the orientation turns by phi_i = Jw_i dq_i (world frame),
+  so xi_i = xi0 + 1/2 U(xi0) phi_i (8). The filter input [p; xi] is G_i dq_i with
+  G_i = [Jv_i; 1/2 U(xi0) Jw_i] (7 x 6).
+* Filter (11), exact ZOH as ``filter.VelocityFilter``: y[k+1] = a y[k] + b G dq[k] with
+  a = exp(-Lambda dt), b = (1 - a)/Lambda; output y_dot[k] = -Lambda y[k] + G dq[k].
+* Law (12) with the actuator sign (``control.coupling_torques``):
+  tau_i[k] = J_i^T (-k_i e_ij[k] - d_i Psi(xi0) y_dot_i[k]), with the pose error (10)
+  linearised, beta~_ij = (phi_i - phi_j)/2 (half the relative rotation vector), so
+  e_ij[k] = E (J_i dq_i[k] - J_j dq_j[k - delay_ji]),  E = diag(I3, I3/2).
+* Transport: the pose of site j reaches site i ``delay_ji`` samples after it was measured
+  (0: within the same sample, as ``experiment`` with no delay); the state holds the pose
+  history (6 joint angles per sample in flight).
+
+The sample's torque is computed from the positions read at its start and held for dt (no
+computation delay), as in ``experiment`` and the controller node.
+
+Entry points, all ROS-free (numpy and pinocchio only):
+
+    plant = ArmPlant.from_urdf(urdf, q, mjcf=None)                 # one arm at rest at q
+    cfg = LoopConfig(k_l, d_l, k_r, d_r, Lambda_l, Lambda_r, dt, delay_lr, delay_rl,
+                     plant_l, plant_r)
+    spectral_radius(cfg) -> float          # < 1: stable
+    margin(cfg) -> Margin                  # rho, stable, gain_scale, the dominant mode
+    package_plants(q_l=None, q_r=None)     # both PHANTOMs from the package's URDFs + MJCFs
+    critical_gain_scale(cfg), critical_damping(cfg), stability maps (``main``:
+    the ``stability_map`` executable).
+"""
+import argparse
+import json
+import math
+import sys
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from . import quaternion as quat
+from .defaults import PAPER_GAINS, PAPER_LAMBDA, SCENE, URDF
+from .filter import as_lambda
+from .phantom_model import JOINT_NAMES
+
+#: joints of the gimbal (indices in JOINT_NAMES)
+GIMBAL = (3, 4, 5)
+#: E of the linearised pose error: e = E [dp; phi], beta~ ~ phi / 2
+E_POSE = np.diag([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])
+#: MJCF robot file of each URDF of the package (the armature lives there only)
+MJCF_OF_URDF = {URDF['local']: 'phantom_premium_1_5.xml',
+                URDF['remote']: 'phantom_premium_1_5_high_force.xml'}
+
+
+# --- matrix exponential -----------------------------------------------------------------------
+_PADE13 = (64764752532480000., 32382376266240000., 7771770303897600., 1187353796428800.,
+           129060195264000., 10559470521600., 670442572800., 33522128640., 1323241920.,
+           40840800., 960960., 16380., 182., 1.)
+
+
+def expm(A):
+    """Matrix exponential exp(A) of a square real matrix (n, n).
+
+    Scaling and squaring with the [13/13] Pade approximant (Higham 2005, SIAM J. Matrix
+    Anal. Appl. 26(4), the method of scipy.linalg.expm): A is scaled by 2^-s so that its
+    1-norm is at most 5.37, the approximant evaluated, and the result squared s times.
+    Example: expm([[0, -t], [t, 0]]) = [[cos t, -sin t], [sin t, cos t]].
+    """
+    A = np.asarray(A, dtype=float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or not np.all(np.isfinite(A)):
+        raise ValueError(f'expm needs a finite square matrix, got shape {A.shape}')
+    n = A.shape[0]
+    norm = np.linalg.norm(A, 1)
+    s = max(0, int(math.ceil(math.log2(norm / 5.371920351148152)))) if norm > 0 else 0
+    A = A / (2.0 ** s)
+    b = _PADE13
+    I = np.eye(n)
+    A2 = A @ A
+    A4 = A2 @ A2
+    A6 = A4 @ A2
+    U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2) + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * I)
+    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * I
+    X = np.linalg.solve(V - U, V + U)
+    for _ in range(s):
+        X = X @ X
+    return X
+
+
+# --- one arm ----------------------------------------------------------------------------------
+def mjcf_armature(path, joint_names=JOINT_NAMES):
+    """Rotor inertia (``armature``) [kg m^2] of each named joint of an MJCF robot file, (n,).
+
+    Reads the joint's own attribute, else the nearest ``<default class>`` that sets it (the
+    joint's class and its parents, then the childclass of enclosing bodies), else 0.
+    """
+    root = ET.parse(path).getroot()
+    defaults = {}     # class -> (parent class, attributes of its <joint>)
+
+    def walk_defaults(node, parent):
+        for child in node.findall('default'):
+            name = child.get('class', 'main')
+            joint = child.find('joint')
+            defaults[name] = (parent, dict(joint.attrib) if joint is not None else {})
+            walk_defaults(child, name)
+    for top in root.findall('default'):
+        walk_defaults(top, None)
+
+    def from_class(name):
+        while name is not None and name in defaults:
+            parent, attrs = defaults[name]
+            if 'armature' in attrs:
+                return float(attrs['armature'])
+            name = parent
+        return None
+
+    found = {}
+
+    def walk_bodies(node, childclass):
+        for body in node.findall('body'):
+            cls = body.get('childclass', childclass)
+            for joint in body.findall('joint'):
+                value = joint.get('armature')
+                value = float(value) if value is not None else from_class(joint.get('class', cls))
+                found[joint.get('name')] = 0.0 if value is None else value
+            walk_bodies(body, cls)
+    for world in root.findall('worldbody'):
+        walk_bodies(world, None)
+    missing = [n for n in joint_names if n not in found]
+    if missing:
+        raise ValueError(f'{Path(path).name}: no joint {missing}')
+    return np.array([found[n] for n in joint_names])
+
+
+@dataclass(frozen=True)
+class ArmPlant:
+    """One arm at rest at q0, linearised: what the loop model needs of it.
+
+    M (n, n) joint inertia with armature [kg m^2]; D (n,) joint viscous damping [N m s/rad];
+    J (6, n) world-aligned Jacobian of ``ee`` (2); xi0 (4,) its orientation; q0 (n,) [rad].
+    """
+
+    M: np.ndarray
+    D: np.ndarray
+    J: np.ndarray
+    xi0: np.ndarray
+    q0: np.ndarray
+    p0: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @classmethod
+    def from_urdf(cls, urdf, q, mjcf=None, armature=None, damping=None, ee_frame='ee'):
+        """Linearise the arm of ``urdf`` at q (n,) [rad] (URDF angles).
+
+        Armature: ``armature`` (n,) if given, else read from ``mjcf`` (an MJCF robot file),
+        else from the package's MJCF twin of a package URDF, else zero. Damping: ``damping``
+        (n,) if given, else the URDF's ``<dynamics damping>``.
+        """
+        model = pin.buildModelFromUrdf(str(urdf))
+        data = model.createData()
+        q = np.asarray(q, dtype=float)
+        if q.shape != (model.nq,) or not np.all(np.isfinite(q)):
+            raise ValueError(f'q must be {model.nq} finite joint angles [rad], got {q!r}')
+        if armature is None:
+            if mjcf is None and Path(urdf).name in MJCF_OF_URDF:
+                from .resources import data_path
+                mjcf = data_path('models', MJCF_OF_URDF[Path(urdf).name])
+            armature = mjcf_armature(mjcf) if mjcf is not None else np.zeros(model.nq)
+        armature = np.asarray(armature, dtype=float)
+        M = pin.crba(model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T + np.diag(armature)
+        fid = model.getFrameId(ee_frame)
+        J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED).copy()
+        oMee = data.oMf[fid]
+        D = np.array(model.damping if damping is None else damping, dtype=float)
+        return cls(M=M, D=D, J=J, xi0=quat.from_matrix(oMee.rotation), q0=q.copy(),
+                   p0=oMee.translation.copy())
+
+    @property
+    def n(self):
+        return self.M.shape[0]
+
+    def with_damping(self, D):
+        """The same arm with joint damping D (n,) [N m s/rad]."""
+        return replace(self, D=np.asarray(D, dtype=float))
+
+    def G(self):
+        """Filter input map (7, n): [p; xi] - [p0; xi0] = G dq (first order)."""
+        return np.vstack((self.J[:3], 0.5 * quat.U(self.xi0) @ self.J[3:]))
+
+    def discretise(self, dt, substeps=None):
+        """(Phi, Gamma): x[k+1] = Phi x[k] + Gamma tau[k], x = [dq; dq'] (2n), tau held over dt.
+
+        ``substeps`` None: the exact zero-order hold of the continuous plant. An integer n:
+        MuJoCo's ``implicitfast`` step repeated n times at dt/n (velocity first, damping
+        implicit: v+ = v + h (M + h D)^-1 (tau - D v), q+ = q + h v+).
+        """
+        n = self.n
+        Minv = np.linalg.inv(self.M)
+        if substeps is None:
+            A = np.zeros((3 * n, 3 * n))
+            A[:n, n:2 * n] = np.eye(n)
+            A[n:2 * n, n:2 * n] = -Minv @ np.diag(self.D)
+            A[n:2 * n, 2 * n:] = Minv
+            F = expm(A * dt)
+            return F[:2 * n, :2 * n], F[:2 * n, 2 * n:]
+        h = dt / int(substeps)
+        W = np.linalg.inv(self.M + h * np.diag(self.D))
+        step = np.zeros((2 * n, 2 * n))
+        step[n:, n:] = np.eye(n) - h * W @ np.diag(self.D)
+        step[:n, :n] = np.eye(n)
+        step[:n, n:] = h * step[n:, n:]
+        gin = np.vstack((h * h * W, h * W))
+        Phi, Gam = np.eye(2 * n), np.zeros((2 * n, n))
+        for _ in range(int(substeps)):
+            Phi, Gam = step @ Phi, step @ Gam + gin
+        return Phi, Gam
+
+
+def package_plants(q_l=None, q_r=None, damping_l=None, damping_r=None):
+    """(plant_l, plant_r) of the package's two PHANTOMs (URDF + MJCF armature) at q_l, q_r.
+
+    Default configuration: both at the local arm's initial pose of the simulation
+    (``pd_teleop_sim.models.Q0['local']``), a common end-effector pose (the two devices share
+    their geometry up to the wrist point).
+    """
+    from .resources import data_path
+    if q_l is None or q_r is None:
+        from pd_teleop_sim.models import Q0
+        q_l = Q0['local'] if q_l is None else q_l
+        q_r = q_l if q_r is None else q_r
+    return (ArmPlant.from_urdf(data_path('urdf', URDF['local']), q_l, damping=damping_l),
+            ArmPlant.from_urdf(data_path('urdf', URDF['remote']), q_r, damping=damping_r))
+
+
+# --- the loop ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LoopConfig:
+    """The sampled two-site loop: gains of (12), filter rates (11), period, transport, arms.
+
+    k_* [N/m, N m], d_* [N s/m, N m s]; Lambda_* one value or 7 [1/s]; dt [s]; delay_lr:
+    samples from the local pose's measurement to its use at the remote site, delay_rl the
+    other way (round trip = (delay_lr + delay_rl) dt); plants: ``ArmPlant``; substeps: None
+    for the exact ZOH of the continuous plant, n for MuJoCo's integrator at dt/n.
+    """
+
+    k_l: float = PAPER_GAINS['local'][0]
+    d_l: float = PAPER_GAINS['local'][1]
+    k_r: float = PAPER_GAINS['remote'][0]
+    d_r: float = PAPER_GAINS['remote'][1]
+    Lambda_l: object = PAPER_LAMBDA
+    Lambda_r: object = PAPER_LAMBDA
+    dt: float = 1e-3
+    delay_lr: int = 0
+    delay_rl: int = 0
+    plant_l: ArmPlant = None
+    plant_r: ArmPlant = None
+    substeps: object = None
+
+    def scaled(self, s):
+        """The same loop with k and d of both sites multiplied by s."""
+        return replace(self, k_l=s * self.k_l, d_l=s * self.d_l, k_r=s * self.k_r, d_r=s * self.d_r)
+
+    def with_delay(self, delay_lr, delay_rl=None):
+        return replace(self, delay_lr=int(delay_lr),
+                       delay_rl=int(delay_lr if delay_rl is None else delay_rl))
+
+    def resolved(self):
+        """This config with the package's plants filled in where none is given."""
+        if self.plant_l is not None and self.plant_r is not None:
+            return self
+        pl, pr = package_plants()
+        return replace(self, plant_l=self.plant_l or pl, plant_r=self.plant_r or pr)
+
+
+def _check(cfg):
+    for name in ('k_l', 'd_l', 'k_r', 'd_r', 'dt'):
+        v = getattr(cfg, name)
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f'{name} must be finite and > 0, got {v}')
+    for name in ('delay_lr', 'delay_rl'):
+        v = getattr(cfg, name)
+        if int(v) != v or v < 0:
+            raise ValueError(f'{name} must be a whole number of samples >= 0, got {v}')
+    if cfg.plant_l is None or cfg.plant_r is None:
+        raise ValueError('LoopConfig needs plant_l and plant_r (ArmPlant; see package_plants)')
+
+
+_DISCRETE_CACHE = {}
+
+
+def _discrete(plant, dt, substeps):
+    key = (id(plant), float(dt), substeps)
+    hit = _DISCRETE_CACHE.get(key)
+    if hit is None or hit[0] is not plant:
+        hit = (plant, plant.discretise(dt, substeps))
+        if len(_DISCRETE_CACHE) > 64:
+            _DISCRETE_CACHE.clear()
+        _DISCRETE_CACHE[key] = hit
+    return hit[1]
+
+
+def transition_matrix(cfg):
+    """Closed-loop transition matrix A (N, N) of the linearised sampled loop, z[k+1] = A z[k].
+
+    State z = [dq_l, dq_l', dq_r, dq_r', y_l, y_r, local poses in flight (delay_lr x n),
+    remote poses in flight (delay_rl x n)]; see the module docstring for the model.
+    """
+    cfg = cfg.resolved()
+    _check(cfg)
+    P = (cfg.plant_l, cfg.plant_r)
+    n = (P[0].n, P[1].n)
+    delay = (int(cfg.delay_lr), int(cfg.delay_rl))   # delay of the pose *sent by* site 0, 1
+    k, d = (cfg.k_l, cfg.k_r), (cfg.d_l, cfg.d_r)
+    lam = (as_lambda(cfg.Lambda_l), as_lambda(cfg.Lambda_r))
+    # offsets
+    ox = (0, 2 * n[0])
+    oy = (2 * (n[0] + n[1]), 2 * (n[0] + n[1]) + 7)
+    ob0 = oy[1] + 7
+    ob = (ob0, ob0 + delay[0] * n[0])
+    N = ob[1] + delay[1] * n[1]
+    A = np.zeros((N, N))
+    for i in (0, 1):
+        j = 1 - i
+        Pi, Pj = P[i], P[j]
+        Phi, Gam = _discrete(Pi, cfg.dt, cfg.substeps)
+        Gi = Pi.G()
+        Psi = np.zeros((6, 7))
+        Psi[:3, :3] = np.eye(3)
+        Psi[3:, 3:] = 0.5 * quat.U(Pi.xi0).T
+        JT = Pi.J.T
+        # torque rows: tau_i = T z
+        T = np.zeros((n[i], N))
+        T[:, ox[i]:ox[i] + n[i]] = -JT @ (k[i] * E_POSE @ Pi.J + d[i] * Psi @ Gi)
+        T[:, oy[i]:oy[i] + 7] = d[i] * JT @ Psi @ np.diag(lam[i])
+        peer = k[i] * JT @ E_POSE @ Pj.J
+        if delay[j] == 0:
+            T[:, ox[j]:ox[j] + n[j]] += peer
+        else:
+            c = ob[j] + (delay[j] - 1) * n[j]
+            T[:, c:c + n[j]] += peer
+        rows = slice(ox[i], ox[i] + 2 * n[i])
+        A[rows, ox[i]:ox[i] + 2 * n[i]] += Phi
+        A[rows] += Gam @ T
+        # filter (11), exact ZOH
+        a = np.exp(-lam[i] * cfg.dt)
+        b = -np.expm1(-lam[i] * cfg.dt) / lam[i]
+        A[oy[i]:oy[i] + 7, oy[i]:oy[i] + 7] = np.diag(a)
+        A[oy[i]:oy[i] + 7, ox[i]:ox[i] + n[i]] = b[:, None] * Gi
+        # poses of site i in flight: slot 0 = dq_i[k], slot m = slot m-1
+        for m in range(delay[i]):
+            r = ob[i] + m * n[i]
+            src = ox[i] if m == 0 else ob[i] + (m - 1) * n[i]
+            A[r:r + n[i], src:src + n[i]] = np.eye(n[i])
+    return A
+
+
+@dataclass(frozen=True)
+class Mode:
+    """The least stable mode: |z| (the spectral radius), frequency [Hz], joints.
+
+    ``joints``: (site, joint name, share) of the mode's joint motion, largest first, the
+    shares of |dq| summing to 1 over both arms.
+    """
+
+    rho: float
+    frequency_hz: float
+    joints: tuple
+
+    def describe(self, top=3):
+        parts = ', '.join(f'{site} {name} {share:.0%}' for site, name, share in self.joints[:top])
+        return f'|z| = {self.rho:.4f} at {self.frequency_hz:.1f} Hz ({parts})'
+
+
+def equilibrium_basis(cfg):
+    """Orthonormal basis (N, n) of the loop's equilibria: the two arms at rest at a common pose.
+
+    Any common displacement is an equilibrium of (12) (e = 0, y_dot = 0): dq_l = a,
+    dq_r = J_r^-1 J_l a, zero velocities, the filters at their steady state y = G dq / Lambda,
+    every pose in flight equal to the arm's. A maps each such state to itself (n eigenvalues
+    exactly 1): the paper's result is convergence to *a* common pose, so stability is decided
+    by the other eigenvalues (``reduced_matrix``).
+    """
+    cfg = cfg.resolved()
+    P = (cfg.plant_l, cfg.plant_r)
+    n = (P[0].n, P[1].n)
+    if n[0] != 6 or n[1] != 6:
+        raise ValueError('the equilibrium set needs two 6-joint arms (square Jacobians)')
+    lam = (as_lambda(cfg.Lambda_l), as_lambda(cfg.Lambda_r))
+    dq_r = np.linalg.solve(P[1].J, P[0].J)          # dq_r per unit dq_l
+    A = transition_matrix(cfg)
+    N = A.shape[0]
+    B = np.zeros((N, 6))
+    ox, oy = (0, 2 * n[0]), (2 * (n[0] + n[1]), 2 * (n[0] + n[1]) + 7)
+    ob0 = oy[1] + 7
+    ob = (ob0, ob0 + int(cfg.delay_lr) * n[0])
+    delay = (int(cfg.delay_lr), int(cfg.delay_rl))
+    for i, dq in ((0, np.eye(6)), (1, dq_r)):
+        B[ox[i]:ox[i] + 6] = dq
+        B[oy[i]:oy[i] + 7] = (P[i].G() @ dq) / lam[i][:, None]
+        for m in range(delay[i]):
+            B[ob[i] + m * 6:ob[i] + (m + 1) * 6] = dq
+    Q, _ = np.linalg.qr(B)
+    return Q, A
+
+
+def reduced_matrix(cfg):
+    """The transition matrix on the quotient by the equilibrium set (N - n, N - n).
+
+    With Q (the equilibria, A Q = Q) and W its orthonormal complement, A in the basis [Q W] is
+    block triangular, so the eigenvalues of A are n ones and those of W^T A W.
+    """
+    Q, A = equilibrium_basis(cfg)
+    if not np.allclose(A @ Q, Q, atol=1e-9):
+        raise ArithmeticError('the common-pose states are not fixed points of the loop model')
+    full, _ = np.linalg.qr(np.hstack((Q, np.eye(A.shape[0]))))
+    W = full[:, Q.shape[1]:A.shape[0]]
+    return W.T @ A @ W
+
+
+def spectral_radius(cfg):
+    """Largest |eigenvalue| of the loop apart from its equilibria (``reduced_matrix``): < 1 is
+    a stable loop (every motion decays to a common pose at rest)."""
+    return float(np.max(np.abs(np.linalg.eigvals(reduced_matrix(cfg)))))
+
+
+def dominant_mode(cfg, names=JOINT_NAMES):
+    """The ``Mode`` of the eigenvalue of largest modulus (the one that decides stability)."""
+    cfg = cfg.resolved()
+    Q, A = equilibrium_basis(cfg)
+    full, _ = np.linalg.qr(np.hstack((Q, np.eye(A.shape[0]))))
+    W = full[:, Q.shape[1]:A.shape[0]]
+    w, V = np.linalg.eig(W.T @ A @ W)
+    i = int(np.argmax(np.abs(w)))
+    nl, nr = cfg.plant_l.n, cfg.plant_r.n
+    v = W @ V[:, i]     # a representative of the mode in the full state (up to equilibria)
+    amp = np.concatenate((np.abs(v[:nl]), np.abs(v[2 * nl:2 * nl + nr])))
+    amp = amp / amp.sum() if amp.sum() > 0 else amp
+    sites = [('local', names[j]) for j in range(nl)] + [('remote', names[j]) for j in range(nr)]
+    order = np.argsort(-amp)
+    joints = tuple((sites[j][0], sites[j][1], float(amp[j])) for j in order)
+    return Mode(rho=float(abs(w[i])), frequency_hz=float(abs(np.angle(w[i])) / (2 * np.pi * cfg.dt)),
+                joints=joints)
+
+
+def _bisect(stable, lo, hi, tol):
+    """Boundary of ``stable`` on [lo, hi] (stable(lo) != stable(hi)) to tolerance tol (relative)."""
+    s_lo = stable(lo)
+    while hi - lo > tol * max(abs(hi), 1e-12):
+        mid = 0.5 * (lo + hi)
+        if stable(mid) == s_lo:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def critical_gain_scale(cfg, s_max=64.0, tol=1e-3):
+    """Largest s such that k and d of both sites times s keep rho < 1 (inf up to s_max).
+
+    Below 1: the configured gains are unstable; the ratio is the gain margin. Only the
+    first crossing from s -> 0 upwards is sought (scales are tried on a doubling grid).
+    """
+    cfg = cfg.resolved()
+
+    def stable(s):
+        return spectral_radius(cfg.scaled(s)) < 1.0
+    lo = 1.0 / 64
+    if not stable(lo):
+        return 0.0
+    hi = lo
+    while stable(hi):
+        lo, hi = hi, 2 * hi
+        if hi > s_max:
+            return math.inf
+    return _bisect(stable, lo, hi, tol)
+
+
+def critical_damping(cfg, joints=GIMBAL, D_max=1.0, tol=1e-3):
+    """Smallest viscous damping [N m s/rad] of ``joints`` (both arms) that makes rho < 1.
+
+    0 if the loop is stable without damping on them, inf if D_max does not suffice.
+    """
+    cfg = cfg.resolved()
+
+    def with_D(value):
+        out = []
+        for p in (cfg.plant_l, cfg.plant_r):
+            D = p.D.copy()
+            D[list(joints)] = value
+            out.append(p.with_damping(D))
+        return replace(cfg, plant_l=out[0], plant_r=out[1])
+
+    def stable(value):
+        return spectral_radius(with_D(value)) < 1.0
+    if stable(0.0):
+        return 0.0
+    if not stable(D_max):
+        return math.inf
+    return _bisect(stable, 0.0, D_max, tol)
+
+
+@dataclass(frozen=True)
+class Margin:
+    """What ``margin`` predicts for a loop: rho, stable, critical gain scale, dominant mode."""
+
+    rho: float
+    stable: bool
+    gain_scale: float
+    mode: Mode
+
+    def as_dict(self):
+        return {'rho': self.rho, 'stable': self.stable, 'gain_scale': self.gain_scale,
+                'mode_hz': self.mode.frequency_hz,
+                'mode_joints': [list(j) for j in self.mode.joints[:4]]}
+
+
+def margin(cfg):
+    """The predicted margin of ``cfg``: ``Margin(rho, stable, gain_scale, mode)``.
+
+    ``gain_scale`` = ``critical_gain_scale(cfg)``: how much k and d may grow together before
+    the loop goes unstable (< 1: it already is; 2 = 6 dB of gain margin).
+    """
+    cfg = cfg.resolved()
+    mode = dominant_mode(cfg)
+    return Margin(rho=mode.rho, stable=mode.rho < 1.0, gain_scale=critical_gain_scale(cfg), mode=mode)
+
+
+def split_round_trip(rtt_samples):
+    """(delay_lr, delay_rl) of a round trip of ``rtt_samples`` samples: ceil and floor halves."""
+    rtt = int(rtt_samples)
+    if rtt < 0:
+        raise ValueError(f'round trip must be >= 0 samples, got {rtt_samples}')
+    return (rtt + 1) // 2, rtt // 2
+
+
+# --- maps and the executable ------------------------------------------------------------------
+def gain_delay_map(cfg, scales, rtts):
+    """rho[s, r] over gain scales (k and d times s) and round trips (samples)."""
+    cfg = cfg.resolved()
+    return np.array([[spectral_radius(cfg.scaled(s).with_delay(*split_round_trip(r)))
+                      for r in rtts] for s in scales])
+
+
+def lambda_delay_map(cfg, lambdas, rtts):
+    """rho[i, r] over filter rates Lambda (both sites, every channel) and round trips."""
+    cfg = cfg.resolved()
+    return np.array([[spectral_radius(replace(cfg, Lambda_l=lam, Lambda_r=lam)
+                                      .with_delay(*split_round_trip(r))) for r in rtts]
+                     for lam in lambdas])
+
+
+def report(cfg, rtts=(0, 1, 2, 3, 4, 5, 6, 8, 10)):
+    """Summary of one gain set: per round trip, rho, critical gain scale and dominant mode."""
+    cfg = cfg.resolved()
+    rows = []
+    for r in rtts:
+        c = cfg.with_delay(*split_round_trip(r))
+        m = margin(c)
+        rows.append({'rtt_samples': int(r), 'rtt_ms': r * cfg.dt * 1e3, **m.as_dict()})
+    return rows
+
+
+def main(argv=None):
+    """``stability_map``: maps and margins of the sampled loop; writes stability_map.json + figure."""
+    from .defaults import SHIPPED_GAINS, SHIPPED_LAMBDA
+    parser = argparse.ArgumentParser(prog='stability_map', description=main.__doc__)
+    parser.add_argument('--out', type=Path, default=Path('.'), help='output folder (default .)')
+    parser.add_argument('--max-rtt', type=int, default=10, help='largest round trip [samples]')
+    parser.add_argument('--quick', action='store_true', help='coarse maps (for a check)')
+    args, _ = parser.parse_known_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    plants = package_plants()
+    sets = {'paper': LoopConfig(*PAPER_GAINS['local'], *PAPER_GAINS['remote'], PAPER_LAMBDA,
+                                PAPER_LAMBDA, plant_l=plants[0], plant_r=plants[1]),
+            'shipped': LoopConfig(*SHIPPED_GAINS['local'], *SHIPPED_GAINS['remote'], SHIPPED_LAMBDA,
+                                  SHIPPED_LAMBDA, plant_l=plants[0], plant_r=plants[1])}
+    rtts = list(range(0, args.max_rtt + 1))
+    out = {'dt': 1e-3, 'configuration_q': plants[0].q0.tolist(), 'sets': {}}
+    for name, cfg in sets.items():
+        rep = report(cfg, rtts)
+        crit_D = critical_damping(cfg)
+        crit_D1 = critical_damping(cfg.with_delay(1, 1))
+        mujoco_half = spectral_radius(replace(cfg, substeps=2))
+        out['sets'][name] = {'gains': {'k_l': cfg.k_l, 'd_l': cfg.d_l, 'k_r': cfg.k_r, 'd_r': cfg.d_r,
+                                       'Lambda': cfg.Lambda_l},
+                             'by_round_trip': rep,
+                             'critical_gimbal_damping_no_delay': crit_D,
+                             'critical_gimbal_damping_rtt_2': crit_D1,
+                             'rho_mujoco_physics_dt_half': mujoco_half}
+        print(f'{name}: k_l={cfg.k_l:g} d_l={cfg.d_l:g} k_r={cfg.k_r:g} d_r={cfg.d_r:g} '
+              f'Lambda={cfg.Lambda_l:g}')
+        print(f'  critical gimbal damping: {crit_D * 1e3:.2f} mN m s/rad (no delay), '
+              f'{crit_D1 * 1e3:.2f} (round trip 2 samples); rho with MuJoCo at dt/2: {mujoco_half:.4f}')
+        for row in rep:
+            print(f"  rtt {row['rtt_ms']:4.0f} ms  rho {row['rho']:.4f}  gain scale "
+                  f"{row['gain_scale']:7.3f}  mode {row['mode_hz']:6.1f} Hz "
+                  f"{row['mode_joints'][0][0]} {row['mode_joints'][0][1]}", flush=True)
+    scales = np.geomspace(0.05, 4.0, 12 if args.quick else 36)
+    lambdas = np.geomspace(20.0, 4000.0, 10 if args.quick else 30)
+    base = sets['paper']
+    rho_g = gain_delay_map(base, scales, rtts)
+    rho_l = lambda_delay_map(base, lambdas, rtts)
+    rho_ls = lambda_delay_map(sets['shipped'], lambdas, rtts)
+    out['maps'] = {'round_trip_samples': rtts,
+                   'gain_scale': scales.tolist(), 'rho_gain_delay_paper': rho_g.tolist(),
+                   'Lambda': lambdas.tolist(), 'rho_lambda_delay_paper': rho_l.tolist(),
+                   'rho_lambda_delay_shipped': rho_ls.tolist()}
+    out['wall_seconds'] = time.perf_counter() - t0
+    (args.out / 'stability_map.json').write_text(json.dumps(out, indent=1) + '\n')
+    figure = _figure(out, args.out / 'stability_map.png', sets)
+    print(f'wrote {args.out / "stability_map.json"} and {figure}')
+    return 0
+
+
+def _figure(out, path, sets):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    m = out['maps']
+    rtt_ms = np.array(m['round_trip_samples']) * out['dt'] * 1e3
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5), constrained_layout=True)
+    panels = ((np.array(m['gain_scale']), np.array(m['rho_gain_delay_paper']),
+               'gain scale s (k, d of both sites x s; paper = 1)', 'paper gains scaled'),
+              (np.array(m['Lambda']), np.array(m['rho_lambda_delay_paper']), 'Lambda [1/s]',
+               'paper k, d; Lambda varied'),
+              (np.array(m['Lambda']), np.array(m['rho_lambda_delay_shipped']), 'Lambda [1/s]',
+               'shipped k, d; Lambda varied'))
+    for ax, (y, rho, ylabel, title) in zip(axes, panels):
+        im = ax.pcolormesh(rtt_ms, y, np.log10(rho.clip(1e-3)), shading='nearest',
+                           cmap='RdYlGn_r', vmin=-0.01, vmax=0.01)
+        ax.contour(rtt_ms, y, rho, levels=[1.0], colors='k', linewidths=1.5)
+        ax.set_yscale('log')
+        ax.set_xlabel('round-trip delay [ms] (1 kHz)')
+        ax.set_ylabel(ylabel)
+        ax.set_title(f'{title}: rho < 1 green')
+    axes[0].axhline(1.0, color='b', ls='--', lw=1, label='paper')
+    s_ship = sets['shipped'].k_l / sets['paper'].k_l
+    axes[0].axhline(s_ship, color='m', ls=':', lw=1, label='shipped k_l / paper k_l')
+    axes[0].legend(loc='upper right', fontsize=8)
+    axes[1].axhline(sets['paper'].Lambda_l, color='b', ls='--', lw=1)
+    axes[2].axhline(sets['shipped'].Lambda_l, color='m', ls=':', lw=1)
+    fig.colorbar(im, ax=axes, label='log10 rho (clipped at +-0.01)')
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+if __name__ == '__main__':
+    sys.exit(main())
