@@ -6,7 +6,18 @@ poses), then the controllers (12) couple the arms, a simulated human moves the l
 from 4 s to 22 s, and both are free until 25 s.
 
 Run as ``ros2 run pd_teleop experiment`` or ``python -m pd_teleop.experiment --out DIR``.
-Writes ``summary.json`` and the figures (Figs 5-9 of the paper, plus the energy V) to DIR.
+Writes ``summary.json`` and the figures (Figs 5-9 of the paper, plus the energy V and the
+gimbal torques) to DIR. ``--gains shipped`` runs the package's shipped gains instead.
+
+The plant is continuous: MuJoCo steps at ``PHYSICS_DT`` = dt/20 (``implicitfast``) under a
+torque held over each 1 ms servo sample, so the hold is the real device's zero-order hold.
+At dt/2 the integrator's substeps shorten the hold and hide the paper's gains' instability
+(``pd_teleop.stability``; docs/stability.md); halving PHYSICS_DT again changes no reported
+figure materially (test/test_experiment.py). The summary reports, for the gains run, what the
+linear analysis predicts (``predicted``) next to what the run did (``settled_*``).
+
+Transport: each way a delay in samples (``delay``, ``delay_rl``) or in milliseconds
+(``delay_ms``, ``delay_rl_ms``), jitter, loss, through two ``Link`` s (seeded).
 """
 import argparse
 import heapq
@@ -20,11 +31,16 @@ import numpy as np
 
 from . import quaternion as quat
 from .control import lyapunov_V
-from .defaults import PAPER_GAINS, PAPER_LAMBDA, ROLES, SCENE, URDF
+from .defaults import PAPER_GAINS, PAPER_LAMBDA, ROLES, SCENE, SHIPPED_GAINS, SHIPPED_LAMBDA, URDF
 from .kinematics import ArmKinematics
 from .resources import data_path
 from .site import SiteCore
 from pd_teleop_sim.models import Q0
+
+#: MuJoCo time step of the experiment [s]: dt/20 at 1 kHz, so the plant is continuous
+PHYSICS_DT = 5e-5
+#: samples after the coupling's start outside which the torque-limited fraction is counted [s]
+SETTLE = 0.5
 
 
 @dataclass
@@ -37,7 +53,7 @@ class ExperimentConfig:
     d_r: float = PAPER_GAINS['remote'][1]   #: remote damping gain
     Lambda: float = PAPER_LAMBDA  #: filter rates, both sites [1/s]
     dt: float = 1e-3         #: servo period [s]
-    physics_dt: float = 5e-4  #: MuJoCo time step [s] (dt must be a multiple)
+    physics_dt: float = PHYSICS_DT  #: MuJoCo time step [s] (dt must be a multiple)
     t_on: float = 1.5        #: controllers switched on at [s]
     t_end: float = 25.0      #: end of the run [s]
     engage_ramp: float = 0.0  #: coupling ramp at t_on [s] (0: the paper's step)
@@ -50,12 +66,39 @@ class ExperimentConfig:
     friction: bool = True    #: joint damping and Coulomb friction of the devices
     torque_limits: bool = True  #: the devices' torque limits (controller and actuators)
     gravity: str = 'urdf'    #: gravity compensation: 'urdf' (Pinocchio) or 'paper' (16)
-    delay: int = 0           #: transport delay of the pose exchange, each way [servo samples]
+    delay: int = 0           #: transport delay local -> remote (and back, unless delay_rl) [samples]
+    delay_rl: int = None     #: transport delay remote -> local [samples] (None: = delay)
+    delay_ms: float = None   #: delay local -> remote [ms]; overrides delay (rounded to samples)
+    delay_rl_ms: float = None  #: delay remote -> local [ms] (None: = delay_ms)
     jitter: int = 0          #: extra delay, uniform in 0..jitter [servo samples]
     loss: float = 0.0        #: probability that a pose is lost, each way
     seed: int = 0            #: of the link's random jitter and loss (deterministic runs)
+    #: extra keyword arguments of both ``SiteCore`` s (e.g. a mode of the site); {} = none
+    site_options: dict = field(default_factory=dict)
     q0_local: list = field(default_factory=lambda: list(Q0['local']))
     q0_remote: list = field(default_factory=lambda: list(Q0['remote']))
+
+    @classmethod
+    def shipped(cls, **kw):
+        """The experiment with the package's shipped gains (``defaults.SHIPPED_GAINS``)."""
+        gains = dict(k_l=SHIPPED_GAINS['local'][0], d_l=SHIPPED_GAINS['local'][1],
+                     k_r=SHIPPED_GAINS['remote'][0], d_r=SHIPPED_GAINS['remote'][1],
+                     Lambda=SHIPPED_LAMBDA)
+        gains.update(kw)
+        return cls(**gains)
+
+    def link_delays(self):
+        """(local -> remote, remote -> local) transport delays [servo samples]."""
+        if self.delay_ms is not None:
+            back = self.delay_ms if self.delay_rl_ms is None else self.delay_rl_ms
+            out = tuple(ms * 1e-3 / self.dt for ms in (self.delay_ms, back))
+            out = tuple(int(round(x)) for x in out)
+        else:
+            out = (self.delay, self.delay if self.delay_rl is None else self.delay_rl)
+        for name, v in zip(('local -> remote', 'remote -> local'), out):
+            if not (int(v) == v and v >= 0):
+                raise ValueError(f'delay {name} must be >= 0 samples, got {v}')
+        return int(out[0]), int(out[1])
 
 
 class Link:
@@ -101,7 +144,8 @@ def _site(role, cfg):
     k, d = (cfg.k_l, cfg.d_l) if role == 'local' else (cfg.k_r, cfg.d_r)
     tau_max = device.torque_limit if cfg.torque_limits else np.full(6, 1e6)
     core = SiteCore(device, kin, role, k, d, cfg.Lambda, cfg.dt, tau_max, gravity=cfg.gravity,
-                    enabled=False, engage_ramp=cfg.engage_ramp, peer_timeout=max(0.25, 10 * cfg.dt))
+                    enabled=False, engage_ramp=cfg.engage_ramp, peer_timeout=max(0.25, 10 * cfg.dt),
+                    **(cfg.site_options or {}))
     device.start()
     return device, core
 
@@ -119,12 +163,11 @@ def run(cfg=None, progress=None):
     ratio = cfg.dt / cfg.physics_dt
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         raise ValueError(f'dt={cfg.dt} must be a multiple of physics_dt={cfg.physics_dt}')
-    if cfg.delay < 0:
-        raise ValueError(f'delay must be >= 0 samples, got {cfg.delay}')
+    delay_lr, delay_rl = cfg.link_delays()
     dev_l, core_l = _site('local', cfg)
     dev_r, core_r = _site('remote', cfg)
     rng = np.random.default_rng(cfg.seed)
-    to_r, to_l = (Link(cfg.delay, cfg.jitter, cfg.loss, rng) for _ in ROLES)
+    to_r, to_l = (Link(d, cfg.jitter, cfg.loss, rng) for d in (delay_lr, delay_rl))
     if cfg.wall:
         dev_r.set_wall(True, cfg.wall_point, cfg.wall_normal)
 
@@ -237,14 +280,54 @@ def orientation_error(rec):
     return np.array([quat.angle(quat.disparity(a, b)) for a, b in zip(rec['xi_l'], rec['xi_r'])])
 
 
+def settled(rec):
+    """Coupled samples outside the first ``SETTLE`` seconds after the coupling started."""
+    c = rec['config']
+    return rec['coupled'] & (rec['t'] >= c['t_on'] + SETTLE - 1e-12)
+
+
+def last_second(rec):
+    """Mask of the run's last second (the arms free since the human let go, by default)."""
+    return rec['t'] >= rec['t'][-1] + rec['config']['dt'] - 1.0 - 1e-12
+
+
+#: gimbal coupling-torque spread above which a run counts as not quiet [N m]
+QUIET_TORQUE_STD = 5e-3
+
+
+def quiet(summary):
+    """The run's verdict 'stable' (True) or not: in its last second, fewer than 1 % of the
+    samples torque-limited and every gimbal torque's spread below ``QUIET_TORQUE_STD``."""
+    return bool(summary['last_second_saturated_fraction'] < 0.01
+                and max(summary['last_second_gimbal_torque_std_Nm']) < QUIET_TORQUE_STD)
+
+
+def predicted(cfg):
+    """The linear analysis of this run's loop (``stability.margin``) as a dict, or None when
+    the sites run an option the analysis does not model (``site_options``)."""
+    if cfg.get('site_options'):
+        return None
+    from . import stability
+    plants = stability.package_plants(q_l=cfg['q0_local'], q_r=cfg['q0_local'])
+    lr = ExperimentConfig(**{k: v for k, v in cfg.items()}).link_delays()
+    loop = stability.LoopConfig(cfg['k_l'], cfg['d_l'], cfg['k_r'], cfg['d_r'], cfg['Lambda'],
+                                cfg['Lambda'], cfg['dt'], lr[0], lr[1], plants[0], plants[1])
+    m = stability.margin(loop).as_dict()
+    m['mode'] = stability.dominant_mode(loop).describe()
+    return m
+
+
 def summarize(rec):
     cfg = rec['config']
+    ok = settled(rec)
+    last = last_second(rec)
+    gimbal = [float(rec[key][last][:, 3:].std(axis=0).max()) for key in ('tau_l', 'tau_r')]
     pos_err = np.linalg.norm(rec['p_l'] - rec['p_r'], axis=1)
     ori_err = orientation_error(rec)
     t = rec['t']
     human = (t >= cfg['human_t_on']) & (t < cfg['human_t_off']) if cfg['human'] else np.zeros_like(t, bool)
     qualifying = proof_conditions(rec)
-    return {
+    out = {
         'final_position_error_m': float(pos_err[-1]),
         'final_orientation_error_rad': float(ori_err[-1]),
         'max_position_error_m': float(pos_err[human].max()) if human.any() else None,
@@ -256,11 +339,22 @@ def summarize(rec):
         'V_at_coupling': float(rec['V'][rec['coupled']][0]) if rec['coupled'].any() else None,
         'V_final': float(rec['V'][-1]) if rec['coupled'].any() else None,
         'saturated_fraction': float(rec['saturated'].mean()),
+        'settled_saturated_fraction': float(rec['saturated'][ok].mean()) if ok.any() else None,
+        'last_second_saturated_fraction': float(rec['saturated'][last].mean()),
+        'last_second_gimbal_torque_std_Nm': gimbal,
+        'lost_poses': int(rec.get('lost_poses', 0)),
         'joint_limit_fraction': float(rec['at_limit'].mean()),
         'sim_seconds': float(t[-1] + cfg['dt']),
         'wall_seconds': float(rec['wall_seconds']),
         'config': cfg,
     }
+    out['stable'] = quiet(out)
+    out['predicted'] = predicted(cfg)
+    return out
+
+
+def _percent(x):
+    return 'n/a' if x is None else f'{x:.2%}'
 
 
 def print_table(summary, stream=None):
@@ -278,6 +372,11 @@ def print_table(summary, stream=None):
             ('  ... samples under the proof\'s conditions',
              f"{checked} ({summary['lyapunov_fraction']:.1%})" if checked is not None else 'n/a', ''),
             ('  ... including torque-limited steps', summary['lyapunov_max_increase_with_saturation'], 'J'),
+            ('torque-limited, coupled, after 0.5 s', _percent(summary.get('settled_saturated_fraction')), ''),
+            ('torque-limited in the last second', _percent(summary.get('last_second_saturated_fraction')), ''),
+            ('gimbal torque spread, last second', ' / '.join(f'{v * 1e3:.3g}' for v in
+             summary.get('last_second_gimbal_torque_std_Nm', [])) or 'n/a', 'mN m (local / remote)'),
+            ('quiet at the end (stable)', str(summary.get('stable')), ''),
             ('V at coupling -> final', f"{summary['V_at_coupling']:.4g} -> {summary['V_final']:.4g}"
              if summary['V_at_coupling'] is not None else 'not coupled', 'J'),
             ('simulated / wall time', f"{summary['sim_seconds']:.1f} / {summary['wall_seconds']:.1f}", 's')]
@@ -285,6 +384,34 @@ def print_table(summary, stream=None):
         v = f'{value:.4g}' if isinstance(value, float) else value
         unit = '' if value == 'no human phase' else unit
         print(f'  {name:<36} {v:>18} {unit}', file=stream)
+    p = summary.get('predicted')
+    if p is not None:
+        verdict = 'stable' if p['stable'] else 'UNSTABLE'
+        print(f"  predicted by the linear analysis: {verdict}, rho = {p['rho']:.4f}, critical gain "
+              f"scale {p['gain_scale']:.3g}; least stable mode {p['mode']}", file=stream)
+
+
+def gimbal_torque_figure(rec, path):
+    """Figure of the gimbal joint torques of both sites against time, the limits dashed."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    from .phantom_model import JOINT_NAMES
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, constrained_layout=True)
+    c = rec['config']
+    for ax, key, site in zip(axes, ('tau_l', 'tau_r'), ROLES):
+        for j in (3, 4, 5):
+            ax.plot(rec['t'], rec[key][:, j] * 1e3, lw=0.6, label=JOINT_NAMES[j])
+        ax.set_ylabel(f'{site} torque [mN m]')
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc='upper right', fontsize=8, ncol=3)
+    axes[1].set_xlabel('t [s]')
+    axes[0].set_title(f"gimbal torques: k_l={c['k_l']:g}, d_l={c['d_l']:g}, k_r={c['k_r']:g}, "
+                      f"d_r={c['d_r']:g}, Lambda={c['Lambda']:g}, delays {ExperimentConfig(**c).link_delays()} "
+                      f"samples, physics_dt={c['physics_dt'] * 1e3:g} ms")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def main(argv=None):
@@ -297,11 +424,23 @@ def main(argv=None):
     parser.add_argument('--no-human', action='store_true', help='no simulated human')
     parser.add_argument('--no-friction', action='store_true', help='frictionless devices')
     parser.add_argument('--t-end', type=float, default=25.0, help='duration [s] (default 25)')
+    parser.add_argument('--gains', choices=('paper', 'shipped'), default='paper',
+                        help="the paper's gains (the replication, default) or the shipped ones")
     parser.add_argument('--delay', type=int, default=0,
-                        help='transport delay of the pose exchange [servo samples] (default 0)')
+                        help='transport delay of the pose exchange, each way [servo samples] (default 0)')
+    parser.add_argument('--delay-ms', type=float, default=None,
+                        help='transport delay each way [ms] (overrides --delay; rounded to samples)')
+    parser.add_argument('--jitter', type=int, default=0, help='extra delay, uniform 0..J samples')
+    parser.add_argument('--loss', type=float, default=0.0, help='probability a pose is lost, each way')
+    parser.add_argument('--seed', type=int, default=0, help='seed of jitter and loss')
+    parser.add_argument('--physics-dt', type=float, default=PHYSICS_DT,
+                        help=f'MuJoCo time step [s] (default {PHYSICS_DT:g}: a continuous plant)')
     args, _ = parser.parse_known_args(argv)  # ignore --ros-args when started by ros2 run
-    cfg = ExperimentConfig(gravity=args.gravity, wall=args.wall, human=not args.no_human,
-                           friction=not args.no_friction, t_end=args.t_end, delay=args.delay)
+    make = ExperimentConfig.shipped if args.gains == 'shipped' else ExperimentConfig
+    cfg = make(gravity=args.gravity, wall=args.wall, human=not args.no_human,
+               friction=not args.no_friction, t_end=args.t_end, delay=args.delay,
+               delay_ms=args.delay_ms, jitter=args.jitter, loss=args.loss, seed=args.seed,
+               physics_dt=args.physics_dt)
     out = args.out or Path('runs') / time.strftime('experiment-%Y%m%d-%H%M%S')
     out.mkdir(parents=True, exist_ok=True)
     print(f'experiment: {cfg.t_end:.0f} s of simulated teleoperation at {1 / cfg.dt:.0f} Hz '
@@ -315,7 +454,7 @@ def main(argv=None):
     summary = summarize(rec)
     (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
     from .figures import experiment_figures
-    figures = experiment_figures(rec, out)
+    figures = experiment_figures(rec, out) + [gimbal_torque_figure(rec, out / 'gimbal_torques.png')]
     print_table(summary)
     print(f'wrote {out / "summary.json"} and {len(figures)} figures to {out}/')
     return 0
