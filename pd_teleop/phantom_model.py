@@ -11,14 +11,29 @@ of the third row), so (16) gives serial-chain torques evaluated at device angles
 vertical plane of the arm (q4 = 0) rows 1-3 equal the URDF's gravity exactly but for the
 small masses the table does not list (the 1 g gimbal rings of the URDF); rows 4-5 are an
 approximation of the gimbal terms (row 5 uses cos q3 cos q5 where the exact term is
-cos(q3 + q5)), and rows 1-3 ignore the gimbal yaw q4 (the stylus mass leaves the arm's
-plane when q4 != 0). The differences are bounded by m3 lc3 g (about 0.09 N m).
+cos(q3 + q5)), and rows 2-3 ignore the gimbal yaw q4 (the stylus mass leaves the arm's
+plane when q4 != 0).
+
+Row 4, a correction. The exact yaw gravity of the stylus (mass m3, COM lc3 along it) is
+-g m3 lc3 sin q3 cos q5 sin q4 (the potential m3 g lc3 (cos q4 cos q5 sin q3 + sin q5 cos q3));
+(16) prints +g m3 lc3 sin(q3 + q5) sin q4, the opposite sign, so compensating with it as
+printed *adds* to the yaw gravity torque instead of cancelling it. Our yaw convention is not
+the cause: row 4 is odd in q4, so reversing the yaw axis (q4 -> -q4, tau4 -> -tau4) leaves it
+unchanged, and rows 3 and 5, which agree with the URDF, fix the stylus direction. The sign is
+(16)'s: ``gravity_eq16`` applies ``ROW4_SIGN`` = -1 (``as_printed=True`` gives the paper's
+row). Over the joint ranges (20000 uniform samples, ``test/test_phantom.py``), (16) so
+corrected differs from the URDF gravity by at most 0.16 / 0.16 / 0.088 / 0.088 N m on rows
+2 / 3 / 4 / 5 for the local device (0.11 / 0.11 / 0.062 / 0.061 N m for the remote): rows
+2-3 up to about 1.8 m3 lc3 g (the ignored q4), rows 4-5 up to m3 lc3 g (0.088 N m local,
+0.062 N m remote). As printed, row 4 differs by up to 2 m3 lc3 g (0.176 N m).
 """
 from dataclasses import dataclass
 
 import numpy as np
 
 G = 9.81  #: gravity constant [m/s^2]
+#: sign applied to row 4 of (16): its printed sign is the opposite of the yaw gravity (docstring)
+ROW4_SIGN = -1.0
 
 #: Joint names of the URDF/MJCF models, in order (URDF joints, MJCF joints and actuators).
 JOINT_NAMES = ('waist', 'shoulder', 'elbow', 'gimbal_yaw', 'gimbal_pitch', 'gimbal_roll')
@@ -100,20 +115,25 @@ TABLE_I_REMOTE = GravityParameters(m1=0.026, m2=0.01, m3=0.09, l1=0.21, l2=0.21,
                                    lc1=0.105, lc2=0.21, lc3=0.07)
 
 
-def gravity_eq16(q_device, P, g=G):
-    """Gravity torques (16) [N m], shape (6,), at device angles q_device (6,) [rad]."""
+def gravity_eq16(q_device, P, g=G, as_printed=False):
+    """Gravity torques (16) [N m], shape (6,), at device angles q_device (6,) [rad].
+
+    Row 4 with its sign corrected (``ROW4_SIGN``, module docstring) unless ``as_printed``.
+    """
     q1, q2, q3, q4, q5, q6 = np.asarray(q_device, dtype=float)
+    row4 = 1.0 if as_printed else ROW4_SIGN
     return g * np.array([
         0.0,
         (P.m1 * P.lc1 + P.m2 * P.l1 + P.m3 * P.l1) * np.cos(q2)
         + (P.m2 * P.lc2 + P.m3 * P.l2) * np.sin(q3) + P.m3 * P.l3 * np.cos(q3 + q5),
         (P.m2 * P.l2 + P.m3 * P.l2) * np.sin(q3) + P.m3 * P.lc3 * np.cos(q3 + q5),
-        P.m3 * P.lc3 * np.sin(q3 + q5) * np.sin(q4),
+        row4 * P.m3 * P.lc3 * np.sin(q3 + q5) * np.sin(q4),
         P.m3 * P.lc3 * np.cos(q3) * np.cos(q5),
         0.0,
     ])
 
 
-def gravity_eq16_urdf(q_urdf, P, g=G):
-    """(16) evaluated at URDF joint angles q_urdf (6,) (relative elbow) [N m]."""
-    return gravity_eq16(urdf_to_device(q_urdf), P, g)
+def gravity_eq16_urdf(q_urdf, P, g=G, as_printed=False):
+    """(16) evaluated at URDF joint angles q_urdf (6,) (relative elbow) [N m]; row 4 corrected
+    unless ``as_printed``."""
+    return gravity_eq16(urdf_to_device(q_urdf), P, g, as_printed)

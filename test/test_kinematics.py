@@ -125,3 +125,37 @@ def test_missing_urdf_and_frame(tmp_path):
         ArmKinematics(tmp_path / 'nope.urdf')
     with pytest.raises(ValueError, match='no frame'):
         ArmKinematics(data_path('urdf', URDFS['local']), ee_frame='no_such_frame')
+
+
+def test_eq16_row4_is_corrected_to_cancel_the_yaw_gravity(arm, site, rng):
+    """Row 4 as printed has the sign opposite to the URDF's yaw gravity; corrected, it agrees
+    in sign wherever the yaw gravity is not small, and the error is at most m3 lc3 g."""
+    P = TABLE[site]
+    bound = P.m3 * P.lc3 * 9.81
+    agree = disagree_printed = 0
+    for _ in range(200):
+        q = random_q(arm, rng)
+        exact = arm.gravity(q)[3]
+        if abs(exact) < 0.2 * bound:
+            continue
+        agree += np.sign(gravity_eq16_urdf(q, P)[3]) == np.sign(exact)
+        disagree_printed += np.sign(gravity_eq16_urdf(q, P, as_printed=True)[3]) != np.sign(exact)
+    assert agree > 20 and disagree_printed == agree
+    # Hand value: q3 (absolute) = 0.3, q4 = 0.5, q5 = 0.3: exact -g m3 lc3 sin q3 cos q5 sin q4.
+    q = np.array([0.0, 0.2, 0.1, 0.5, 0.3, 0.0])
+    assert_allclose(arm.gravity(q)[3], -9.81 * P.m3 * P.lc3 * np.sin(0.3) * np.cos(0.3) * np.sin(0.5),
+                    rtol=1e-9)
+    assert gravity_eq16_urdf(q, P)[3] == -gravity_eq16_urdf(q, P, as_printed=True)[3] < 0
+
+
+def test_eq16_bounds_over_the_joint_ranges(arm, site):
+    """The bounds the phantom_model docstring states: rows 2-3 within 1.85 m3 lc3 g, rows 4-5
+    (row 4 corrected) within m3 lc3 g, row 4 as printed up to 2 m3 lc3 g."""
+    P = TABLE[site]
+    m = P.m3 * P.lc3 * 9.81
+    Q = np.random.default_rng(1).uniform(arm.lower, arm.upper, (3000, 6))
+    diff = np.array([np.abs(gravity_eq16_urdf(q, P) - arm.gravity(q)) for q in Q]).max(axis=0)
+    printed = max(abs(gravity_eq16_urdf(q, P, as_printed=True)[3] - arm.gravity(q)[3]) for q in Q)
+    assert np.all(diff[1:3] <= 1.85 * m) and np.all(diff[1:3] > 1.5 * m)
+    assert np.all(diff[3:5] <= m * (1 + 1e-6)) and max(diff[0], diff[5]) < 1e-12
+    assert 1.8 * m < printed <= 2.0 * m * (1 + 1e-6)

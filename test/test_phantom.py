@@ -98,7 +98,12 @@ def test_units_conventions_and_clamping(double, libhd):
     np.testing.assert_allclose(applied(double), 1e3 * np.array([0.01, 0.3, 0.2, 0.01, 0.02, 0.005]))
     tau['now'] = 100 * np.array([1.0, 2.0, 1.0, 1.0, 1.0, 1.0])
     frames(double)
-    np.testing.assert_allclose(applied(double), 1e3 * LIMITS)            # clamped
+    # scaled on the device joints, keeping the direction (device torque 100 * (1, 1, 1, 1, 1, 1)):
+    # the tightest joint sets the scale, every joint gets the same fraction
+    dev_tau = 100 * np.ones(6)
+    s = np.min(LIMITS / dev_tau)
+    np.testing.assert_allclose(applied(double), 1e3 * s * dev_tau)
+    assert np.all(applied(double) <= 1e3 * LIMITS * (1 + 1e-12))
     assert double.hdDoubleNonzeroWithoutForce(0) == 0                   # output only once valid
     loop.stop()
     np.testing.assert_array_equal(applied(double), np.zeros(6))          # zero on stop
@@ -193,3 +198,21 @@ def test_only_1khz(double, libhd):
     with pytest.raises(ValueError, match='1 kHz'):
         dev.servo_loop(2e-3, lambda n, t: None)
     dev.stop()
+
+
+def test_device_torque_is_scaled_keeping_its_direction():
+    from pd_teleop.devices.openhaptics import scale_to_limits
+    from pd_teleop.phantom_model import urdf_to_device_torque
+    limit = np.array([1.72, 1.44, 1.44, 0.188, 0.188, 0.048])
+    np.testing.assert_allclose(scale_to_limits([0.3, 0.1], np.array([0.15, 1.0])), [0.15, 0.05])
+    # Within the model-joint limits, the conversion can push the shoulder beyond its own limit
+    # (tau_dev[1] = tau[1] - tau[2]); scaling keeps the direction a clip would change.
+    tau = np.array([0.2, 1.3, -1.2, 0.05, -0.02, 0.01])
+    dev = urdf_to_device_torque(tau)
+    out = scale_to_limits(dev, limit)
+    assert np.all(np.abs(out) <= limit * (1 + 1e-12)) and abs(out[1]) == pytest.approx(limit[1])
+    np.testing.assert_allclose(out / np.linalg.norm(out), dev / np.linalg.norm(dev))
+    clipped = np.clip(dev, -limit, limit)
+    assert not np.allclose(clipped / np.linalg.norm(clipped), dev / np.linalg.norm(dev))
+    inside = np.array([0.1, 0.2, 0.1, 0.0, 0.01, -0.01])
+    np.testing.assert_array_equal(scale_to_limits(inside, limit), inside)

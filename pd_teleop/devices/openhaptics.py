@@ -14,8 +14,10 @@ in mm at indices 12-14, in the HD frame (world = ``R_WORLD_FROM_HD`` HD).
 
 Safety, all inside the callback:
 * force output is enabled only after the first valid reading (finite angles);
-* torques are clamped to ``torque_limit`` per joint (the API subset used has no per-joint
-  limit query; the limits are the URDF's effort limits of the device);
+* the device-joint torque is scaled, keeping its direction, so every joint stays within
+  ``torque_limit`` (``scale_to_limits``; the API subset used has no per-joint limit query;
+  the limits are the URDF's effort limits of the device). Clipping each joint after the
+  conversion to device joints would change the direction that ``limit_torques`` kept;
 * zero torque when the tick did not write a torque in this frame (a stale command), when
   it raised, when ``hdGetError`` reports an error after a frame (the device is then
   latched faulted: force output off, ``read_positions`` raises ``DeviceError`` with the
@@ -36,6 +38,19 @@ MAX_BAD_FRAMES = 10      #: consecutive frames without valid angles that latch a
 #: hdGetError codes that latch the device faulted: force errors (0x02xx: warm motors, max
 #: force or velocity exceeded) and device/communication errors (0x03xx)
 LATCHING = frozenset(range(0x0200, 0x0400))
+
+
+def scale_to_limits(tau, limit):
+    """tau (n,) scaled by the largest s in (0, 1] with |s tau_j| <= limit_j on every joint.
+
+    Keeps the torque's direction (a per-joint clip would not). Example: tau (0.3, 0.1),
+    limit (0.15, 1.0) -> (0.15, 0.05).
+    """
+    tau = np.asarray(tau, dtype=float)
+    over = np.abs(tau) > limit
+    if not over.any():
+        return tau
+    return tau * float(np.min(limit[over] / np.abs(tau[over])))
 _schedulers = {'running': 0}  # users of this process's HD scheduler (one per process)
 
 
@@ -154,7 +169,7 @@ class PhantomDevice(Device):
             tau = np.zeros(6)
             if (failure is None and self._tau is not None and self.fault is None and self._force_on
                     and self._q is not None):
-                tau = np.clip(urdf_to_device_torque(self._tau), -self.torque_limit, self.torque_limit)
+                tau = scale_to_limits(urdf_to_device_torque(self._tau), self.torque_limit)
             self._send(tau)
         finally:
             lib.hdEndFrame(h)
