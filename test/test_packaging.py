@@ -88,12 +88,17 @@ def test_package_xml_declares_run_and_test_dependencies():
 
 
 def test_config_files_hold_the_papers_gains():
-    cfg = ExperimentConfig()
-    for site, (k, d) in (('local', (cfg.k_l, cfg.d_l)), ('remote', (cfg.k_r, cfg.d_r))):
+    """config/*.yaml hold the shipped gains of defaults.py (the controller's defaults too)."""
+    from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA
+    from pd_teleop.nodes.controller import live_rows
+    for site in ('local', 'remote'):
+        k, d = SHIPPED_GAINS[site]
         params = yaml.safe_load((ROOT / 'config' / f'{site}.yaml').read_text())
         p = params[f'/{site}/controller']['ros__parameters']
         assert (p['role'], p['k'], p['d']) == (site, k, d)
-        assert p['Lambda'] == [cfg.Lambda] * 7
+        assert p['Lambda'] == [SHIPPED_LAMBDA] * 7
+        rows = {r.name: r.default for r in live_rows(site, [1.0] * 6)}
+        assert (rows['k'], rows['d'], rows['Lambda']) == (k, d, [SHIPPED_LAMBDA] * 7)
 
 
 def test_readme_documents_every_node_parameter_topic_and_service():

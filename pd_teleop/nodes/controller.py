@@ -35,7 +35,7 @@ from std_srvs.srv import SetBool
 
 from pd_teleop import quaternion as quat
 from pd_teleop.control import check_gain
-from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, URDF, peer_of
+from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA, URDF, peer_of
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.resources import data_path
 from pd_teleop.ros.backends import DEVICES, open_device
@@ -71,13 +71,13 @@ def structural_rows(role):
 
 def live_rows(role, effort_limit):
     """Changeable at run time (ros2 param set); applied at the next servo sample."""
-    k, d = PAPER_GAINS[role]
+    k, d = SHIPPED_GAINS[role]
     return [
         Param('k', k, 'stiffness gain k_i of (12), > 0', 'N/m, N m', lo=0.0, hi=1e4,
               check=lambda v: check_gain('k', v)),
         Param('d', d, 'damping gain d_i of (12), > 0', 'N s/m, N m s', lo=0.0, hi=1e4,
               check=lambda v: check_gain('d', v)),
-        Param('Lambda', [PAPER_LAMBDA] * 7, 'filter (11) rates: 7 values [p; xi] or one for all',
+        Param('Lambda', [SHIPPED_LAMBDA] * 7, 'filter (11) rates: 7 values [p; xi] or one for all',
               '1/s', dynamic=True, check=check_lambda),
         Param('tau_max', [float(x) for x in effort_limit], 'joint torque limits, at most the '
               "URDF's effort limits", 'N m',

@@ -30,7 +30,7 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import SetBool
 
-from pd_teleop.experiment import ExperimentConfig, print_table
+from pd_teleop.experiment import PHYSICS_DT, ExperimentConfig, print_table
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.startup import handle_signals
@@ -57,7 +57,8 @@ def start_site(role, out):
     """Start one controller process, disengaged; its output goes to out/<role>.log."""
     return start('pd_teleop.nodes.controller',
                  ['--ros-args', '-r', f'__ns:=/{role}', '--params-file',
-                  str(data_path('config', f'{role}.yaml')), '-p', 'enabled:=false'],
+                  str(data_path('config', f'{role}.yaml')), '-p', 'enabled:=false',
+                  '-p', f'physics_dt:={PHYSICS_DT!r}'],   # a continuous plant, as experiment's
                  out / f'{role}.log')
 
 
