@@ -37,6 +37,7 @@ setup(
             'plot_session = pd_teleop.plot_session:main',
             'experiment = pd_teleop.experiment:main',
             'stability_map = pd_teleop.stability:main',
+            'sweep = pd_teleop.sweep:main',
         ],
     },
 )

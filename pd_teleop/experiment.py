@@ -312,9 +312,11 @@ def predicted(cfg):
     lr = ExperimentConfig(**{k: v for k, v in cfg.items()}).link_delays()
     loop = stability.LoopConfig(cfg['k_l'], cfg['d_l'], cfg['k_r'], cfg['d_r'], cfg['Lambda'],
                                 cfg['Lambda'], cfg['dt'], lr[0], lr[1], plants[0], plants[1])
-    m = stability.margin(loop).as_dict()
-    m['mode'] = stability.dominant_mode(loop).describe()
-    return m
+    mode = stability.dominant_mode(loop)
+    # the critical gain scale (a bisection) only where the pose history is short
+    scale = stability.critical_gain_scale(loop) if sum(lr) <= 10 else None
+    return {'rho': mode.rho, 'stable': mode.rho < 1.0, 'gain_scale': scale,
+            'mode': mode.describe()}
 
 
 def summarize(rec):
@@ -387,8 +389,9 @@ def print_table(summary, stream=None):
     p = summary.get('predicted')
     if p is not None:
         verdict = 'stable' if p['stable'] else 'UNSTABLE'
+        scale = 'n/a' if p['gain_scale'] is None else f"{p['gain_scale']:.3g}"
         print(f"  predicted by the linear analysis: {verdict}, rho = {p['rho']:.4f}, critical gain "
-              f"scale {p['gain_scale']:.3g}; least stable mode {p['mode']}", file=stream)
+              f"scale {scale}; least stable mode {p['mode']}", file=stream)
 
 
 def gimbal_torque_figure(rec, path):
