@@ -1,0 +1,133 @@
+"""The linear analysis of the sampled, delayed loop (pd_teleop.stability), checked against
+closed forms, MuJoCo and nonlinear ``experiment`` runs on both sides of its boundary."""
+from dataclasses import replace
+
+import mujoco
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from pd_teleop import experiment as ex
+from pd_teleop import stability as st
+from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA
+from pd_teleop_sim.models import model_path
+
+
+@pytest.fixture(scope='module')
+def plants():
+    return st.package_plants()
+
+
+@pytest.fixture(scope='module')
+def paper(plants):
+    return st.LoopConfig(plant_l=plants[0], plant_r=plants[1])
+
+
+@pytest.fixture(scope='module')
+def shipped(plants):
+    return st.LoopConfig(*SHIPPED_GAINS['local'], *SHIPPED_GAINS['remote'], SHIPPED_LAMBDA,
+                         SHIPPED_LAMBDA, plant_l=plants[0], plant_r=plants[1])
+
+
+def test_expm_matches_closed_forms():
+    t = 0.7
+    assert_allclose(st.expm([[0, -t], [t, 0]]), [[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]],
+                    atol=1e-14)
+    assert_allclose(st.expm(np.diag([-30.0, 2.0, 0.0])), np.diag(np.exp([-30.0, 2.0, 0.0])), rtol=1e-13)
+    N = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]]) * 40.0   # nilpotent, large norm
+    assert_allclose(st.expm(N), np.eye(3) + N + N @ N / 2, rtol=1e-12)
+    A = np.random.default_rng(0).normal(size=(6, 6))
+    assert_allclose(st.expm(A) @ st.expm(-A), np.eye(6), atol=1e-10)
+
+
+def test_plant_matches_mujoco_mass_matrix_and_damping(plants):
+    """The linear plant is MuJoCo's: mass matrix with armature, joint damping."""
+    for plant, scene in zip(plants, ('scene_local.xml', 'scene_remote.xml')):
+        m = mujoco.MjModel.from_xml_path(str(model_path(scene)))
+        d = mujoco.MjData(m)
+        d.qpos[:] = plant.q0
+        mujoco.mj_forward(m, d)
+        M = np.zeros((6, 6))
+        mujoco.mj_fullM(m, d, M)
+        assert_allclose(plant.M, M, rtol=1e-9, atol=1e-12)
+        assert_allclose(plant.D, m.dof_damping)
+        assert_allclose(st.mjcf_armature(model_path(scene.replace('scene_', '')
+                        .replace('local', 'phantom_premium_1_5')
+                        .replace('remote', 'phantom_premium_1_5_high_force'))), m.dof_armature)
+
+
+def test_zoh_is_the_limit_of_mujoco_substeps(paper):
+    p = paper.plant_l
+    Phi, Gam = p.discretise(1e-3)
+    errs = []
+    for n in (20, 40):
+        P2, G2 = p.discretise(1e-3, substeps=n)
+        errs.append(np.abs(P2 - Phi).max() + np.abs(G2 - Gam).max() / np.abs(Gam).max())
+    assert errs[1] < 0.6 * errs[0]           # first order in the substep
+
+
+def test_common_pose_is_an_equilibrium_and_is_factored_out(paper):
+    cfg = paper.with_delay(2, 1)
+    Q, A = st.equilibrium_basis(cfg)
+    assert_allclose(A @ Q, Q, atol=1e-10)
+    full = np.sort(np.abs(np.linalg.eigvals(A)))[::-1]
+    reduced = np.sort(np.abs(np.linalg.eigvals(st.reduced_matrix(cfg))))[::-1]
+    assert full.size - reduced.size == 6
+    assert st.spectral_radius(cfg) == pytest.approx(reduced[0])
+
+
+def test_papers_gains_relative_roll_mode_unstable_on_exact_zoh_stable_at_mujoco_half_step(paper):
+    mode = st.dominant_mode(paper)
+    assert mode.rho > 1.01 and 80 < mode.frequency_hz < 110
+    top = {(site, name) for site, name, _ in mode.joints[:2]}
+    assert top == {('local', 'gimbal_roll'), ('remote', 'gimbal_roll')}
+    assert st.spectral_radius(replace(paper, substeps=2)) < 1.0   # what hid it at dt/2
+    assert st.spectral_radius(replace(paper, substeps=20)) > 1.0
+    # the issue's independent estimate: about 8 mN m s/rad of gimbal damping needed
+    assert 0.006 < st.critical_damping(paper) < 0.010
+    # delay makes it worse; no gain scale >= 1 is stable
+    for rtt in (2, 4):
+        assert st.critical_gain_scale(paper.with_delay(*st.split_round_trip(rtt))) < 0.5
+
+
+def test_shipped_gains_stable_with_margin_up_to_4ms_round_trip(shipped):
+    for rtt in range(0, 5):
+        cfg = shipped.with_delay(*st.split_round_trip(rtt))
+        m = st.margin(cfg)
+        assert m.stable and m.gain_scale >= 2.0, (rtt, m)
+
+
+def predicted_and_measured(cfg_loop, **kw):
+    rho = st.spectral_radius(cfg_loop)
+    rec = ex.run(ex.ExperimentConfig(human=False, t_end=3.5, **kw))
+    return rho, ex.summarize(rec)
+
+
+@pytest.mark.parametrize('scale, rtt', [(0.45, 0), (0.8, 0), (0.25, 2), (0.45, 2)])
+def test_boundary_agrees_with_nonlinear_runs(paper, scale, rtt):
+    """On both sides of the predicted boundary (gain scale of the paper's gains, round trip in
+    samples), the nonlinear experiment on the continuous plant is quiet exactly when rho < 1."""
+    lr = st.split_round_trip(rtt)
+    loop = paper.scaled(scale).with_delay(*lr)
+    s_crit = st.critical_gain_scale(paper.with_delay(*lr))
+    rho, s = predicted_and_measured(loop, k_l=17 * scale, d_l=1.5 * scale, k_r=20 * scale,
+                                    d_r=7 * scale, delay=lr[0], delay_rl=lr[1])
+    assert abs(scale / s_crit - 1) > 0.15              # each point clearly on one side
+    assert s['stable'] == (rho < 1.0), (scale, rtt, rho, s['last_second_saturated_fraction'],
+                                        s['last_second_gimbal_torque_std_Nm'])
+
+
+def test_loop_config_is_validated(paper):
+    with pytest.raises(ValueError, match='delay_lr'):
+        st.spectral_radius(replace(paper, delay_lr=-1))
+    with pytest.raises(ValueError, match='k_l'):
+        st.spectral_radius(replace(paper, k_l=float('nan')))
+
+
+def test_stability_map_writes_json_and_figure(tmp_path):
+    import json
+    assert st.main(['--out', str(tmp_path), '--quick', '--max-rtt', '2']) == 0
+    out = json.loads((tmp_path / 'stability_map.json').read_text())
+    assert out['sets']['paper']['by_round_trip'][0]['rho'] > 1.0
+    assert out['sets']['shipped']['by_round_trip'][0]['rho'] < 1.0
+    assert (tmp_path / 'stability_map.png').stat().st_size > 10000
