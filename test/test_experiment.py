@@ -110,7 +110,8 @@ def test_main_writes_summary_and_figures(tmp_path, capsys):
     names = sorted(p.name for p in tmp_path.glob('*.png'))
     assert names == ['energy_V.png', 'fig5_positions.png', 'fig6_orientations.png',
                      'fig7_pose_errors.png', 'fig8_linear_velocities.png',
-                     'fig9_angular_velocities.png']
+                     'fig9_angular_velocities.png', 'gimbal_torques.png']
+    assert s['predicted']['stable'] is False and s['stable'] in (True, False)
     assert 'final position error' in capsys.readouterr().out
 
 
@@ -123,18 +124,35 @@ def test_bad_configuration_is_refused():
 
 def roll_chatter(**kw):
     """Spread of the remote gimbal-roll torque over the last second of a free run [N m]."""
-    rec = ex.run(ex.ExperimentConfig(human=False, t_end=4.0, **kw))
+    rec = ex.run(ex.ExperimentConfig(human=False, t_end=3.0, **kw))
     return rec['tau_r'][-1000:, 5].std(), rec
 
 
-def test_one_sample_of_transport_delay_makes_the_papers_gains_chatter_and_half_gains_do_not():
-    """The README's finding on delay: the gimbal roll limit cycle, and the gains that avoid it."""
-    none, _ = roll_chatter()
-    delayed, rec = roll_chatter(delay=1)
-    third, _ = roll_chatter(delay=1, k_l=6.0, k_r=7.0)
-    assert none < 1e-3 and third < 1e-3
-    assert delayed > 0.05
-    assert rec['saturated'][-1000:].mean() > 0.5          # the roll torque hits its limit
+def test_halving_the_physics_step_changes_no_reported_figure_materially():
+    """The plant is continuous at PHYSICS_DT: at PHYSICS_DT / 2 the paper's gains chatter the
+    same (torque-limited fraction, roll torque spread) and the shipped gains stay quiet; at
+    dt / 2 the substeps shorten the hold and the paper's gains look quiet."""
+    figures = []
+    for physics_dt in (ex.PHYSICS_DT, ex.PHYSICS_DT / 2):
+        spread, rec = roll_chatter(physics_dt=physics_dt)
+        s = ex.summarize(rec)
+        figures.append((spread, s['settled_saturated_fraction']))
+        assert not s['stable'] and s['settled_saturated_fraction'] > 0.5
+    (a, fa), (b, fb) = figures
+    assert abs(a - b) < 0.25 * a and abs(fa - fb) < 0.05
+    half, _ = roll_chatter(physics_dt=5e-4)
+    assert half < 1e-3                                    # what hid the instability
+    rec = ex.run(ex.ExperimentConfig.shipped(human=False, t_end=3.0, physics_dt=ex.PHYSICS_DT / 2))
+    s = ex.summarize(rec)
+    assert s['stable'] and s['settled_saturated_fraction'] < 0.01
+
+
+def test_delay_in_ms_and_each_way():
+    assert ex.ExperimentConfig(delay_ms=2.5).link_delays() == (2, 2)      # rounded half-even
+    assert ex.ExperimentConfig(delay_ms=3.0, delay_rl_ms=1.0).link_delays() == (3, 1)
+    assert ex.ExperimentConfig(delay=3, delay_rl=2).link_delays() == (3, 2)
+    with pytest.raises(ValueError, match='delay'):
+        ex.ExperimentConfig(delay_ms=-1.0).link_delays()
 
 
 def test_delay_must_not_be_negative():
