@@ -2,6 +2,7 @@
 #   make test                 run the test suite (creates .venv on first use)
 #   make demo [OUT=dir]       the two sites as two processes over DDS, MuJoCo arms, real time
 #   make experiment OUT=dir   replicate the paper's Section IV (no DDS, deterministic)
+#   make docs                 regenerate the parameter tables of docs/nodes.md
 #
 # The venv uses Python 3.12: `python3.12` if it runs, else `python3` if it is 3.12
 # (Ubuntu 24.04), else pyenv's 3.12. Where a ROS 2 Jazzy install is sourced
@@ -52,3 +53,8 @@ demo: venv
 
 clean:
 	rm -rf $(VENV) build install log
+
+# The parameter tables of docs/nodes.md, regenerated from the nodes' Param rows.
+.PHONY: docs
+docs: venv
+	$(PY) tools/gen_docs.py

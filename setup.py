@@ -34,7 +34,7 @@ setup(
             'phantom_device = pd_teleop.nodes.phantom_device:main',
             'demo = pd_teleop.nodes.demo:main',
             'recorder = pd_teleop.nodes.recorder:main',
-            'plot_session = pd_teleop.plot_session:main',
+            'plot_session = pd_teleop.recording.plot_session:main',
             'experiment = pd_teleop.experiment:main',
         ],
     },

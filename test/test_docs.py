@@ -1,0 +1,105 @@
+"""docs/nodes.md against the code: the generated parameter tables and the nodes' endpoints.
+
+The parameter tables are regenerated from the nodes' ``Param`` rows (``tools/gen_docs.py``)
+and compared; the topics and services are read from live nodes (real rclpy, in-process,
+a ROS domain of their own) and each must appear in the page's table for that node.
+"""
+import re
+import sys
+from pathlib import Path
+
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / 'tools'))
+import gen_docs  # noqa: E402
+
+NODES_MD = ROOT / 'docs' / 'nodes.md'
+#: endpoints every rclpy node has: the parameter services, /rosout, /parameter_events
+ROS_BUILTIN = re.compile(r'/(rosout|parameter_events|describe_parameters|get_parameters|'
+                         r'get_parameter_types|list_parameters|set_parameters|'
+                         r'set_parameters_atomically|get_type_description)$')
+
+
+def test_generated_parameter_tables_equal_the_code():
+    stale = gen_docs.stale_blocks(NODES_MD.read_text(), gen_docs.tables())
+    assert not stale, (f'docs/nodes.md: the parameter tables {stale} differ from the code\'s '
+                       f'Param rows; regenerate them with {gen_docs.REGENERATE}')
+
+
+def test_render_replaces_only_the_generated_blocks():
+    text = ('intro\n<!-- generated: a -->\nold\n<!-- end generated -->\nmiddle\n'
+            '<!-- generated: b -->\n<!-- end generated -->\nend\n')
+    out = gen_docs.render(text, {'a': 'A', 'b': 'B'})
+    assert out == ('intro\n<!-- generated: a -->\nA\n<!-- end generated -->\nmiddle\n'
+                   '<!-- generated: b -->\nB\n<!-- end generated -->\nend\n')
+    assert gen_docs.stale_blocks(out, {'a': 'A', 'b': 'B'}) == []
+    assert gen_docs.stale_blocks(text, {'a': 'A', 'b': 'B', 'c': 'C'}) == ['a', 'b', 'c']
+
+
+def section(text, node):
+    """The part of the page under ``## `node` `` up to the next ``## `` heading."""
+    m = re.search(rf'^## `{node}`\n(.*?)(?=^## |\Z)', text, re.S | re.M)
+    assert m, f'docs/nodes.md has no section "## `{node}`"'
+    return m.group(1)
+
+
+def endpoints(node):
+    """(topics, services) the node created, names relative to its namespace ('~' its own)."""
+    ns, fqn = node.get_namespace().rstrip('/'), node.get_fully_qualified_name()
+
+    def relative(name):
+        if name.startswith(fqn + '/'):
+            return '~' + name[len(fqn):]
+        if ns and name.startswith(ns + '/'):
+            return name[len(ns) + 1:]
+        return name
+    topics = {relative(e.topic_name) for e in list(node.publishers) + list(node.subscriptions)
+              if not ROS_BUILTIN.search(e.topic_name)}
+    services = {relative(s.srv_name) for s in node.services if not ROS_BUILTIN.search(s.srv_name)}
+    return topics, services
+
+
+@pytest.fixture
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=101)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+def documented(text, name):
+    return f'| `{name}`' in text
+
+
+@pytest.mark.parametrize('device', ['mujoco', 'topic'])
+def test_every_controller_topic_and_service_is_in_its_table(context, device):
+    from pd_teleop.nodes.controller import Controller
+    node = Controller(namespace='/local', context=context, parameter_overrides=[
+        Parameter('servo_priority', value=0), Parameter('device', value=device)])
+    try:
+        topics, services = endpoints(node)
+    finally:
+        node.close()
+        node.destroy_node()
+    text = section(NODES_MD.read_text(), 'controller')
+    assert {'pose', '/remote/pose', '~/energy', '~/engage'} <= topics | services
+    for name in sorted(topics | services):
+        assert documented(text, name), f'controller ({device}): {name} is not in docs/nodes.md'
+
+
+def test_every_sim_device_topic_is_in_its_table(context):
+    from pd_teleop.nodes.sim_device import SimDevice
+    node = SimDevice(namespace='/local', context=context,
+                     parameter_overrides=[Parameter('servo_priority', value=0)])
+    try:
+        topics, services = endpoints(node)
+    finally:
+        node.close()
+        node.destroy_node()
+    text = section(NODES_MD.read_text(), 'sim_device')
+    assert {'joint_states', 'effort_command', 'human_wrench'} <= topics
+    for name in sorted(topics | services):
+        assert documented(text, name), f'sim_device: {name} is not in docs/nodes.md'
