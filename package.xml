@@ -12,6 +12,7 @@
   <maintainer email="maintainers@pd-teleop.invalid">pd_teleop maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every run-time import of pd_teleop/ and pd_teleop_sim/ (test/test_packaging.py checks). -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
@@ -23,10 +24,14 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>pinocchio</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- mujoco has no rosdep key: it comes from PyPI (requirements.txt). -->
+  <!-- yaml: nodes/demo.py and recording/mcap_session.py -->
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- No Ubuntu package behind a rosdep key: mujoco (import mujoco), mcap (import mcap) and
+       mcap-ros2-support (import mcap_ros2) come from PyPI at the versions requirements.txt
+       pins (docs/install.md). -->
 
   <test_depend>python3-pytest</test_depend>
-  <test_depend>python3-yaml</test_depend>
+  <!-- The tests also read recordings with rosbags (PyPI only, pinned in requirements.txt). -->
 
   <export>
     <build_type>ament_python</build_type>
