@@ -97,6 +97,29 @@ def test_a_sourced_workspace_exposes_the_package_its_data_and_the_messages(works
     assert module.startswith('std_srvs.srv')
 
 
+def test_a_sourced_workspace_keeps_the_underlay_it_was_built_on(tmp_path):
+    """Built with an underlay sourced (as /opt/ros/jazzy is in docs/install.md), the
+    workspace's install/setup.bash sources it again: its packages stay on the ament path."""
+    under = tmp_path / 'underlay'
+    under.mkdir()
+    script = (f'export AMENT_PREFIX_PATH="{under}${{AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}}"\n'
+              'export PD_TELEOP_TEST_UNDERLAY=sourced\n')
+    for name in ('setup.bash', 'local_setup.bash', 'setup.sh', 'local_setup.sh'):
+        (under / name).write_text(script)
+    ws = tmp_path / 'ws'
+    shutil.copytree(ROOT, ws / 'src' / 'pd_teleop', ignore=shutil.ignore_patterns(
+        '.venv', '.git', 'build', 'install', 'log', 'runs', '__pycache__', '*.egg-info', 'docs'))
+    env = {k: v for k, v in os.environ.items() if k not in ('AMENT_PREFIX_PATH', 'COLCON_PREFIX_PATH')}
+    build = subprocess.run(['bash', '-c', f'source {under}/setup.bash && {colcon()} ' + ' '.join(BUILD)],
+                           cwd=ws, env=env, capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stdout + build.stderr
+    out = sourced(ws / 'install', 'echo "$AMENT_PREFIX_PATH $PD_TELEOP_TEST_UNDERLAY"')
+    assert out.returncode == 0, out.stderr
+    ament_path, marker = out.stdout.split()
+    assert marker == 'sourced'
+    assert ament_path.split(os.pathsep) == [str(ws / 'install' / 'pd_teleop'), str(under)]
+
+
 @pytest.mark.parametrize('program', ['experiment', 'plot_session', 'demo', 'recorder'])
 def test_the_installed_programs_start_in_a_sourced_workspace(workspace, program):
     """What ``ros2 run pd_teleop <program> --help`` runs: the script under lib/pd_teleop."""
