@@ -214,7 +214,9 @@ class SiteCore:
         fresh = peer is not None and t - peer.received <= self.peer_timeout
         couple = self.enabled and fresh
         if couple and not self.coupled:
-            self._phase = 0.0
+            # a ramp starts from zero coupling torque; without one (engage_ramp = 0, the
+            # paper's step) the law applies in full from this first coupled sample
+            self._phase = 0.0 if self.engage_ramp > 0 else 1.0
             self._rate = self.dt / self.engage_ramp if self.engage_ramp > 0 else 1.0
             self.log('info', 'coupled' + (f' (engage ramp {self.engage_ramp:g} s)'
                                           if self.engage_ramp > 0 else ''))

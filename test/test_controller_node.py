@@ -125,3 +125,14 @@ def test_a_site_is_one_node_in_the_graph(node):
     names = {(n, ns) for n, ns in node.get_node_names_and_namespaces()}
     assert ('controller', '/local') in names
     assert not any(n.endswith('_servo') for n, _ in names)
+
+
+def test_without_a_ramp_the_first_coupled_sample_applies_the_whole_law(node):
+    """engage_ramp = 0 is the paper's step: no sample of zero coupling torque first."""
+    assert node.set_parameters([Parameter('engage_ramp', value=0.0)])[0].successful
+    tick(node, 3)
+    gravity = node.core.last.tau.copy()
+    tick(node, 1, node.core.last.p + [0.02, 0.0, 0.0])
+    res = node.core.last
+    assert res.coupled and not node.core.ramping
+    assert np.abs(res.tau - gravity).max() > 0.1            # the coupling torque, at once
