@@ -1,11 +1,27 @@
-"""Complete ROS 2 message definitions in the ``ros2msg`` schema encoding of rosbag2's MCAP.
+"""Complete ROS 2 message definitions, exactly as rosbag2 Jazzy writes them in an MCAP schema.
 
-The definition of ``pkg/msg/Type`` is its ``.msg`` text followed, for every message type it
-uses (recursively, each once), by a line of 80 ``=``, a line ``MSG: dep_pkg/msg/DepType``
-and that type's ``.msg`` text: rosbag2's ``docs/message_definition_encoding.md``. The
-``.msg`` files are looked up in ``<prefix>/share/<pkg>/msg/`` for every prefix of
-``AMENT_PREFIX_PATH`` (a sourced ROS install or workspace) and for ``sys.prefix`` (the
-PyPI wheels install them there).
+rosbag2 (``rosbag2_cpp/.../local_message_definition_source.cpp``, Jazzy) builds the
+``ros2msg`` schema of ``pkg/msg/Type`` like this, and so does ``definition``:
+
+* the text is the root type's ``.msg`` file as it is on disk (its final newline included);
+* the dependencies of a ``.msg`` text are the field types matched by the regular expression
+  ``MSG_FIELD_TYPE`` below (a word at the start of a line followed by an optional array
+  suffix and white space) that are not in ``PRIMITIVES``; a type without ``/`` is in the
+  package of the text that uses it (``Pose`` in geometry_msgs is ``geometry_msgs/Pose``),
+  one with ``/`` is kept as the field writes it (``std_msgs/Header``);
+* the dependencies of one text are visited in sorted order (a ``std::set``), depth-first:
+  the first time a name is seen its block is appended, then its own dependencies, before
+  the next sibling. A block is ``"\\n"``, a line of 80 ``=``, ``"MSG: " + name`` as
+  written in the field (``MSG: std_msgs/Header``, not ``std_msgs/msg/Header``), a newline,
+  and that type's ``.msg`` text. Because a ``.msg`` file ends with a newline, a blank line
+  precedes every separator.
+
+Where rosbag2 would not find a ``.msg`` file for some type of the tree (it would then fall
+back to the ``ros2idl`` encoding, e.g. for ``wstring``, which is not in rosbag2's list of
+primitive types), ``definition`` raises ``DefinitionNotFound`` rather than write a schema
+rosbag2 would not write. The ``.msg`` files are looked up in ``<prefix>/share/<pkg>/msg/``
+for every prefix of ``AMENT_PREFIX_PATH`` (a sourced ROS install or workspace) and for
+``sys.prefix`` (the PyPI wheels install them there).
 """
 import os
 import re
@@ -13,9 +29,14 @@ import sys
 from pathlib import Path
 
 SEPARATOR = '=' * 80
-PRIMITIVES = {'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16',
-              'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring'}
-_SUFFIX = re.compile(r'(<=\d+)?(\[[^\]]*\])?$')   # string bound, array suffix
+#: rosbag2's PRIMITIVE_TYPES (Jazzy): note ``wstring`` is not in it
+PRIMITIVES = frozenset({'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16',
+                        'uint16', 'int32', 'uint32', 'int64', 'uint64', 'string'})
+#: rosbag2's MSG_FIELD_TYPE_REGEX (std::regex ECMAScript; the same in Python's re)
+MSG_FIELD_TYPE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+')
+#: rosbag2's PACKAGE_TYPENAME_REGEX for the names it looks up (``pkg/Type``, ``pkg/msg/Type``)
+PACKAGE_TYPENAME = re.compile(r'^([a-zA-Z0-9_]+)/(?:msg/|srv/)?([a-zA-Z0-9_]+)$')
+MAX_DEPTH = 50     # rosbag2's ROSBAG2_CPP_LOCAL_MESSAGE_DEFINITION_SOURCE_MAX_RECURSION_DEPTH
 
 
 class DefinitionNotFound(LookupError):
@@ -30,11 +51,11 @@ def prefixes():
 
 
 def msg_file(type_name):
-    """Path of the .msg file of ``pkg/msg/Type``; DefinitionNotFound if there is none."""
-    parts = type_name.split('/')
-    if len(parts) != 3 or parts[1] != 'msg':
+    """Path of the .msg file of ``pkg/msg/Type`` (or ``pkg/Type``, as a field writes it)."""
+    m = PACKAGE_TYPENAME.match(type_name)
+    if m is None:
         raise DefinitionNotFound(f'{type_name!r} is not a message type name (pkg/msg/Type)')
-    pkg, _, name = parts
+    pkg, name = m.groups()
     looked = [p / 'share' / pkg / 'msg' / f'{name}.msg' for p in prefixes()]
     for path in looked:
         if path.is_file():
@@ -43,41 +64,62 @@ def msg_file(type_name):
                              + ', '.join(str(p) for p in looked))
 
 
-def dependencies(text, pkg):
-    """Message types (pkg/msg/Type) used by the fields of a .msg text, in order of use.
+def msg_text(type_name):
+    """The .msg file's text exactly as on disk (no newline translation)."""
+    return msg_file(type_name).read_bytes().decode()
 
-    Skips comments, constants (``int8 FOO=1``) and primitive types; strips string bounds
-    and array suffixes (``string<=5``, ``float64[3]``, ``Pose[<=4]``).
+
+def dependencies(text, pkg):
+    """The dependency names of a .msg text by rosbag2's rule, sorted (see the module doc).
+
+    Names are as the fields write them (``std_msgs/Header``), with ``pkg/`` prefixed to a
+    name without a package (``KeyValue`` in diagnostic_msgs is ``diagnostic_msgs/KeyValue``).
     """
-    deps = []
-    for raw in text.splitlines():
-        fields = raw.split('#', 1)[0].split()
-        if len(fields) < 2 or '=' in fields[1]:
+    deps = set()
+    for m in MSG_FIELD_TYPE.finditer(text):
+        name = m.group(1)
+        if name in PRIMITIVES:
             continue
-        base = _SUFFIX.sub('', fields[0])
-        if base in PRIMITIVES:
-            continue
-        if base == 'Header':
-            base = 'std_msgs/Header'
-        full = base.replace('/', '/msg/') if '/' in base else f'{pkg}/msg/{base}'
-        if full not in deps:
-            deps.append(full)
-    return deps
+        deps.add(name if '/' in name else f'{pkg}/{name}')
+    return sorted(deps)
 
 
 def definition(type_name):
-    """The complete ros2msg definition text of ``pkg/msg/Type``."""
-    seen = [type_name]
-    texts = {}
-    i = 0
-    while i < len(seen):
-        t = seen[i]
-        texts[t] = msg_file(t).read_text()
-        for dep in dependencies(texts[t], t.split('/')[0]):
+    """The complete ros2msg definition text of ``pkg/msg/Type``, byte for byte rosbag2's."""
+    if type_name.count('/') != 2 or type_name.split('/')[1] != 'msg':
+        raise DefinitionNotFound(f'{type_name!r} is not a message type name (pkg/msg/Type)')
+    seen = set()
+
+    def append(name, depth):
+        if depth <= 0:
+            raise DefinitionNotFound(f'reached the maximum depth resolving {type_name}')
+        try:
+            text = msg_text(name)
+        except DefinitionNotFound as exc:
+            if name == type_name:
+                raise
+            raise DefinitionNotFound(
+                f'{type_name} uses {name}, which has no .msg definition (rosbag2 would write '
+                f'this type as ros2idl, which is not supported here): {exc}') from exc
+        out = text
+        for dep in dependencies(text, PACKAGE_TYPENAME.match(name).group(1)):
             if dep not in seen:
-                seen.append(dep)
-        i += 1
-    out = texts[type_name].rstrip('\n')
-    for t in seen[1:]:
-        out += f'\n{SEPARATOR}\nMSG: {t}\n' + texts[t].rstrip('\n')
-    return out + '\n'
+                seen.add(dep)
+                out += f'\n{SEPARATOR}\nMSG: {dep}\n' + append(dep, depth - 1)
+        return out
+    return append(type_name, MAX_DEPTH)
+
+
+def blocks(text):
+    """[(name, body)] of a complete definition: ('', root text) first, then each MSG block.
+
+    The inverse of ``definition`` (used by the tests): ``body`` is the type's .msg text.
+    """
+    parts = text.split(f'\n{SEPARATOR}\n')
+    out = [('', parts[0])]
+    for part in parts[1:]:
+        head, _, body = part.partition('\n')
+        if not head.startswith('MSG: '):
+            raise ValueError(f'a block does not start with "MSG: ": {head!r}')
+        out.append((head[5:], body))
+    return out
