@@ -9,11 +9,22 @@ mcap`` writes (see ``pd_teleop.recording``): raw CDR as received (raw subscripti
 decode/encode), complete ``ros2msg`` schemas, ``cdr`` channels with the offered QoS
 profiles, log time = reception, publish time = the publisher's source timestamp.
 
-Messages are taken from the subscriptions in batches by a thread of its own (no executor
-round per message) with a transport history of ``DEPTH``; the executor only discovers
-topics and nodes and fetches parameters. At the end (SIGINT, SIGTERM) it prints, per topic,
-the messages received and written and the gaps in the publisher's sequence numbers
-(messages the transport lost before they reached the recorder; single-publisher topics).
+Messages are taken from the subscriptions by a thread of its own (no executor round per
+message; the executor only discovers topics and nodes and fetches parameters), with a
+transport history of ``DEPTH`` per topic. Each round takes what waits on every
+subscription (at most ``MAX_TAKE`` per subscription, so a round always ends and a stop is
+honoured within a round even when messages arrive faster than they are taken), holds
+them in a reorder buffer and writes, in reception order (rmw's ``received_timestamp``),
+those received more than ``REORDER_NS`` before the round began; the file's log times
+therefore never decrease. A message that still arrives later than that is written at the
+latest log time so far and counted as late. A chunk is closed every ``FLUSH_PERIOD``.
+
+At the end (SIGINT, SIGTERM) it takes what is still waiting (at most ``DRAIN_S`` seconds),
+writes everything it took, the counts and rosbag2's final metadata, closes the file and
+prints, per topic, the messages received and written, the late ones and the gaps in the
+publisher's sequence numbers (messages the recorder never received: lost in transport
+or overwritten in its queue of ``DEPTH``; single-publisher topics), and the ingest
+latency (publication to the hand-over to the MCAP writer).
 
 Session metadata: ``pd_teleop.session`` (start time, package version, ROS distro), one
 ``pd_teleop.parameters`` record per controller or sim_device node when it is first seen
@@ -39,7 +50,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from pd_teleop.recording.msgdef import DefinitionNotFound, definition
 from pd_teleop.ros.parameters import plain
-from pd_teleop.recording.mcap_session import INFINITE, SessionWriter
+from pd_teleop.recording.mcap_session import INFINITE, ReorderBuffer, SessionWriter
 from pd_teleop.resources import data_path
 from pd_teleop.ros.servo_io import servo_node
 from pd_teleop.ros.startup import StartupError, spin, watch_failure
@@ -50,7 +61,13 @@ SITE_TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in (
     'controller/energy', 'joint_states', 'effort_command', 'human_wrench')) + (
     '/diagnostics', '/parameter_events')
 RECORDED_NODES = tuple(f'/{s}/{n}' for s in SITES for n in ('controller', 'sim_device'))
-DEPTH = 1000      #: transport history per topic: ~0.5 s of a 1 kHz topic between batches
+DEPTH = 1000          #: transport history per topic: 1 s of a 1 kHz topic
+MAX_TAKE = 200        #: messages taken from one subscription per round
+REORDER_NS = 5_000_000  #: a message is written once the rounds are this far past its reception
+POLL_S = 0.001        #: pause of the recording thread when nothing was waiting
+FLUSH_PERIOD = 0.5    #: seconds between chunk closes: what a SIGKILL can lose
+DRAIN_S = 1.0         #: at most this long taking what still waits at the stop
+LATENCY_BIN_NS = 100_000   #: 0.1 ms bins of the ingest latency histogram (up to 10 s)
 
 
 class RecorderError(StartupError):
@@ -66,9 +83,33 @@ def message_class(type_name):
 
 
 def _duration(d):
+    """rmw_time_t {sec, nsec} of a Duration, as rosbag2 writes it (infinite: INFINITE)."""
     ns = d.nanoseconds
-    return dict(INFINITE) if ns <= 0 or ns >= 9223372036854775807 else {
+    return dict(INFINITE) if ns >= 9223372036854775807 else {
         'sec': ns // 1_000_000_000, 'nsec': ns % 1_000_000_000}
+
+
+def type_hash(infos):
+    """rosbag2's ``type_description_hash_for_topic``: the publishers' common RIHS01 hash,
+    "" if none has one or they disagree."""
+    hashes = {str(i.topic_type_hash) for i in infos
+              if getattr(i, 'topic_type_hash', None) is not None and i.topic_type_hash.version > 0}
+    if len(hashes) != 1:
+        return ''
+    (h,) = hashes
+    return h if h.startswith('RIHS01_') else ''
+
+
+def ros_distro():
+    """$ROS_DISTRO, else the distro of the installed rclpy wheels (``ros-<distro>-rclpy``)."""
+    if os.environ.get('ROS_DISTRO'):
+        return os.environ['ROS_DISTRO']
+    from importlib.metadata import distributions
+    for d in distributions():
+        name = (d.metadata['Name'] or '').lower()
+        if name.startswith('ros-') and name.endswith('-rclpy') and name.count('-') == 2:
+            return name.split('-')[1]
+    return ''
 
 
 def offered_qos(infos):
@@ -108,6 +149,10 @@ class Recorder(Node):
         self.io = servo_node(self)
         self.error = None
         self.received, self.gaps, self._last_seq = {}, {}, {}
+        self.peak = {}                       # topic -> most messages taken in one round
+        self.not_written = 0                 # taken, but the file failed before they were written
+        self.latency = [0] * 100_000         # ingest latency histogram, LATENCY_BIN_NS bins
+        self.drain = {}                      # what the stop took and how long it took
         self._subs = {}                      # topic -> subscription (recording thread only)
         self._asked, self._refused = set(), set()
         self._single_publisher = {}
@@ -117,13 +162,15 @@ class Recorder(Node):
         self.changes = []
         if self.explicit:
             self._wait_for_explicit(discovery_timeout)
+        distro = ros_distro()
         try:
-            self.writer = SessionWriter(path)
+            self.writer = SessionWriter(path, flush_period=FLUSH_PERIOD, ros_distro=distro)
         except OSError as exc:
             raise RecorderError(str(exc)) from exc
+        self._buffer = ReorderBuffer()
         self.writer.metadata('pd_teleop.session', {
             'start_time': time.strftime('%Y-%m-%dT%H:%M:%S%z'), 'start_time_ns': str(time.time_ns()),
-            'package_version': _package_version(), 'ros_distro': os.environ.get('ROS_DISTRO', 'jazzy'),
+            'package_version': _package_version(), 'ros_distro': distro,
             'topics': self.wanted, 'host': os.uname().nodename})
         self._discover()
         self.create_timer(0.5, self._discover)
@@ -174,14 +221,15 @@ class Recorder(Node):
                 continue
             profiles, sub_qos = offered_qos(infos)
             self._single_publisher[topic] = len(infos) == 1
-            self.received[topic], self.gaps[topic] = 0, 0
+            self.received[topic], self.gaps[topic], self.peak[topic] = 0, 0, 0
             sub = self.io.create_subscription(cls, topic, lambda m: None, sub_qos, raw=True)
             # the recording thread registers the channel, then starts taking from it
-            self._pending.put(('channel', topic, type_name, text, profiles, sub))
+            self._pending.put(('channel', topic, type_name, text, profiles, type_hash(infos), sub))
             self._asked.add(topic)
             self.get_logger().info(f'recording {topic} [{type_name}]')
         for topic in self._asked:                   # more publishers: sequence gaps mean nothing
-            self._single_publisher[topic] = len(self.get_publishers_info_by_topic(topic)) == 1
+            if len(self.get_publishers_info_by_topic(topic)) > 1:
+                self._single_publisher[topic] = False
         names = {f"{ns.rstrip('/')}/{n}" for n, ns in self.get_node_names_and_namespaces()}
         for node in RECORDED_NODES:
             if node in names and node not in self._params:
@@ -223,44 +271,90 @@ class Recorder(Node):
     def _record(self):
         try:
             while not self._stop.is_set():
-                if not self._take_all():
-                    time.sleep(0.0005)
-            self._take_all()
+                self._do_pending()
+                round_start = time.time_ns()
+                taken, horizon = self._take_round()
+                self._write(self._buffer.pop_until(min(horizon, round_start - REORDER_NS)))
+                self.writer.maybe_flush()
+                if not taken:
+                    time.sleep(POLL_S)
+            self._stop_taking()
         except OSError as exc:
             self.error = f'write to {self.writer.path} failed: {exc}'
             self.get_logger().error(f'recording stopped: {self.error}')
         except Exception as exc:  # noqa: BLE001 - never stop silently
             self.error = f'recording stopped by an unexpected error: {exc!r}'
             self.get_logger().error(self.error)
+        self.not_written += len(self._buffer)
 
-    def _take_all(self):
+    def _do_pending(self):
         while True:
             try:
                 work = self._pending.get_nowait()
             except queue.Empty:
-                break
+                return
             if work[0] == 'channel':
-                self.writer.add_channel(*work[1:5])
-                self._subs[work[1]] = work[5]
+                self.writer.add_channel(*work[1:4], work[4], work[5])
+                self._subs[work[1]] = work[6]
             else:
                 self.writer.metadata(work[1], work[2])
-        n = 0
-        for topic, sub in self._subs.items():
-            while True:
-                with sub.handle:
-                    taken = sub.handle.take_message(sub.msg_type, True)
+
+    def _take_round(self, subs=None):
+        """Take up to MAX_TAKE messages from each subscription into the reorder buffer.
+
+        Returns (messages taken, horizon): every message received before the horizon has
+        been taken (a subscription cut off at MAX_TAKE may hold more after its last one).
+        """
+        n, horizon = 0, float('inf')
+        push = self._buffer.push
+        for topic, sub in (subs or self._subs).items():
+            handle, cls = sub.handle, sub.msg_type
+            k, last = 0, None
+            while k < MAX_TAKE:
+                with handle:
+                    taken = handle.take_message(cls, True)
                 if taken is None:
                     break
                 data, info = taken
-                self.received[topic] += 1
+                k += 1
                 seq = info.get('publication_sequence_number') or 0
+                last = info.get('received_timestamp') or time.time_ns()
                 self._count_gap(topic, seq)
                 if topic == '/parameter_events':
-                    self._parameter_event(data, info)
-                self.writer.write(topic, data, info['received_timestamp'],
-                                  info['source_timestamp'] or info['received_timestamp'], seq)
-                n += 1
-        return n
+                    self._parameter_event(data, last)
+                push(last, topic, data, info.get('source_timestamp') or last, seq)
+            if k:
+                self.received[topic] += k
+                self.peak[topic] = max(self.peak[topic], k)
+                n += k
+                if k == MAX_TAKE:
+                    horizon = min(horizon, last)
+        return n, horizon
+
+    def _write(self, batch):
+        write, hist = self.writer.write, self.latency
+        top = len(hist) - 1
+        for item in batch:
+            write(*item)
+        now = time.time_ns()                       # handed over: the ingest latency ends here
+        for item in batch:
+            i = (now - item[3]) // LATENCY_BIN_NS
+            hist[i if 0 <= i < top else (top if i > 0 else 0)] += 1
+
+    def _stop_taking(self):
+        """Take what is still waiting (each subscription until it is empty, at most DRAIN_S),
+        then write everything taken."""
+        start = time.monotonic()
+        waiting = dict(self._subs)
+        while waiting and time.monotonic() - start < DRAIN_S:
+            self._do_pending()
+            for topic in list(waiting):
+                taken, _ = self._take_round({topic: waiting[topic]})
+                if taken < MAX_TAKE:
+                    waiting.pop(topic)
+        self._write(self._buffer.pop_all())
+        self.drain = {'seconds': round(time.monotonic() - start, 3),
+                      'still_waiting': sorted(waiting)}
 
     def _count_gap(self, topic, seq):
         last = self._last_seq.get(topic)
@@ -268,7 +362,7 @@ class Recorder(Node):
             self.gaps[topic] += seq - last - 1
         self._last_seq[topic] = seq
 
-    def _parameter_event(self, data, info):
+    def _parameter_event(self, data, received_ns):
         from rcl_interfaces.msg import ParameterEvent
         from rclpy.serialization import deserialize_message
         ev = deserialize_message(data, ParameterEvent)
@@ -279,7 +373,7 @@ class Recorder(Node):
             current[p.name] = plain(parameter_value_to_python(p.value))
         for p in ev.changed_parameters:
             new = plain(parameter_value_to_python(p.value))
-            self.changes.append({'time_ns': info['received_timestamp'], 'node': ev.node,
+            self.changes.append({'time_ns': received_ns, 'node': ev.node,
                                  'name': p.name, 'old': current.get(p.name), 'new': new})
             current[p.name] = new
 
@@ -292,26 +386,62 @@ class Recorder(Node):
 
     def _finish(self):
         self._stop.set()
-        self._thread.join(5.0)
+        self._thread.join(DRAIN_S + 2.0)
         if self._thread.is_alive():
             self.error = self.error or 'the recording thread did not stop; the file is left unclosed'
             return
         try:
             if not self.writer.closed:
                 self.writer.metadata('pd_teleop.parameter_changes', {'changes': self.changes})
-                self.writer.metadata('pd_teleop.counts', {
-                    'received': self.received, 'written': self.writer.written, 'gaps': self.gaps})
+                self.writer.metadata('pd_teleop.counts', self.counts())
                 self.writer.close()
         except OSError as exc:
             self.error = self.error or f'closing {self.writer.path} failed: {exc}'
         self.io.destroy_node()
 
+    def counts(self):
+        """What was received, written and lost where (the ``pd_teleop.counts`` record)."""
+        written = dict(self.writer.written)
+        return {
+            'received': self.received,                      # taken from the subscriptions
+            'written': written,
+            'not_written': {t: n - written.get(t, 0) for t, n in self.received.items()},
+            'gaps': dict(self.gaps),                        # single-publisher topics only
+            'late': dict(self.writer.late), 'max_late_ms': self.writer.max_late_ns * 1e-6,
+            'peak_per_round': self.peak,
+            'ingest_latency_ms': self.latency_summary(),
+            'stop': self.drain,
+        }
+
+    def latency_summary(self):
+        """{messages, median, p99, max} [ms] of publication (source timestamp) to write."""
+        n = sum(self.latency)
+        if not n:
+            return {'messages': 0, 'median': None, 'p99': None, 'max': None}
+        out, acc, marks = {'messages': n}, 0, [('median', 0.5), ('p99', 0.99)]
+        for i, c in enumerate(self.latency):
+            acc += c
+            while marks and acc >= marks[0][1] * n:
+                out[marks.pop(0)[0]] = (i + 1) * LATENCY_BIN_NS * 1e-6
+            if c:
+                out['max'] = (i + 1) * LATENCY_BIN_NS * 1e-6
+        return out
+
     def report(self, stream=sys.stdout):
         print(f'recorded {self.writer.path}:', file=stream)
         for topic in sorted(self.received):
+            gaps = self.gaps[topic] if self._single_publisher[topic] else 'n/a'
             print(f'  {topic:<40} received {self.received[topic]:>7}  written '
-                  f'{self.writer.written.get(topic, 0):>7}  lost in transport '
-                  f'{self.gaps[topic] if self._single_publisher[topic] else "n/a":>5}', file=stream)
+                  f'{self.writer.written.get(topic, 0):>7}  late {self.writer.late.get(topic, 0):>5}'
+                  f'  never received (sequence gaps) {gaps:>5}', file=stream)
+        lat = self.latency_summary()
+        if lat['messages']:
+            print(f"  ingest latency (publication to write): median {lat['median']:.1f} ms, "
+                  f"p99 {lat['p99']:.1f} ms, max {lat['max']:.1f} ms", file=stream)
+        if self.drain:
+            print(f"  stop: took what was waiting in {self.drain['seconds']:.3f} s"
+                  + (f"; still arriving on {', '.join(self.drain['still_waiting'])}"
+                     if self.drain['still_waiting'] else ''), file=stream)
         if self.changes:
             print(f'  {len(self.changes)} parameter changes', file=stream)
 
