@@ -1,0 +1,284 @@
+"""A live recording read by independent tools: Foxglove's parser, ``mcap doctor``, rosbag2's rules.
+
+The recording: two site stand-ins (every topic a site publishes, five of them at 1 kHz,
+from their own processes) with a parameter change, recorded while two CPU hogs load the
+machine, stopped with SIGINT.
+
+* Foxglove: ``test/interop/foxglove_decode.mjs`` with the npm packages Foxglove uses
+  (``@foxglove/rosmsg`` with ``ros2: true``, ``@foxglove/rosmsg2-serialization``,
+  ``@mcap/core``), installed at pinned versions into ``$PD_TELEOP_NODE_MODULES`` (default
+  ``~/.cache/pd_teleop-node``); skipped, saying why, without node/npm or the registry.
+* ``mcap doctor --strict-message-order`` (the official Rust CLI, built from
+  github.com/foxglove/mcap ``rust/cli``: ``cargo build --release -p mcap-cli``) found as
+  ``$PD_TELEOP_MCAP_CLI`` or ``mcap`` on PATH; skipped, saying why, when absent.
+* rosbag2's rules, restated from its Jazzy sources: the schema text
+  (``local_message_definition_source.cpp``), the ``rosbag2`` metadata record as
+  ``YAML::convert<BagMetadata>::decode`` reads it (``yaml.hpp``, version 9), the channel
+  metadata as ``mcap_storage.cpp`` writes and ``qos.cpp`` reads it.
+"""
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+
+from interop.sites import hogs, site
+from pd_teleop.recording.msgdef import SEPARATOR, blocks, dependencies, msg_text
+from ros_helpers import recorder
+
+HERE = Path(__file__).resolve().parent
+NPM_PACKAGES = ('@mcap/core@2.2.2', '@foxglove/rosmsg@5.0.5',
+                '@foxglove/rosmsg2-serialization@3.1.0', 'fzstd@0.1.1')
+TOPICS = [f'/{s}/{t}' for s in ('local', 'remote') for t in (
+    'pose', 'joint_states', 'controller/pose_error', 'controller/velocity_estimate',
+    'controller/joint_state', 'controller/energy')] + ['/diagnostics', '/parameter_events']
+
+
+@pytest.fixture(scope='module')
+def domain():
+    return 2 + 2 * (os.getpid() % 49)          # the recorder tests' ids: modules run in turn
+
+
+@pytest.fixture(scope='module')
+def recording(domain, tmp_path_factory):
+    """(path, recorder log) of a recording of two sites under load, stopped with SIGINT."""
+    tmp = tmp_path_factory.mktemp('interop')
+    path = tmp / 'session.mcap'
+    load = hogs(2, 30, tmp)
+    sites = [site(domain, tmp, role, '--slow-rate', '1000', '--duration', '30',
+                  *(['--change-at', '3'] if role == 'local' else [])) for role in ('local', 'remote')]
+    rec = recorder(domain, tmp, path)
+    try:
+        wait_until(lambda: rec.output().count('recording /') >= len(TOPICS)
+                   and rec.output().count('parameters of') == 2
+                   and 'parameters of' in rec.output(), 30, 'the recorder to subscribe', rec)
+        wait_until(lambda: path.stat().st_size > 1_000_000, 30, 'the recording to grow', rec)
+        assert rec.stop(timeout=20) == 0, rec.output()
+    finally:
+        for p in sites + load:
+            p.stop()
+    return path, rec.output()
+
+
+def wait_until(predicate, timeout, what, proc):
+    import time
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        assert proc.proc.poll() is None, f'{proc.log.name} exited:\n{proc.output()}'
+        time.sleep(0.05)
+    raise AssertionError(f'timed out after {timeout} s waiting for {what}\n{proc.output()[-3000:]}')
+
+
+# --- Foxglove -------------------------------------------------------------------------------
+@pytest.fixture(scope='session')
+def node_modules():
+    node, npm = shutil.which('node'), shutil.which('npm')
+    if not node or not npm:
+        pytest.skip('Foxglove parser check: node and npm are not installed')
+    where = Path(os.environ.get('PD_TELEOP_NODE_MODULES',
+                                Path.home() / '.cache' / 'pd_teleop-node'))
+    installed = where / 'node_modules'
+    wanted = {p.rsplit('@', 1)[0]: p.rsplit('@', 1)[1] for p in NPM_PACKAGES}
+    def have():
+        try:
+            return all(json.loads((installed / name / 'package.json').read_text())['version'] == v
+                       for name, v in wanted.items())
+        except (OSError, ValueError, KeyError):
+            return False
+    if not have():
+        where.mkdir(parents=True, exist_ok=True)
+        out = subprocess.run([npm, 'install', '--prefix', str(where), '--no-audit', '--no-fund',
+                              '--no-save', *NPM_PACKAGES], capture_output=True, text=True,
+                             timeout=300)
+        if out.returncode != 0 or not have():
+            pytest.skip(f'Foxglove parser check: npm install {" ".join(NPM_PACKAGES)} failed: '
+                        f'{out.stderr.strip()[-500:]}')
+    return installed
+
+
+def foxglove(node_modules, path):
+    out = subprocess.run(['node', str(HERE / 'interop' / 'foxglove_decode.mjs'), str(node_modules),
+                          str(path)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_every_channel_and_message_decodes_in_foxglove(recording, node_modules):
+    path, _ = recording
+    result = foxglove(node_modules, path)
+    assert result['complete']
+    assert {n for n, s in result['schemas'].items() if not s['ok']} == set(), result['schemas']
+    assert sorted(result['channels']) == sorted(TOPICS)
+    for topic, ch in result['channels'].items():
+        assert ch['ok'] and ch['messages'] > 0, (topic, ch)
+        assert ch['decoded'] == ch['messages'] and ch['failed'] == 0, (topic, ch)
+    assert result['channels']['/local/pose']['messages'] > 1000
+
+
+def test_the_foxglove_check_rejects_the_old_schema_layout(node_modules, tmp_path):
+    """The check can fail: breadth-first blocks named pkg/msg/Type are what Foxglove refused."""
+    from mcap.writer import Writer
+    root = msg_text('geometry_msgs/msg/PoseStamped')
+    old = root + ''.join(f'{SEPARATOR}\nMSG: {n}\n' + msg_text(n) for n in (
+        'std_msgs/msg/Header', 'geometry_msgs/msg/Pose', 'builtin_interfaces/msg/Time',
+        'geometry_msgs/msg/Point', 'geometry_msgs/msg/Quaternion'))
+    path = tmp_path / 'old.mcap'
+    with open(path, 'wb') as f:
+        w = Writer(f)
+        w.start(profile='ros2')
+        w.register_channel('/p', 'cdr', w.register_schema(
+            'geometry_msgs/msg/PoseStamped', 'ros2msg', old.encode()))
+        w.finish()
+    (schema,) = foxglove(node_modules, path)['schemas'].values()
+    assert not schema['ok'] and "'std_msgs/Header'" in schema['error']
+
+
+# --- mcap doctor ----------------------------------------------------------------------------
+@pytest.fixture(scope='session')
+def mcap_cli():
+    cli = os.environ.get('PD_TELEOP_MCAP_CLI') or shutil.which('mcap')
+    if not cli or not Path(cli).is_file():
+        pytest.skip('mcap doctor: the official MCAP CLI is not installed (build it from '
+                    'github.com/foxglove/mcap: cargo build --release -p mcap-cli, then set '
+                    'PD_TELEOP_MCAP_CLI to target/release/mcap)')
+    out = subprocess.run([cli, '--version'], capture_output=True, text=True, timeout=30)
+    if out.returncode != 0 or 'mcap' not in out.stdout:
+        pytest.skip(f'mcap doctor: {cli} is not the MCAP CLI ({out.stdout}{out.stderr})')
+    return cli
+
+
+def doctor(cli, path):
+    out = subprocess.run([cli, 'doctor', '--strict-message-order', str(path)],
+                         capture_output=True, text=True, timeout=120)
+    return out.returncode, [ln for ln in (out.stdout + out.stderr).splitlines() if ln.strip()]
+
+
+def test_mcap_doctor_finds_no_error_and_no_warning(recording, mcap_cli):
+    status, lines = doctor(mcap_cli, recording[0])
+    assert (status, lines) == (0, [])
+
+
+def test_mcap_doctor_would_see_log_times_going_back(mcap_cli, tmp_path):
+    from mcap.writer import Writer
+    path = tmp_path / 'back.mcap'
+    with open(path, 'wb') as f:
+        w = Writer(f)
+        w.start(profile='ros2')
+        ch = w.register_channel('/a', 'cdr', 0)
+        for t in (10, 5, 20):
+            w.add_message(ch, log_time=t, data=b'x', publish_time=t)
+        w.finish()
+    status, lines = doctor(mcap_cli, path)
+    assert status != 0 and any('less than the latest log time' in ln for ln in lines)
+
+
+# --- rosbag2's rules --------------------------------------------------------------------------
+def records(path):
+    from mcap.stream_reader import StreamReader
+    with open(path, 'rb') as f:
+        return list(StreamReader(f).records)
+
+
+def test_schemas_follow_rosbag2s_rules(recording):
+    """Each schema rebuilt from the .msg files by rosbag2's walk: sorted, depth-first, once."""
+    from mcap.records import Schema
+    schemas = [r for r in records(recording[0]) if isinstance(r, Schema)]
+    assert {s.name for s in schemas} >= {'geometry_msgs/msg/PoseStamped',
+                                         'sensor_msgs/msg/JointState',
+                                         'diagnostic_msgs/msg/DiagnosticArray'}
+    for s in schemas:
+        text = s.data.decode()
+        assert s.encoding == 'ros2msg'
+        expected, seen = [], set()
+        def walk(name, pkg):
+            for dep in dependencies(msg_text(name), pkg):
+                if dep not in seen:
+                    seen.add(dep)
+                    expected.append(dep)
+                    walk(dep, dep.split('/')[0])
+        walk(s.name, s.name.split('/')[0])
+        parts = blocks(text)
+        assert [n for n, _ in parts[1:]] == expected, s.name
+        assert all(re.fullmatch(r'[a-z0-9_]+/[A-Za-z0-9_]+', n) for n in expected), expected
+        assert parts[0][1] == msg_text(s.name) and all(
+            body == msg_text(n) for n, body in parts[1:]), s.name
+
+
+def bag_metadata_as_rosbag2_decodes_it(text):
+    """The fields ``YAML::convert<rosbag2_storage::BagMetadata>::decode`` reads (version 9)."""
+    node = yaml.safe_load(text)
+    assert node['version'] == 9
+    out = {'storage_identifier': str(node['storage_identifier']),
+           'duration_ns': int(node['duration']['nanoseconds']),
+           'start_ns': int(node['starting_time']['nanoseconds_since_epoch']),
+           'message_count': int(node['message_count']),
+           'relative_file_paths': [str(p) for p in node['relative_file_paths']],
+           'compression': (str(node['compression_format']), str(node['compression_mode'])),
+           'files': [(str(f['path']), int(f['starting_time']['nanoseconds_since_epoch']),
+                      int(f['duration']['nanoseconds']), int(f['message_count']))
+                     for f in node['files']],
+           'custom_data': node['custom_data'] or {},
+           'ros_distro': str(node['ros_distro']), 'topics': {}}
+    for t in node['topics_with_message_count']:
+        md = t['topic_metadata']
+        out['topics'][md['name']] = {
+            'type': str(md['type']), 'serialization_format': str(md['serialization_format']),
+            'qos': [qos_as_rosbag2_decodes_it(q) for q in md['offered_qos_profiles']],
+            'type_description_hash': str(md['type_description_hash']),
+            'message_count': int(t['message_count'])}
+    return out
+
+
+def qos_as_rosbag2_decodes_it(q):
+    """``YAML::convert<rclcpp::QoS>::decode``, version 9 (policy names, rmw_time_t)."""
+    names = {'history': {'system_default', 'keep_last', 'keep_all', 'unknown'},
+             'reliability': {'system_default', 'reliable', 'best_effort', 'unknown',
+                             'best_available'},
+             'durability': {'system_default', 'transient_local', 'volatile', 'unknown',
+                            'best_available'},
+             'liveliness': {'system_default', 'automatic', 'manual_by_topic', 'unknown',
+                            'best_available'}}
+    for key, allowed in names.items():
+        assert q[key] in allowed, (key, q[key])
+    for key in ('deadline', 'lifespan', 'liveliness_lease_duration'):
+        assert int(q[key]['sec']) >= 0 and int(q[key]['nsec']) >= 0
+    assert int(q['depth']) >= 0 and q['avoid_ros_namespace_conventions'] is False
+    return q
+
+
+def test_rosbag2_metadata_record_and_channel_metadata(recording):
+    from mcap.records import Channel, Message, Metadata
+    path, _ = recording
+    recs = records(path)
+    rosbag2 = [r for r in recs if isinstance(r, Metadata) and r.name == 'rosbag2']
+    assert len(rosbag2) == 2                                # at open and at close
+    assert set(rosbag2[-1].metadata) == {'serialized_metadata'}
+    at_open = bag_metadata_as_rosbag2_decodes_it(rosbag2[0].metadata['serialized_metadata'])
+    assert at_open['message_count'] == 0 and at_open['topics'] == {}
+    final = bag_metadata_as_rosbag2_decodes_it(rosbag2[-1].metadata['serialized_metadata'])
+    messages = [r for r in recs if isinstance(r, Message)]
+    channels = {r.id: r for r in recs if isinstance(r, Channel)}
+    log = [m.log_time for m in messages]
+    assert final['storage_identifier'] == 'mcap' and final['ros_distro'] == 'jazzy'
+    assert final['message_count'] == len(messages)
+    assert (final['start_ns'], final['duration_ns']) == (min(log), max(log) - min(log))
+    assert final['relative_file_paths'] == [path.name]
+    assert final['files'] == [(path.name, min(log), max(log) - min(log), len(messages))]
+    per_topic = {}
+    for m in messages:
+        per_topic[channels[m.channel_id].topic] = per_topic.get(channels[m.channel_id].topic, 0) + 1
+    assert {t: v['message_count'] for t, v in final['topics'].items()} == per_topic
+    assert final['topics']['/local/pose']['qos'][0]['reliability'] == 'best_effort'
+    for ch in channels.values():
+        assert set(ch.metadata) == {'offered_qos_profiles', 'topic_type_hash'}
+        assert re.fullmatch(r'RIHS01_[0-9a-f]{64}', ch.metadata['topic_type_hash']), ch.topic
+        assert ch.metadata['topic_type_hash'] == final['topics'][ch.topic]['type_description_hash']
+        qos = yaml.safe_load(ch.metadata['offered_qos_profiles'])
+        assert [qos_as_rosbag2_decodes_it(q) for q in qos] == final['topics'][ch.topic]['qos']
+    assert log == sorted(log)                               # reception order in the file
