@@ -1,27 +1,44 @@
-"""The recorder and plot_session on live sessions (real rclpy, separate processes)."""
+"""The recorder on live sessions (real rclpy, separate processes), and plot_session on them.
+
+The sites are stand-ins (``test/interop/site_publisher.py``: every topic a site publishes,
+with its types, QoS and rates, from a process of its own); the demo test runs the real
+two-site demo.
+"""
 import json
 import os
 import resource
 import signal
 import time
 
+import numpy as np
 import pytest
-from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
-from pd_teleop.recording.plot_session import main as plot_session
+from interop.sites import hogs, site
 from pd_teleop.recording.mcap_session import read_session
-from ros_helpers import Client, controller, recorder
+from ros_helpers import Client, recorder
 
-SITE_TOPICS = ['/local/pose', '/remote/pose', '/local/controller/energy',
-               '/remote/controller/energy', '/local/controller/pose_error',
-               '/local/controller/joint_state', '/local/controller/velocity_estimate',
-               '/diagnostics', '/parameter_events']
+SITE_TOPICS = ['/local/pose', '/remote/pose', '/local/joint_states', '/remote/joint_states',
+               '/local/controller/energy', '/remote/controller/energy',
+               '/local/controller/pose_error', '/local/controller/joint_state',
+               '/local/controller/velocity_estimate', '/diagnostics', '/parameter_events']
 
 
 @pytest.fixture(scope='module')
 def domain():
     return 2 + 2 * (os.getpid() % 49)          # even ids in [2, 98]; test_nodes uses odd
+
+
+def wait_for_log(proc, text, count, timeout, others=()):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc.output().count(text) >= count:
+            return
+        for p in (proc, *others):
+            assert p.proc.poll() is None, f'{p.log.name} exited:\n{p.output()}'
+        time.sleep(0.05)
+    raise AssertionError(f'timed out after {timeout} s waiting for {count} x {text!r}\n'
+                         f'{proc.output()[-3000:]}')
 
 
 @pytest.fixture(scope='module')
@@ -31,16 +48,14 @@ def session(domain, tmp_path_factory):
     path = tmp / 'session.mcap'
     client = Client(domain)
     rec = recorder(domain, tmp, path)
-    time.sleep(1.0)
-    sites = [controller(domain, tmp, 'local'), controller(domain, tmp, 'remote')]
+    sites = [site(domain, tmp, 'local', '--change-at', '3', '--duration', '60'),
+             site(domain, tmp, 'remote', '--duration', '60')]
     try:
         client.subscribe(Float64MultiArray, '/local/controller/energy', keep=True)
-        client.wait_for(lambda: len(client.history.get('/local/controller/energy', [])) > 100
-                        and 'parameters of /local/controller recorded' in rec.output(),
-                        60, 'energy messages and the parameter snapshot', sites + [rec])
-        pc = client.params('/local/controller')
-        assert client.call(pc.set_parameters([Parameter('k', value=25.0)])).results[0].successful
-        client.spin_for(2.0)
+        client.wait_for(lambda: len(client.history.get('/local/controller/energy', [])) > 300
+                        and rec.output().count('parameters of /') == 2, 60,
+                        'energy messages and the parameter snapshots', sites + [rec])
+        client.spin_for(1.0)
         assert rec.stop() == 0, rec.output()
         received = list(client.history['/local/controller/energy'])
     finally:
@@ -55,33 +70,34 @@ def test_every_topic_type_and_count_read_back_by_rosbags(session):
     path, log, _, _ = session
     _, metadata, complete = read_session(path, topics=[])
     assert complete
-    written = json.loads(metadata['pd_teleop.counts']['written'])
-    received = json.loads(metadata['pd_teleop.counts']['received'])
-    assert written == received
+    counts = {k: json.loads(v) for k, v in metadata['pd_teleop.counts'].items()}
+    written, received = counts['written'], counts['received']
+    assert written == received and set(counts['not_written'].values()) == {0}
     with AnyReader([path]) as reader:
-        counts = {c.topic: c.msgcount for c in reader.connections}
+        found = {c.topic: c.msgcount for c in reader.connections}
         types = {c.topic: c.msgtype for c in reader.connections}
     for topic in SITE_TOPICS:
-        assert counts.get(topic, 0) > 0, (topic, counts)
-        assert counts[topic] == written[topic], topic
+        assert found.get(topic, 0) > 0, (topic, found)
+        assert found[topic] == written[topic], topic
     assert types['/local/pose'] == 'geometry_msgs/msg/PoseStamped'
     assert types['/diagnostics'] == 'diagnostic_msgs/msg/DiagnosticArray'
-    assert counts['/local/pose'] > 1000
+    assert found['/local/pose'] > 1000
     line = next(ln for ln in log.splitlines() if ln.strip().startswith('/local/pose '))
     assert f"received {written['/local/pose']:>7}  written {written['/local/pose']:>7}" in line
+    lat = counts['ingest_latency_ms']
+    assert lat['messages'] == sum(written.values()) and 0 < lat['median'] <= lat['p99'] <= lat['max']
+    assert 'ingest latency (publication to write): median' in log
 
 
 def test_values_match_what_was_published(session):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
     path, _, received, _ = session
-    def key(values):                      # NaN (W before the peer is known) compares by repr
-        return tuple(repr(float(v)) for v in values)
     with open(path, 'rb') as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        recorded = {key(msg.data) for _, _, _, msg in reader.iter_decoded_messages(
+        recorded = {msg.data[0] for _, _, _, msg in reader.iter_decoded_messages(
             topics=['/local/controller/energy'])}
-    got = [key(m.data) for m in received]
+    got = [m.data[0] for m in received]             # the site's tick numbers
     # the recorder subscribes when it discovers the topic: from its first message on,
     # everything the test node received is in the file
     first = next(i for i, k in enumerate(got) if k in recorded)
@@ -90,8 +106,20 @@ def test_values_match_what_was_published(session):
     assert not missing, (first, len(got), missing[:20])
 
 
+def test_log_times_are_in_reception_order_and_publish_times_are_the_sources(session):
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Message
+    path = session[0]
+    with open(path, 'rb') as f:
+        msgs = [r for r in StreamReader(f).records if isinstance(r, Message)]
+    log = [m.log_time for m in msgs]
+    assert log == sorted(log)
+    delay = np.array([m.log_time - m.publish_time for m in msgs])
+    assert (delay >= 0).mean() > 0.99 and np.median(delay) < 50e6      # same host clock
+
+
 def test_session_metadata_and_the_parameter_change(session):
-    path, _, _, tmp = session
+    path, _, _, _ = session
     _, metadata, _ = read_session(path, topics=[])
     params = json.loads(metadata['pd_teleop.parameters /local/controller']['parameters'])
     assert (params['k'], params['role']) == (17.0, 'local')
@@ -103,41 +131,86 @@ def test_session_metadata_and_the_parameter_change(session):
     changes = json.loads(metadata['pd_teleop.parameter_changes']['changes'])
     assert [(c['node'], c['name'], c['old'], c['new']) for c in changes] == [
         ('/local/controller', 'k', 17.0, 25.0)]
+
+
+def test_plot_session_without_a_human_phase(session, capsys):
+    """No human in the session: no 'max error under the human', not 0 mm; no numpy warning."""
+    import warnings
+    from pd_teleop.recording.plot_session import main as plot_session
+    path, _, _, tmp = session
     out = tmp / 'figures'
-    assert plot_session([str(path), '--out', str(out)]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')               # any warning fails the test
+        assert plot_session([str(path), '--out', str(out)]) == 0
+    printed = capsys.readouterr()
+    assert 'no human phase' in printed.out and 'RuntimeWarning' not in printed.err
     summary = json.loads((out / 'summary.json').read_text())
+    assert summary['max_position_error_m'] is None and summary['max_orientation_error_rad'] is None
     assert [(c['node'], c['name'], c['old'], c['new']) for c in summary['parameter_changes']] == [
         ('/local/controller', 'k', 17.0, 25.0)]
     assert summary['gains_final']['local']['k'] == 25.0
-    for key in ('final_position_error_m', 'max_position_error_m', 'lyapunov_max_increase',
-                'V_at_coupling', 'V_final', 'servo_timing'):
-        assert key in summary
-    for name in ('fig5_positions', 'fig6_orientations', 'fig7_pose_errors',
-                 'fig8_linear_velocities', 'fig9_angular_velocities', 'energy_V', 'gains',
-                 'loop_timing'):
-        assert (out / f'{name}.png').stat().st_size > 10_000, name
+    assert summary['recorder_counts']['written'] == summary['recorder_counts']['received']
 
 
-def test_a_killed_recorder_leaves_a_readable_file(domain, tmp_path):
-    client = Client(domain)
+def test_ctrl_c_under_load_closes_the_file(domain, tmp_path):
+    """The issue's case: only the two poses recorded while the machine is loaded."""
+    load = hogs(2, 40, tmp_path)
+    sites = [site(domain, tmp_path, r, '--slow-rate', '1000', '--duration', '40')
+             for r in ('local', 'remote')]
+    path = tmp_path / 'poses.mcap'
+    rec = recorder(domain, tmp_path, path, '/local/pose', '/remote/pose', name='poses')
+    try:
+        wait_for_log(rec, 'recording /', 2, 30, sites)
+        end = time.monotonic() + 60
+        while path.stat().st_size < 400_000 and time.monotonic() < end:
+            time.sleep(0.05)
+        status = rec.stop(timeout=20)                # a hang guard, not a timing target
+        out = rec.output()
+        assert status == 0 and 'error' not in out, out
+    finally:
+        for p in sites + load:
+            p.stop()
+    messages, metadata, complete = read_session(path)
+    assert complete and set(messages) == {'/local/pose', '/remote/pose'}
+    counts = {k: json.loads(v) for k, v in metadata['pd_teleop.counts'].items()}
+    assert counts['received'] == counts['written'] == {t: len(m) for t, m in messages.items()}
+    assert counts['stop']['still_waiting'] == [] and 'stop: took what was waiting' in out
+    for topic, m in messages.items():
+        # the poses' tick numbers: every one between the first and the last, except the
+        # sequence gaps the recorder reports (lost before it received them)
+        ticks = np.array([round(msg.pose.position.x * 1e6) for _, _, msg in m])
+        assert np.all(np.diff(ticks) > 0), topic
+        holes = int(ticks[-1] - ticks[0] + 1 - ticks.size)
+        assert holes == counts['gaps'][topic], (topic, holes, counts['gaps'])
+
+
+def test_a_killed_recorder_under_load_loses_at_most_the_last_second(domain, tmp_path):
+    load = hogs(2, 40, tmp_path)
+    stamps = tmp_path / 'local.npy'
+    s = site(domain, tmp_path, 'local', '--duration', '40', '--stamps', str(stamps))
     path = tmp_path / 'killed.mcap'
-    site = controller(domain, tmp_path, 'local', 'enabled:=false')
     rec = recorder(domain, tmp_path, path, '/local/pose')
     try:
-        client.wait_for(lambda: path.exists() and path.stat().st_size > 100_000, 60,
-                        'the recording to grow', (site, rec))
-        client.spin_for(2.0)
+        wait_for_log(rec, 'recording /', 1, 30, [s])
+        end = time.monotonic() + 60
+        while path.stat().st_size < 200_000 and time.monotonic() < end:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        t_kill = time.time_ns()
         rec.stop(signal.SIGKILL)
-        messages, _, complete = read_session(path)
-        assert not complete
-        t = [stamp for stamp, _, _ in messages['/local/pose']]
-        # at most the last second (one chunk flush period) is lost: 1 kHz from the first
-        span = (t[-1] - t[0]) * 1e-9
-        assert len(t) > 0.9 * span * 1000 and span > 1.0
-        assert plot_session([str(path), '--out', str(tmp_path / 'f')]) == 2   # one site only
     finally:
-        site.stop()
-        client.close()
+        s.stop()
+        for p in load:
+            p.stop()
+    published = np.load(stamps)                       # published[n]: when tick n was published
+    messages, _, complete = read_session(path)
+    assert not complete
+    ticks = np.array([round(msg.pose.position.x * 1e6) for _, _, msg in messages['/local/pose']])
+    assert ticks.size > 1000
+    lost_s = (t_kill - published[ticks.max()]) * 1e-9
+    assert 0 <= lost_s <= 1.0, lost_s                 # at most the last second is lost
+    span = ticks.max() - ticks.min() + 1               # and nothing before it
+    assert ticks.size >= 0.99 * span, (ticks.size, span)
 
 
 def test_bad_input_is_a_clear_error(domain, tmp_path):
@@ -154,7 +227,7 @@ def test_a_full_disk_stops_the_recording_and_keeps_what_was_written(domain, tmp_
     def limit():                                   # the file may not grow past 300 kB
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, 300_000))
-    site = controller(domain, tmp_path, 'local', 'enabled:=false')
+    s = site(domain, tmp_path, 'local', '--duration', '60')
     path = tmp_path / 'full.mcap'
     rec = recorder(domain, tmp_path, path, '/local/pose', name='full', preexec_fn=limit)
     try:
@@ -165,7 +238,7 @@ def test_a_full_disk_stops_the_recording_and_keeps_what_was_written(domain, tmp_
         assert len(messages['/local/pose']) > 500
     finally:
         rec.stop()
-        site.stop()
+        s.stop()
 
 
 def test_the_demo_runs_both_sites_records_and_summarises(domain, tmp_path):
