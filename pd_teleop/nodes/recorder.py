@@ -26,11 +26,15 @@ publisher's sequence numbers (messages the recorder never received: lost in tran
 or overwritten in its queue of ``DEPTH``; single-publisher topics), and the ingest
 latency (publication to the hand-over to the MCAP writer).
 
-Session metadata: ``pd_teleop.session`` (start time, package version, ROS distro), one
-``pd_teleop.parameters`` record per controller or sim_device node when it is first seen
-(all its parameters, and the SHA-256 of its URDF and MuJoCo model files), and
-``pd_teleop.parameter_changes`` at the end (time, node, name, old and new value of every
-change seen on ``/parameter_events``, which is recorded as a topic too).
+Session metadata: rosbag2's ``rosbag2`` record at the start and the end (see
+``pd_teleop.recording.mcap_session``); ``pd_teleop.session`` (start time, package version,
+ROS distro, topics, host); one ``pd_teleop.parameters <node>`` record per controller or
+sim_device node when it is first seen (all its parameters, and the SHA-256 of its URDF and
+MuJoCo model files); at the end ``pd_teleop.parameter_changes`` (time, node, name, old and
+new value of every change seen on ``/parameter_events``, which is recorded as a topic too)
+and ``pd_teleop.counts`` (``counts()``: per topic received, written, not written, late,
+sequence gaps, the most taken in one round; the ingest latency; what the stop took).
+The full description of the file is ``docs/recording.md``.
 """
 import argparse
 import hashlib
@@ -150,7 +154,6 @@ class Recorder(Node):
         self.error = None
         self.received, self.gaps, self._last_seq = {}, {}, {}
         self.peak = {}                       # topic -> most messages taken in one round
-        self.not_written = 0                 # taken, but the file failed before they were written
         self.latency = [0] * 100_000         # ingest latency histogram, LATENCY_BIN_NS bins
         self.drain = {}                      # what the stop took and how long it took
         self._subs = {}                      # topic -> subscription (recording thread only)
@@ -285,7 +288,6 @@ class Recorder(Node):
         except Exception as exc:  # noqa: BLE001 - never stop silently
             self.error = f'recording stopped by an unexpected error: {exc!r}'
             self.get_logger().error(self.error)
-        self.not_written += len(self._buffer)
 
     def _do_pending(self):
         while True:

@@ -14,9 +14,11 @@ Writing (``SessionWriter``), the records rosbag2's MCAP storage plugin writes
 * messages with log time = reception (rmw's ``received_timestamp``) and publish time = the
   publisher's ``source_timestamp``, as rosbag2 writes them; the sequence field holds the
   publisher's sequence number (the MCAP specification's meaning; rosbag2 writes 0);
-* zstd-compressed chunks. Each closed chunk and each metadata record is flushed to the
-  file at once, and a chunk is closed at least every ``flush_period`` seconds (``maybe_flush`` also closes one when no message arrives), so a
-  killed writer loses at most that much plus what had not yet been handed to it.
+* zstd-compressed chunks (rosbag2's default is uncompressed; its ``zstd_fast`` preset
+  compresses the same way). Each closed chunk and each metadata record is flushed to the
+  file at once, and a chunk is closed at least every ``flush_period`` seconds
+  (``maybe_flush`` closes one also when no message arrives), so a killed writer loses at
+  most that much plus what had not yet been handed to it.
 
 Log times never decrease in the file (``mcap doctor`` warns otherwise): the recorder hands
 messages over in reception order through a ``ReorderBuffer``; a message that would still
