@@ -93,6 +93,7 @@ def wait_for(predicate, timeout, what):
 
 def record(procs, path, seconds, sig, n_topics):
     """One recorder run: start, wait until it records every topic, record, signal."""
+    t_start = time.monotonic()
     rec = procs.start([sys.executable, '-m', 'pd_teleop.nodes.recorder', '-o', str(path)],
                       path.stem)
     wait_for(lambda: rec.log_path.read_text().count('recording /') >= n_topics, 20,
@@ -101,13 +102,23 @@ def record(procs, path, seconds, sig, n_topics):
     t_sig = time.monotonic()
     t_sig_ns = time.time_ns()
     rec.send_signal(sig)
-    try:
-        rec.wait(30)
-    except subprocess.TimeoutExpired:
-        rec.kill()
-        rec.wait()
-    return {'exit_s': time.monotonic() - t_sig, 'status': rec.returncode, 'signal_ns': t_sig_ns,
+    status, usage = wait_with_usage(rec, 30)
+    return {'exit_s': time.monotonic() - t_sig, 'status': status, 'signal_ns': t_sig_ns,
+            'cpu_s': usage.ru_utime + usage.ru_stime, 'wall_s': time.monotonic() - t_start,
             'log': rec.log_path.read_text()}
+
+
+def wait_with_usage(proc, timeout):
+    """(exit status, resource usage) of a child, killed after ``timeout`` seconds."""
+    end = time.monotonic() + timeout
+    while True:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+        if pid:
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            return proc.returncode, usage
+        if time.monotonic() > end:
+            proc.kill()
+        time.sleep(0.01)
 
 
 def analyse(path):
@@ -180,6 +191,9 @@ def main(argv=None):
         procs.stop_all()
     published = {f'/{role}/pose': np.load(tmp / f'{role}.npy') for role in ('local', 'remote')}
     summary = report(runs, published, args)
+    rates = {t: round(float((p.size - 1) / ((p[-1] - p[0]) * 1e-9)), 1) for t, p in published.items()}
+    summary['sites_pose_rate_hz'] = rates
+    print(f'  sites published poses at {rates} Hz on average (1000 asked)')
     if args.json:
         args.json.write_text(json.dumps(summary, indent=2) + '\n')
     print(f'recordings and logs in {tmp}')
@@ -199,6 +213,7 @@ def report(runs, published, args):
             lat = c.get('ingest_latency_ms', {})
             received, written = sum(c.get('received', {}).values()), sum(c.get('written', {}).values())
             row = {'exit_s': round(run['exit_s'], 3), 'status': run['status'],
+                   'cpu_fraction': round(run['cpu_s'] / run['wall_s'], 3),
                    'complete': a['complete'], 'received': received, 'written': written,
                    'not_written': received - written, 'late': sum(c.get('late', {}).values()),
                    'gaps': sum(c.get('gaps', {}).values()),
@@ -215,7 +230,8 @@ def report(runs, published, args):
                   f"never received {row['gaps']}; ingest latency median "
                   f"{row['latency_median_ms']:.1f} ms, p99 {row['latency_p99_ms']:.1f} ms, max "
                   f"{row['latency_max_ms']:.1f} ms (transport alone median "
-                  f"{row['transport_median_ms']:.2f} ms); mcap doctor: "
+                  f"{row['transport_median_ms']:.2f} ms); recorder CPU {100 * row['cpu_fraction']:.0f} % "
+                  f"of a core (start-up included); mcap doctor: "
                   + ('not available' if d is None else
                      f"exit {d['status']}, {d['messages']} warnings/errors"))
         else:
