@@ -416,7 +416,8 @@ class Recorder(Node):
         }
 
     def latency_summary(self):
-        """{messages, median, p99, max} [ms] of publication (source timestamp) to write."""
+        """{messages, median, p99, max} [ms] of publication (source timestamp) to write,
+        each the upper edge of its 0.1 ms histogram bin."""
         n = sum(self.latency)
         if not n:
             return {'messages': 0, 'median': None, 'p99': None, 'max': None}
@@ -424,9 +425,9 @@ class Recorder(Node):
         for i, c in enumerate(self.latency):
             acc += c
             while marks and acc >= marks[0][1] * n:
-                out[marks.pop(0)[0]] = (i + 1) * LATENCY_BIN_NS * 1e-6
+                out[marks.pop(0)[0]] = round((i + 1) * LATENCY_BIN_NS * 1e-6, 3)
             if c:
-                out['max'] = (i + 1) * LATENCY_BIN_NS * 1e-6
+                out['max'] = round((i + 1) * LATENCY_BIN_NS * 1e-6, 3)
         return out
 
     def report(self, stream=sys.stdout):
