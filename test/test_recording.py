@@ -213,3 +213,19 @@ def test_channels_that_cannot_be_decoded_are_skipped_not_fatal(tmp_path):
     messages, metadata, complete = read_session(path)
     assert complete and len(messages['/a']) == 30 and '/b' not in messages
     assert json.loads(metadata['pd_teleop.read']['skipped']) == {'/a': 1, '/b': 30, '/c': 30}
+
+
+def test_the_record_at_open_is_the_one_rosbag2_writes():
+    """rosbag2's own test bag (rosbag2_cpp/test/rosbag2_cpp/bags/only_topics.mcap, written by
+    ros2 bag record, metadata version 8, distro rolling) opens with exactly this record."""
+    from pd_teleop.recording.mcap_session import bag_metadata, yaml_cpp_dump
+    rosbag2 = ('version: 8\nstorage_identifier: mcap\nduration:\n  nanoseconds: 0\n'
+               'starting_time:\n  nanoseconds_since_epoch: 9223372036854775807\n'
+               'message_count: 0\ntopics_with_message_count:\n  []\ncompression_format: ""\n'
+               'compression_mode: ""\nrelative_file_paths:\n  - abc_0.mcap\nfiles:\n'
+               '  - path: abc_0.mcap\n    starting_time:\n'
+               '      nanoseconds_since_epoch: 9223372036854775807\n    duration:\n'
+               '      nanoseconds: 0\n    message_count: 0\ncustom_data: ~\nros_distro: rolling')
+    ours = bag_metadata('abc_0.mcap', 'rolling', [])
+    assert ours.pop('version') == 9                      # Jazzy's BagMetadata version
+    assert yaml_cpp_dump({'version': 8, **ours}) == rosbag2
