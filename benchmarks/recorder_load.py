@@ -183,7 +183,7 @@ def main(argv=None):
                 print(f'{kind} run {i}: exit {run["status"]} after {run["exit_s"]:.2f} s',
                       flush=True)
     finally:
-        for role, p in sites.items():
+        for p in sites.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
         for p in sites.values():

@@ -195,19 +195,22 @@ def test_schemas_follow_rosbag2s_rules(recording):
     for s in schemas:
         text = s.data.decode()
         assert s.encoding == 'ros2msg'
-        expected, seen = [], set()
-        def walk(name, pkg):
-            for dep in dependencies(msg_text(name), pkg):
-                if dep not in seen:
-                    seen.add(dep)
-                    expected.append(dep)
-                    walk(dep, dep.split('/')[0])
-        walk(s.name, s.name.split('/')[0])
+        expected = rosbag2_walk(s.name, s.name.split('/')[0], set())
         parts = blocks(text)
         assert [n for n, _ in parts[1:]] == expected, s.name
         assert all(re.fullmatch(r'[a-z0-9_]+/[A-Za-z0-9_]+', n) for n in expected), expected
         assert parts[0][1] == msg_text(s.name) and all(
             body == msg_text(n) for n, body in parts[1:]), s.name
+
+
+def rosbag2_walk(name, pkg, seen):
+    """The dependency names in rosbag2's order: sorted, each first seen followed by its own."""
+    out = []
+    for dep in dependencies(msg_text(name), pkg):
+        if dep not in seen:
+            seen.add(dep)
+            out += [dep] + rosbag2_walk(dep, dep.split('/')[0], seen)
+    return out
 
 
 def bag_metadata_as_rosbag2_decodes_it(text):

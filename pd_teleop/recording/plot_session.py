@@ -17,13 +17,14 @@ the recording, ``<name>_figures/``):
 The time origin is the first sample both sites' poses cover. The coupling time is the
 first sample at which both sites report being coupled; the human's window comes from the
 local ``human`` / ``human_duration`` parameters as they changed during the session. A
-session without a human phase has no "max error under the human": the summary holds
-null for ``max_position_error_m`` and ``max_orientation_error_rad`` and the table says
-"no human phase". Samples one site does not cover (NaN) are expected at the ends of a
-recording and give no warning.
+session without a human phase has no "max error under the human": ``summarize`` gives
+None (null in summary.json) for ``max_position_error_m`` and ``max_orientation_error_rad``
+and the table says "no human phase". Samples one site does not cover (NaN) are expected
+at the ends of a recording and give no numpy warning.
 A recording cut short (a killed recorder) is read up to its last complete chunk.
 """
 import argparse
+import contextlib
 import json
 import sys
 import warnings
@@ -31,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pd_teleop.experiment import summarize
+from pd_teleop.experiment import print_table, summarize
 from pd_teleop.recording.session_arrays import record
 
 SITES = ('local', 'remote')
@@ -221,59 +222,25 @@ def main(argv=None):
         out = args.out or args.recording.with_name(args.recording.stem + '_figures')
         out.mkdir(parents=True, exist_ok=True)
         summary = write_results(rec, out, metadata, complete)
-    print_summary(summary)
+    print_table(summary)
     print(f'wrote {out / "summary.json"} and the figures to {out}/')
     return 0
 
 
-class quiet_numpy:
+@contextlib.contextmanager
+def quiet_numpy():
     """No numpy floating-point warnings (NaN where a site has no sample is expected) and no
     matplotlib warning for a legend with nothing to label."""
-
-    def __enter__(self):
-        self._errstate = np.errstate(all='ignore')
-        self._errstate.__enter__()
-        self._warnings = warnings.catch_warnings()
-        self._warnings.__enter__()
+    with np.errstate(all='ignore'), warnings.catch_warnings():
         warnings.simplefilter('ignore', RuntimeWarning)
         warnings.filterwarnings('ignore', message='No artists with labels found')
-        return self
-
-    def __exit__(self, *exc):
-        self._warnings.__exit__(*exc)
-        return self._errstate.__exit__(*exc)
-
-
-def print_summary(summary, stream=None):
-    """The experiment's table of a session; "no human phase" where there was none."""
-    stream = stream or sys.stdout
-
-    def human(value, scale):
-        return 'no human phase' if value is None else value * scale
-    v0, v1 = summary['V_at_coupling'], summary['V_final']
-    rows = [('final position error', summary['final_position_error_m'] * 1e3, 'mm'),
-            ('final orientation error', np.degrees(summary['final_orientation_error_rad']), 'deg'),
-            ('max position error (human)', human(summary['max_position_error_m'], 1e3), 'mm'),
-            ('max orientation error (human)',
-             human(summary['max_orientation_error_rad'], 180.0 / np.pi), 'deg'),
-            ('largest step increase of V (free)', summary['lyapunov_max_increase'], 'J'),
-            ('  ... including torque-limited steps',
-             summary['lyapunov_max_increase_with_saturation'], 'J'),
-            ('V at coupling -> final', f'{v0:.4g} -> {v1:.4g}' if v0 is not None else
-             'not coupled', 'J'),
-            ('simulated / wall time',
-             f"{summary['sim_seconds']:.1f} / {summary['wall_seconds']:.1f}", 's')]
-    for name, value, unit in rows:
-        v = f'{value:.4g}' if isinstance(value, (float, np.floating)) else value
-        print(f'  {name:<36} {v:>18} {"" if value == "no human phase" else unit}', file=stream)
+        yield
 
 
 def write_results(rec, out, metadata, complete=True):
     """summary.json and every figure of a session record into ``out``; returns the summary."""
     from pd_teleop.figures import experiment_figures, gains_figure, timing_figure
     summary = summarize(rec)
-    if not rec['config']['human']:                      # no human phase: no maximum under it
-        summary['max_position_error_m'] = summary['max_orientation_error_rad'] = None
     summary['recording_complete'] = complete
     summary['parameter_changes'] = [
         {'t': t, 'node': node, 'name': name, 'old': old, 'new': new}
