@@ -163,7 +163,7 @@ def main(argv=None):
                PYTHONUNBUFFERED='1')
     budget = 2 * args.runs * (args.seconds + 10.0) + 30.0     # a bound: all are stopped at the end
     procs = Procs(env, tmp)
-    runs = []
+    runs, sites = [], {}
     try:
         sites = {role: procs.start([sys.executable, str(SITE), '--role', role, '--duration',
                                     str(budget), '--slow-rate', str(args.slow_rate),
