@@ -91,12 +91,12 @@ def wait_for(predicate, timeout, what):
     raise RuntimeError(f'timed out after {timeout} s waiting for {what}')
 
 
-def record(procs, path, seconds, sig, n_topics):
+def record(procs, path, seconds, sig, n_topics, priority):
     """One recorder run: start, wait until it records every topic, record, signal."""
     t_start = time.monotonic()
-    rec = procs.start([sys.executable, '-m', 'pd_teleop.nodes.recorder', '-o', str(path)],
-                      path.stem)
-    wait_for(lambda: rec.log_path.read_text().count('recording /') >= n_topics, 20,
+    rec = procs.start([sys.executable, '-m', 'pd_teleop.nodes.recorder', '-o', str(path),
+                       '--priority', str(priority)], path.stem)
+    wait_for(lambda: rec.log_path.read_text().count('recording /') >= n_topics, 60,
              f'the recorder to subscribe to {n_topics} topics')
     time.sleep(seconds)
     t_sig = time.monotonic()
@@ -154,8 +154,11 @@ def main(argv=None):
     ap.add_argument('--runs', type=int, default=3)
     ap.add_argument('--seconds', type=float, default=4.0)
     ap.add_argument('--slow-rate', type=float, default=100.0)
+    ap.add_argument('--priority', type=int, default=40,
+                    help="the recorder's --priority (SCHED_FIFO of its threads; 0: normal)")
     ap.add_argument('--json', type=Path, default=None)
     args = ap.parse_args(argv)
+    args.load_before = round(os.getloadavg()[0], 2)     # other users of the machine
     tmp = Path(tempfile.mkdtemp(prefix='recorder_load_'))
     env = dict(os.environ, ROS_DOMAIN_ID=str(os.environ.get('ROS_DOMAIN_ID') or
                                             60 + os.getpid() % 40),
@@ -175,7 +178,7 @@ def main(argv=None):
         for kind, sig in (('ctrl-c', signal.SIGINT), ('sigkill', signal.SIGKILL)):
             for i in range(args.runs):
                 path = tmp / f'{kind}-{i}.mcap'
-                run = record(procs, path, args.seconds, sig, n_topics)
+                run = record(procs, path, args.seconds, sig, n_topics, args.priority)
                 run.update(kind=kind, path=path, analysis=analyse(path))
                 if kind == 'ctrl-c':
                     run['doctor'] = doctor(path)
@@ -203,8 +206,10 @@ def main(argv=None):
 def report(runs, published, args):
     print(f'\nrecorder under load: 2 sites (pose, joint states at 1 kHz, 4 topics at '
           f'{args.slow_rate:g} Hz, diagnostics 1 Hz), {args.hogs} CPU hogs, {os.cpu_count()} cores, '
-          f'{args.seconds:g} s per run')
+          f'{args.seconds:g} s per run, recorder --priority {args.priority}, load average before '
+          f'{args.load_before}')
     summary = {'hogs': args.hogs, 'slow_rate_hz': args.slow_rate, 'cores': os.cpu_count(),
+               'priority': args.priority, 'load_average_before': args.load_before,
                'ctrl_c': [], 'sigkill': []}
     for run in runs:
         a = run['analysis']

@@ -18,13 +18,17 @@ them in a reorder buffer and writes, in reception order (rmw's ``received_timest
 those received more than ``REORDER_NS`` before the round began; the file's log times
 therefore never decrease. A message that still arrives later than that is written at the
 latest log time so far and counted as late. A chunk is closed every ``FLUSH_PERIOD``.
+The process's threads (the transport's receive threads too) run at SCHED_FIFO
+``--priority`` (default ``PRIORITY``, below the servo loops) where that is permitted, so
+busy processes do not starve them; ``--priority 0`` leaves them to normal scheduling.
 
-At the end (SIGINT, SIGTERM) it takes what is still waiting (at most ``DRAIN_S`` seconds),
-writes everything it took, the counts and rosbag2's final metadata, closes the file and
-prints, per topic, the messages received and written, the late ones and the gaps in the
-publisher's sequence numbers (messages the recorder never received: lost in transport
-or overwritten in its queue of ``DEPTH``; single-publisher topics), and the ingest
-latency (publication to the hand-over to the MCAP writer).
+At the end (SIGINT, SIGTERM) the recording thread takes what is still waiting (at most
+``DRAIN_S`` seconds), writes everything it took, the counts and rosbag2's final metadata and
+closes the file; then the recorder prints, per topic, the messages received and written,
+the late ones and the gaps in the publisher's sequence numbers (messages the recorder
+never received: lost in transport or overwritten in its queue of ``DEPTH``;
+single-publisher topics), and the ingest latency (publication to the hand-over to the MCAP
+writer).
 
 Session metadata: rosbag2's ``rosbag2`` record at the start and the end (see
 ``pd_teleop.recording.mcap_session``); ``pd_teleop.session`` (start time, package version,
@@ -71,6 +75,7 @@ REORDER_NS = 5_000_000  #: a message is written once the rounds are this far pas
 POLL_S = 0.001        #: pause of the recording thread when nothing was waiting
 FLUSH_PERIOD = 0.5    #: seconds between chunk closes: what a SIGKILL can lose
 DRAIN_S = 1.0         #: at most this long taking what still waits at the stop
+PRIORITY = 40         #: SCHED_FIFO priority of the recorder's threads: below the servo loops' 50
 LATENCY_BIN_NS = 100_000   #: 0.1 ms bins of the ingest latency histogram (up to 10 s)
 
 
@@ -146,8 +151,9 @@ def file_identity(kind, name):
 
 
 class Recorder(Node):
-    def __init__(self, path, topics=None, discovery_timeout=5.0):
+    def __init__(self, path, topics=None, discovery_timeout=5.0, priority=PRIORITY):
         super().__init__('recorder')
+        self.priority, self.scheduling = priority, None
         self.explicit = list(topics or [])
         self.wanted = self.explicit or list(SITE_TOPICS)
         self.io = servo_node(self)
@@ -272,6 +278,7 @@ class Recorder(Node):
 
     # --- recording thread --------------------------------------------------------------------
     def _record(self):
+        self._set_priority()
         try:
             while not self._stop.is_set():
                 self._do_pending()
@@ -288,6 +295,33 @@ class Recorder(Node):
         except Exception as exc:  # noqa: BLE001 - never stop silently
             self.error = f'recording stopped by an unexpected error: {exc!r}'
             self.get_logger().error(self.error)
+        self._close_file()
+
+    def _set_priority(self):
+        """SCHED_FIFO at ``priority`` for every thread of the process (the transport's receive
+        threads, the executor, this one) if permitted (root or CAP_SYS_NICE)."""
+        self.scheduling = 'SCHED_OTHER'
+        if self.priority > 0:
+            try:
+                for tid in sorted(int(t) for t in os.listdir('/proc/self/task')):
+                    try:
+                        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self.priority))
+                    except ProcessLookupError:          # a thread that has just ended
+                        continue
+                self.scheduling = f'SCHED_FIFO {self.priority}'
+            except (PermissionError, OSError) as exc:
+                self.scheduling = f'SCHED_OTHER (SCHED_FIFO {self.priority} refused: {exc})'
+        self.get_logger().info(f'threads: {self.scheduling}')
+
+    def _close_file(self):
+        """The parameter changes, the counts, rosbag2's final record; the file closed."""
+        try:
+            if not self.writer.closed:
+                self.writer.metadata('pd_teleop.parameter_changes', {'changes': self.changes})
+                self.writer.metadata('pd_teleop.counts', self.counts())
+                self.writer.close()
+        except OSError as exc:
+            self.error = self.error or f'closing {self.writer.path} failed: {exc}'
 
     def _do_pending(self):
         while True:
@@ -387,18 +421,12 @@ class Recorder(Node):
             print(f'recorder: error: {self.error}', file=sys.stderr)
 
     def _finish(self):
+        """Stop the recording thread, which takes what waits, writes it and closes the file."""
         self._stop.set()
-        self._thread.join(DRAIN_S + 2.0)
+        self._thread.join(DRAIN_S + 4.0)
         if self._thread.is_alive():
             self.error = self.error or 'the recording thread did not stop; the file is left unclosed'
             return
-        try:
-            if not self.writer.closed:
-                self.writer.metadata('pd_teleop.parameter_changes', {'changes': self.changes})
-                self.writer.metadata('pd_teleop.counts', self.counts())
-                self.writer.close()
-        except OSError as exc:
-            self.error = self.error or f'closing {self.writer.path} failed: {exc}'
         self.io.destroy_node()
 
     def counts(self):
@@ -413,22 +441,23 @@ class Recorder(Node):
             'peak_per_round': self.peak,
             'ingest_latency_ms': self.latency_summary(),
             'stop': self.drain,
+            'scheduling': {'threads': self.scheduling},
         }
 
     def latency_summary(self):
         """{messages, median, p99, max} [ms] of publication (source timestamp) to write,
         each the upper edge of its 0.1 ms histogram bin."""
-        n = sum(self.latency)
+        import numpy as np
+        hist = np.asarray(self.latency)
+        n = int(hist.sum())
         if not n:
             return {'messages': 0, 'median': None, 'p99': None, 'max': None}
-        out, acc, marks = {'messages': n}, 0, [('median', 0.5), ('p99', 0.99)]
-        for i, c in enumerate(self.latency):
-            acc += c
-            while marks and acc >= marks[0][1] * n:
-                out[marks.pop(0)[0]] = round((i + 1) * LATENCY_BIN_NS * 1e-6, 3)
-            if c:
-                out['max'] = round((i + 1) * LATENCY_BIN_NS * 1e-6, 3)
-        return out
+        cum = np.cumsum(hist)
+
+        def edge(i):
+            return round((int(i) + 1) * LATENCY_BIN_NS * 1e-6, 3)
+        return {'messages': n, 'median': edge(np.searchsorted(cum, 0.5 * n)),
+                'p99': edge(np.searchsorted(cum, 0.99 * n)), 'max': edge(np.flatnonzero(hist)[-1])}
 
     def report(self, stream=sys.stdout):
         print(f'recorded {self.writer.path}:', file=stream)
@@ -445,6 +474,7 @@ class Recorder(Node):
             print(f"  stop: took what was waiting in {self.drain['seconds']:.3f} s"
                   + (f"; still arriving on {', '.join(self.drain['still_waiting'])}"
                      if self.drain['still_waiting'] else ''), file=stream)
+        print(f'  threads: {self.scheduling}', file=stream)
         if self.changes:
             print(f'  {len(self.changes)} parameter changes', file=stream)
 
@@ -463,9 +493,15 @@ def main(argv=None):
                     help='the .mcap file (default: session-<time>.mcap here)')
     ap.add_argument('--discovery-timeout', type=float, default=5.0,
                     help='seconds to wait for the publishers of explicit topics (default 5)')
+    ap.add_argument('--priority', type=int, default=PRIORITY,
+                    help=f'SCHED_FIFO priority of the recorder\'s threads, below the servo loops\' '
+                         f'(default {PRIORITY}; 0: normal scheduling; needs root or CAP_SYS_NICE, '
+                         f'else normal scheduling)')
     args, ros_args = ap.parse_known_args(argv if argv is not None else sys.argv[1:])
+    if not 0 <= args.priority <= 99:
+        ap.error(f'--priority must be in [0, 99], got {args.priority}')
     path = args.output or Path(time.strftime('session-%Y%m%d-%H%M%S.mcap'))
-    return spin(lambda: Recorder(path, args.topics, args.discovery_timeout),
+    return spin(lambda: Recorder(path, args.topics, args.discovery_timeout, args.priority),
                 ['recorder', *ros_args])
 
 
