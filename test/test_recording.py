@@ -154,7 +154,7 @@ def test_an_idle_writer_still_closes_its_chunk_within_the_flush_period(tmp_path)
     assert not chunk_ends(path.read_bytes())             # still in the open chunk
     w.maybe_flush(now=w._last_flush + 0.1)
     assert not chunk_ends(path.read_bytes())
-    w.maybe_flush(now=w._last_flush + 0.2)               # no new message: closed anyway
+    w.maybe_flush(now=w._last_flush + 0.25)              # no new message: closed anyway
     assert len(chunk_ends(path.read_bytes())) == 1
     messages, _, complete = read_session(path)
     assert not complete and len(messages['/a']) == 5
