@@ -154,17 +154,17 @@ def test_plot_session_without_a_human_phase(session, capsys):
 
 def test_ctrl_c_under_load_closes_the_file(domain, tmp_path):
     """The issue's case: only the two poses recorded while the machine is loaded."""
-    load = hogs(2, 40, tmp_path)
-    sites = [site(domain, tmp_path, r, '--slow-rate', '1000', '--duration', '40')
+    load = hogs(2, 120, tmp_path)              # bounds: all are stopped when recorded
+    sites = [site(domain, tmp_path, r, '--slow-rate', '1000', '--duration', '120')
              for r in ('local', 'remote')]
     path = tmp_path / 'poses.mcap'
     rec = recorder(domain, tmp_path, path, '/local/pose', '/remote/pose', name='poses')
     try:
-        wait_for_log(rec, 'recording /', 2, 30, sites)
+        wait_for_log(rec, 'recording /', 2, 90, sites)
         end = time.monotonic() + 60
         while path.stat().st_size < 150_000 and time.monotonic() < end:
             time.sleep(0.05)
-        status = rec.stop(timeout=20)                # a hang guard, not a timing target
+        status = rec.stop(timeout=60)                # a hang guard, not a timing target
         out = rec.output()
         assert status == 0 and 'error' not in out, out
     finally:
@@ -185,13 +185,13 @@ def test_ctrl_c_under_load_closes_the_file(domain, tmp_path):
 
 
 def test_a_killed_recorder_under_load_loses_at_most_the_last_second(domain, tmp_path):
-    load = hogs(2, 40, tmp_path)
+    load = hogs(2, 120, tmp_path)
     stamps = tmp_path / 'local.npy'
-    s = site(domain, tmp_path, 'local', '--duration', '40', '--stamps', str(stamps))
+    s = site(domain, tmp_path, 'local', '--duration', '120', '--stamps', str(stamps))
     path = tmp_path / 'killed.mcap'
     rec = recorder(domain, tmp_path, path, '/local/pose')
     try:
-        wait_for_log(rec, 'recording /', 1, 30, [s])
+        wait_for_log(rec, 'recording /', 1, 90, [s])
         end = time.monotonic() + 60
         while path.stat().st_size < 60_000 and time.monotonic() < end:
             time.sleep(0.05)

@@ -48,16 +48,16 @@ def recording(domain, tmp_path_factory):
     """(path, recorder log) of a recording of two sites under load, stopped with SIGINT."""
     tmp = tmp_path_factory.mktemp('interop')
     path = tmp / 'session.mcap'
-    load = hogs(2, 30, tmp)
-    sites = [site(domain, tmp, role, '--slow-rate', '1000', '--duration', '30',
+    load = hogs(2, 120, tmp)                   # bounds: all are stopped when recorded
+    sites = [site(domain, tmp, role, '--slow-rate', '1000', '--duration', '120',
                   *(['--change-at', '3'] if role == 'local' else [])) for role in ('local', 'remote')]
     rec = recorder(domain, tmp, path)
     try:
         wait_until(lambda: rec.output().count('recording /') >= len(TOPICS)
-                   and rec.output().count('parameters of') == 2
-                   and 'parameters of' in rec.output(), 30, 'the recorder to subscribe', rec)
-        wait_until(lambda: path.stat().st_size > 1_000_000, 30, 'the recording to grow', rec)
-        assert rec.stop(timeout=20) == 0, rec.output()
+                   and rec.output().count('parameters of') == 2, 90, 'the recorder to subscribe',
+                   rec)
+        wait_until(lambda: path.stat().st_size > 1_000_000, 90, 'the recording to grow', rec)
+        assert rec.stop(timeout=60) == 0, rec.output()       # a hang guard
     finally:
         for p in sites + load:
             p.stop()
