@@ -96,8 +96,10 @@ def record(procs, path, seconds, sig, n_topics, priority):
     t_start = time.monotonic()
     rec = procs.start([sys.executable, '-m', 'pd_teleop.nodes.recorder', '-o', str(path),
                        '--priority', str(priority)], path.stem)
-    wait_for(lambda: rec.log_path.read_text().count('recording /') >= n_topics, 60,
-             f'the recorder to subscribe to {n_topics} topics')
+    fast = [f'first message on /{r}/{t}' for r in ('local', 'remote') for t in ('pose', 'joint_states')]
+    wait_for(lambda: rec.log_path.read_text().count('recording /') >= n_topics
+             and all(f in rec.log_path.read_text() for f in fast), 60,
+             f'the recorder to subscribe to {n_topics} topics and receive the poses')
     time.sleep(seconds)
     t_sig = time.monotonic()
     t_sig_ns = time.time_ns()
@@ -141,7 +143,9 @@ def kill_loss(run, published):
     lost_s, missing = [], []
     for topic, stamps in published.items():           # stamps[n]: publication of tick n
         got = run['analysis']['pose_ticks'].get(topic, np.array([], dtype=np.int64))
-        last = stamps[got.max()] if got.size else stamps[0]
+        if not got.size:
+            raise RuntimeError(f'{run["path"]}: no {topic} message in the file')
+        last = stamps[got.max()]
         lost_s.append((t_kill - last) * 1e-9)
         window = np.flatnonzero((stamps <= t_kill) & (stamps > t_kill - 1_000_000_000))
         missing.append(1.0 - np.isin(window, got).sum() / max(1, window.size))

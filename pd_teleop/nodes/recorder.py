@@ -360,6 +360,8 @@ class Recorder(Node):
                     self._parameter_event(data, last)
                 push(last, topic, data, info.get('source_timestamp') or last, seq)
             if k:
+                if not self.received[topic]:
+                    self.get_logger().info(f'first message on {topic}')
                 self.received[topic] += k
                 self.peak[topic] = max(self.peak[topic], k)
                 n += k
