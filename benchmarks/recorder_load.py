@@ -129,6 +129,7 @@ def analyse(path):
     out = {'complete': complete}
     transport = [(lt - pt) * 1e-6 for topic in messages for lt, pt, _ in messages[topic]]
     out['transport_median_ms'] = statistics.median(transport) if transport else None
+    out['transport_p99_ms'] = float(np.percentile(transport, 99)) if transport else None
     # the site stand-in writes its tick number n into the pose: x = n * 1e-6
     out['pose_ticks'] = {t: np.array([round(msg.pose.position.x * 1e6) for _, _, msg in m],
                                      dtype=np.int64) for t, m in messages.items()}
@@ -229,6 +230,7 @@ def report(runs, published, args):
                    'latency_median_ms': lat.get('median'), 'latency_p99_ms': lat.get('p99'),
                    'latency_max_ms': lat.get('max'),
                    'transport_median_ms': a['transport_median_ms'],
+                   'transport_p99_ms': a['transport_p99_ms'],
                    'doctor': None if run['doctor'] is None else
                    {'status': run['doctor'][0], 'messages': len(run['doctor'][1]),
                     'first': run['doctor'][1][:3]}}
@@ -238,8 +240,9 @@ def report(runs, published, args):
                   f"{row['complete']}); received {received}, written {written}, late {row['late']}, "
                   f"never received {row['gaps']}; ingest latency median "
                   f"{row['latency_median_ms']:.1f} ms, p99 {row['latency_p99_ms']:.1f} ms, max "
-                  f"{row['latency_max_ms']:.1f} ms (transport alone median "
-                  f"{row['transport_median_ms']:.2f} ms); recorder CPU {100 * row['cpu_fraction']:.0f} % "
+                  f"{row['latency_max_ms']:.1f} ms (transport alone: median "
+                  f"{row['transport_median_ms']:.2f} ms, p99 {row['transport_p99_ms']:.1f} ms); "
+                  f"recorder CPU {100 * row['cpu_fraction']:.0f} % "
                   f"of a core (start-up included); mcap doctor: "
                   + ('not available' if d is None else
                      f"exit {d['status']}, {d['messages']} warnings/errors"))
