@@ -59,7 +59,7 @@ def session(domain, tmp_path_factory):
         assert rec.stop() == 0, rec.output()
         received = list(client.history['/local/controller/energy'])
     finally:
-        for p in sites:
+        for p in [rec] + sites:
             p.stop()
         client.close()
     return path, rec.output(), received, tmp
@@ -168,7 +168,7 @@ def test_ctrl_c_under_load_closes_the_file(domain, tmp_path):
         out = rec.output()
         assert status == 0 and 'error' not in out, out
     finally:
-        for p in sites + load:
+        for p in [rec] + sites + load:
             p.stop()
     messages, metadata, complete = read_session(path)
     assert complete and set(messages) == {'/local/pose', '/remote/pose'}
@@ -197,8 +197,8 @@ def test_a_killed_recorder_under_load_loses_at_most_the_last_second(domain, tmp_
             time.sleep(0.05)
         time.sleep(1.0)
         t_kill = time.time_ns()
-        rec.stop(signal.SIGKILL)
     finally:
+        rec.stop(signal.SIGKILL)
         s.stop()
         for p in load:
             p.stop()

@@ -59,7 +59,7 @@ def recording(domain, tmp_path_factory):
         wait_until(lambda: path.stat().st_size > 1_000_000, 90, 'the recording to grow', rec)
         assert rec.stop(timeout=60) == 0, rec.output()       # a hang guard
     finally:
-        for p in sites + load:
+        for p in [rec] + sites + load:
             p.stop()
     return path, rec.output()
 
