@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from std_msgs.msg import Float64MultiArray
 
-from interop.sites import hogs, site
+from interop.sites import hogs, set_gain, site
 from pd_teleop.recording.mcap_session import read_session
 from ros_helpers import Client, recorder
 
@@ -48,13 +48,14 @@ def session(domain, tmp_path_factory):
     path = tmp / 'session.mcap'
     client = Client(domain)
     rec = recorder(domain, tmp, path)
-    sites = [site(domain, tmp, 'local', '--change-at', '3', '--duration', '60'),
-             site(domain, tmp, 'remote', '--duration', '60')]
+    sites = [site(domain, tmp, 'local', '--duration', '120'),
+             site(domain, tmp, 'remote', '--duration', '120')]
     try:
         client.subscribe(Float64MultiArray, '/local/controller/energy', keep=True)
         client.wait_for(lambda: len(client.history.get('/local/controller/energy', [])) > 300
                         and rec.output().count('parameters of /') == 2, 60,
                         'energy messages and the parameter snapshots', sites + [rec])
+        set_gain(client, '/local/controller', 25.0)
         client.spin_for(1.0)
         assert rec.stop() == 0, rec.output()
         received = list(client.history['/local/controller/energy'])

@@ -26,9 +26,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from interop.sites import hogs, site
+from interop.sites import hogs, set_gain, site
 from pd_teleop.recording.msgdef import SEPARATOR, blocks, dependencies, msg_text
-from ros_helpers import recorder
+from ros_helpers import Client, recorder
 
 HERE = Path(__file__).resolve().parent
 NPM_PACKAGES = ('@mcap/core@2.2.2', '@foxglove/rosmsg@5.0.5',
@@ -49,18 +49,23 @@ def recording(domain, tmp_path_factory):
     tmp = tmp_path_factory.mktemp('interop')
     path = tmp / 'session.mcap'
     load = hogs(2, 120, tmp)                   # bounds: all are stopped when recorded
-    sites = [site(domain, tmp, role, '--slow-rate', '1000', '--duration', '120',
-                  *(['--change-at', '3'] if role == 'local' else [])) for role in ('local', 'remote')]
+    sites = [site(domain, tmp, role, '--slow-rate', '1000', '--duration', '120')
+             for role in ('local', 'remote')]
     rec = recorder(domain, tmp, path)
+    client = Client(domain)
     try:
         wait_until(lambda: rec.output().count('recording /') >= len(TOPICS)
-                   and rec.output().count('parameters of') == 2, 90, 'the recorder to subscribe',
-                   rec)
+                   and rec.output().count('parameters of') == 2
+                   and 'first message on /remote/pose' in rec.output()
+                   and 'first message on /local/pose' in rec.output(), 90,
+                   'the recorder to subscribe and receive', rec)
+        set_gain(client, '/local/controller', 25.0)       # a parameter event while recording
         wait_until(lambda: path.stat().st_size > 1_000_000, 90, 'the recording to grow', rec)
         assert rec.stop(timeout=60) == 0, rec.output()       # a hang guard
     finally:
         for p in [rec] + sites + load:
             p.stop()
+        client.close()
     return path, rec.output()
 
 

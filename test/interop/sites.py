@@ -1,4 +1,5 @@
-"""Processes for the recording tests: site stand-ins (``site_publisher.py``) and CPU hogs.
+"""Processes for the recording tests: site stand-ins (``site_publisher.py``), CPU hogs, and
+a gain change on a stand-in, seen on ``/parameter_events``.
 
 Each is a subprocess ended by its own pid (``stop``); a hog also ends by itself after its
 time bound.
@@ -49,3 +50,15 @@ def hogs(n, seconds, log_dir):
     """``n`` busy-loop processes (each ends by itself after ``seconds``)."""
     return [Proc([sys.executable, '-c', HOG.format(t=seconds)], 0, Path(log_dir) / f'hog{i}.log')
             for i in range(n)]
+
+
+def set_gain(client, node, k):
+    """Set ``k`` of ``node`` and wait until the change is seen on /parameter_events."""
+    from rcl_interfaces.msg import ParameterEvent
+    from rclpy.parameter import Parameter
+    client.subscribe(ParameterEvent, '/parameter_events', keep=True)
+    params = client.params(node)
+    assert client.call(params.set_parameters([Parameter('k', value=k)])).results[0].successful
+    client.wait_for(lambda: any(ev.node == node and ev.changed_parameters
+                                for ev in client.history.get('/parameter_events', [])),
+                    30, f'the change of k on {node}')
