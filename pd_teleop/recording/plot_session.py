@@ -16,12 +16,18 @@ the recording, ``<name>_figures/``):
 
 The time origin is the first sample both sites' poses cover. The coupling time is the
 first sample at which both sites report being coupled; the human's window comes from the
-local ``human`` / ``human_duration`` parameters as they changed during the session.
+local ``human`` / ``human_duration`` parameters as they changed during the session. A
+session without a human phase has no "max error under the human": ``summarize`` gives
+None (null in summary.json) for ``max_position_error_m`` and ``max_orientation_error_rad``
+and the table says "no human phase". Samples one site does not cover (NaN) are expected
+at the ends of a recording and give no numpy warning.
 A recording cut short (a killed recorder) is read up to its last complete chunk.
 """
 import argparse
+import contextlib
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -203,21 +209,32 @@ def main(argv=None):
     ap.add_argument('recording', type=Path, help='the .mcap file (or a rosbag2 folder)')
     ap.add_argument('--out', type=Path, default=None, help='output folder')
     args, _ = ap.parse_known_args(argv)
-    try:
-        messages, metadata, complete = load(args.recording)
-        rec = session_record(messages, metadata)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f'plot_session: error: {exc}', file=sys.stderr)
-        return 2
-    if not complete:
-        print(f'plot_session: {args.recording} ends early (the recorder was killed?); using '
-              f'what was written: {metadata["pd_teleop.read"]["stopped_at"]}', file=sys.stderr)
-    out = args.out or args.recording.with_name(args.recording.stem + '_figures')
-    out.mkdir(parents=True, exist_ok=True)
-    summary = write_results(rec, out, metadata, complete)
+    with quiet_numpy():
+        try:
+            messages, metadata, complete = load(args.recording)
+            rec = session_record(messages, metadata)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f'plot_session: error: {exc}', file=sys.stderr)
+            return 2
+        if not complete:
+            print(f'plot_session: {args.recording} ends early (the recorder was killed?); using '
+                  f'what was written: {metadata["pd_teleop.read"]["stopped_at"]}', file=sys.stderr)
+        out = args.out or args.recording.with_name(args.recording.stem + '_figures')
+        out.mkdir(parents=True, exist_ok=True)
+        summary = write_results(rec, out, metadata, complete)
     print_table(summary)
     print(f'wrote {out / "summary.json"} and the figures to {out}/')
     return 0
+
+
+@contextlib.contextmanager
+def quiet_numpy():
+    """No numpy floating-point warnings (NaN where a site has no sample is expected) and no
+    matplotlib warning for a legend with nothing to label."""
+    with np.errstate(all='ignore'), warnings.catch_warnings():
+        warnings.simplefilter('ignore', RuntimeWarning)
+        warnings.filterwarnings('ignore', message='No artists with labels found')
+        yield
 
 
 def write_results(rec, out, metadata, complete=True):
