@@ -323,7 +323,9 @@ def summarize(rec):
     cfg = rec['config']
     ok = settled(rec)
     last = last_second(rec)
-    gimbal = [float(rec[key][last][:, 3:].std(axis=0).max()) for key in ('tau_l', 'tau_r')]
+    # a recording (plot_session) holds no commanded torques nor the experiment's config
+    gimbal = ([float(rec[key][last][:, 3:].std(axis=0).max()) for key in ('tau_l', 'tau_r')]
+              if 'tau_l' in rec else None)
     pos_err = np.linalg.norm(rec['p_l'] - rec['p_r'], axis=1)
     ori_err = orientation_error(rec)
     t = rec['t']
@@ -350,8 +352,8 @@ def summarize(rec):
         'wall_seconds': float(rec['wall_seconds']),
         'config': cfg,
     }
-    out['stable'] = quiet(out)
-    out['predicted'] = predicted(cfg)
+    out['stable'] = quiet(out) if gimbal is not None else None
+    out['predicted'] = predicted(cfg) if 'q0_local' in cfg else None
     return out
 
 
@@ -377,7 +379,7 @@ def print_table(summary, stream=None):
             ('torque-limited, coupled, after 0.5 s', _percent(summary.get('settled_saturated_fraction')), ''),
             ('torque-limited in the last second', _percent(summary.get('last_second_saturated_fraction')), ''),
             ('gimbal torque spread, last second', ' / '.join(f'{v * 1e3:.3g}' for v in
-             summary.get('last_second_gimbal_torque_std_Nm', [])) or 'n/a', 'mN m (local / remote)'),
+             summary.get('last_second_gimbal_torque_std_Nm') or []) or 'n/a', 'mN m (local / remote)'),
             ('quiet at the end (stable)', str(summary.get('stable')), ''),
             ('V at coupling -> final', f"{summary['V_at_coupling']:.4g} -> {summary['V_final']:.4g}"
              if summary['V_at_coupling'] is not None else 'not coupled', 'J'),

@@ -60,7 +60,7 @@ from pd_teleop.recording.msgdef import DefinitionNotFound, definition
 from pd_teleop.ros.parameters import plain
 from pd_teleop.recording.mcap_session import INFINITE, ReorderBuffer, SessionWriter
 from pd_teleop.resources import data_path
-from pd_teleop.ros.servo_io import servo_node
+from pd_teleop.ros.servo_io import servo_subscription
 from pd_teleop.ros.startup import StartupError, spin, watch_failure
 
 SITES = ('local', 'remote')
@@ -156,7 +156,6 @@ class Recorder(Node):
         self.priority, self.scheduling = priority, None
         self.explicit = list(topics or [])
         self.wanted = self.explicit or list(SITE_TOPICS)
-        self.io = servo_node(self)
         self.error = None
         self.received, self.gaps, self._last_seq = {}, {}, {}
         self.peak = {}                       # topic -> most messages taken in one round
@@ -231,7 +230,8 @@ class Recorder(Node):
             profiles, sub_qos = offered_qos(infos)
             self._single_publisher[topic] = len(infos) == 1
             self.received[topic], self.gaps[topic], self.peak[topic] = 0, 0, 0
-            sub = self.io.create_subscription(cls, topic, lambda m: None, sub_qos, raw=True)
+            # taken by the recording thread only: no executor runs it
+            sub = servo_subscription(self, cls, topic, lambda m: None, sub_qos, raw=True)
             # the recording thread registers the channel, then starts taking from it
             self._pending.put(('channel', topic, type_name, text, profiles, type_hash(infos), sub))
             self._asked.add(topic)
@@ -429,7 +429,6 @@ class Recorder(Node):
         if self._thread.is_alive():
             self.error = self.error or 'the recording thread did not stop; the file is left unclosed'
             return
-        self.io.destroy_node()
 
     def counts(self):
         """What was received, written and lost where (the ``pd_teleop.counts`` record)."""
