@@ -22,7 +22,19 @@ torque limits) compute for either site. The gravity term is applied in
 joint space (g_bar directly) rather than through (J^dagger)^T, which is the same away from
 singularities and stays bounded at them. No velocity is used anywhere: y_dot comes from the
 filter (11).
+
+Cost of a sample
+----------------
+``Psi``, ``coupling_wrench`` and ``coupling_torques`` are the law written as the paper
+writes it (the reference the tests hold the servo path to). ``SiteController`` evaluates the
+same expressions per sample without building Psi: the pose error (10) and
+Psi(xi) y_dot = [y_dot_v; 1/2 U(xi)^T y_dot_w] with U(xi)^T w = -beta w_0 + eta w_v + beta x w_v
+are a few scalar products, then one product with J. Everything that can be checked once
+(gains, limits, which kinematics calls are safe to skip checks on) is checked when it is set;
+per sample only the untrusted inputs are (q, the peer pose), each with one reduction whose
+failure falls back to the exact test and its message.
 """
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +43,8 @@ from . import quaternion as quat
 from .defaults import check_role
 from .filter import VelocityFilter, as_lambda
 
+_sum = np.add.reduce          # one reduction, without ndarray.sum's Python wrapper
+_NAN4 = np.full(4, np.nan)    # xi_peer of a decoupled sample (copied, never handed out)
 
 
 def Psi(xi):
@@ -83,14 +97,25 @@ def limit_torques(tau_c, g_bar, tau_max):
     J^T u changes the wrench's direction and can drive the arms apart when the gimbal
     saturates. If gravity alone exceeds a limit (alpha = 0), that joint is clipped.
     """
-    alpha = 1.0
+    tau_c = np.asarray(tau_c, dtype=float)
+    g_bar = np.asarray(g_bar, dtype=float)
+    tau_max = np.asarray(tau_max, dtype=float)
     total = tau_c + g_bar
-    for j in np.flatnonzero(np.abs(total) > tau_max):
-        if tau_c[j] != 0.0:
-            bound = np.copysign(tau_max[j], tau_c[j])
-            alpha = min(alpha, max(0.0, (bound - g_bar[j]) / tau_c[j]))
-    tau = np.clip(alpha * tau_c + g_bar, -tau_max, tau_max)
-    return tau, alpha
+    return _limited(tau_c, g_bar, tau_max, total, np.empty_like(total))
+
+
+def _limited(tau_c, g_bar, tau_max, total, work):
+    """``limit_torques`` given total = tau_c + g_bar and a scratch array ``work`` like it."""
+    np.abs(total, out=work)
+    if (work <= tau_max).all():                      # the usual case (and all finite)
+        return total.copy(), 1.0
+    over = (work > tau_max) & (tau_c != 0.0)
+    alpha = 1.0
+    if over.any():
+        c = tau_c[over]
+        a = (np.copysign(tau_max[over], c) - g_bar[over]) / c
+        alpha = min(1.0, float(np.maximum(a, 0.0).min()))
+    return np.clip(alpha * tau_c + g_bar, -tau_max, tau_max), alpha
 
 
 def check_gain(name, value):
@@ -101,7 +126,7 @@ def check_gain(name, value):
     return value
 
 
-@dataclass
+@dataclass(slots=True)
 class StepResult:
     """What one servo step computed (all world-frame, SI)."""
 
@@ -147,6 +172,14 @@ class SiteController:
         self.filter = VelocityFilter(Lambda, dt)
         self.set_tau_max(tau_max)
         self.gravity = gravity if gravity is not None else arm.gravity
+        # ArmKinematics checks q once per sample (check_q) and then runs unchecked calls;
+        # any other arm (a test double) is called through pose_jacobian and gravity.
+        self._checked = all(callable(getattr(arm, name, None)) for name in
+                            ('check_q', 'pose_jacobian_checked', 'gravity_checked'))
+        own_gravity = self._checked and self.gravity == arm.gravity
+        self._gravity_checked = arm.gravity_checked if own_gravity else self.gravity
+        self._work = np.empty(self.arm.nq)       # scratch of the torque limits
+        self._zeros = np.zeros(self.arm.nq)      # coupling torque when decoupled (read only)
         self._xi_prev = None
         self._xi_peer_prev = None
         self._sensed = None        # (p, xi, J, y_dot, g_bar) of the sample being computed
@@ -155,7 +188,7 @@ class SiteController:
         tau_max = np.asarray(tau_max, dtype=float)
         if tau_max.shape != (self.arm.nq,) or not np.all(np.isfinite(tau_max)) or np.any(tau_max <= 0):
             raise ValueError(f'tau_max must be {self.arm.nq} finite values > 0 [N m], got {tau_max}')
-        self.tau_max = tau_max
+        self.tau_max = tau_max.copy()
 
     def set_gains(self, k=None, d=None, Lambda=None):
         """Change k, d and/or Lambda; validated together, applied at the next step, no jump."""
@@ -170,7 +203,8 @@ class SiteController:
         # First peer sample after (re)coupling: take the sign closest to our own orientation,
         # so the error starts on the short way round (eta~ >= 0); afterwards keep continuity.
         ref = xi if self._xi_peer_prev is None else self._xi_peer_prev
-        xi_peer = quat.continuous(xi_peer, ref)
+        if float(xi_peer @ ref) < 0.0:
+            xi_peer = -xi_peer
         self._xi_peer_prev = xi_peer
         return xi_peer
 
@@ -181,12 +215,21 @@ class SiteController:
         gravity torques; kept for ``act``. Returns the pose (p (3,) [m], xi (4,)) that the
         site sends to its peer. Raises ValueError on a wrong joint count or a non-finite q.
         """
-        p, xi, J = self.arm.pose_jacobian(q)
-        if self._xi_prev is not None:
-            xi = quat.continuous(xi, self._xi_prev)
+        if self._checked:
+            q = self.arm.check_q(q)
+            x, J = self.arm.pose_jacobian_checked(q)           # [p; xi] (7,), a new array
+            g_bar = self._gravity_checked(q)
+        else:
+            p, xi, J = self.arm.pose_jacobian(q)
+            x = np.concatenate((p, xi))
+            g_bar = self.gravity(q)
+        xi = x[3:]
+        if self._xi_prev is not None and float(xi @ self._xi_prev) < 0.0:
+            xi *= -1.0                                          # sign continuity (x is ours)
         self._xi_prev = xi
-        y_dot = self.filter.update(np.concatenate((p, xi)))
-        self._sensed = (p, xi, J, y_dot, self.gravity(q))
+        y_dot = self.filter.advance(x) if self._checked else self.filter.update(x)
+        p = x[:3]
+        self._sensed = (p, xi, J, y_dot, g_bar)
         return p, xi
 
     def act(self, p_peer=None, xi_peer=None, scale=1.0):
@@ -206,21 +249,50 @@ class SiteController:
         coupled = p_peer is not None
         if coupled:
             p_peer = np.asarray(p_peer, dtype=float)
-            if p_peer.shape != (3,) or not np.all(np.isfinite(p_peer)):
-                raise ValueError(f'peer position must be 3 finite values [m], got {p_peer!r}')
+            if p_peer.shape != (3,) or not math.isfinite(_sum(p_peer)):
+                if p_peer.shape != (3,) or not np.all(np.isfinite(p_peer)):
+                    raise ValueError(f'peer position must be 3 finite values [m], got {p_peer!r}')
             xi_peer = self._continuous_peer(xi_peer, xi)
-            e = quat.pose_error(p, xi, p_peer, xi_peer)
-            tau_c = scale * coupling_torques(J, e, y_dot, xi, self.k, self.d)
+            e, tau_c = self._coupling(p, xi, p_peer, xi_peer, J, y_dot, scale)
         else:
             self._xi_peer_prev = None
-            xi_peer = np.full(4, np.nan)
+            xi_peer = _NAN4.copy()
             e = np.zeros(6)
-            tau_c = np.zeros(self.arm.nq)
-        if not (np.all(np.isfinite(tau_c)) and np.all(np.isfinite(g_bar))):
-            raise FloatingPointError(f'non-finite torque computed: coupling {tau_c}, gravity {g_bar}')
-        tau, alpha = limit_torques(tau_c, g_bar, self.tau_max)
-        return StepResult(tau=tau, tau_raw=tau_c + g_bar, alpha=alpha, p=p, xi=xi,
+            tau_c = self._zeros
+        total = tau_c + g_bar
+        work = self._work
+        np.abs(total, out=work)
+        if (work <= self.tau_max).all():              # within the limits, hence finite
+            tau, alpha = total.copy(), 1.0
+        else:
+            if not (np.all(np.isfinite(tau_c)) and np.all(np.isfinite(g_bar))):
+                raise FloatingPointError(f'non-finite torque computed: coupling {tau_c}, '
+                                         f'gravity {g_bar}')
+            tau, alpha = _limited(tau_c, g_bar, self.tau_max, total, work)
+        return StepResult(tau=tau, tau_raw=total, alpha=alpha, p=p, xi=xi,
                           xi_peer=xi_peer, e=e, y_dot=y_dot, coupled=coupled)
+
+    def _coupling(self, p, xi, p_peer, xi_peer, J, y_dot, scale):
+        """(e_ij (6,), scale J^T(-k e_ij - d Psi(xi) y_dot) (n,)): ``coupling_torques`` and
+        ``quat.pose_error`` evaluated on scalars (no Psi, U or S matrices built)."""
+        px, py, pz = p.tolist()
+        qx, qy, qz = p_peer.tolist()
+        ei, bix, biy, biz = xi.tolist()
+        ej, bjx, bjy, bjz = xi_peer.tolist()
+        vx, vy, vz, w0, wx, wy, wz = y_dot.tolist()
+        # e_ij (10): [p_i - p_j; eta_j beta_i - eta_i beta_j - beta_i x beta_j]
+        e = (px - qx, py - qy, pz - qz,
+             ej * bix - ei * bjx - (biy * bjz - biz * bjy),
+             ej * biy - ei * bjy - (biz * bjx - bix * bjz),
+             ej * biz - ei * bjz - (bix * bjy - biy * bjx))
+        # 1/2 U(xi)^T y_dot_w = 1/2 (-beta w0 + eta w_v + beta x w_v)
+        ox = 0.5 * (-bix * w0 + ei * wx + (biy * wz - biz * wy))
+        oy = 0.5 * (-biy * w0 + ei * wy + (biz * wx - bix * wz))
+        oz = 0.5 * (-biz * w0 + ei * wz + (bix * wy - biy * wx))
+        k, d = -scale * self.k, -scale * self.d
+        u = np.array((k * e[0] + d * vx, k * e[1] + d * vy, k * e[2] + d * vz,
+                      k * e[3] + d * ox, k * e[4] + d * oy, k * e[5] + d * oz))
+        return np.array(e), u @ J
 
     def step(self, q, p_peer=None, xi_peer=None, scale=1.0):
         """One whole servo sample, ``sense(q)`` then ``act(p_peer, xi_peer, scale)``."""

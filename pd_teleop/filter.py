@@ -9,7 +9,12 @@ is sampled every ``dt`` seconds and held (zero-order hold), so the exact discret
     y[k+1] = exp(-Lambda dt) y[k] + (1 - exp(-Lambda dt)) Lambda^-1 u[k],
 
 which is stable for every ``Lambda dt > 0`` (each pole exp(-lambda dt) lies in (0, 1)).
+With b = (1 - exp(-Lambda dt)) Lambda^-1 (so b Lambda = 1 - exp(-Lambda dt)) the same update
+reads y[k+1] = y[k] + b y_dot[k]: the output of the sample advances the state, which is how
+``update`` computes it (one output array per sample, the state updated in place).
 """
+import math
+
 import numpy as np
 
 N_FILTER = 7  #: [p (3, m); xi (4, unit quaternion)]
@@ -52,6 +57,7 @@ class VelocityFilter:
     def _coefficients(self):
         self._a = np.exp(-self._lam * self.dt)      # exp(-Lambda dt)
         self._b = -np.expm1(-self._lam * self.dt) / self._lam  # (1 - exp(-Lambda dt)) / Lambda
+        self._work = np.empty(N_FILTER)                # scratch of update (no allocation)
 
     @property
     def Lambda(self):
@@ -75,12 +81,26 @@ class VelocityFilter:
         self.y = None
 
     def update(self, u):
-        """Output y_dot[k] = -Lambda y[k] + u[k] (7,), then advance the state to y[k+1]."""
+        """Output y_dot[k] = -Lambda y[k] + u[k] (7,), then advance the state to y[k+1].
+
+        Raises ValueError (state unchanged) unless u is 7 finite values.
+        """
         u = np.asarray(u, dtype=float)
-        if u.shape != (N_FILTER,) or not np.all(np.isfinite(u)):
-            raise ValueError(f'filter input must be 7 finite values [p; xi], got {u!r}')
+        if u.shape != (N_FILTER,) or not math.isfinite(np.add.reduce(u)):
+            if u.shape != (N_FILTER,) or not np.all(np.isfinite(u)):
+                raise ValueError(f'filter input must be 7 finite values [p; xi], got {u!r}')
+        return self.advance(u)
+
+    def advance(self, u):
+        """``update`` for an input the caller has already checked: u (7,) float, finite.
+
+        The servo path (``SiteController.sense``) builds u from a pose it computed itself.
+        """
         if self.y is None:
             self.y = u / self._lam
-        y_dot = -self._lam * self.y + u
-        self.y = self._a * self.y + self._b * u
+        work = self._work
+        np.multiply(self._lam, self.y, out=work)
+        y_dot = u - work                               # -Lambda y[k] + u[k]
+        np.multiply(self._b, y_dot, out=work)
+        self.y += work                                 # y[k+1] = y[k] + b y_dot[k]
         return y_dot

@@ -8,7 +8,16 @@ the ``ee`` origin and omega the angular velocity, both in world coordinates
 
 The Pinocchio model is built once; a single ``pinocchio.Data`` is reused as workspace, so
 one object must not be used from two threads at once.
+
+Per servo sample the work is Pinocchio's in-place algorithms on that workspace
+(``computeJointJacobians`` with the forward kinematics, ``updateFramePlacement`` of ``ee``
+only, ``getFrameJacobian``, ``computeGeneralizedGravity``) and one conversion of the pose
+to [p; xi] (``pinocchio.SE3ToXYZQUAT``, Eigen's robust rotation-to-quaternion). q is
+checked once per sample, by the public methods; ``pose_jacobian_checked`` and
+``gravity_checked`` are the same computations for a q the caller has already checked
+(``SiteController.sense``).
 """
+import math
 from pathlib import Path
 
 import numpy as np
@@ -46,9 +55,17 @@ class ArmKinematics:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.nq,):
             raise ValueError(f'expected {self.nq} joint positions, got shape {q.shape}')
-        if not np.all(np.isfinite(q)):
+        # a NaN or an infinity makes the sum non-finite; a finite sum needs no other test
+        if not math.isfinite(np.add.reduce(q)) and not np.all(np.isfinite(q)):
             raise ValueError(f'joint positions must be finite, got {q}')
         return q
+
+    def _pose_of(self, oMee):
+        """[p; xi] (7,) of the placement oMee: p [m], xi = [eta, beta] with eta >= 0."""
+        x, y, z, bx, by, bz, eta = pin.SE3ToXYZQUAT(oMee).tolist()
+        if eta < 0.0:
+            eta, bx, by, bz = -eta, -bx, -by, -bz
+        return np.array((x, y, z, eta, bx, by, bz))
 
     def pose_jacobian(self, q):
         """End-effector pose and Jacobian at q (rad).
@@ -56,17 +73,25 @@ class ArmKinematics:
         Returns (p, xi, J): p (3,) [m] and xi (4,) [eta, beta] of ``ee`` in the world frame
         (xi with eta >= 0; the caller makes it sign-continuous), J (6, nq) world-aligned.
         """
-        q = self.check_q(q)
-        J = pin.computeFrameJacobian(self.model, self.data, q, self.ee_id, pin.LOCAL_WORLD_ALIGNED)
-        oMee = self.data.oMf[self.ee_id]
-        return oMee.translation.copy(), quat.from_matrix(oMee.rotation), J
+        x, J = self.pose_jacobian_checked(self.check_q(q))
+        return x[:3], x[3:], J
+
+    def pose_jacobian_checked(self, q):
+        """``pose_jacobian`` for a q already checked (``check_q``): ([p; xi] (7,), J (6, nq)).
+
+        [p; xi] is one new array per call (p = x[:3] [m], xi = x[3:], eta >= 0), J too.
+        """
+        model, data, ee = self.model, self.data, self.ee_id
+        pin.computeJointJacobians(model, data, q)          # forward kinematics + joint Jacobians
+        x = self._pose_of(pin.updateFramePlacement(model, data, ee))
+        return x, pin.getFrameJacobian(model, data, ee, pin.LOCAL_WORLD_ALIGNED)
 
     def pose(self, q):
         """End-effector position (3,) [m] and orientation xi (4,) in the world frame."""
         q = self.check_q(q)
-        pin.framesForwardKinematics(self.model, self.data, q)
-        oMee = self.data.oMf[self.ee_id]
-        return oMee.translation.copy(), quat.from_matrix(oMee.rotation)
+        pin.forwardKinematics(self.model, self.data, q)
+        x = self._pose_of(pin.updateFramePlacement(self.model, self.data, self.ee_id))
+        return x[:3], x[3:]
 
     def jacobian(self, q):
         """Geometric Jacobian (6, nq) of (2), world-aligned: [v; omega] = J q_dot."""
@@ -76,5 +101,8 @@ class ArmKinematics:
 
     def gravity(self, q):
         """Joint gravity torques g_bar(q) (nq,) [N m] of (1), from the URDF inertias."""
-        q = self.check_q(q)
+        return self.gravity_checked(self.check_q(q))
+
+    def gravity_checked(self, q):
+        """``gravity`` for a q already checked (``check_q``); a new (nq,) array [N m]."""
         return pin.computeGeneralizedGravity(self.model, self.data, q).copy()

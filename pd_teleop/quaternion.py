@@ -32,6 +32,10 @@ def check_unit(xi, name='quaternion', tol=UNIT_TOLERANCE):
     xi = np.asarray(xi, dtype=float)
     if xi.shape != (4,):
         raise ValueError(f'{name} must have 4 components [eta, bx, by, bz], got shape {xi.shape}')
+    # Fast acceptance: | |xi|^2 - 1 | <= tol implies | |xi| - 1 | <= tol (|xi| + 1 > 1) and
+    # is false for a NaN or an infinity; everything else gets the exact checks below.
+    if abs(float(xi @ xi) - 1.0) <= tol:
+        return xi
     if not np.all(np.isfinite(xi)):
         raise ValueError(f'{name} has a non-finite component: {xi}')
     norm = np.sqrt(xi @ xi)

@@ -217,3 +217,61 @@ def test_coupling_scale_multiplies_the_coupling_torque_only():
     assert_allclose(run(0.3) - g, 0.3 * (full - g))
     with pytest.raises(ValueError, match='scale'):
         run(1.5)
+
+
+def test_servo_path_equals_the_reference_law_on_a_real_arm(rng):
+    """sense/act (scalar error, no Psi built, in-place kinematics) against the readable
+    reference: kinematics' pose_jacobian and gravity, quat.pose_error, coupling_torques,
+    limit_torques; unlimited and torque-limited samples, both quaternion signs."""
+    from pd_teleop.kinematics import ArmKinematics
+    from pd_teleop.resources import data_path
+    from pd_teleop.filter import VelocityFilter
+    arm = ArmKinematics(data_path('urdf', 'phantom_premium_1_5.urdf'))
+    ref_arm = ArmKinematics(data_path('urdf', 'phantom_premium_1_5.urdf'))
+    c = SiteController(arm, 'remote', k=20.0, d=7.0, Lambda=300.0, dt=1e-3, tau_max=arm.effort_limit)
+    f = VelocityFilter(300.0, 1e-3)
+    q0 = rng.uniform(0.3 * arm.lower, 0.3 * arm.upper)
+    limited = 0
+    for n in range(200):
+        q = q0 + 0.05 * np.sin(0.03 * n + np.arange(6))
+        p_peer = ref_arm.pose(q)[0] + rng.normal(scale=0.02 if n % 2 else 0.2, size=3)
+        xi_peer = random_unit_quaternion(rng) * (1 if n % 3 else -1)
+        scale = rng.uniform()
+        r = c.step(q, p_peer, xi_peer, scale)
+        p, xi, J = ref_arm.pose_jacobian(q)
+        xi = r.xi if n else xi
+        assert_allclose(r.p, p, atol=1e-15)
+        assert_allclose(np.abs(r.xi @ ref_arm.pose(q)[1]), 1.0, atol=1e-12)   # same rotation
+        y_dot = f.update(np.concatenate((p, r.xi)))
+        assert_allclose(r.y_dot, y_dot, atol=1e-9)
+        e = quat.pose_error(p, r.xi, p_peer, r.xi_peer)
+        assert_allclose(r.e, e, atol=1e-14)
+        tau_c = scale * coupling_torques(J, e, y_dot, r.xi, 20.0, 7.0)
+        tau, alpha = limit_torques(tau_c, ref_arm.gravity(q), arm.effort_limit)
+        assert_allclose(r.tau, tau, atol=1e-9)
+        assert r.alpha == pytest.approx(alpha, abs=1e-9)
+        limited += r.alpha < 1.0
+    assert 0 < limited < 200            # both branches of the limits were exercised
+
+
+def test_a_sample_never_changes_the_arrays_of_an_earlier_one():
+    """The servo path reuses scratch arrays; what a StepResult holds must stay as returned
+    (other threads read the last result while the next sample runs)."""
+    from pd_teleop.kinematics import ArmKinematics
+    from pd_teleop.resources import data_path
+    arm = ArmKinematics(data_path('urdf', 'phantom_premium_1_5.urdf'))
+    c = SiteController(arm, 'local', k=17.0, d=1.5, Lambda=1000.0, dt=1e-3, tau_max=arm.effort_limit)
+    r1 = c.step(np.full(6, 0.1), [0.01, 0.0, 0.0], [1.0, 0, 0, 0])
+    kept = {name: np.array(getattr(r1, name)) for name in ('tau', 'tau_raw', 'p', 'xi', 'xi_peer', 'e', 'y_dot')}
+    c.step(np.full(6, 0.2), [0.02, 0.0, 0.0], [0.0, 1.0, 0, 0])
+    c.step(np.full(6, 0.3))
+    for name, value in kept.items():
+        assert_allclose(getattr(r1, name), value, err_msg=name)
+
+
+def test_non_finite_gravity_is_refused_not_limited():
+    arm = PoseArm()
+    c = SiteController(arm, 'local', k=17.0, d=1.5, Lambda=1000.0, dt=1e-3, tau_max=np.full(6, 1.0),
+                       gravity=lambda q: np.array([np.nan, 0, 0, 0, 0, 0]))
+    with pytest.raises(FloatingPointError, match='non-finite'):
+        c.step(np.zeros(6), np.zeros(3), [1.0, 0, 0, 0])
