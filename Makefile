@@ -2,6 +2,10 @@
 #   make test                 run the test suite (creates .venv on first use)
 #   make demo [OUT=dir]       the two sites as two processes over DDS, MuJoCo arms, real time
 #   make experiment OUT=dir   replicate the paper's Section IV (no DDS, deterministic)
+#   make bench                servo loop cost and steadiness against baselines (~4 min):
+#                             prints a table, writes bench.json and docs/performance.md,
+#                             appends benchmarks/history.jsonl
+#   make bench-smoke [OUT=dir]  every bench part briefly (CI): bench.json only
 #
 # The venv uses Python 3.12: `python3.12` if it runs, else `python3` if it is 3.12
 # (Ubuntu 24.04), else pyenv's 3.12. Where a ROS 2 Jazzy install is sourced
@@ -19,7 +23,7 @@ for c in python3.12 python3 $$(ls -d $$(pyenv root 2>/dev/null)/versions/3.12.*/
 done; echo "error: no Python 3.12 found (tried python3.12, python3, pyenv 3.12.*)" >&2; exit 1
 endef
 
-.PHONY: venv test demo experiment clean
+.PHONY: venv test demo experiment bench bench-smoke clean
 
 venv: $(VENV)/.installed
 
@@ -49,6 +53,12 @@ experiment: venv
 
 demo: venv
 	$(PY) -m pd_teleop.nodes.demo $(if $(OUT),--out $(OUT),)
+
+bench: venv
+	$(PY) benchmarks/bench.py
+
+bench-smoke: venv
+	$(PY) benchmarks/bench.py --smoke --out $(if $(OUT),$(OUT),build/bench-smoke)
 
 clean:
 	rm -rf $(VENV) build install log

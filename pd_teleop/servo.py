@@ -40,6 +40,49 @@ def prepare_interpreter(switch_interval=SWITCH_INTERVAL):
     gc.freeze()
 
 
+def count_over(hist, threshold_ns):
+    """Entries of a ``BIN_NS`` histogram in bins starting at or above ``threshold_ns``.
+
+    With 10 µs bins, "periods > 2 ms" to the bin width (a period of 2.000-2.009 ms counts).
+    """
+    return int(hist[min(int(threshold_ns) // BIN_NS, N_BINS):].sum())
+
+
+class LatencyStats:
+    """Histogram of latencies [ns] (``BIN_NS`` bins, one overflow bin) with p50/p99/max.
+
+    For a sample's age at its use (the peer pose's stamp to the servo sample that takes it);
+    a negative age (clocks of two machines) counts as 0 in the histogram, and as is in min.
+    """
+
+    def __init__(self):
+        self.hist = np.zeros(N_BINS + 1, dtype=np.int64)
+        self.n = 0
+        self.max_ns = 0
+        self.min_ns = 0
+
+    def add(self, ns):
+        self.hist[min(max(ns, 0) // BIN_NS, N_BINS)] += 1
+        if self.n == 0 or ns < self.min_ns:
+            self.min_ns = ns
+        self.n += 1
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def percentile(self, q):
+        """q-th percentile (0..100) [s], to the bin width (upper bin edge); NaN when empty."""
+        if self.n == 0:
+            return float('nan')
+        cum = np.cumsum(self.hist)
+        i = int(np.searchsorted(cum, np.ceil(q / 100.0 * self.n)))
+        return min((i + 1) * BIN_NS, self.max_ns) * 1e-9 if i < N_BINS else self.max_ns * 1e-9
+
+    def summary(self):
+        """{'n', 'p50_s', 'p99_s', 'max_s'} [count, s]."""
+        return {'n': self.n, 'p50_s': self.percentile(50), 'p99_s': self.percentile(99),
+                'max_s': self.max_ns * 1e-9 if self.n else float('nan')}
+
+
 class PeriodStats:
     """Histogram and recent window of loop periods [ns]."""
 
@@ -83,6 +126,8 @@ class PeriodStats:
             'recent_p99_s': float(np.percentile(recent, 99)) if recent.size else float('nan'),
             'recent_max_s': float(recent[-1]) if recent.size else float('nan'),
             'overruns': self.overruns, 'missed': self.missed,
+            'over_1_5ms': count_over(self.hist, 1_500_000),   # periods > 1.5 ms (bin width)
+            'over_2ms': count_over(self.hist, 2_000_000),     # periods > 2 ms
         }
 
 

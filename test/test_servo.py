@@ -62,3 +62,20 @@ def test_an_exception_in_the_tick_stops_the_loop_and_is_reported():
 def test_period_must_be_positive():
     with pytest.raises(ValueError, match='period'):
         ServoLoop(0.0, lambda n, t: None)
+
+
+def test_counts_of_long_periods_and_latency_percentiles():
+    from pd_teleop.servo import LatencyStats
+    s = PeriodStats(1_000_000)
+    for p in [1_000_000] * 90 + [1_600_000] * 6 + [2_500_000] * 3 + [40_000_000]:
+        s.add(p)
+    st = s.summary()
+    assert (st['over_1_5ms'], st['over_2ms']) == (10, 4)
+    lat = LatencyStats()
+    assert np.isnan(lat.summary()['p99_s'])
+    for ns in [200_000] * 98 + [900_000, -5_000]:      # a negative age counts as 0
+        lat.add(ns)
+    st = lat.summary()
+    assert st['n'] == 100 and lat.min_ns == -5_000
+    assert st['p50_s'] == pytest.approx(200e-6 + BIN_NS * 1e-9)
+    assert st['max_s'] == pytest.approx(900e-6)

@@ -45,7 +45,7 @@ from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import phantom_rows, priority_row, rate_row, role_rows, topic_device_rows
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, spin
-from pd_teleop.servo import drain
+from pd_teleop.servo import LatencyStats, drain
 from pd_teleop.site import ENERGY_COLUMNS, GRAVITY_MODELS, SiteCore
 
 TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
@@ -112,6 +112,7 @@ class Controller(Node):
         self.role, self.dt, self.frame_id = role, 1.0 / s['rate_hz'], s['frame_id']
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         self.rejected_peer = 0
+        self.peer_latency = LatencyStats()    # peer pose stamp -> taken for this sample [ns]
         self._pending = queue.SimpleQueue()   # work for the servo thread (parameter changes)
         self.device, self.surroundings = open_device(self, s, kin, self.dt, self._pending)
         self.core = SiteCore(self.device, kin, role, v['k'], v['d'], v['Lambda'], self.dt,
@@ -172,6 +173,7 @@ class Controller(Node):
             self.get_logger().warn(f'peer pose ignored: {exc}', throttle_duration_sec=1.0)
             return
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self.peer_latency.add(time.time_ns() - stamp)   # same clock as get_clock() (no sim time)
         self.core.offer_peer(p, xi, stamp, time.monotonic())
 
     def _on_change(self, ch):
@@ -282,6 +284,13 @@ class Controller(Node):
             'reordered_peer_poses': str(core.reordered_peer),
             'saturated': str(last.saturated) if last is not None else 'n/a',
         }
+        # --- loop steadiness and peer latency (benchmarks/bench.py reads these) ---
+        lat = self.peer_latency.summary()
+        values.update({'periods_over_1_5ms': str(st['over_1_5ms']),
+                       'periods_over_2ms': str(st['over_2ms']),
+                       'peer_latency_p50_ms': f"{lat['p50_s'] * 1e3:.3f}",
+                       'peer_latency_p99_ms': f"{lat['p99_s'] * 1e3:.3f}",
+                       'peer_latency_max_ms': f"{lat['max_s'] * 1e3:.3f}"})
         mismatch = core.kinematics_mismatch()
         if mismatch is not None:
             values['hd_transform_mismatch_mm'] = f'{mismatch * 1e3:.2f}'
