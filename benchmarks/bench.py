@@ -195,8 +195,20 @@ def bench_lockstep(t_end):
     cfg = ExperimentConfig(t_end=t_end, t_on=0.2 * t_end, human_t_on=0.3 * t_end,
                            human_t_off=0.9 * t_end)
     rec = run(cfg)
+    # the physics alone: both arms' MuJoCo steps per servo sample, nothing else
+    from pd_teleop_sim.arm import MujocoArm
+    from pd_teleop.defaults import SCENE
+    arms = [MujocoArm(SCENE[r], timestep=cfg.physics_dt) for r in ('local', 'remote')]
+    n = int(round(min(t_end, 2.0) / cfg.dt))
+    t0 = time.perf_counter()
+    for _ in range(n):
+        for arm in arms:
+            arm.step(cfg.dt)
+    physics = (time.perf_counter() - t0) / n
     return {'lockstep_realtime_factor': t_end / rec['wall_seconds'],
-            'lockstep_sim_seconds': t_end}
+            'lockstep_sim_seconds': t_end,
+            'lockstep_physics_us_per_sample': physics * 1e6,
+            'lockstep_physics_only_factor': cfg.dt / physics}
 
 
 # --- process parts -------------------------------------------------------------------------------
@@ -497,6 +509,8 @@ ROWS = (  # (section, label, key, unit)
     ('hd', 'HD callback (libHD double): period p99', 'hd_callback_period_ms_p99', 'ms'),
     ('hd', 'HD callback: period max', 'hd_callback_period_ms_max', 'ms'),
     ('lockstep', 'experiment: simulated s per wall s', 'lockstep_realtime_factor', '×'),
+    ('lockstep', 'both arms\' MuJoCo physics alone, per sample', 'lockstep_physics_us_per_sample', 'µs'),
+    ('lockstep', 'the physics alone: simulated s per wall s', 'lockstep_physics_only_factor', '×'),
     ('recorder', 'recorder: messages written per second', 'recorder_msgs_per_s', '1/s'),
     ('recorder', 'recorder: messages lost', 'recorder_dropped', ''),
 )

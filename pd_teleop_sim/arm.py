@@ -53,8 +53,9 @@ class MujocoArm:
         self.ee_body = self.model.site_bodyid[self.ee_site]
         self.torque_limit = self.model.actuator_ctrlrange[:, 1].copy()
         self._M = np.zeros((self.nq, self.nq))
-        self._jacp = np.zeros((3, self.nq))
-        self._jacr = np.zeros((3, self.nq))
+        self._jac = np.zeros((6, self.nq))        # [jacp; jacr] of the ee site
+        self._jacp, self._jacr = self._jac[:3], self._jac[3:]
+        self._quat = np.zeros(4)
         mujoco.mj_forward(self.model, self.data)
 
     def set_positions(self, q):
@@ -90,11 +91,12 @@ class MujocoArm:
         if n < 1 or abs(n * self.model.opt.timestep - duration) > 1e-9:
             raise ValueError(f'duration {duration} s is not a multiple of the time step '
                              f'{self.model.opt.timestep} s')
-        for _ in range(n):
-            mujoco.mj_step(self.model, self.data)
+        mujoco.mj_step(self.model, self.data, n)
         # mj_step leaves positions-dependent quantities (site poses, M) of the previous
-        # state; recompute them so the analysis reads match the new state.
-        mujoco.mj_forward(self.model, self.data)
+        # state; recompute them (the position stage of mj_forward: kinematics, com, inertia,
+        # constraints) so the analysis reads match the new state. The next mj_step runs
+        # the whole mj_forward itself.
+        mujoco.mj_fwdPosition(self.model, self.data)
         self.check_warnings()
 
     def check_warnings(self):
@@ -120,5 +122,9 @@ class MujocoArm:
     def ee_twist(self):
         """[v; omega] (6,) of the ``ee`` site in world coordinates [m/s, rad/s]."""
         mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.ee_site)
-        v = self.data.qvel
-        return np.concatenate((self._jacp @ v, self._jacr @ v))
+        return self._jac @ self.data.qvel
+
+    def ee_quaternion(self):
+        """Orientation xi (4,) [eta, beta], eta >= 0, of the ``ee`` site (a new array)."""
+        mujoco.mju_mat2Quat(self._quat, self.data.site_xmat[self.ee_site])
+        return -self._quat if self._quat[0] < 0.0 else self._quat.copy()

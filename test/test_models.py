@@ -363,3 +363,22 @@ def test_device_urdf_conversion_vector_and_round_trip():
 def test_device_urdf_conversion_rejects_bad_input(fn, bad):
     with pytest.raises(ValueError, match='q_'):
         fn(bad)
+
+
+def test_ee_quaternion_and_position_stage_after_a_step_match_a_full_forward():
+    """MujocoArm.step recomputes only the position stage; the analysis reads (site pose,
+    quaternion, twist, kinetic energy) equal those after a full mj_forward."""
+    from pd_teleop import quaternion as quat
+    from pd_teleop_sim.arm import MujocoArm
+    arm = MujocoArm('scene_local.xml', timestep=5e-4)
+    arm.write_torques(np.array([0.05, -0.03, 0.02, 0.01, -0.01, 0.005]))
+    for _ in range(20):
+        arm.step(1e-3)
+    got = (arm.data.site_xpos[arm.ee_site].copy(), arm.ee_quaternion(), arm.ee_twist(),
+           arm.kinetic_energy())
+    mujoco.mj_forward(arm.model, arm.data)
+    R = arm.data.site_xmat[arm.ee_site].reshape(3, 3)
+    want = (arm.data.site_xpos[arm.ee_site], quat.from_matrix(R), arm.ee_twist(), arm.kinetic_energy())
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, atol=1e-14)
+    assert got[1][0] >= 0.0

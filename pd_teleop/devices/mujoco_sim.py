@@ -19,7 +19,6 @@ from dataclasses import replace
 
 import numpy as np
 
-from pd_teleop import quaternion as quat
 from pd_teleop.devices.base import Device, DeviceError, check_torques
 
 from pd_teleop_sim.arm import MujocoArm
@@ -108,7 +107,7 @@ class MujocoDevice(Device):
     def ee_pose(self):
         """(p (3,) [m], xi (4,)) of the ``ee`` site: the true pose, for the surroundings."""
         d, s = self.sim.data, self.sim.ee_site
-        return d.site_xpos[s].copy(), quat.from_matrix(d.site_xmat[s].reshape(3, 3))
+        return d.site_xpos[s].copy(), self.sim.ee_quaternion()
 
     def sync(self, dt):
         """Apply the surroundings' wrenches for this sample and advance the physics by dt."""
