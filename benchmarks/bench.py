@@ -398,6 +398,29 @@ def bench_alone(domain, seconds, log_dir, device_topic=False):
         watcher.close()
 
 
+def bench_isolated(domain, seconds, log_dir):
+    """The same site and peer as ``bench_alone``, the servo loop in a process of its own
+    (``pd_teleop.servo_process``: no executor in its interpreter)."""
+    procs = Processes(domain, log_dir)
+    stats = Path(log_dir) / 'isolated.json'
+    try:
+        procs.start('peer', [str(ROOT / 'benchmarks' / 'peer_replay.py'), '--role', 'remote'], cpu=1)
+        proc = procs.start('isolated', ['-m', 'pd_teleop.servo_process', '--role', 'local',
+                                        '--warmup', '3', '--wait-coupled', '--seconds', str(seconds),
+                                        '--stats', str(stats)], cpu=0)
+        proc.wait(seconds + 60)
+    finally:
+        procs.stop_all()
+    st = json.loads(stats.read_text())
+    minutes = st['periods'] * PERIOD_MS / 60e3
+    return {'isolated_rate_hz': st['rate_hz'], 'isolated_period_ms_p50': st['p50_s'] * 1e3,
+            'isolated_period_ms_p99': st['p99_s'] * 1e3, 'isolated_period_ms_max': st['max_s'] * 1e3,
+            'isolated_over_1_5ms_per_min': st['over_1_5ms'] / minutes,
+            'isolated_over_2ms_per_min': st['over_2ms'] / minutes,
+            'isolated_missed_per_min': st['missed'] / minutes,
+            'isolated_coupled': bool(st['coupled'])}
+
+
 def recorder_counts(path):
     from mcap.reader import make_reader
     with open(path, 'rb') as f:
@@ -491,6 +514,13 @@ ROWS = (  # (section, label, key, unit)
     ('alone', 'periods > 1.5 ms', 'alone_over_1_5ms_per_min', '/min'),
     ('alone', 'periods > 2 ms', 'alone_over_2ms_per_min', '/min'),
     ('alone', 'missed deadlines', 'alone_missed_per_min', '/min'),
+    ('isolated', 'rate', 'isolated_rate_hz', 'Hz'),
+    ('isolated', 'period p50', 'isolated_period_ms_p50', 'ms'),
+    ('isolated', 'period p99', 'isolated_period_ms_p99', 'ms'),
+    ('isolated', 'period max', 'isolated_period_ms_max', 'ms'),
+    ('isolated', 'periods > 1.5 ms', 'isolated_over_1_5ms_per_min', '/min'),
+    ('isolated', 'periods > 2 ms', 'isolated_over_2ms_per_min', '/min'),
+    ('isolated', 'missed deadlines', 'isolated_missed_per_min', '/min'),
     ('pair', 'servo period p50 (worse site)', 'pair_period_ms_p50', 'ms'),
     ('pair', 'servo period p99 (worse site)', 'pair_period_ms_p99', 'ms'),
     ('pair', 'servo period max (worse site, window)', 'pair_period_ms_max', 'ms'),
@@ -515,6 +545,7 @@ ROWS = (  # (section, label, key, unit)
     ('recorder', 'recorder: messages lost', 'recorder_dropped', ''),
 )
 SECTIONS = {'step': 'Step cost (in-process)', 'alone': 'One site alone (peer replayed on the other core)',
+            'isolated': 'One site alone, the servo loop in a process of its own (pd_teleop.servo_process)',
             'pair': 'Both sites and the recorder (as the demo), baselines in the same run',
             'latency': 'Cross-site latency (same clock, loopback)', 'topic': 'device:=topic',
             'hd': 'HD servo callback', 'lockstep': 'Lock-step experiment', 'recorder': 'Recorder'}
@@ -622,17 +653,19 @@ def main(argv=None):
     ap.add_argument('--alone', type=float, default=60.0, help='seconds of the one-site run')
     ap.add_argument('--pair', type=float, default=60.0, help='seconds of the two-site run')
     ap.add_argument('--topic', type=float, default=20.0, help='seconds of the device:=topic run')
+    ap.add_argument('--isolated', type=float, default=30.0,
+                    help='seconds of the servo-process run (beside the one-site run)')
     args = ap.parse_args(argv)
     smoke = args.smoke
     seconds = {'alone': 2.0 if smoke else args.alone, 'pair': 2.0 if smoke else args.pair,
                'topic': 2.0 if smoke else args.topic, 'hd': 1.0 if smoke else 10.0,
-               'lockstep': 0.5 if smoke else 5.0}
+               'lockstep': 0.5 if smoke else 5.0, 'isolated': 2.0 if smoke else args.isolated}
     res = {'machine': machine(), 'smoke': smoke, 'seconds': seconds}
     domain = 150 + os.getpid() % 80
     t_start = time.monotonic()
     with tempfile.TemporaryDirectory(prefix='pd_teleop_bench_') as tmp:
-        run_part(res, 'step', bench_step, 2000 if smoke else 30000)
-        run_part(res, 'tick', bench_tick, 1000 if smoke else 20000, domain)
+        run_part(res, 'step', bench_step, 2000 if smoke else 20000)
+        run_part(res, 'tick', bench_tick, 1000 if smoke else 10000, domain)
         run_part(res, 'hd', bench_hd, seconds['hd'])
         run_part(res, 'lockstep', bench_lockstep, seconds['lockstep'])
         gc.collect()
@@ -647,6 +680,7 @@ def main(argv=None):
                     'topic_device_period_ms_max': r['period_ms_max'],
                     'topic_device_missed_per_min': r['missed_per_min']}
         run_part(res, 'alone', alone)
+        run_part(res, 'isolated', bench_isolated, domain, seconds['isolated'], tmp)
         run_part(res, 'pair', bench_pair, domain, seconds['pair'], tmp)
         run_part(res, 'topic', topic)
     res['wall_seconds'] = round(time.monotonic() - t_start, 1)
