@@ -375,11 +375,11 @@ def window(watcher, role, t0, t1):
 def measure_sites(watcher, procs, roles, seconds, startup=90.0):
     watcher.spin_until(lambda: coupled(watcher, roles), startup, f'{"+".join(roles)} coupled', procs)
     t0 = time.monotonic()
-    watcher.spin_until(lambda: coupled(watcher, roles, since=t0), 5.0, 'a fresh report', procs)
+    watcher.spin_until(lambda: coupled(watcher, roles, since=t0), 20.0, 'a fresh report', procs)
     t0 = time.monotonic()
     watcher.spin_for(seconds, procs)
     watcher.spin_until(lambda: all(watcher.diag[r]['_time'] > t0 + seconds for r in roles),
-                       5.0, 'the last report', procs)
+                       20.0, 'the last report', procs)
     return {r: window(watcher, r, t0 - 1.5, time.monotonic()) for r in roles}
 
 
@@ -617,10 +617,20 @@ NOTES = """## How far each target is, and why
   SCHED_FIFO where permitted. It shares the interpreter (GIL) with the node's executor:
   a woken servo thread waits for the executor to release the GIL (at most the 0.1 ms
   switch interval, longer inside a C call that keeps it). The worst gaps come from the
-  executor's work (diagnostics, parameter services, decimated topics) and, with two sites
-  and the recorder on two cores, from the other processes: with 2 cores and 3+ busy
+  executor's work (diagnostics, parameter services, discovery) and, with two sites and
+  the recorder on two cores, from the other processes: with 2 cores and 3+ busy
   processes, a period > 2 ms is the kernel's time slice, not Python's. The step itself
   is a small part of the period (see above).
+- **Thread or process.** The "process of its own" rows run the same per-sample work
+  (`pd_teleop.servo_process`: SiteCore, MuJoCo, pose publish and take) with no executor
+  in the interpreter, beside the controller's thread in the same run and with the same
+  replayed peer. The gap between the two rows is what the GIL shared with the executor
+  costs; what is left in the process rows is the machine (scheduling, other processes),
+  which no Python design removes. Wiring it into the controller (one `servo_process`
+  parameter; the node keeps parameters, services and diagnostics and passes changes
+  through a `multiprocessing` queue and the state through shared memory) is described in
+  that module's docstring; it is worth doing where the process rows meet the targets
+  and the thread rows do not.
 - **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
   at sensing) to the servo sample that takes the pose. The two loops are not phase
   locked: a pose waits up to one period for the next sample of the receiver, so this
@@ -655,7 +665,15 @@ def main(argv=None):
     ap.add_argument('--topic', type=float, default=20.0, help='seconds of the device:=topic run')
     ap.add_argument('--isolated', type=float, default=30.0,
                     help='seconds of the servo-process run (beside the one-site run)')
+    ap.add_argument('--page-from', type=Path, default=None,
+                    help='only write the page (--doc) from an existing bench.json')
     args = ap.parse_args(argv)
+    if args.page_from is not None:
+        res = json.loads(args.page_from.read_text())
+        print(table(res))
+        args.doc.write_text(markdown(res))
+        print(f'\nwrote {args.doc} from {args.page_from}')
+        return 0
     smoke = args.smoke
     seconds = {'alone': 2.0 if smoke else args.alone, 'pair': 2.0 if smoke else args.pair,
                'topic': 2.0 if smoke else args.topic, 'hd': 1.0 if smoke else 10.0,

@@ -173,7 +173,8 @@ class Controller(Node):
             self.get_logger().warn(f'peer pose ignored: {exc}', throttle_duration_sec=1.0)
             return
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        self.peer_latency.add(time.time_ns() - stamp)   # same clock as get_clock() (no sim time)
+        if self.core.coupled:                # used by the law: its age (same clock, no sim time)
+            self.peer_latency.add(time.time_ns() - stamp)
         self.core.offer_peer(p, xi, stamp, time.monotonic())
 
     def _on_change(self, ch):
