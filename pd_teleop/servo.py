@@ -131,6 +131,41 @@ class PeriodStats:
         }
 
 
+class PhaseLock:
+    """Hold a loop's samples a set time after a peer loop's samples (cross-site latency).
+
+    Two free-running 1 kHz loops drift in phase: a pose waits anything from 0 to one period
+    T for the receiver's next sample, so the pose's age when used is the transport delay plus
+    up to T. One of the two sites (the follower) locks its phase instead: with a the age of
+    the newest peer sample when it is taken (this loop's clock minus the peer's stamp, the
+    same clock on one machine or with synchronised clocks),
+
+        err = wrap(a - target)  in [-T/2, T/2),      shift = clip(-gain err, +-max_step)
+
+    moves this loop's next deadlines by ``shift`` (``ServoLoop.shift``), a first-order loop
+    err <- (1 - gain) err. With target T/2 each site's pose is about T/2 old when the other
+    uses it, in both directions. Each period changes by at most ``max_step`` (2 % by
+    default), so the sample time the filter (11) assumes stays within that of dt. With
+    clocks that disagree by an offset the lock holds a different phase: the ages are then
+    no worse than the free-running range.
+    """
+
+    def __init__(self, period_ns, target_ns=None, gain=0.05, max_step_ns=20_000):
+        self.period_ns = int(period_ns)
+        self.target_ns = self.period_ns // 2 if target_ns is None else int(target_ns)
+        if not (0 < gain < 1 and max_step_ns > 0 and self.period_ns > 0):
+            raise ValueError(f'phase lock needs 0 < gain < 1, max_step > 0 and a period > 0, '
+                             f'got {gain}, {max_step_ns}, {period_ns}')
+        self.gain, self.max_step_ns = float(gain), int(max_step_ns)
+        self.error_ns = 0    #: the last phase error [ns]
+
+    def update(self, age_ns):
+        """Deadline shift [ns] for the age [ns] of the newest peer sample just taken."""
+        T = self.period_ns
+        self.error_ns = (int(age_ns) - self.target_ns + T // 2) % T - T // 2
+        return max(-self.max_step_ns, min(self.max_step_ns, int(-self.gain * self.error_ns)))
+
+
 class ServoLoop:
     """Call ``tick(n, t_ns)`` every ``period`` seconds from a dedicated thread.
 
@@ -151,6 +186,7 @@ class ServoLoop:
         self.priority = int(priority)
         self.scheduling = 'SCHED_OTHER'   #: what the thread got (set when it starts)
         self.error = None
+        self._shift_ns = 0
         self._stop = threading.Event()
         self._started = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -165,6 +201,10 @@ class ServoLoop:
         self._stop.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout)
+
+    def shift(self, ns):
+        """Move the next deadlines by ns [ns] (positive: later); called from ``tick``."""
+        self._shift_ns += int(ns)
 
     @property
     def running(self):
@@ -199,6 +239,9 @@ class ServoLoop:
                 self.tick(n, now)
                 n += 1
                 deadline += T
+                if self._shift_ns:                 # a phase shift asked for by the tick
+                    deadline += self._shift_ns
+                    self._shift_ns = 0
                 late = time.monotonic_ns() - deadline
                 if late > 0:                       # this tick overran the next deadline
                     skipped = late // T            # deadlines wholly passed are dropped

@@ -79,3 +79,38 @@ def test_counts_of_long_periods_and_latency_percentiles():
     assert st['n'] == 100 and lat.min_ns == -5_000
     assert st['p50_s'] == pytest.approx(200e-6 + BIN_NS * 1e-9)
     assert st['max_s'] == pytest.approx(900e-6)
+
+
+def test_phase_lock_brings_the_peer_age_to_half_a_period():
+    """Two 1 ms loops, the follower's deadlines moved by PhaseLock: the age of the leader's
+    sample when the follower takes it (transport 0.1 ms) goes to T/2 from any start phase."""
+    from pd_teleop.servo import PhaseLock
+    T = 1_000_000
+    for start in (50_000, 400_000, 900_000, 990_000):
+        lock, phase = PhaseLock(T), start      # follower's sample time after the leader's
+        for _ in range(600):
+            age = (phase - 100_000) % T + 100_000 if phase < 100_000 else phase
+            step = lock.update(age)
+            assert abs(step) <= 20_000
+            phase = (phase + step) % T
+        assert abs(lock.error_ns) < 2_000, (start, lock.error_ns)
+    with pytest.raises(ValueError):
+        PhaseLock(T, gain=1.5)
+
+
+def test_shift_moves_the_following_ticks():
+    ticks = []
+
+    def tick(n, t_ns):
+        ticks.append(t_ns)
+        if n == 20:
+            loop.shift(500_000)                 # half a period later from now on
+    loop = ServoLoop(0.002, tick)
+    loop.start()
+    time.sleep(0.2)
+    loop.stop()
+    t = np.array(ticks[:60], dtype=np.int64) - ticks[0]
+    before = np.median((t[5:20] % 2_000_000))
+    after = np.median(((t[25:60] - 500_000) % 2_000_000))
+    d = (after - before + 1_000_000) % 2_000_000 - 1_000_000     # circular difference
+    assert abs(d) < 300_000                        # on the shifted grid, not the old one

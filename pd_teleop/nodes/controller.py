@@ -8,7 +8,9 @@ thread of its own, apart from the executor (or in the PHANTOM's HD scheduler); p
     core.sense -> publish the own pose -> take the newest peer pose -> core.act -> core.sync
 
 The pose exchange belongs to the servo thread: the executor never runs its subscription
-(``pd_teleop.ros.servo_io``); the servo thread takes the newest peer pose itself. Parameter changes
+(``pd_teleop.ros.servo_io``); the servo thread takes the newest peer pose itself. The remote
+site's own servo thread holds its samples half a period after the local pose stamps
+(``pd_teleop.servo.PhaseLock``), so each pose is about T/2 old when the other site uses it. Parameter changes
 are validated by the executor and applied by the servo thread at the start of its next
 sample.
 
@@ -45,7 +47,7 @@ from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import phantom_rows, priority_row, rate_row, role_rows, topic_device_rows
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, spin
-from pd_teleop.servo import LatencyStats, drain
+from pd_teleop.servo import LatencyStats, PhaseLock, drain
 from pd_teleop.site import ENERGY_COLUMNS, GRAVITY_MODELS, SiteCore
 
 TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
@@ -113,6 +115,7 @@ class Controller(Node):
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         self.rejected_peer = 0
         self.peer_latency = LatencyStats()    # peer pose stamp -> taken for this sample [ns]
+        self._peer_age, self.phase_lock = None, None
         self._pending = queue.SimpleQueue()   # work for the servo thread (parameter changes)
         self.device, self.surroundings = open_device(self, s, kin, self.dt, self._pending)
         self.core = SiteCore(self.device, kin, role, v['k'], v['d'], v['Lambda'], self.dt,
@@ -145,13 +148,16 @@ class Controller(Node):
         except (ValueError, RuntimeError) as exc:      # e.g. an HDError starting the scheduler
             self.device.stop()
             raise StartupError(f"device {s['device']}: the servo loop did not start: {exc}") from exc
+        if role == 'remote' and callable(getattr(self.servo, 'shift', None)):  # not the HD scheduler
+            self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))   # samples T/2 after the local's
         if 'refused' in self.servo.scheduling:
             self.get_logger().warn(f'servo thread: {self.servo.scheduling}; running with normal '
                                    'scheduling (more period jitter)')
         self.get_logger().info(
             f"{role} site: device {s['device']}, {s['rate_hz']:.0f} Hz, k={v['k']}, d={v['d']}, "
             f"Lambda={v['Lambda']}, peer {s['peer_pose_topic']}, "
-            f"{'enabled' if v['enabled'] else 'disabled'}")
+            f"{'enabled' if v['enabled'] else 'disabled'}"
+            f"{', phase-locked to the peer' if self.phase_lock else ''}")
 
     # --- executor side ---------------------------------------------------------------------
     def _log(self, level, text):
@@ -173,8 +179,9 @@ class Controller(Node):
             self.get_logger().warn(f'peer pose ignored: {exc}', throttle_duration_sec=1.0)
             return
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        if self.core.coupled:                # used by the law: its age (same clock, no sim time)
-            self.peer_latency.add(time.time_ns() - stamp)
+        self._peer_age = time.time_ns() - stamp      # same clock as get_clock() (no sim time)
+        if self.core.coupled:                        # used by the law: its age
+            self.peer_latency.add(self._peer_age)
         self.core.offer_peer(p, xi, stamp, time.monotonic())
 
     def _on_change(self, ch):
@@ -214,6 +221,9 @@ class Controller(Node):
             stamp = self.get_clock().now().to_msg()      # the sample time
             self.pub_pose.publish(pose_to_msg(pose[0], pose[1], stamp, self.frame_id))
         take_latest(self.sub_peer)
+        if self.phase_lock is not None and self._peer_age is not None:
+            self.servo.shift(self.phase_lock.update(self._peer_age))
+            self._peer_age = None
         res = core.act(now)
         if res is not None and n % self._decimation == 0:
             self._publish_state(res)
