@@ -343,7 +343,7 @@ def coupled(watcher, roles, since=0.0):
 
 def fields(d):
     return {k: float(v) for k, v in d.items() if not k.startswith('_')
-            and k not in ('scheduling', 'coupled', 'enabled', 'saturated', 'peer_age_s')}
+            and k not in ('scheduling', 'coupled', 'enabled', 'saturated', 'peer_age_s', 'phase_lock_error_ms')}
 
 
 def window(watcher, role, t0, t1):

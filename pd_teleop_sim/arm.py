@@ -43,6 +43,10 @@ class MujocoArm:
         if not torque_limits:
             self.model.actuator_ctrllimited[:] = 0
             self.model.jnt_actfrclimited[:] = 0
+        if not (self.model.geom_contype.any() and self.model.geom_conaffinity.any()):
+            # No geom pair can ever collide (contype_i & conaffinity_j is 0 for all): skip
+            # the collision pipeline (broad phase) each step; the dynamics are unchanged.
+            self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
         self.data = mujoco.MjData(self.model)
         names = tuple(mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_JOINT, i)
                       for i in range(self.model.njnt))

@@ -382,3 +382,23 @@ def test_ee_quaternion_and_position_stage_after_a_step_match_a_full_forward():
     for g, w in zip(got, want):
         np.testing.assert_allclose(g, w, atol=1e-14)
     assert got[1][0] >= 0.0
+
+
+def test_skipping_the_collision_pipeline_changes_no_trajectory():
+    """MujocoArm disables contacts only when no geom pair can collide: the same motion as
+    the model as written, step for step."""
+    from pd_teleop_sim.arm import MujocoArm
+    from pd_teleop_sim.models import model_path
+    arm = MujocoArm('scene_remote.xml', timestep=5e-4)
+    assert arm.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    m = mujoco.MjModel.from_xml_path(str(model_path('scene_remote.xml')))
+    m.opt.timestep = 5e-4
+    d = mujoco.MjData(m)
+    tau = np.array([0.2, -0.1, 0.15, 0.02, -0.02, 0.01])
+    for _ in range(300):
+        arm.write_torques(tau)
+        d.ctrl[:] = tau
+        arm.step(5e-4)
+        mujoco.mj_step(m, d)
+    assert_allclose(arm.data.qpos, d.qpos, atol=1e-12)
+    assert_allclose(arm.data.qvel, d.qvel, atol=1e-10)

@@ -301,7 +301,9 @@ class Controller(Node):
                        'periods_over_2ms': str(st['over_2ms']),
                        'peer_latency_p50_ms': f"{lat['p50_s'] * 1e3:.3f}",
                        'peer_latency_p99_ms': f"{lat['p99_s'] * 1e3:.3f}",
-                       'peer_latency_max_ms': f"{lat['max_s'] * 1e3:.3f}"})
+                       'peer_latency_max_ms': f"{lat['max_s'] * 1e3:.3f}",
+                       'phase_lock_error_ms': (f'{self.phase_lock.error_ns * 1e-6:.3f}'
+                                               if self.phase_lock else 'off')})
         mismatch = core.kinematics_mismatch()
         if mismatch is not None:
             values['hd_transform_mismatch_mm'] = f'{mismatch * 1e3:.2f}'
