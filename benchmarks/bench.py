@@ -68,11 +68,11 @@ def pct(a, q):
 
 
 # --- in-process parts ----------------------------------------------------------------------------
-def trajectory(kin, n, dt=1e-3):
-    """Joint positions (n, 6) of a slow motion inside the joint ranges [rad]."""
+def trajectory(n, dt=1e-3):
+    """Joint positions (n, 6) [rad]: 0.2 rad, 0.4 Hz motions about the local start pose."""
+    from pd_teleop_sim.models import Q0
     t = np.arange(n)[:, None] * dt
-    mid, half = 0.5 * (kin.lower + kin.upper), 0.25 * (kin.upper - kin.lower)
-    return mid + half * np.sin(2 * np.pi * 0.4 * t + np.arange(6))
+    return np.asarray(Q0['local']) + 0.2 * np.sin(2 * np.pi * 0.4 * t + np.arange(6))
 
 
 def bench_step(n):
@@ -84,7 +84,7 @@ def bench_step(n):
     from pd_teleop.resources import data_path
     from pd_teleop.servo import prepare_interpreter
     kin = ArmKinematics(data_path('urdf', 'phantom_premium_1_5.urdf'))
-    qs = trajectory(kin, n)
+    qs = trajectory(n)
     peers = [kin.pose(q) for q in np.roll(qs, 20, axis=0)]      # the peer 20 ms behind
     ctrl = SiteController(kin, 'local', 17.0, 1.5, 1000.0, 1e-3, kin.effort_limit)
     f = VelocityFilter(1000.0, 1e-3)
@@ -100,22 +100,25 @@ def bench_step(n):
         return limit_torques(coupling_torques(J, e, y_dot, xi, 17.0, 1.5), kin.gravity(q),
                              kin.effort_limit)
     prepare_interpreter()
-    clock = time.perf_counter_ns
-    fast, ref = np.empty(n), np.empty(n)
+    clock, cpu = time.perf_counter_ns, time.thread_time_ns
+    fast, ref, fast_cpu, ref_cpu = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     saturated = 0
     for i in range(n):
         p_peer, xi_peer = peers[i]
-        t0 = clock()
+        c0, t0 = cpu(), clock()
         ctrl.sense(qs[i])
         res = ctrl.act(p_peer, xi_peer, 1.0)
-        t1 = clock()
+        t1, c1 = clock(), cpu()
         reference(qs[i], p_peer, xi_peer)
-        t2 = clock()
-        fast[i], ref[i] = t1 - t0, t2 - t1
+        t2, c2 = clock(), cpu()
+        fast[i], ref[i], fast_cpu[i], ref_cpu[i] = t1 - t0, t2 - t1, c1 - c0, c2 - c1
         saturated += res.alpha < 1.0
     skip = min(200, n // 10)                 # the first samples (caches, allocator)
     fast, ref = fast[skip:] * 1e-3, ref[skip:] * 1e-3
+    fast_cpu, ref_cpu = fast_cpu[skip:] * 1e-3, ref_cpu[skip:] * 1e-3
     return {'step_us_median': pct(fast, 50), 'step_us_p99': pct(fast, 99),
+            'step_cpu_us_median': pct(fast_cpu, 50), 'step_cpu_us_p99': pct(fast_cpu, 99),
+            'reference_step_cpu_us_median': pct(ref_cpu, 50),
             'step_period_share': pct(fast, 50) * 1e-3 / PERIOD_MS,
             'reference_step_us_median': pct(ref, 50), 'reference_step_us_p99': pct(ref, 99),
             'step_samples': int(fast.size), 'step_saturated_fraction': saturated / n}
@@ -501,7 +504,10 @@ ROWS = (  # (section, label, key, unit)
     ('step', 'SiteController sense+act, median', 'step_us_median', 'µs'),
     ('step', 'SiteController sense+act, p99', 'step_us_p99', 'µs'),
     ('step', 'share of the 1 ms period (median)', 'step_period_share', '%'),
+    ('step', 'sense+act thread CPU time, median (load-independent)', 'step_cpu_us_median', 'µs'),
+    ('step', 'sense+act thread CPU time, p99', 'step_cpu_us_p99', 'µs'),
     ('step', 'reference law (before), median', 'reference_step_us_median', 'µs'),
+    ('step', 'reference law (before), CPU time median', 'reference_step_cpu_us_median', 'µs'),
     ('step', 'reference law (before), p99', 'reference_step_us_p99', 'µs'),
     ('step', 'servo tick (read, step, publish), median', 'tick_us_median', 'µs'),
     ('step', 'servo tick, p99', 'tick_us_p99', 'µs'),
@@ -632,13 +638,27 @@ NOTES = """## How far each target is, and why
   that module's docstring; it is worth doing where the process rows meet the targets
   and the thread rows do not.
 - **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
-  at sensing) to the servo sample that takes the pose. The two loops are not phase
-  locked: a pose waits up to one period for the next sample of the receiver, so this
-  figure is the transport latency plus up to 1 ms. The "third process" row is the
-  transport (publication to reception) alone.
-- **Lock step** (>= 20× real time). Two sites per sample: two SiteCores, two MuJoCo
-  steps of two physics steps each, the simulated hand, and the experiment's recording of
-  every sample; the Python cost per sample of all of that, not the physics, sets the speed.
+  at sensing) to the servo sample that takes the pose, for poses taken while coupled. Two
+  free-running loops drift in phase, so a pose would wait anything up to one period for
+  the receiver's next sample (transport plus 0-1 ms). The remote site therefore locks its
+  phase half a period after the local's stamps (`pd_teleop.servo.PhaseLock`, at most 20 µs
+  of deadline shift per sample): each pose is then about 0.5 ms old when used, in both
+  directions, and the p99 is 0.5 ms plus the transport's and the loops' jitter. The
+  "third process" row is the transport (publication to reception) alone, taken by the
+  bench's own executor, which also runs the plain timer (so it is a pessimistic figure).
+- **Lock step** (>= 20× real time: at most 50 µs of wall time per servo sample for both
+  sites together). Per sample: two SiteCores (two steps as above), four MuJoCo physics
+  steps (two per arm at 0.5 ms; the collision pipeline is skipped, no geom pair can
+  collide) with the position stage after each arm's sample, the simulated hand, the energy
+  V and the experiment's recording of every sample. The "physics alone" rows bound the
+  speed from above: the four MuJoCo steps alone take about as long as the whole 50 µs
+  budget, so the target is out of reach while the experiment integrates both arms at
+  0.5 ms; the rest is CPython's per-sample cost in `experiment.run` (recording, V, the
+  pose error of the decoupled phase).
+- **Recorder**: messages written per second of the whole session (both sites' 1 kHz
+  poses, the 100 Hz state topics, diagnostics) and the messages lost: transport gaps in
+  the publishers' sequence numbers plus received-but-not-written. Losses appear when the
+  machine is overloaded (the recorder's batches fall behind its 1000-deep histories).
 """
 
 

@@ -52,8 +52,8 @@ def conjugate(xi):
 
 def product(a, b):
     """Hamilton product a (x) b = [ea eb - ba.bb,  ea bb + eb ba + ba x bb]."""
-    a0, a1, a2, a3 = a
-    b0, b1, b2, b3 = b
+    a0, a1, a2, a3 = np.asarray(a, dtype=float).tolist()     # Python floats: fast scalar math
+    b0, b1, b2, b3 = np.asarray(b, dtype=float).tolist()
     return np.array([a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
                      a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2,
                      a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3,
