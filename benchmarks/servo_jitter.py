@@ -7,6 +7,7 @@ process, a plain rclpy node with a 1 kHz ``create_timer`` spun by a SingleThread
 which receives the two sites' 1 kHz poses (the load a node doing the servo work in the
 executor would have). Prints p50 / p99 / max of the period for the plain timer and for each
 controller's servo thread (its whole-run histogram, from /diagnostics), and the overruns.
+``make bench`` (benchmarks/bench.py) measures the same and more, with the figures kept.
 """
 import argparse
 import os
@@ -78,7 +79,9 @@ def main():
               f"{d.get('period_p50_ms', '?'):>10}{d.get('period_p99_ms', '?'):>10}"
               f"{d.get('period_max_ms', '?'):>10}{d.get('rate_hz', '?'):>11}  "
               f"{d.get('overruns', '?')} ({d.get('missed_deadlines', '?')} deadlines missed; "
-              f"max of the last 1000 periods {d.get('period_max_last_1000_ms', '?')} ms)")
+              f"{d.get('periods_over_2ms', '?')} periods > 2 ms; "
+              f"max of the last 1000 periods {d.get('period_max_last_1000_ms', '?')} ms; "
+              f"peer pose age p99 {d.get('peer_latency_p99_ms', '?')} ms)")
     node.destroy_node()
     rclpy.try_shutdown(context=ctx)
 
