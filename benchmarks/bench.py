@@ -125,11 +125,19 @@ def bench_step(n):
 
 
 def bench_tick(n, domain):
-    """The controller's servo tick with the MuJoCo device: read + step + publish [µs]."""
+    """The controller's servo tick with the MuJoCo device: read + step + publish [µs].
+
+    As ``Controller._tick``: drain, sense, publish the pose, take the peer's, act, and every
+    10th sample (``diagnostics_rate_hz`` 100) the four state messages; then the physics.
+    """
     import queue
 
     import rclpy
-    from geometry_msgs.msg import PoseStamped
+    from geometry_msgs.msg import PoseStamped, TwistStamped
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from pd_teleop import quaternion as quat
+    from pd_teleop.ros.conversions import twist_to_msg
     from pd_teleop.defaults import SCENE, URDF
     from pd_teleop.devices.mujoco_sim import MujocoDevice
     from pd_teleop.kinematics import ArmKinematics
@@ -153,6 +161,20 @@ def bench_tick(n, domain):
         p_peer, xi_peer = ArmKinematics(data_path('urdf', URDF['remote'])).pose(Q0['remote'])
         pending, clock = queue.SimpleQueue(), time.perf_counter_ns
         ros_clock = node.get_clock()
+        pubs = [node.create_publisher(t, f'/bench_tick/{name}', 100) for t, name in (
+            (PoseStamped, 'pose_error'), (TwistStamped, 'twist'), (JointState, 'joint_state'),
+            (Float64MultiArray, 'energy'))]
+        joint, energy = JointState(name=list(kin.joint_names)), Float64MultiArray()
+
+        def publish_state(res):
+            stamp = ros_clock.now().to_msg()
+            peer, xi_peer = core.peer, core.peer_orientation(res)
+            pubs[0].publish(pose_to_msg(res.p - peer.p, quat.disparity(res.xi, xi_peer), stamp, 'world'))
+            pubs[1].publish(twist_to_msg(core.velocity_estimate(res), stamp, 'world'))
+            joint.header.stamp, joint.position, joint.effort = stamp, core.q.tolist(), res.tau.tolist()
+            pubs[2].publish(joint)
+            energy.data = core.energy_row(res)
+            pubs[3].publish(energy)
         bare, whole = np.empty(n), np.empty(n)
         for i in range(n):
             t0 = clock()
@@ -162,7 +184,9 @@ def bench_tick(n, domain):
             pub.publish(pose_to_msg(pose[0], pose[1], ros_clock.now().to_msg(), 'world'))
             take_latest(sub)
             core.offer_peer(p_peer, xi_peer, i, now)        # a fresh peer pose each sample
-            core.act(now)
+            res = core.act(now)
+            if res is not None and i % 10 == 0:
+                publish_state(res)
             t1 = clock()
             core.sync()
             t2 = clock()
