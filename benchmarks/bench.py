@@ -6,8 +6,8 @@ Parts, in this order (every figure of a part comes from the same run):
 
 step      ``SiteController.sense`` + ``act`` (kinematics, filter, law, limits) on a smooth
           trajectory, median/p99 [µs]; beside it the reference law (the readable functions
-          ``pose_jacobian``, ``pose_error``, ``coupling_torques``, ``limit_torques``: the
-          servo step before it was made fast). tick: the controller's servo tick with the
+          ``pose_jacobian``, ``pose_error``, ``coupling_torques``, ``limit_torques``) and the
+          step as it was before it was made fast (``BASELINE_COMMIT``, from git). tick: the controller's servo tick with the
           MuJoCo device (``SiteCore`` read + step + PoseStamped publish), without and with
           the simulator's physics (``sync``).
 alone     one controller (``config/local.yaml``, MuJoCo in-process) pinned to core 0, its
@@ -48,6 +48,10 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / 'benchmarks'))
 
 PERIOD_MS = 1.0
+#: the code base before the servo step was made fast (the issue's starting point): its
+#: step is measured beside today's in the same run, from git (n/a without the history)
+BASELINE_COMMIT = 'dbd7f18'
+BASELINE_MODULES = ('control', 'kinematics', 'filter', 'quaternion', 'defaults')
 
 #: (key, target, comparison, unit, what) of the issue's targets, for the table and the page
 TARGETS = (
@@ -75,6 +79,26 @@ def trajectory(n, dt=1e-3):
     return np.asarray(Q0['local']) + 0.2 * np.sin(2 * np.pi * 0.4 * t + np.arange(6))
 
 
+def baseline_package(tmp):
+    """The step's modules at ``BASELINE_COMMIT`` as the package ``pd_teleop_baseline``."""
+    import importlib
+    pkg = Path(tmp) / 'pd_teleop_baseline'
+    pkg.mkdir()
+    (pkg / '__init__.py').write_text('')
+    for name in BASELINE_MODULES:
+        src = subprocess.run(['git', 'show', f'{BASELINE_COMMIT}:pd_teleop/{name}.py'], cwd=ROOT,
+                             capture_output=True, text=True, timeout=30)
+        if src.returncode != 0:
+            return None
+        (pkg / f'{name}.py').write_text(src.stdout)
+    sys.path.insert(0, str(tmp))
+    try:
+        importlib.import_module('pd_teleop_baseline.kinematics')
+        return importlib.import_module('pd_teleop_baseline.control')
+    finally:
+        sys.path.remove(str(tmp))
+
+
 def bench_step(n):
     """sense + act of SiteController, and the reference law, per sample [µs]."""
     from pd_teleop import quaternion as quat
@@ -99,11 +123,24 @@ def bench_step(n):
         e = quat.pose_error(p, xi, np.asarray(p_peer, dtype=float), xi_peer)
         return limit_torques(coupling_torques(J, e, y_dot, xi, 17.0, 1.5), kin.gravity(q),
                              kin.effort_limit)
+    with tempfile.TemporaryDirectory() as tmp:
+        old = baseline_package(tmp)
+        old_ctrl = None
+        if old is not None:
+            old_kin = sys.modules['pd_teleop_baseline.kinematics'].ArmKinematics(
+                data_path('urdf', 'phantom_premium_1_5.urdf'))
+            old_ctrl = old.SiteController(old_kin, 'local', 17.0, 1.5, 1000.0, 1e-3, kin.effort_limit)
     prepare_interpreter()
     clock, cpu = time.perf_counter_ns, time.thread_time_ns
     fast, ref, fast_cpu, ref_cpu = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    before = np.full(n, np.nan)
     saturated = 0
-    for i in range(n):
+    for i in range(n):                       # the three, interleaved: the same conditions
+        if old_ctrl is not None:
+            t0 = clock()
+            old_ctrl.sense(qs[i])
+            old_ctrl.act(*peers[i], 1.0)
+            before[i] = clock() - t0
         p_peer, xi_peer = peers[i]
         c0, t0 = cpu(), clock()
         ctrl.sense(qs[i])
@@ -116,9 +153,11 @@ def bench_step(n):
     skip = min(200, n // 10)                 # the first samples (caches, allocator)
     fast, ref = fast[skip:] * 1e-3, ref[skip:] * 1e-3
     fast_cpu, ref_cpu = fast_cpu[skip:] * 1e-3, ref_cpu[skip:] * 1e-3
+    before = before[skip:] * 1e-3
     return {'step_us_median': pct(fast, 50), 'step_us_p99': pct(fast, 99),
             'step_cpu_us_median': pct(fast_cpu, 50), 'step_cpu_us_p99': pct(fast_cpu, 99),
             'reference_step_cpu_us_median': pct(ref_cpu, 50),
+            'before_step_us_median': pct(before, 50), 'before_step_us_p99': pct(before, 99),
             'step_period_share': pct(fast, 50) * 1e-3 / PERIOD_MS,
             'reference_step_us_median': pct(ref, 50), 'reference_step_us_p99': pct(ref, 99),
             'step_samples': int(fast.size), 'step_saturated_fraction': saturated / n}
@@ -530,9 +569,11 @@ ROWS = (  # (section, label, key, unit)
     ('step', 'share of the 1 ms period (median)', 'step_period_share', '%'),
     ('step', 'sense+act thread CPU time, median (load-independent)', 'step_cpu_us_median', 'µs'),
     ('step', 'sense+act thread CPU time, p99', 'step_cpu_us_p99', 'µs'),
-    ('step', 'reference law (before), median', 'reference_step_us_median', 'µs'),
-    ('step', 'reference law (before), CPU time median', 'reference_step_cpu_us_median', 'µs'),
-    ('step', 'reference law (before), p99', 'reference_step_us_p99', 'µs'),
+    ('step', 'reference law, thread CPU time median', 'reference_step_cpu_us_median', 'µs'),
+    ('step', f'before (the step at {BASELINE_COMMIT}), median', 'before_step_us_median', 'µs'),
+    ('step', f'before (the step at {BASELINE_COMMIT}), p99', 'before_step_us_p99', 'µs'),
+    ('step', 'reference law (readable functions), median', 'reference_step_us_median', 'µs'),
+    ('step', 'reference law (readable functions), p99', 'reference_step_us_p99', 'µs'),
     ('step', 'servo tick (read, step, publish), median', 'tick_us_median', 'µs'),
     ('step', 'servo tick, p99', 'tick_us_p99', 'µs'),
     ('step', 'servo tick + MuJoCo physics, median', 'tick_with_physics_us_median', 'µs'),
@@ -638,10 +679,12 @@ NOTES = """## How far each target is, and why
   (about 1 µs each: joint Jacobians with the forward kinematics, the `ee` placement, the
   frame Jacobian, the gravity), one pose conversion, the filter advanced in place, the pose
   error and Psi y_dot on scalars and one product with J. What remains is CPython's cost of
-  a few dozen small numpy calls (0.3-0.8 µs each) and attribute look-ups; the reference
-  law above (the readable functions, which build U, S and Psi per sample) is the same
-  arithmetic at the old cost, measured in the same run. On a loaded machine the p99 is the
-  scheduler's, not the step's.
+  a few dozen small numpy calls (0.3-0.8 µs each) and attribute look-ups. "Before" is the
+  step of the code base before this work, loaded from git and run on the same samples in
+  the same run; the reference law is today's readable functions (which build U, S and Psi
+  per sample), the arithmetic the servo path is tested against. On a loaded machine the
+  p99 is the scheduler's, not the step's; the thread CPU time leaves out the time the
+  thread was not running.
 - **One site alone / both sites** (p99 <= 1.05 / 1.1 ms, max < 2 ms, <= 1 / 10 missed
   deadlines per minute). The servo thread sleeps to absolute deadlines and runs at
   SCHED_FIFO where permitted. It shares the interpreter (GIL) with the node's executor:
