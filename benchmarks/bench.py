@@ -166,8 +166,9 @@ def bench_step(n):
 def bench_tick(n, domain):
     """The controller's servo tick with the MuJoCo device: read + step + publish [µs].
 
-    As ``Controller._tick``: drain, sense, publish the pose, take the peer's, act, and every
-    10th sample (``diagnostics_rate_hz`` 100) the four state messages; then the physics.
+    As ``Controller._tick``: drain, sense, publish the pose, take the peer's, act, and on
+    four of every ten samples (``diagnostics_rate_hz`` 100) one of the four state messages;
+    then the physics.
     """
     import queue
 
@@ -205,15 +206,20 @@ def bench_tick(n, domain):
             (Float64MultiArray, 'energy'))]
         joint, energy = JointState(name=list(kin.joint_names)), Float64MultiArray()
 
-        def publish_state(res):
+        def publish_state(res, part):          # as Controller._publish_state: one per sample
             stamp = ros_clock.now().to_msg()
             peer, xi_peer = core.peer, core.peer_orientation(res)
-            pubs[0].publish(pose_to_msg(res.p - peer.p, quat.disparity(res.xi, xi_peer), stamp, 'world'))
-            pubs[1].publish(twist_to_msg(core.velocity_estimate(res), stamp, 'world'))
-            joint.header.stamp, joint.position, joint.effort = stamp, core.q.tolist(), res.tau.tolist()
-            pubs[2].publish(joint)
-            energy.data = core.energy_row(res)
-            pubs[3].publish(energy)
+            if part == 0:
+                pubs[0].publish(pose_to_msg(res.p - peer.p, quat.disparity(res.xi, xi_peer),
+                                            stamp, 'world'))
+            elif part == 1:
+                pubs[1].publish(twist_to_msg(core.velocity_estimate(res), stamp, 'world'))
+            elif part == 2:
+                joint.header.stamp, joint.position, joint.effort = stamp, core.q.tolist(), res.tau.tolist()
+                pubs[2].publish(joint)
+            else:
+                energy.data = core.energy_row(res)
+                pubs[3].publish(energy)
         bare, whole = np.empty(n), np.empty(n)
         for i in range(n):
             t0 = clock()
@@ -224,8 +230,8 @@ def bench_tick(n, domain):
             take_latest(sub)
             core.offer_peer(p_peer, xi_peer, i, now)        # a fresh peer pose each sample
             res = core.act(now)
-            if res is not None and i % 10 == 0:
-                publish_state(res)
+            if res is not None and i % 10 < 4:
+                publish_state(res, i % 10)
             t1 = clock()
             core.sync()
             t2 = clock()

@@ -225,28 +225,34 @@ class Controller(Node):
             self.servo.shift(self.phase_lock.update(self._peer_age))
             self._peer_age = None
         res = core.act(now)
-        if res is not None and n % self._decimation == 0:
-            self._publish_state(res)
+        k, dec = n % self._decimation, self._decimation
+        if res is not None and (k < 4 if dec >= 4 else k == 0):   # one state message per sample
+            self._publish_state(res, k if dec >= 4 else None)
         core.sync()
 
     def _decimation_for(self, rate_hz):
         """Servo samples per published diagnostics sample at ``rate_hz``."""
         return max(1, int(round(1.0 / (rate_hz * self.dt))))
 
-    def _publish_state(self, res):
+    def _publish_state(self, res, part=None):
+        """The state topics of ``res``: all four (part None) or one (0 error, 1 twist, 2 joints,
+        3 energy), so a decimated sample is not one long servo tick."""
         core = self.core
         stamp = self.get_clock().now().to_msg()
         peer, xi_peer = core.peer, core.peer_orientation(res)
-        if xi_peer is not None:
+        if part in (None, 0) and xi_peer is not None:
             self.pub_error.publish(pose_to_msg(res.p - peer.p, quat.disparity(res.xi, xi_peer),
                                                stamp, self.frame_id))
-        self.pub_twist.publish(twist_to_msg(core.velocity_estimate(res), stamp, self.frame_id))
-        self._joint_msg.header.stamp = stamp
-        self._joint_msg.position = core.q.tolist()
-        self._joint_msg.effort = res.tau.tolist()
-        self.pub_joint.publish(self._joint_msg)
-        self._energy_msg.data = core.energy_row(res)
-        self.pub_energy.publish(self._energy_msg)
+        if part in (None, 1):
+            self.pub_twist.publish(twist_to_msg(core.velocity_estimate(res), stamp, self.frame_id))
+        if part in (None, 2):
+            self._joint_msg.header.stamp = stamp
+            self._joint_msg.position = core.q.tolist()
+            self._joint_msg.effort = res.tau.tolist()
+            self.pub_joint.publish(self._joint_msg)
+        if part in (None, 3):
+            self._energy_msg.data = core.energy_row(res)
+            self.pub_energy.publish(self._energy_msg)
 
     def _on_servo_error(self, exc):
         """The servo loop failed (its thread, or the HD callback): zero torque, then exit.
