@@ -716,7 +716,10 @@ NOTES = """## How far each target is, and why
   the receiver's next sample (transport plus 0-1 ms). The remote site therefore locks its
   phase half a period after the local's stamps (`pd_teleop.servo.PhaseLock`, at most 20 µs
   of deadline shift per sample): each pose is then about 0.5 ms old when used, in both
-  directions, and the p99 is 0.5 ms plus the transport's and the loops' jitter. The
+  directions, and the p99 is 0.5 ms plus the transport's and the loops' jitter. This
+  holds while the transport takes less than half a period: with a transport of 0.5-1.5 ms
+  (an overloaded machine) the lock settles at an age of 1.5 ms (T/2 plus one period), no
+  better than free running; the "third process" row tells which case a run was. The
   "third process" row is the transport (publication to reception) alone, taken by the
   bench's own executor, which also runs the plain timer (so it is a pessimistic figure).
 - **Lock step** (>= 20× real time: at most 50 µs of wall time per servo sample for both
