@@ -32,6 +32,10 @@ def check_unit(xi, name='quaternion', tol=UNIT_TOLERANCE):
     xi = np.asarray(xi, dtype=float)
     if xi.shape != (4,):
         raise ValueError(f'{name} must have 4 components [eta, bx, by, bz], got shape {xi.shape}')
+    # Fast acceptance: | |xi|^2 - 1 | <= tol implies | |xi| - 1 | <= tol (|xi| + 1 > 1) and
+    # is false for a NaN or an infinity; everything else gets the exact checks below.
+    if abs(float(xi @ xi) - 1.0) <= tol:
+        return xi
     if not np.all(np.isfinite(xi)):
         raise ValueError(f'{name} has a non-finite component: {xi}')
     norm = np.sqrt(xi @ xi)
@@ -48,8 +52,8 @@ def conjugate(xi):
 
 def product(a, b):
     """Hamilton product a (x) b = [ea eb - ba.bb,  ea bb + eb ba + ba x bb]."""
-    a0, a1, a2, a3 = a
-    b0, b1, b2, b3 = b
+    a0, a1, a2, a3 = np.asarray(a, dtype=float).tolist()     # Python floats: fast scalar math
+    b0, b1, b2, b3 = np.asarray(b, dtype=float).tolist()
     return np.array([a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
                      a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2,
                      a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3,

@@ -74,3 +74,55 @@ def test_an_exception_in_the_tick_stops_the_loop_and_is_reported():
 def test_period_must_be_positive():
     with pytest.raises(ValueError, match='period'):
         ServoLoop(0.0, lambda n, t: None)
+
+
+def test_counts_of_long_periods_and_latency_percentiles():
+    from pd_teleop.servo import LatencyStats
+    s = PeriodStats(1_000_000)
+    for p in [1_000_000] * 90 + [1_600_000] * 6 + [2_500_000] * 3 + [40_000_000]:
+        s.add(p)
+    st = s.summary()
+    assert (st['over_1_5ms'], st['over_2ms']) == (10, 4)
+    lat = LatencyStats()
+    assert np.isnan(lat.summary()['p99_s'])
+    for ns in [200_000] * 98 + [900_000, -5_000]:      # a negative age counts as 0
+        lat.add(ns)
+    st = lat.summary()
+    assert st['n'] == 100 and lat.min_ns == -5_000
+    assert st['p50_s'] == pytest.approx(200e-6 + BIN_NS * 1e-9)
+    assert st['max_s'] == pytest.approx(900e-6)
+
+
+def test_phase_lock_brings_the_peer_age_to_half_a_period():
+    """Two 1 ms loops, the follower's deadlines moved by PhaseLock: the age of the leader's
+    sample when the follower takes it (transport 0.1 ms) goes to T/2 from any start phase."""
+    from pd_teleop.servo import PhaseLock
+    T = 1_000_000
+    for start in (50_000, 400_000, 900_000, 990_000):
+        lock, phase = PhaseLock(T), start      # follower's sample time after the leader's
+        for _ in range(600):
+            age = (phase - 100_000) % T + 100_000 if phase < 100_000 else phase
+            step = lock.update(age)
+            assert abs(step) <= 20_000
+            phase = (phase + step) % T
+        assert abs(lock.error_ns) < 2_000, (start, lock.error_ns)
+    with pytest.raises(ValueError):
+        PhaseLock(T, gain=1.5)
+
+
+def test_shift_moves_the_following_ticks():
+    ticks = []
+
+    def tick(n, t_ns):
+        ticks.append(t_ns)
+        if n == 20:
+            loop.shift(500_000)                 # half a period later from now on
+    loop = ServoLoop(0.002, tick)
+    loop.start()
+    time.sleep(0.2)
+    loop.stop()
+    t = np.array(ticks[:60], dtype=np.int64) - ticks[0]
+    before = np.median((t[5:20] % 2_000_000))
+    after = np.median(((t[25:60] - 500_000) % 2_000_000))
+    d = (after - before + 1_000_000) % 2_000_000 - 1_000_000     # circular difference
+    assert abs(d) < 300_000                        # on the shifted grid, not the old one

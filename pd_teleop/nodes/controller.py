@@ -8,7 +8,9 @@ thread of its own, apart from the executor (or in the PHANTOM's HD scheduler); p
     core.sense -> publish the own pose -> take the newest peer pose -> core.act -> core.sync
 
 The pose exchange belongs to the servo thread: the executor never runs its subscription
-(``pd_teleop.ros.servo_io``); the servo thread takes the newest peer pose itself. Parameter changes
+(``pd_teleop.ros.servo_io``); the servo thread takes the newest peer pose itself. The remote
+site's own servo thread holds its samples half a period after the local pose stamps
+(``pd_teleop.servo.PhaseLock``), so each pose is about T/2 old when the other site uses it. Parameter changes
 are validated by the executor and applied by the servo thread at the start of its next
 sample.
 
@@ -45,7 +47,7 @@ from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import phantom_rows, priority_row, rate_row, role_rows, topic_device_rows
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, spin
-from pd_teleop.servo import drain
+from pd_teleop.servo import LatencyStats, PhaseLock, drain
 from pd_teleop.site import ENERGY_COLUMNS, GRAVITY_MODELS, SiteCore
 
 TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
@@ -112,6 +114,8 @@ class Controller(Node):
         self.role, self.dt, self.frame_id = role, 1.0 / s['rate_hz'], s['frame_id']
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         self.rejected_peer = 0
+        self.peer_latency = LatencyStats()    # peer pose stamp -> taken for this sample [ns]
+        self._peer_age, self.phase_lock = None, None
         self._pending = queue.SimpleQueue()   # work for the servo thread (parameter changes)
         self.device, self.surroundings = open_device(self, s, kin, self.dt, self._pending)
         self.core = SiteCore(self.device, kin, role, v['k'], v['d'], v['Lambda'], self.dt,
@@ -144,13 +148,16 @@ class Controller(Node):
         except (ValueError, RuntimeError) as exc:      # e.g. an HDError starting the scheduler
             self.device.stop()
             raise StartupError(f"device {s['device']}: the servo loop did not start: {exc}") from exc
+        if role == 'remote' and callable(getattr(self.servo, 'shift', None)):  # not the HD scheduler
+            self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))   # samples T/2 after the local's
         if 'refused' in self.servo.scheduling:
             self.get_logger().warn(f'servo thread: {self.servo.scheduling}; running with normal '
                                    'scheduling (more period jitter)')
         self.get_logger().info(
             f"{role} site: device {s['device']}, {s['rate_hz']:.0f} Hz, k={v['k']}, d={v['d']}, "
             f"Lambda={v['Lambda']}, peer {s['peer_pose_topic']}, "
-            f"{'enabled' if v['enabled'] else 'disabled'}")
+            f"{'enabled' if v['enabled'] else 'disabled'}"
+            f"{', phase-locked to the peer' if self.phase_lock else ''}")
 
     # --- executor side ---------------------------------------------------------------------
     def _log(self, level, text):
@@ -172,6 +179,9 @@ class Controller(Node):
             self.get_logger().warn(f'peer pose ignored: {exc}', throttle_duration_sec=1.0)
             return
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self._peer_age = time.time_ns() - stamp      # same clock as get_clock() (no sim time)
+        if self.core.coupled:                        # used by the law: its age
+            self.peer_latency.add(self._peer_age)
         self.core.offer_peer(p, xi, stamp, time.monotonic())
 
     def _on_change(self, ch):
@@ -211,29 +221,38 @@ class Controller(Node):
             stamp = self.get_clock().now().to_msg()      # the sample time
             self.pub_pose.publish(pose_to_msg(pose[0], pose[1], stamp, self.frame_id))
         take_latest(self.sub_peer)
+        if self.phase_lock is not None and self._peer_age is not None:
+            self.servo.shift(self.phase_lock.update(self._peer_age))
+            self._peer_age = None
         res = core.act(now)
-        if res is not None and n % self._decimation == 0:
-            self._publish_state(res)
+        k, dec = n % self._decimation, self._decimation
+        if res is not None and (k < 4 if dec >= 4 else k == 0):   # one state message per sample
+            self._publish_state(res, k if dec >= 4 else None)
         core.sync()
 
     def _decimation_for(self, rate_hz):
         """Servo samples per published diagnostics sample at ``rate_hz``."""
         return max(1, int(round(1.0 / (rate_hz * self.dt))))
 
-    def _publish_state(self, res):
+    def _publish_state(self, res, part=None):
+        """The state topics of ``res``: all four (part None) or one (0 error, 1 twist, 2 joints,
+        3 energy), so a decimated sample is not one long servo tick."""
         core = self.core
         stamp = self.get_clock().now().to_msg()
         peer, xi_peer = core.peer, core.peer_orientation(res)
-        if xi_peer is not None:
+        if part in (None, 0) and xi_peer is not None:
             self.pub_error.publish(pose_to_msg(res.p - peer.p, quat.disparity(res.xi, xi_peer),
                                                stamp, self.frame_id))
-        self.pub_twist.publish(twist_to_msg(core.velocity_estimate(res), stamp, self.frame_id))
-        self._joint_msg.header.stamp = stamp
-        self._joint_msg.position = core.q.tolist()
-        self._joint_msg.effort = res.tau.tolist()
-        self.pub_joint.publish(self._joint_msg)
-        self._energy_msg.data = core.energy_row(res)
-        self.pub_energy.publish(self._energy_msg)
+        if part in (None, 1):
+            self.pub_twist.publish(twist_to_msg(core.velocity_estimate(res), stamp, self.frame_id))
+        if part in (None, 2):
+            self._joint_msg.header.stamp = stamp
+            self._joint_msg.position = core.q.tolist()
+            self._joint_msg.effort = res.tau.tolist()
+            self.pub_joint.publish(self._joint_msg)
+        if part in (None, 3):
+            self._energy_msg.data = core.energy_row(res)
+            self.pub_energy.publish(self._energy_msg)
 
     def _on_servo_error(self, exc):
         """The servo loop failed (its thread, or the HD callback): zero torque, then exit.
@@ -282,6 +301,15 @@ class Controller(Node):
             'reordered_peer_poses': str(core.reordered_peer),
             'saturated': str(last.saturated) if last is not None else 'n/a',
         }
+        # --- loop steadiness and peer latency (benchmarks/bench.py reads these) ---
+        lat = self.peer_latency.summary()
+        values.update({'periods_over_1_5ms': str(st['over_1_5ms']),
+                       'periods_over_2ms': str(st['over_2ms']),
+                       'peer_latency_p50_ms': f"{lat['p50_s'] * 1e3:.3f}",
+                       'peer_latency_p99_ms': f"{lat['p99_s'] * 1e3:.3f}",
+                       'peer_latency_max_ms': f"{lat['max_s'] * 1e3:.3f}",
+                       'phase_lock_error_ms': (f'{self.phase_lock.error_ns * 1e-6:.3f}'
+                                               if self.phase_lock else 'off')})
         mismatch = core.kinematics_mismatch()
         if mismatch is not None:
             values['hd_transform_mismatch_mm'] = f'{mismatch * 1e3:.2f}'
