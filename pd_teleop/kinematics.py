@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from . import quaternion as quat
 
 
 class ArmKinematics:

@@ -54,7 +54,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import quaternion as quat
-from .defaults import PAPER_GAINS, PAPER_LAMBDA, SCENE, URDF
+from .defaults import PAPER_GAINS, PAPER_LAMBDA, URDF
 from .filter import as_lambda
 from .phantom_model import JOINT_NAMES
 

@@ -89,9 +89,11 @@ def figure(results, path):
                 continue
             x = [max(r['rtt_ms'], 0.5) for r in rows]
             lab = f'{name}, loss {loss:.0%}'
-            axes[0].plot(x, [r['cell']['torque_limited_fraction'] * 100 for r in rows], ls, marker='o', label=lab)
-            axes[1].plot(x, [r['cell']['max_position_error_human_mm'] for r in rows], ls, marker='o', label=lab)
-            axes[2].plot(x, [r['cell']['final_orientation_error_deg'] for r in rows], ls, marker='o', label=lab)
+            for ax, key, scale in ((axes[0], 'torque_limited_fraction', 100),
+                                   (axes[1], 'max_position_error_human_mm', 1),
+                                   (axes[2], 'final_orientation_error_deg', 1)):
+                ax.plot(x, [float('nan') if r['cell'][key] is None else r['cell'][key] * scale
+                            for r in rows], ls, marker='o', label=lab)
     for ax, title in zip(axes, ('torque-limited coupled samples after 0.5 s [%]',
                                 'max position error under the human [mm]',
                                 'final orientation error [deg]')):

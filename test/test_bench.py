@@ -58,6 +58,6 @@ def test_a_full_run_writes_the_page_and_appends_the_history(tmp_path):
                seconds={'alone': 60.0, 'pair': 60.0})
     page = bench.markdown(res)
     assert page.startswith('<!-- Written by `make bench`')
-    for k, target, op, unit, _ in bench.TARGETS:
+    for _key, target, op, unit, _ in bench.TARGETS:
         assert f'target {op} {target:g} {unit}' in page
     assert 'load average before the run 0.10, 0.20, 0.30' in page

@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pd_teleop.experiment import ExperimentConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 CONSOLE_SCRIPTS = ['controller', 'sim_device', 'phantom_device', 'demo', 'recorder',
