@@ -7,9 +7,9 @@ Parts, in this order (every figure of a part comes from the same run):
 step      ``SiteController.sense`` + ``act`` (kinematics, filter, law, limits) on a smooth
           trajectory, median/p99 [µs]; beside it the reference law (the readable functions
           ``pose_jacobian``, ``pose_error``, ``coupling_torques``, ``limit_torques``) and the
-          step as it was before it was made fast (``BASELINE_COMMIT``, from git). tick: the controller's servo tick with the
-          MuJoCo device (``SiteCore`` read + step + PoseStamped publish), without and with
-          the simulator's physics (``sync``).
+          step as it was before it was made fast (``BASELINE_COMMIT``, from git). tick: the
+          controller's servo tick with the MuJoCo device (``SiteCore`` read + step +
+          PoseStamped publish), without and with the simulator's physics (``sync``).
 alone     one controller (``config/local.yaml``, MuJoCo in-process) pinned to core 0, its
           peer replayed at 1 kHz by ``peer_replay.py`` pinned to core 1; period figures
           from its ``/diagnostics``.
