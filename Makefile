@@ -1,5 +1,5 @@
 # pd_teleop — set-up and entry points.
-#   make test                 run the test suite (creates .venv on first use)
+#   make test                 lint (ruff) and the test suite (creates .venv on first use)
 #   make demo [OUT=dir]       the two sites as two processes over DDS, MuJoCo arms, real time
 #   make experiment OUT=dir   replicate the paper's Section IV (no DDS, deterministic)
 #   make docs                 regenerate the parameter tables of docs/nodes.md
@@ -24,7 +24,7 @@ for c in python3.12 python3 $$(ls -d $$(pyenv root 2>/dev/null)/versions/3.12.*/
 done; echo "error: no Python 3.12 found (tried python3.12, python3, pyenv 3.12.*)" >&2; exit 1
 endef
 
-.PHONY: venv test demo experiment bench bench-smoke clean
+.PHONY: venv test lint demo experiment bench bench-smoke clean
 
 venv: $(VENV)/.installed
 
@@ -46,8 +46,12 @@ $(VENV)/.installed: requirements.txt requirements-ros.txt setup.py package.xml
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .; \
 	touch $@
 
-test: venv
+test: venv lint
 	$(PY) -m pytest -q
+
+# ruff (pinned in requirements.txt), configured in ruff.toml
+lint: venv
+	$(PY) -m ruff check .
 
 experiment: venv
 	$(PY) -m pd_teleop.experiment $(if $(OUT),--out $(OUT),)
