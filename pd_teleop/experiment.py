@@ -54,6 +54,7 @@ class ExperimentConfig:
     jitter: int = 0          #: extra delay, uniform in 0..jitter [servo samples]
     loss: float = 0.0        #: probability that a pose is lost, each way
     seed: int = 0            #: of the link's random jitter and loss (deterministic runs)
+    mode: str = 'pd'         #: SiteCore mode: 'pd' (the paper's law) or 'tdpa' (delay-robust)
     q0_local: list = field(default_factory=lambda: list(Q0['local']))
     q0_remote: list = field(default_factory=lambda: list(Q0['remote']))
 
@@ -101,7 +102,8 @@ def _site(role, cfg):
     k, d = (cfg.k_l, cfg.d_l) if role == 'local' else (cfg.k_r, cfg.d_r)
     tau_max = device.torque_limit if cfg.torque_limits else np.full(6, 1e6)
     core = SiteCore(device, kin, role, k, d, cfg.Lambda, cfg.dt, tau_max, gravity=cfg.gravity,
-                    enabled=False, engage_ramp=cfg.engage_ramp, peer_timeout=max(0.25, 10 * cfg.dt))
+                    enabled=False, engage_ramp=cfg.engage_ramp, peer_timeout=max(0.25, 10 * cfg.dt),
+                    mode=cfg.mode)
     device.start()
     return device, core
 
@@ -148,10 +150,11 @@ def run(cfg=None, progress=None):
             dev_l.set_human(True, cfg.human_t_off - cfg.human_t_on)
             human_on = True
         stamp = int(round(t * 1e9))
-        to_r.send(k, (core_l.sense(t), stamp))
-        to_l.send(k, (core_r.sense(t), stamp))
+        to_r.send(k, (core_l.sense(t), stamp, core_l.link_packet(t)))
+        to_l.send(k, (core_r.sense(t), stamp, core_r.link_packet(t)))
         for core, link in ((core_l, to_l), (core_r, to_r)):
-            for pose, s in link.deliver(k):
+            for pose, s, packet in link.deliver(k):
+                core.offer_link(packet, t)
                 if pose is not None:
                     core.offer_peer(pose[0], pose[1], s, t)
         res_l, res_r = core_l.act(t), core_r.act(t)

@@ -30,6 +30,12 @@ Rules, in the order ``act`` applies them:
   rescales its state); tau_max at once.
 * **Fallback.** A law that fails (a non-finite value, a bad peer pose) gives gravity
   compensation only for that sample, within the limits.
+* **Mode** (``mode``, fixed at construction). ``'pd'``: the paper's law (12) as above.
+  ``'pspm'``: the same law toward a set-position that follows the peer's pose only as far
+  as an energy tank pays (``pd_teleop.passivity``): passive for any delay, jitter and loss.
+* **Link.** Besides the pose, each sample the site sends a ``passivity.LinkPacket``
+  (``link_packet``: echo for the round-trip timing of ``pd_teleop.guard.DelayEstimator``
+  and, in 'pspm', the tank's energy) and takes the peer's with ``offer_link``.
 
 State read by other threads (diagnostics) is replaced whole, never mutated in place.
 """
@@ -43,6 +49,8 @@ from .control import SiteController, coupling_energy, lyapunov_V  # noqa: F401 -
 from .defaults import check_role
 from .devices.base import DeviceError
 from .phantom_model import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
+from .guard import DelayEstimator                              # issue 10: link and delay
+from .passivity import LinkPacket, SetPositionModulator, check_mode  # issue 10: delay-robust mode
 
 #: columns of the energy row (``SiteCore.energy_row``, the node's ``~/energy``)
 ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
@@ -100,10 +108,13 @@ class SiteCore:
     gravity : 'urdf' or 'paper' (``gravity_model``).
     enabled : coupling wanted (``set_enabled``). engage_ramp [s], peer_timeout [s], gain_tau [s].
     log : callable(level, text) with level 'info', 'warn' or 'error' for the site's events.
+    mode : 'pd' (the paper's law) or 'pspm' (the delay-robust mode, ``pd_teleop.passivity``).
+    tank : options of the ``passivity.SetPositionModulator`` in 'pspm' (tank_max, share, credit).
     """
 
     def __init__(self, device, kin, role, k, d, Lambda, dt, tau_max, gravity='urdf',
-                 enabled=True, engage_ramp=0.5, peer_timeout=0.25, gain_tau=GAIN_TAU, log=None):
+                 enabled=True, engage_ramp=0.5, peer_timeout=0.25, gain_tau=GAIN_TAU, log=None,
+                 mode='pd', tank=None):
         self.device = device
         self.kin = kin
         self.role = check_role(role)
@@ -127,6 +138,12 @@ class SiteCore:
         self._rate = 1.0              # ramp progress per sample of the running ramp
         self._sensed = False
         self._reference = None        # (device reference position, model position) at start
+        # --- issue 10: delay-robust mode and link (see the Mode and Link rules) ---
+        self.mode = check_mode(mode)
+        self.tank = SetPositionModulator(**(tank or {})) if self.mode == 'pspm' else None
+        self._pose = None
+        self.delay = DelayEstimator()
+        self.rejected_link = 0        #: peer link packets dropped as implausible
 
     # --- configuration (owner's thread between samples) --------------------------------------
     def set_enabled(self, enabled):
@@ -199,6 +216,7 @@ class SiteCore:
             self.log('error', f'measurement failed, gravity only: {exc}')
             return None
         self._sensed = True
+        self._pose = pose                          # issue 10: for the set-position modulation
         return pose
 
     def act(self, t):
@@ -226,8 +244,11 @@ class SiteCore:
         self._approach_gains()
         try:
             if couple:
-                res = self.ctrl.act(peer.p, peer.xi, engage_scale(self._phase))
+                p_set, xi_set = self._set_position(peer)     # issue 10: the peer pose, or
+                res = self.ctrl.act(p_set, xi_set, engage_scale(self._phase))  # modulated
                 self._phase = min(1.0, self._phase + self._rate)
+                if self.tank is not None:
+                    self.tank.dissipated(self.ctrl.d, self.ctrl.filter.Lambda, res.y_dot, self.dt)
             else:
                 res = self.ctrl.act()
         except (ValueError, FloatingPointError) as exc:
@@ -261,6 +282,36 @@ class SiteCore:
     def slewing(self):
         """True while k or d still approach their targets."""
         return (self.ctrl.k, self.ctrl.d) != self._gain_target
+
+    # --- issue 10: delay-robust mode and link ---------------------------------------------
+    def _set_position(self, peer):
+        """The pose the law couples to: the peer's ('pd'), or the modulated one ('pspm')."""
+        if self.tank is None:
+            return peer.p, peer.xi
+        if self._phase == 0.0:                     # first sample of a coupling
+            self.tank.engage()
+        return self.tank.set_position(self.ctrl.k, self._pose[0], self._pose[1], peer.p, peer.xi)
+
+    def link_packet(self, t):
+        """The ``LinkPacket`` to send with this sample's pose (own time t [s])."""
+        tank = self.tank
+        energy = 0.0 if tank is None else (tank.send() if self.coupled else tank.sent)
+        return self.delay.outgoing(t, energy)
+
+    def offer_link(self, values, t):
+        """A peer link packet (a ``LinkPacket`` or its 5 values) received at own time t [s].
+
+        Returns None if used, else the reason it was dropped.
+        """
+        try:
+            packet = values if isinstance(values, LinkPacket) else LinkPacket.from_list(values)
+            self.delay.incoming(packet, t)
+            if self.tank is not None:
+                self.tank.receive(packet.session, packet.energy)
+        except (ValueError, TypeError) as exc:
+            self.rejected_link += 1
+            return str(exc)
+        return None
 
     def _approach_gains(self):
         k_t, d_t = self._gain_target

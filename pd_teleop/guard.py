@@ -1,0 +1,291 @@
+"""The live guard: the transport delay measured at a site, and the predicted margin of its settings.
+
+Delay, with clocks that do not agree
+------------------------------------
+The two sites' clocks have an unknown offset (different machines), so a stamp from the peer
+cannot be subtracted from our own time. Each site instead times a round trip on its own
+clock only, as NTP does (Mills, RFC 5905, on-wire protocol without the offset part): every
+sample it sends a ``passivity.LinkPacket`` with
+
+    t_send   its own monotonic time,
+    t_echo   the newest t_send received from the peer,
+    hold     how long it held that echo before this send (on its own clock),
+
+and a site that receives an echo of its own t_send computes
+
+    rtt = t_receive - t_echo - hold        [s]
+
+where t_receive and t_echo are both on its own clock and ``hold`` is a short interval on the
+peer's (clock *rates* agree to parts per million; the offset cancels). The servo sampling
+at both ends (a packet waits for the peer's next sample) is inside ``hold``, so ``rtt`` is
+the transport of both ways plus at most one sample of reception quantisation per way. The
+one-way delay is taken as rtt / 2 (a symmetric link); the guard uses a high quantile of the
+recent round trips (``DelayEstimator``).
+
+An echo is checked before use: it must be one of our own recent send times (not in the
+future, not older than ``max_rtt``), so a corrupt or hostile packet cannot shrink or inflate
+the estimate beyond the packets we actually sent.
+
+The peer's model
+----------------
+The analysis of the sampled loop needs both sites' models: URDF, gains k, d, Lambda, servo
+rate and the mode. Each site publishes its own as a ``SiteModel`` (JSON text, validated
+field by field on receipt) on a latched topic, again on each accepted change
+(``controller`` node). The URDF is named and hashed (SHA-256 of the file), so a peer with a
+differently edited file of the same name is noticed.
+
+The margin
+----------
+``predicted_margin`` asks the stability analysis of the linearised sampled loop for the
+spectral radius of the two-site loop at the measured delay; rho < 1 is stable and
+``1 - rho`` the margin. ``Guard`` re-evaluates on each change of gains, Lambda, the peer's
+model, or the delay (by more than ``delay_step`` [s]), and ``check`` says why a candidate
+setting would be refused. In ``mode='tdpa'`` the energy tank keeps the loop passive
+whatever the linear prediction, so a predicted-unstable setting warns there but is not
+refused.
+"""
+import hashlib
+import json
+import math
+from collections import deque
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from .defaults import check_role
+from .filter import as_lambda
+from .passivity import LinkPacket, check_mode, new_session
+
+MAX_RTT = 5.0          #: round trips above this are implausible and ignored [s]
+WINDOW = 1000          #: round trips kept for the estimate (1 s at 1 kHz)
+QUANTILE = 0.95        #: quantile of the recent round trips the guard uses
+
+
+class DelayEstimator:
+    """Round-trip timing on the own clock from echoed send times (module docstring).
+
+    ``outgoing(t, energy)`` builds the packet to send at own time t [s]; ``incoming(packet,
+    t)`` takes a peer packet received at own time t and returns the round trip it measured
+    [s] (None if it carried no usable echo).
+    """
+
+    def __init__(self, window=WINDOW, max_rtt=MAX_RTT, session=None):
+        self.session = new_session() if session is None else float(session)
+        self.max_rtt = float(max_rtt)
+        self._rtts = deque(maxlen=int(window))
+        self._echo = None           # (peer session, peer t_send, own reception time)
+        self._first_send = None     # own time of the first packet sent
+        self._last_send = None
+        self.rejected = 0           #: packets with an implausible echo or send time
+        self.last_rtt_time = None   #: own time of the newest round trip measured [s]
+
+    def outgoing(self, t, energy=0.0):
+        """The ``LinkPacket`` to send at own time t [s] carrying the cumulative ``energy`` [J]."""
+        if self._first_send is None:
+            self._first_send = t
+        self._last_send = t
+        if self._echo is None:
+            return LinkPacket(self.session, t, float('nan'), 0.0, float(energy))
+        _, t_peer, t_rx = self._echo
+        return LinkPacket(self.session, t, t_peer, max(0.0, t - t_rx), float(energy))
+
+    def incoming(self, packet, t):
+        """A peer packet received at own time t [s]; the round trip measured [s] or None."""
+        echo = self._echo
+        if echo is None or packet.session != echo[0] or packet.t_send > echo[1]:
+            self._echo = (packet.session, packet.t_send, t)
+        if math.isnan(packet.t_echo):
+            return None
+        rtt = t - packet.t_echo - packet.hold
+        if (self._first_send is None or packet.t_echo < self._first_send
+                or packet.t_echo > self._last_send or not 0.0 <= rtt <= self.max_rtt):
+            self.rejected += 1
+            return None
+        self._rtts.append(rtt)
+        self.last_rtt_time = t
+        return rtt
+
+    @property
+    def count(self):
+        return len(self._rtts)
+
+    def round_trip(self, quantile=QUANTILE):
+        """The ``quantile`` of the recent round trips [s] (None before any)."""
+        if not self._rtts:
+            return None
+        return float(np.quantile(np.fromiter(self._rtts, float), quantile))
+
+    def median(self):
+        return self.round_trip(0.5)
+
+
+def urdf_digest(path):
+    """SHA-256 (hex) of a URDF file's bytes."""
+    with open(path, 'rb') as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+@dataclass(frozen=True)
+class SiteModel:
+    """What the stability analysis needs of one site; exchanged between the sites as JSON.
+
+    role 'local'/'remote'; urdf: file name; urdf_sha256: hex digest of its bytes; k [N/m,
+    N m], d [N s/m, N m s] of (12); Lambda: 7 filter rates [1/s]; rate_hz: servo rate [Hz];
+    mode: 'pd' or 'tdpa'.
+    """
+
+    role: str
+    urdf: str
+    urdf_sha256: str
+    k: float
+    d: float
+    Lambda: tuple
+    rate_hz: float
+    mode: str = 'pd'
+
+    def __post_init__(self):
+        check_role(self.role)
+        check_mode(self.mode)
+        for name in ('k', 'd', 'rate_hz'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ValueError(f'model {name} must be a finite number > 0, got {v!r}')
+        if not isinstance(self.urdf, str) or not self.urdf:
+            raise ValueError(f'model urdf must be a file name, got {self.urdf!r}')
+        if (not isinstance(self.urdf_sha256, str) or len(self.urdf_sha256) != 64
+                or any(c not in '0123456789abcdef' for c in self.urdf_sha256)):
+            raise ValueError(f'model urdf_sha256 must be 64 hex digits, got {self.urdf_sha256!r}')
+        object.__setattr__(self, 'Lambda', tuple(float(x) for x in as_lambda(self.Lambda)))
+
+    def to_json(self):
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text):
+        """A model from its JSON text; ValueError with the reason for anything else."""
+        try:
+            data = json.loads(text)
+        except (TypeError, json.JSONDecodeError) as exc:
+            raise ValueError(f'model is not JSON: {exc}') from exc
+        if not isinstance(data, dict):
+            raise ValueError(f'model must be a JSON object, got {type(data).__name__}')
+        fields = set(cls.__dataclass_fields__)
+        missing, extra = fields - set(data), set(data) - fields
+        if missing or extra:
+            raise ValueError(f'model fields: missing {sorted(missing)}, unknown {sorted(extra)}')
+        if not isinstance(data['Lambda'], list):
+            raise ValueError(f"model Lambda must be a list, got {data['Lambda']!r}")
+        return cls(**data)
+
+    def with_settings(self, **changes):
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class Margin:
+    """A prediction for the current settings at a round-trip delay ``rtt`` [s].
+
+    rho: spectral radius of the sampled two-site loop (NaN: not predicted); stable: rho < 1
+    (None: not predicted); text: one line saying what was predicted, or why not.
+    """
+
+    rho: float
+    stable: object
+    rtt: float
+    text: str
+
+    @property
+    def margin(self):
+        """1 - rho (NaN when not predicted)."""
+        return 1.0 - self.rho
+
+
+def predicted_margin(local, remote, rtt, dt):
+    """The analysis of the linearised sampled loop for two ``SiteModel`` s at round trip rtt [s].
+
+    The one call into ``pd_teleop.stability`` (the loop's linearisation around the two
+    URDFs' configuration); returns a ``Margin``.
+    """
+    from . import stability
+    delay = max(0, int(math.ceil(rtt / 2.0 / dt - 1e-9)))    # samples each way
+    rho = stability.spectral_radius_of_models(local, remote, delay, dt)
+    return Margin(float(rho), bool(rho < 1.0), rtt,
+                  f'spectral radius {rho:.4f} at {delay} samples each way '
+                  f'(round trip {rtt * 1e3:.1f} ms)')
+
+
+class Guard:
+    """Predicted margin of one site's settings with its peer's at the measured delay.
+
+    own : this site's ``SiteModel``; dt : servo period [s]; enabled : refuse changes predicted
+    unstable (``check``) and warn; delay_step : a delay change [s] that re-evaluates.
+    ``analysis`` : callable(local, remote, rtt, dt) -> ``Margin`` (default ``predicted_margin``).
+    """
+
+    def __init__(self, own, dt, enabled=True, delay_step=None, analysis=None):
+        self.own = own
+        self.peer = None
+        self.dt = float(dt)
+        self.enabled = bool(enabled)
+        self.delay_step = self.dt if delay_step is None else float(delay_step)
+        self.analysis = analysis or predicted_margin
+        self.rtt = None             #: round trip the last evaluation used [s]
+        self.margin = Margin(float('nan'), None, float('nan'), 'no peer model yet')
+        self.evaluations = 0
+
+    def _pair(self, own):
+        return (own, self.peer) if own.role == 'local' else (self.peer, own)
+
+    def _predict(self, own, rtt):
+        if self.peer is None:
+            return Margin(float('nan'), None, float('nan'), 'no peer model yet')
+        if rtt is None:
+            return Margin(float('nan'), None, float('nan'), 'no round trip measured yet')
+        try:
+            return self.analysis(*self._pair(own), rtt, self.dt)
+        except (ImportError, AttributeError) as exc:
+            return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {exc}')
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            return Margin(float('nan'), None, rtt, f'stability analysis failed: {exc}')
+
+    def evaluate(self):
+        """Predict the current settings again; the new ``Margin``."""
+        self.margin = self._predict(self.own, self.rtt)
+        self.evaluations += 1
+        return self.margin
+
+    def set_own(self, own):
+        self.own = own
+        return self.evaluate()
+
+    def set_peer(self, peer):
+        """The peer's model (a ``SiteModel``); ValueError if it is not the other role."""
+        if peer.role == self.own.role:
+            raise ValueError(f'peer model has our own role {peer.role!r}')
+        self.peer = peer
+        return self.evaluate()
+
+    def set_delay(self, rtt):
+        """A new round-trip estimate [s]; re-evaluates (returns the Margin) when it moved by
+        more than ``delay_step`` since the last evaluation, else returns None."""
+        if rtt is None:
+            return None
+        if self.rtt is not None and abs(rtt - self.rtt) <= self.delay_step:
+            return None
+        self.rtt = float(rtt)
+        return self.evaluate()
+
+    def check(self, **settings):
+        """Why the own settings changed by ``settings`` (k, d, Lambda) would be refused, or None.
+
+        Refused only when the guard is enabled, the mode is 'pd' and the analysis predicts
+        rho >= 1; an unknown prediction (no peer model, no delay yet) refuses nothing.
+        """
+        if not self.enabled or self.own.mode != 'pd':
+            return None
+        candidate = self.own.with_settings(**settings)
+        m = self._predict(candidate, self.rtt)
+        if m.stable is False:
+            return (f'predicted unstable with the peer at the measured round trip: {m.text} '
+                    f'(set guard_enabled:=false to apply anyway, or mode:=tdpa at start-up)')
+        return None

@@ -1,0 +1,232 @@
+"""The delay-robust mode: passive set-position modulation with an energy tank (``mode='pspm'``).
+
+The P+d coupling (12) is passive only without delay: with the peer's pose arriving T seconds
+late, the spring at each site pulls its arm toward a *moving, old* set-position, and a
+moving set-position does work on the spring that nothing accounts for. Split the proof's
+storage per site, S_i = 1/2 x_dot^T M_i x_dot + 1/2 d_i |y_dot_i|^2 + W_i, with
+W_i = 1/2 k_i |p_i - p_bar|^2 + k_i [(1 - eta~)^2 + |beta~|^2] the spring to the set-position
+(p_bar, xi_bar) (``control.coupling_energy``). Along (14), as in the proof of Proposition 1,
+
+    dS_i/dt = -d_i y_dot^T Lambda_i y_dot  +  (dW_i/dt caused by the set-position moving)
+              + (human or environment power),
+
+so the only source of energy is the jump of the set-position. Passive set-position
+modulation (Lee and Huang, "Passive-set-position-modulation framework for interactive
+robotic systems", IEEE T-RO 26(2), 2010) lets the set-position follow the received peer pose
+only as far as an energy tank E_i >= 0 pays for it, sample by sample:
+
+    dW = W_i(x_i[k], received) - W_i(x_i[k], set[k-1])      computed from positions only
+    set[k] = received                      if dW <= E      (E -= dW; a dW < 0 is credited)
+             the point on the way to it with W_i(set[k]) - W_i(set[k-1]) = E    otherwise
+    E += credit * d_i y_dot^T Lambda_i y_dot dt     the filter's dissipation (11), per sample
+
+No velocity is measured: dW is computed from the poses, the dissipation from the filter
+output the law already uses. Energy moves between the sites in packets (the two-layer idea
+of Franken, Stramigioli, Misra, Secchi, Macchelli, IEEE T-RO 27(4), 2011): a site sends a
+fraction ``share`` of its tank each sample; a packet carries the *cumulative* energy sent,
+so a lost packet loses nothing (the next carries it) and a reordered, repeated or
+smaller one adds nothing; the tank is capped at ``tank_max`` (excess dissipated), which
+also bounds what a forged packet can give. Energy is created nowhere (in flight or lost it
+is only missing), so delay, jitter and loss cannot make the coupling active; the torque is
+always the law (12) toward a set-position between the old one and the received one (no
+torque spike from a late or jumping pose).
+
+Each coupling starts with the set-position at the received pose: the spring is created
+with its potential W_0 (bounded, once per engagement), so the arms converge after engaging.
+
+The cost: the set-position lags the peer whenever the tank is short, so the arms feel less
+stiff coupling and may rest apart (position drift) until dissipation refills the tank;
+``credit`` < 1 counts only part of the filter's dissipation (the sampled law dissipates less
+than the continuous proof says). Units: [m], unit quaternions, [J], [s]. No ROS here.
+"""
+import math
+import random
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import quaternion as quat
+from .control import coupling_energy
+
+MODES = ('pd', 'pspm')   #: SiteCore modes: the paper's law, or the law toward a modulated set-position
+TANK_MAX = 0.2           #: default tank capacity [J]
+SHARE = 0.02             #: default fraction of the tank sent to the peer per sample [-]
+CREDIT = 0.5             #: default fraction of the filter's dissipation credited to the tank [-]
+BISECTIONS = 10          #: resolution of a partial set-position step, 2^-10 of the way
+
+def check_mode(mode):
+    """mode if it is one of ``MODES``, else ValueError naming it."""
+    if mode not in MODES:
+        raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
+    return mode
+
+
+@dataclass(frozen=True)
+class LinkPacket:
+    """What a site sends its peer besides the pose, once per sample (untrusted on receipt).
+
+    session: random id of the sender's run (a restarted peer starts a new one); t_send [s]:
+    sender's monotonic clock at sending; t_echo [s]: the newest ``t_send`` the sender has
+    received from *us* (NaN before any), returned so we can time the round trip on our own
+    clock; hold [s]: how long the sender held that echo before sending (its clock);
+    energy [J]: cumulative energy the sender has put into the link toward us.
+    """
+
+    session: float
+    t_send: float
+    t_echo: float
+    hold: float
+    energy: float
+
+    FIELDS = ('session', 't_send', 't_echo', 'hold', 'energy')
+
+    def as_list(self):
+        return [self.session, self.t_send, self.t_echo, self.hold, self.energy]
+
+    @classmethod
+    def from_list(cls, values):
+        """A packet from 5 numbers; ValueError naming the field for anything implausible."""
+        values = [float(v) for v in values]
+        if len(values) != len(cls.FIELDS):
+            raise ValueError(f'link packet needs {len(cls.FIELDS)} values {cls.FIELDS}, '
+                             f'got {len(values)}')
+        session, t_send, t_echo, hold, energy = values
+        for name, v in (('session', session), ('t_send', t_send), ('hold', hold),
+                        ('energy', energy)):
+            if not math.isfinite(v):
+                raise ValueError(f'link packet {name} must be finite, got {v}')
+        if not (math.isnan(t_echo) or math.isfinite(t_echo)):
+            raise ValueError(f'link packet t_echo must be finite or NaN, got {t_echo}')
+        if hold < 0.0 or energy < 0.0:
+            raise ValueError(f'link packet hold and energy must be >= 0, got {hold}, {energy}')
+        return cls(session, t_send, t_echo, hold, energy)
+
+
+def new_session():
+    """A random session id (an integer below 2^31 held in a float, exact in float64)."""
+    return float(random.SystemRandom().randrange(1, 2 ** 31))
+
+
+class SetPositionModulator:
+    """One site's passive set-position modulation and energy tank (module docstring).
+
+    Per coupled servo sample: ``set_position(k, p, xi, p_peer, xi_peer)`` gives the
+    set-position (p_bar (3,) [m], xi_bar (4,)) for the law, then ``dissipated(d, Lambda,
+    y_dot, dt)`` credits the filter's dissipation and ``send()`` the cumulative energy for the
+    outgoing packet; ``receive(session, energy)`` whenever a peer packet arrives;
+    ``engage()`` at each (re)coupling.
+
+    Parameters
+    ----------
+    tank_max : capacity [J]. share : fraction of the tank sent per sample, in [0, 1].
+    credit : fraction of the filter's dissipation credited, in [0, 1].
+    """
+
+    def __init__(self, tank_max=TANK_MAX, share=SHARE, credit=CREDIT):
+        if not (math.isfinite(tank_max) and tank_max > 0.0):
+            raise ValueError(f'tank_max must be finite and > 0 [J], got {tank_max}')
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f'share must be in [0, 1], got {share}')
+        if not 0.0 <= credit <= 1.0:
+            raise ValueError(f'credit must be in [0, 1], got {credit}')
+        self.tank_max, self.share, self.credit = float(tank_max), float(share), float(credit)
+        self.E = 0.0               #: tank level [J]
+        self.sent = 0.0            #: cumulative energy sent to the peer [J]
+        self.received = 0.0        #: cumulative energy accepted from the peer [J]
+        self.spent = 0.0           #: cumulative energy paid for set-position moves [J]
+        self.credited = 0.0        #: cumulative dissipation and released spring energy [J]
+        self.discarded = 0.0       #: energy dropped at the cap [J]
+        self.fraction = 1.0        #: how far the last step went toward the received pose
+        self.limited = 0           #: samples where the set-position stopped short
+        self.lag = 0.0             #: |received position - set-position| of the last sample [m]
+        self._set = None           # (p_bar, xi_bar)
+        self._peer_session = None
+        self._peer_total = 0.0
+
+    def engage(self):
+        """A new coupling: the next set-position is the received pose (the spring is created)."""
+        self._set = None
+        self.fraction = 1.0
+
+    def _add(self, amount):
+        room = self.tank_max - self.E
+        accepted = min(amount, max(room, 0.0))
+        self.discarded += amount - accepted
+        self.E += accepted
+        return accepted
+
+    def set_position(self, k, p, xi, p_peer, xi_peer):
+        """The set-position for the law this sample: own pose (p, xi), received (p_peer, xi_peer).
+
+        k [N/m, N m] the stiffness of (12); quaternions unit and sign-matched to xi.
+        """
+        p_peer = np.asarray(p_peer, dtype=float)
+        xi_peer = quat.continuous(np.asarray(xi_peer, dtype=float), xi)
+        if self._set is None:
+            self._set = (p_peer.copy(), xi_peer.copy())
+            self.lag, self.fraction = 0.0, 1.0
+            return self._set
+        p0, xi0 = self._set
+        xi0 = quat.continuous(xi0, xi_peer)
+        W0 = coupling_energy(k, p, xi, p0, xi0)
+
+        def at(s):
+            xs = (1.0 - s) * xi0 + s * xi_peer
+            return p0 + s * (p_peer - p0), xs / np.linalg.norm(xs)
+
+        dW = coupling_energy(k, p, xi, p_peer, xi_peer) - W0
+        if dW <= self.E:
+            s, new = 1.0, (p_peer.copy(), xi_peer.copy())
+        else:                                     # the furthest point the tank pays for
+            lo, hi = 0.0, 1.0
+            for _ in range(BISECTIONS):
+                mid = 0.5 * (lo + hi)
+                if coupling_energy(k, p, xi, *at(mid)) - W0 <= self.E:
+                    lo = mid
+                else:
+                    hi = mid
+            s, new = lo, at(lo)
+            dW = coupling_energy(k, p, xi, *new) - W0
+            self.limited += 1
+        if dW >= 0.0:
+            self.E -= dW
+            self.spent += dW
+        else:
+            self.credited += self._add(-dW)
+        self._set = new
+        self.fraction = s
+        self.lag = float(np.linalg.norm(p_peer - new[0]))
+        return new
+
+    def dissipated(self, d, Lambda, y_dot, dt):
+        """Credit ``credit`` d y_dot^T Lambda y_dot dt [J] of the filter (11) for one sample."""
+        y_dot = np.asarray(y_dot, dtype=float)
+        amount = self.credit * float(d) * float(y_dot @ (np.asarray(Lambda) * y_dot)) * float(dt)
+        if math.isfinite(amount) and amount > 0.0:
+            self.credited += self._add(amount)
+
+    def send(self):
+        """Move ``share`` of the tank into the link; the cumulative total sent [J]."""
+        amount = self.share * max(self.E, 0.0)
+        self.E -= amount
+        self.sent += amount
+        return self.sent
+
+    def receive(self, session, energy):
+        """A peer's cumulative energy ``energy`` [J] of its run ``session``; the energy added [J].
+
+        A new session (a restarted peer) sets the baseline and adds nothing; a total at or
+        below the last one adds nothing; the tank stays at most ``tank_max``.
+        """
+        if not (math.isfinite(energy) and energy >= 0.0):
+            raise ValueError(f'peer energy must be finite and >= 0 [J], got {energy}')
+        if session != self._peer_session:
+            self._peer_session, self._peer_total = session, float(energy)
+            return 0.0
+        gain = float(energy) - self._peer_total
+        if gain <= 0.0:
+            return 0.0
+        self._peer_total = float(energy)
+        accepted = self._add(gain)
+        self.received += accepted
+        return accepted
