@@ -54,7 +54,6 @@ class ExperimentConfig:
     jitter: int = 0          #: extra delay, uniform in 0..jitter [servo samples]
     loss: float = 0.0        #: probability that a pose is lost, each way
     seed: int = 0            #: of the link's random jitter and loss (deterministic runs)
-    mode: str = 'pd'         #: SiteCore mode: 'pd' (the paper's law) or 'tdpa' (delay-robust)
     q0_local: list = field(default_factory=lambda: list(Q0['local']))
     q0_remote: list = field(default_factory=lambda: list(Q0['remote']))
 
@@ -102,8 +101,7 @@ def _site(role, cfg):
     k, d = (cfg.k_l, cfg.d_l) if role == 'local' else (cfg.k_r, cfg.d_r)
     tau_max = device.torque_limit if cfg.torque_limits else np.full(6, 1e6)
     core = SiteCore(device, kin, role, k, d, cfg.Lambda, cfg.dt, tau_max, gravity=cfg.gravity,
-                    enabled=False, engage_ramp=cfg.engage_ramp, peer_timeout=max(0.25, 10 * cfg.dt),
-                    mode=cfg.mode)
+                    enabled=False, engage_ramp=cfg.engage_ramp, peer_timeout=max(0.25, 10 * cfg.dt))
     device.start()
     return device, core
 
