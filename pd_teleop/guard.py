@@ -40,9 +40,9 @@ The margin
 spectral radius of the two-site loop at the measured delay; rho < 1 is stable and
 ``1 - rho`` the margin. ``Guard`` re-evaluates on each change of gains, Lambda, the peer's
 model, or the delay (by more than ``delay_step`` [s]), and ``check`` says why a candidate
-setting would be refused. In ``mode='tdpa'`` the energy tank keeps the loop passive
-whatever the linear prediction, so a predicted-unstable setting warns there but is not
-refused.
+setting would be refused. In ``mode='pspm'`` (either site) the energy tanks keep the loop
+passive whatever the linear prediction of the law, so a predicted-unstable setting warns
+there but is not refused.
 """
 import hashlib
 import json
@@ -200,18 +200,47 @@ class Margin:
         return 1.0 - self.rho
 
 
+_PLANTS = {}   # (urdf, sha256) -> stability.ArmPlant, built once per model
+
+
+def _plant(model):
+    """The linearised arm of a ``SiteModel``: its URDF as installed here, if the hash agrees."""
+    from . import stability
+    key = (model.urdf, model.urdf_sha256)
+    if key not in _PLANTS:
+        from .resources import data_path
+        from pd_teleop_sim.models import Q0
+        path = model.urdf if model.urdf.startswith('/') else data_path('urdf', model.urdf)
+        if urdf_digest(path) != model.urdf_sha256:
+            raise ValueError(f'the {model.role} site runs a {model.urdf} that differs from '
+                             f'{path} here (SHA-256)')
+        # both arms at the local arm's initial pose: a common end-effector pose, as
+        # stability.package_plants
+        _PLANTS[key] = stability.ArmPlant.from_urdf(path, Q0['local'])
+    return _PLANTS[key]
+
+
+def delay_samples(rtt, dt):
+    """Round trip rtt [s] in whole servo samples, rounded up (10 % of a sample tolerance)."""
+    return max(0, int(math.ceil(rtt / dt - 0.1)))
+
+
 def predicted_margin(local, remote, rtt, dt):
     """The analysis of the linearised sampled loop for two ``SiteModel`` s at round trip rtt [s].
 
-    The one call into ``pd_teleop.stability`` (the loop's linearisation around the two
-    URDFs' configuration); returns a ``Margin``.
+    The one call into ``pd_teleop.stability``: the spectral radius of the two-site loop
+    (exact ZOH plant from the two URDFs, filter (11), law (12), the round trip split into
+    ceil and floor halves). Returns a ``Margin``.
     """
     from . import stability
-    delay = max(0, int(math.ceil(rtt / 2.0 / dt - 1e-9)))    # samples each way
-    rho = stability.spectral_radius_of_models(local, remote, delay, dt)
+    n = delay_samples(rtt, dt)
+    cfg = stability.LoopConfig(k_l=local.k, d_l=local.d, k_r=remote.k, d_r=remote.d,
+                               Lambda_l=list(local.Lambda), Lambda_r=list(remote.Lambda), dt=dt,
+                               plant_l=_plant(local), plant_r=_plant(remote))
+    rho = stability.spectral_radius(cfg.with_delay(*stability.split_round_trip(n)))
     return Margin(float(rho), bool(rho < 1.0), rtt,
-                  f'spectral radius {rho:.4f} at {delay} samples each way '
-                  f'(round trip {rtt * 1e3:.1f} ms)')
+                  f'spectral radius {rho:.4f} at a round trip of {n} samples '
+                  f'({rtt * 1e3:.2f} ms measured)')
 
 
 class Guard:
@@ -278,14 +307,14 @@ class Guard:
     def check(self, **settings):
         """Why the own settings changed by ``settings`` (k, d, Lambda) would be refused, or None.
 
-        Refused only when the guard is enabled, the mode is 'pd' and the analysis predicts
+        Refused only when the guard is enabled, both sites run 'pd' and the analysis predicts
         rho >= 1; an unknown prediction (no peer model, no delay yet) refuses nothing.
         """
-        if not self.enabled or self.own.mode != 'pd':
+        if not self.enabled or self.own.mode != 'pd' or (self.peer and self.peer.mode != 'pd'):
             return None
         candidate = self.own.with_settings(**settings)
         m = self._predict(candidate, self.rtt)
         if m.stable is False:
             return (f'predicted unstable with the peer at the measured round trip: {m.text} '
-                    f'(set guard_enabled:=false to apply anyway, or mode:=tdpa at start-up)')
+                    f'(set guard_enabled:=false to apply anyway, or start both sites with mode:=pspm)')
         return None
