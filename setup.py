@@ -36,6 +36,7 @@ setup(
             'recorder = pd_teleop.nodes.recorder:main',
             'plot_session = pd_teleop.plot_session:main',
             'experiment = pd_teleop.experiment:main',
+            'channel = pd_teleop.nodes.channel:main',
             'stability_map = pd_teleop.stability:main',
         ],
     },

@@ -59,6 +59,10 @@ from .passivity import LinkPacket, check_mode, new_session
 MAX_RTT = 5.0          #: round trips above this are implausible and ignored [s]
 WINDOW = 1000          #: round trips kept for the estimate (1 s at 1 kHz)
 QUANTILE = 0.95        #: quantile of the recent round trips the guard uses
+#: longest round trip the guard analyses [s]: the loop's state grows by 6 per sample of
+#: delay, so beyond this one analysis takes minutes on a busy machine; a longer round trip
+#: is reported as not predicted (the regime of mode pspm)
+MAX_ANALYSED_RTT = 0.05
 
 
 class DelayEstimator:
@@ -111,9 +115,10 @@ class DelayEstimator:
 
     def round_trip(self, quantile=QUANTILE):
         """The ``quantile`` of the recent round trips [s] (None before any)."""
-        if not self._rtts:
+        rtts = list(self._rtts)          # one copy: the servo thread appends meanwhile
+        if not rtts:
             return None
-        return float(np.quantile(np.fromiter(self._rtts, float), quantile))
+        return float(np.quantile(rtts, quantile))
 
     def median(self):
         return self.round_trip(0.5)
@@ -247,17 +252,20 @@ class Guard:
     """Predicted margin of one site's settings with its peer's at the measured delay.
 
     own : this site's ``SiteModel``; dt : servo period [s]; enabled : refuse changes predicted
-    unstable (``check``) and warn; delay_step : a delay change [s] that re-evaluates.
-    ``analysis`` : callable(local, remote, rtt, dt) -> ``Margin`` (default ``predicted_margin``).
+    unstable (``check``) and warn; delay_step : relative change of the round trip that
+    re-evaluates (and at least one sample). ``analysis`` : callable(local, remote, rtt, dt) ->
+    ``Margin`` (default ``predicted_margin``). Predictions are remembered per (models, round
+    trip in samples): the analysis of a long delay takes seconds on a busy machine.
     """
 
-    def __init__(self, own, dt, enabled=True, delay_step=None, analysis=None):
+    def __init__(self, own, dt, enabled=True, delay_step=0.1, analysis=None):
         self.own = own
         self.peer = None
         self.dt = float(dt)
         self.enabled = bool(enabled)
-        self.delay_step = self.dt if delay_step is None else float(delay_step)
+        self.delay_step = float(delay_step)
         self.analysis = analysis or predicted_margin
+        self._memo = {}
         self.rtt = None             #: round trip the last evaluation used [s]
         self.margin = Margin(float('nan'), None, float('nan'), 'no peer model yet')
         self.evaluations = 0
@@ -270,8 +278,19 @@ class Guard:
             return Margin(float('nan'), None, float('nan'), 'no peer model yet')
         if rtt is None:
             return Margin(float('nan'), None, float('nan'), 'no round trip measured yet')
+        if rtt > MAX_ANALYSED_RTT:
+            return Margin(float('nan'), None, rtt,
+                          f'round trip {rtt * 1e3:.1f} ms beyond the analysed '
+                          f'{MAX_ANALYSED_RTT * 1e3:.0f} ms: not predicted (use mode pspm)')
+        key = (own, self.peer, delay_samples(rtt, self.dt))
+        if key in self._memo:
+            return self._memo[key]
         try:
-            return self.analysis(*self._pair(own), rtt, self.dt)
+            m = self.analysis(*self._pair(own), rtt, self.dt)
+            if len(self._memo) > 256:
+                self._memo.clear()
+            self._memo[key] = m
+            return m
         except (ImportError, AttributeError) as exc:
             return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {exc}')
         except (ValueError, np.linalg.LinAlgError) as exc:
@@ -295,12 +314,14 @@ class Guard:
         return self.evaluate()
 
     def set_delay(self, rtt):
-        """A new round-trip estimate [s]; re-evaluates (returns the Margin) when it moved by
-        more than ``delay_step`` since the last evaluation, else returns None."""
+        """A new round-trip estimate [s]; re-evaluates (returns the Margin) when, in samples,
+        it moved by more than one sample and ``delay_step`` of the last one, else None."""
         if rtt is None:
             return None
-        if self.rtt is not None and abs(rtt - self.rtt) <= self.delay_step:
-            return None
+        if self.rtt is not None:
+            n, n_old = delay_samples(rtt, self.dt), delay_samples(self.rtt, self.dt)
+            if abs(n - n_old) <= max(1.0, self.delay_step * n_old):
+                return None
         self.rtt = float(rtt)
         return self.evaluate()
 

@@ -20,17 +20,32 @@ Topics (relative names resolve in the namespace; ``~`` is the node's own):
     ~/joint_state (JointState)       measured q [rad], commanded effort tau [N m]
     ~/energy (Float64MultiArray)     ``pd_teleop.site.ENERGY_COLUMNS``
     /diagnostics (DiagnosticArray)   loop timing, coupling state, device state, 1 Hz
+    link (out, Float64MultiArray)    ``passivity.LinkPacket`` for the peer (round-trip echo,
+                                     tank energy): each sample in mode pspm, every tenth in pd
+    <peer_link_topic> (in)           the peer's link packets
+    ~/model (std_msgs/String, latched)   this site's ``guard.SiteModel`` as JSON (URDF name and
+                                     SHA-256, k, d, Lambda, rate, mode), again on each change
+    <peer_model_topic> (in)          the peer's model, for the guard
 Service: ~/engage (std_srvs/SetBool) sets ``enabled``.
+
+Guard (``pd_teleop.guard``): the round trip measured from the link echoes and the margin
+the stability analysis predicts for both sites' models are on /diagnostics; a change of k,
+d or Lambda the analysis predicts unstable is refused with the reason while
+``guard_enabled`` (both sites in mode pd); a predicted instability otherwise warns.
 """
+import os
 import queue
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import SetBool
 
 from pd_teleop import quaternion as quat
@@ -47,8 +62,36 @@ from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, spin
 from pd_teleop.servo import drain
 from pd_teleop.site import ENERGY_COLUMNS, GRAVITY_MODELS, SiteCore
+from pd_teleop import passivity                                   # issue 10: guard and mode
+from pd_teleop.guard import Guard, SiteModel, urdf_digest
 
 TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
+LINK_DECIMATION_PD = 10       #: in mode pd a link packet every this many samples (timing only)
+#: the site model: reliable, the last one kept for late subscribers (latched)
+QOS_MODEL = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def link_rows(role):
+    """The delay-robust mode, the link packets and the guard (issue 10)."""
+    peer = peer_of(role)
+    return [
+        Param('mode', 'pd', "coupling: pd (the paper's law) or pspm (passive set-position "
+              'modulation, stable for any delay and loss; docs/delay.md)', read_only=True,
+              choices=passivity.MODES),
+        Param('tank_max', passivity.TANK_MAX, 'mode pspm: energy tank capacity', 'J',
+              read_only=True, lo=1e-6, hi=10.0),
+        Param('tank_share', passivity.SHARE, 'mode pspm: fraction of the tank sent to the peer '
+              'each sample', read_only=True, lo=0.0, hi=1.0),
+        Param('tank_credit', passivity.CREDIT, "mode pspm: fraction of the filter's dissipation "
+              'credited to the tank', read_only=True, lo=0.0, hi=1.0),
+        Param('link_topic', 'link', 'own link packets (Float64MultiArray, out)', read_only=True),
+        Param('peer_link_topic', f'/{peer}/link', "the peer's link packets (in)", read_only=True),
+        Param('peer_model_topic', f'/{peer}/controller/model', "the peer's site model "
+              '(String, JSON, latched; in)', read_only=True),
+        Param('guard_enabled', True, 'refuse a change of k, d or Lambda that the stability '
+              'analysis predicts unstable at the measured delay (false: warn only)'),
+    ]
 
 
 def structural_rows(role):
@@ -109,6 +152,7 @@ class Controller(Node):
         except (FileNotFoundError, ValueError) as exc:
             raise StartupError(f'urdf: {exc}') from exc
         v = self.table.declare(live_rows(role, kin.effort_limit))
+        g = self.table.declare(link_rows(role))            # issue 10
         self.role, self.dt, self.frame_id = role, 1.0 / s['rate_hz'], s['frame_id']
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         self.rejected_peer = 0
@@ -117,8 +161,11 @@ class Controller(Node):
         self.core = SiteCore(self.device, kin, role, v['k'], v['d'], v['Lambda'], self.dt,
                              v['tau_max'], gravity=s['gravity'], enabled=v['enabled'],
                              engage_ramp=v['engage_ramp'], peer_timeout=v['peer_timeout'],
-                             log=self._log)
+                             log=self._log, mode=g['mode'],
+                             tank=dict(tank_max=g['tank_max'], share=g['tank_share'],
+                                       credit=g['tank_credit']))
         self.table.on_change(self._on_change)
+        self._setup_guard(s, v, g, urdf)                   # issue 10
 
         self.pub_pose = self.create_publisher(PoseStamped, s['pose_topic'], QOS_LATEST)
         self.sub_peer = servo_subscription(self, PoseStamped, s['peer_pose_topic'], self._on_peer,
@@ -192,6 +239,7 @@ class Controller(Node):
             self._decimation = self._decimation_for(ch['diagnostics_rate_hz'])
         if self.surroundings is not None:
             put(self.surroundings.apply(ch))
+        self._guard_changed(ch)
         self.get_logger().info('parameters changed: ' + ', '.join(f'{k}={v}' for k, v in ch.items()))
 
     def _on_engage(self, request, response):
@@ -210,7 +258,11 @@ class Controller(Node):
         if pose is not None:
             stamp = self.get_clock().now().to_msg()      # the sample time
             self.pub_pose.publish(pose_to_msg(pose[0], pose[1], stamp, self.frame_id))
+        if pose is not None and (core.tank is not None or n % LINK_DECIMATION_PD == 0):
+            self._link_msg.data = core.link_packet(now).as_list()
+            self.pub_link.publish(self._link_msg)
         take_latest(self.sub_peer)
+        take_latest(self.sub_link)
         res = core.act(now)
         if res is not None and n % self._decimation == 0:
             self._publish_state(res)
@@ -282,6 +334,7 @@ class Controller(Node):
             'reordered_peer_poses': str(core.reordered_peer),
             'saturated': str(last.saturated) if last is not None else 'n/a',
         }
+        values.update(self._guard_diagnostics(status))
         mismatch = core.kinematics_mismatch()
         if mismatch is not None:
             values['hd_transform_mismatch_mm'] = f'{mismatch * 1e3:.2f}'
@@ -294,12 +347,130 @@ class Controller(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)
 
+    # --- issue 10: the guard, the link and the site models ------------------------------------
+    def _setup_guard(self, s, v, g, urdf):
+        self._link_msg = Float64MultiArray()
+        self._link_msg.layout.dim = [MultiArrayDimension(
+            label=f'{self.role}:' + ','.join(passivity.LinkPacket.FIELDS),
+            size=len(passivity.LinkPacket.FIELDS), stride=len(passivity.LinkPacket.FIELDS))]
+        self._peer_link_label = f'{peer_of(self.role)}:' + ','.join(passivity.LinkPacket.FIELDS)
+        self.pub_link = self.create_publisher(Float64MultiArray, g['link_topic'], QOS_LATEST)
+        self.sub_link = servo_subscription(self, Float64MultiArray, g['peer_link_topic'],
+                                           self._on_link, QOS_LATEST)
+        model = SiteModel(self.role, s['urdf'], urdf_digest(urdf), v['k'], v['d'], v['Lambda'],
+                          s['rate_hz'], g['mode'])
+        self.guard = Guard(model, self.dt, enabled=g['guard_enabled'])
+        # the analysis runs in a worker of low priority: seconds for a long delay on a busy
+        # machine, never in the executor (services) nor competing with the servo thread
+        self._guard_pool = ThreadPoolExecutor(1, thread_name_prefix=f'{self.role}-guard',
+                                              initializer=_lower_priority)
+        self.rejected_models = 0
+        self.pub_model = self.create_publisher(String, '~/model', QOS_MODEL)
+        self.pub_model.publish(String(data=model.to_json()))
+        self.create_subscription(String, g['peer_model_topic'], self._on_peer_model, QOS_MODEL)
+        self.add_on_set_parameters_callback(self._guard_check)
+
+    def _on_link(self, msg):
+        """A peer link packet (servo thread): the sender's label, then the core's checks."""
+        label = msg.layout.dim[0].label if msg.layout.dim else ''
+        reason = (f'label {label!r}, expected {self._peer_link_label!r}'
+                  if label != self._peer_link_label else
+                  self.core.offer_link(list(msg.data), time.monotonic()))
+        if reason is not None:
+            self.get_logger().warn(f'peer link packet ignored: {reason}', throttle_duration_sec=1.0)
+
+    def _on_peer_model(self, msg):
+        try:
+            peer = SiteModel.from_json(msg.data)
+            if peer.role == self.role:
+                raise ValueError(f'peer model has our own role {peer.role!r}')
+        except (ValueError, TypeError) as exc:
+            self.rejected_models += 1
+            self.get_logger().warn(f'peer model ignored: {exc}')
+            return
+        self.get_logger().info(f'peer model: {peer.role} {peer.urdf}, k={peer.k}, d={peer.d}, '
+                               f'mode {peer.mode}')
+        self._guard_submit(self.guard.set_peer, peer)
+
+    def _guard_submit(self, fn, *args):
+        """Run a guard update in the worker; warn when its new margin predicts instability."""
+        def done(future):
+            exc = future.exception()
+            if exc is not None:
+                self.get_logger().error(f'guard: {exc!r}')
+            elif future.result() is not None:
+                self._warn_unstable(future.result())
+        self._guard_pool.submit(fn, *args).add_done_callback(done)
+
+    def _guard_check(self, params):
+        """On-set: refuse k, d, Lambda changes the analysis predicts unstable (with the reason)."""
+        from rcl_interfaces.msg import SetParametersResult
+        from pd_teleop.ros.parameters import plain
+        changes = {p.name: plain(p.value) for p in params}
+        if 'guard_enabled' in changes:
+            self.guard.enabled = bool(changes['guard_enabled'])
+        settings = {name: changes[name] for name in ('k', 'd', 'Lambda') if name in changes}
+        if not settings:
+            return SetParametersResult(successful=True)
+        try:
+            reason = self.guard.check(**settings)
+        except (ValueError, TypeError):           # the table's own check gives that reason
+            return SetParametersResult(successful=True)
+        return SetParametersResult(successful=reason is None, reason=reason or '')
+
+    def _guard_changed(self, ch):
+        """Accepted changes: the new model to the peer, the margin predicted again."""
+        settings = {name: ch[name] for name in ('k', 'd', 'Lambda') if name in ch}
+        if settings:
+            own = self.guard.own.with_settings(**settings)
+            self.pub_model.publish(String(data=own.to_json()))
+            self._guard_submit(self.guard.set_own, own)
+
+    def _warn_unstable(self, margin):
+        if margin.stable is False:
+            self.get_logger().warn(f'the guard predicts instability: {margin.text}'
+                                   + (' (mode pspm keeps the coupling passive)'
+                                      if self.core.mode == 'pspm' else ''))
+
+    def _guard_diagnostics(self, status):
+        """Diagnostics keys of the guard; re-evaluates on a delay change and warns."""
+        core, guard = self.core, self.guard
+        rtt = core.delay.round_trip()
+        self._guard_submit(guard.set_delay, rtt)
+        m = guard.margin
+        out = {'mode': core.mode,
+               'round_trip_ms': f'{rtt * 1e3:.3f}' if rtt is not None else 'none',
+               'round_trip_median_ms': (f'{core.delay.median() * 1e3:.3f}'
+                                        if rtt is not None else 'none'),
+               'round_trip_samples': str(core.delay.count),
+               'rejected_link_packets': str(core.rejected_link + core.delay.rejected),
+               'predicted_rho': f'{m.rho:.5f}', 'predicted_margin': f'{m.margin:.5f}',
+               'prediction': m.text, 'guard_enabled': str(guard.enabled)}
+        tank = core.tank
+        if tank is not None:
+            out.update({'tank_J': f'{tank.E:.5f}', 'set_position_lag_mm': f'{tank.lag * 1e3:.2f}',
+                        'tank_limited_samples': str(tank.limited)})
+        if m.stable is False and status.level == DiagnosticStatus.OK:
+            status.level = DiagnosticStatus.WARN
+            status.message = 'predicted unstable: ' + m.text
+        return out
+
     def close(self):
         """Stop the servo loop and leave zero torque on the device."""
         if self.servo is not None:
             self.servo.stop()
+        if getattr(self, '_guard_pool', None) is not None:
+            self._guard_pool.shutdown(wait=False, cancel_futures=True)
         if self.device is not None:
             self.device.stop()
+
+
+def _lower_priority():
+    """In the guard's worker thread: the lowest scheduling priority (Linux: nice 19)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (OSError, AttributeError):
+        pass
 
 
 def main(args=None):

@@ -10,6 +10,11 @@ This process drives the paper's timeline through the same interfaces a user has:
 then both arms are free until 25 s. It ends with ``plot_session`` on the recording: the
 experiment's summary and figures, in the run folder with the processes' logs. Ctrl-C stops
 the sites and the recorder and summarises what was recorded.
+
+``--delay-ms D --jitter-ms J --loss P`` put a ``channel`` between the sites (D ms each way,
+jitter uniform in [0, J] ms, loss probability P; docs/delay.md) and point each site's
+``peer_pose_topic`` and ``peer_link_topic`` at the relayed topics; ``--mode pspm`` starts
+both sites in the delay-robust mode.
 """
 import argparse
 import ctypes
@@ -53,12 +58,29 @@ def start(module, args, log):
                             preexec_fn=_die_with_parent)
 
 
-def start_site(role, out):
-    """Start one controller process, disengaged; its output goes to out/<role>.log."""
+def start_site(role, out, extra=()):
+    """Start one controller process, disengaged; its output goes to out/<role>.log.
+
+    ``extra``: more ``-p name:=value`` parameters (the channel's topics, the mode).
+    """
+    params = [a for p in extra for a in ('-p', p)]
     return start('pd_teleop.nodes.controller',
                  ['--ros-args', '-r', f'__ns:=/{role}', '--params-file',
-                  str(data_path('config', f'{role}.yaml')), '-p', 'enabled:=false'],
+                  str(data_path('config', f'{role}.yaml')), '-p', 'enabled:=false', *params],
                  out / f'{role}.log')
+
+
+def site_parameters(role, args):
+    """The extra parameters of a site: relayed peer topics with a channel, and the mode."""
+    extra = [f'mode:={args.mode}']
+    if _with_channel(args):
+        peer = SITES[1 - SITES.index(role)]
+        extra += [f'peer_pose_topic:=/{peer}/pose_delayed', f'peer_link_topic:=/{peer}/link_delayed']
+    return extra
+
+
+def _with_channel(args):
+    return args.delay_ms > 0 or args.jitter_ms > 0 or args.loss > 0
 
 
 class Demo(Node):
@@ -131,7 +153,17 @@ def main(argv=None):
     parser.add_argument('--no-human', action='store_true', help='no simulated human')
     parser.add_argument('--startup-timeout', type=float, default=60.0,
                         help='seconds to wait for both sites to publish (default 60)')
+    parser.add_argument('--delay-ms', type=float, default=0.0,
+                        help='channel delay each way [ms] (default 0: no channel)')
+    parser.add_argument('--jitter-ms', type=float, default=0.0,
+                        help='channel jitter, uniform in [0, J] [ms] (default 0)')
+    parser.add_argument('--loss', type=float, default=0.0,
+                        help='channel loss probability in [0, 1] (default 0)')
+    parser.add_argument('--mode', choices=('pd', 'pspm'), default='pd',
+                        help="coupling mode of both sites (default pd, the paper's law)")
     args, _ = parser.parse_known_args(argv)
+    if not (args.delay_ms >= 0 and args.jitter_ms >= 0 and 0 <= args.loss <= 1):
+        parser.error('--delay-ms and --jitter-ms must be >= 0 and --loss in [0, 1]')
     cfg = _paper_config(args)
     out = args.out or Path('runs') / time.strftime('demo-%Y%m%d-%H%M%S')
     out.mkdir(parents=True, exist_ok=True)
@@ -139,7 +171,14 @@ def main(argv=None):
     print(f'demo: two sites over DDS, {cfg.t_end:.0f} s in real time; recording to {session}, '
           f'logs in {out}/', flush=True)
     recorder = start('pd_teleop.nodes.recorder', ['-o', str(session)], out / 'recorder.log')
-    procs = {s: start_site(s, out) for s in SITES}
+    procs = {s: start_site(s, out, site_parameters(s, args)) for s in SITES}
+    if _with_channel(args):
+        print(f'  channel between the sites: {args.delay_ms:g} ms each way, jitter '
+              f'{args.jitter_ms:g} ms, loss {args.loss:g}; mode {args.mode}', flush=True)
+        procs['channel'] = start('pd_teleop.nodes.channel', [
+            '--ros-args', '-p', f'delay_ms:={float(args.delay_ms)}',
+            '-p', f'jitter_ms:={float(args.jitter_ms)}', '-p', f'loss:={float(args.loss)}',
+            '-p', 'seed:=1'], out / 'channel.log')
     rclpy.init(args=None, signal_handler_options=SignalHandlerOptions.NO)
     handle_signals()
     node = Demo()

@@ -1,0 +1,169 @@
+"""``channel``: a network between the two sites, for the real nodes (``ros2 run pd_teleop channel``).
+
+Relays each site's pose and link packets to the other with a constant delay, a random
+jitter and a random loss, as a wide-area link would:
+
+    /local/pose  -> delay, jitter, loss ->  /local/pose_delayed     (read by the remote site)
+    /local/link  -> ...                 ->  /local/link_delayed
+    /remote/pose -> ...                 ->  /remote/pose_delayed    (read by the local site)
+    /remote/link -> ...                 ->  /remote/link_delayed
+
+Point the sites at the relayed topics (``peer_pose_topic:=/local/pose_delayed`` on the
+remote controller, and so on; ``demo --delay-ms D`` does it). Each message is held for
+``delay_ms`` + U(0, ``jitter_ms``) milliseconds after it arrived, then published as it came
+(raw CDR, stamps untouched), in the order of its release time, so a jittered message can
+overtake an older one (the receiving site drops it as reordered) — except with
+``jitter_ms`` 0. A message is dropped with probability ``loss``. QoS both ways as the pose
+exchange (``pd_teleop.ros.qos.QOS_LATEST``: best effort, keep last 1). The relay runs in a
+thread of its own every ``tick_ms`` (the release resolution), taking the waiting messages
+itself (``pd_teleop.ros.servo_io``: at several kHz of messages an executor's callbacks
+would fall behind and drop); the delays are timed on this process's monotonic clock.
+
+``~/stats`` (diagnostic counts on /diagnostics, 1 Hz): relayed, dropped, queued, and the
+measured hold (median, max) per direction.
+"""
+import heapq
+import threading
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from pd_teleop.defaults import ROLES
+from pd_teleop.ros.parameters import Param, ParameterTable
+from pd_teleop.ros.qos import QOS_LATEST
+from pd_teleop.ros.servo_io import servo_subscription, take_latest
+from pd_teleop.ros.startup import spin
+
+#: relayed per site: (suffix of the site's topic, message type)
+STREAMS = (('pose', PoseStamped), ('link', Float64MultiArray))
+
+
+def channel_rows():
+    return [
+        Param('delay_ms', 0.0, 'constant delay of every message, each way', 'ms', lo=0.0,
+              hi=10000.0),
+        Param('jitter_ms', 0.0, 'extra delay, uniform in [0, jitter_ms], each message', 'ms',
+              lo=0.0, hi=10000.0),
+        Param('loss', 0.0, 'probability that a message is dropped', lo=0.0, hi=1.0),
+        Param('seed', 0, 'seed of the jitter and loss draws (0: a random seed)', lo=0,
+              hi=2 ** 31 - 1),
+        Param('tick_ms', 1.0, 'release timer period (resolution of the delays)', 'ms',
+              read_only=True, lo=0.05, hi=100.0),
+        Param('suffix', '_delayed', 'appended to a relayed topic\'s name', read_only=True),
+        Param('sites', list(ROLES), 'namespaces whose pose and link topics are relayed',
+              read_only=True),
+    ]
+
+
+class Channel(Node):
+    def __init__(self, **kwargs):
+        super().__init__('channel', **kwargs)
+        self.table = ParameterTable(self)
+        v = self.table.declare(channel_rows())
+        self._apply(v)
+        self._queue = []          # (release time, n, publisher, raw message, stream)
+        self._n = 0
+        self.counts = {}
+        self._holds = {}
+        self.relays = {}
+        self._subs = []
+        for site in v['sites']:
+            for suffix, msg_type in STREAMS:
+                src = f'/{site}/{suffix}'
+                dst = src + v['suffix']
+                pub = self.create_publisher(msg_type, dst, QOS_LATEST)
+                handle = lambda raw, pub=pub, src=src: self._on_message(raw, pub, src)  # noqa: E731
+                sub = servo_subscription(self, msg_type, src, handle, QOS_LATEST, raw=True)
+                self._subs.append(sub)
+                self.counts[src] = {'relayed': 0, 'dropped': 0}
+                self._holds[src] = []
+                self.relays[src] = dst
+        self.table.on_change(self._apply)
+        self._tick = v['tick_ms'] * 1e-3
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._relay, name='channel-relay', daemon=True)
+        self._thread.start()
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_timer(1.0, self._diagnostics)
+        self.get_logger().info(
+            'relaying ' + ', '.join(f'{a} -> {b}' for a, b in self.relays.items())
+            + f": delay {v['delay_ms']} ms, jitter {v['jitter_ms']} ms, loss {v['loss']}")
+
+    def _apply(self, ch):
+        """New delay, jitter, loss or seed: used for the messages arriving from now on."""
+        for name in ('delay_ms', 'jitter_ms', 'loss'):
+            if name in ch:
+                setattr(self, name, float(ch[name]))
+        if 'seed' in ch:
+            self.rng = np.random.default_rng(int(ch['seed']) or None)
+
+    def _on_message(self, raw, pub, src):
+        now = time.monotonic()
+        if self.loss and self.rng.random() < self.loss:
+            self.counts[src]['dropped'] += 1
+            return
+        hold = self.delay_ms + (self.rng.uniform(0.0, self.jitter_ms) if self.jitter_ms else 0.0)
+        heapq.heappush(self._queue, (now + hold * 1e-3, self._n, pub, raw, src, now))
+        self._n += 1
+
+    def _relay(self):
+        """The relay thread: every tick take what arrived, release what is due."""
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            for sub in self._subs:
+                take_latest(sub)
+            self._release()
+            deadline += self._tick
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                deadline = time.monotonic()       # fell behind: no burst to catch up
+
+    def _release(self):
+        now = time.monotonic()
+        queue = self._queue
+        while queue and queue[0][0] <= now:
+            _, _, pub, raw, src, received = heapq.heappop(queue)
+            pub.publish(raw)
+            self.counts[src]['relayed'] += 1
+            holds = self._holds[src]
+            holds.append(now - received)
+            if len(holds) > 2000:
+                del holds[:1000]
+
+    def _diagnostics(self):
+        status = DiagnosticStatus(name=f'pd_teleop: {self.get_fully_qualified_name()}',
+                                  hardware_id='channel', level=DiagnosticStatus.OK,
+                                  message=f'delay {self.delay_ms} ms, jitter {self.jitter_ms} ms, '
+                                          f'loss {self.loss}')
+        values = {'queued': str(len(self._queue))}
+        for src, c in self.counts.items():
+            values[f'{src} relayed'] = str(c['relayed'])
+            values[f'{src} dropped'] = str(c['dropped'])
+            holds = list(self._holds[src])          # the relay thread appends meanwhile
+            if holds:
+                values[f'{src} hold_median_ms'] = f'{np.median(holds) * 1e3:.3f}'
+                values[f'{src} hold_max_ms'] = f'{np.max(holds) * 1e3:.3f}'
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
+
+    def close(self):
+        """Stop the relay thread; queued messages are dropped."""
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._queue.clear()
+
+
+def main(args=None):
+    return spin(Channel, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
