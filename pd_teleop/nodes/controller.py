@@ -395,6 +395,8 @@ class Controller(Node):
     def _guard_submit(self, fn, *args):
         """Run a guard update in the worker; warn when its new margin predicts instability."""
         def done(future):
+            if future.cancelled():                    # shutting down
+                return
             exc = future.exception()
             if exc is not None:
                 self.get_logger().error(f'guard: {exc!r}')

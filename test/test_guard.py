@@ -1,0 +1,204 @@
+"""The live guard: round trips on the own clock, site models, the predicted margin, refusals."""
+import json
+import time
+
+import numpy as np
+import pytest
+
+from pd_teleop import stability
+from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, SHIPPED_GAINS, SHIPPED_LAMBDA, URDF
+from pd_teleop.guard import (MAX_ANALYSED_RTT, DelayEstimator, Guard, SiteModel, delay_samples,
+                             predicted_margin, urdf_digest)
+from pd_teleop.passivity import LinkPacket
+from pd_teleop.resources import data_path
+
+DT = 1e-3
+
+
+def model(role, gains=SHIPPED_GAINS, Lambda=SHIPPED_LAMBDA, mode='pd'):
+    k, d = gains[role]
+    return SiteModel(role, URDF[role], urdf_digest(data_path('urdf', URDF[role])), k, d,
+                     [Lambda], 1000.0, mode)
+
+
+def exchange(delay_ab, delay_ba, offset_b, samples=400, period=DT):
+    """Two estimators whose clocks differ by ``offset_b`` [s], exchanging a packet each sample
+    over fixed one-way delays [s]; returns (A's round trips, B's round trips)."""
+    a, b = DelayEstimator(), DelayEstimator()
+    flights = []                          # (arrival true time, receiver, packet)
+    for k in range(samples):
+        t = k * period
+        flights.append((t + delay_ab, b, a.outgoing(t)))
+        flights.append((t + delay_ba, a, b.outgoing(t + offset_b)))
+        for f in [f for f in flights if f[0] <= t]:
+            flights.remove(f)
+            f[1].incoming(f[2], t if f[1] is a else t + offset_b)
+    return a, b
+
+
+def test_the_round_trip_is_measured_on_the_own_clock_whatever_the_offset():
+    for offset in (0.0, 1234.5678, -50.0):
+        a, b = exchange(0.007, 0.013, offset)
+        # each packet waits for the receiver's next sample: at most one sample each way more
+        assert 0.020 - 1e-9 <= a.median() <= 0.022 + 1e-9, (offset, a.median())
+        assert 0.020 - 1e-9 <= b.median() <= 0.022 + 1e-9, (offset, b.median())
+        assert a.rejected == b.rejected == 0
+
+
+def test_an_echo_that_we_never_sent_is_rejected():
+    a = DelayEstimator()
+    a.outgoing(10.0)
+    a.outgoing(10.001)
+    for t_echo in (10.5, 9.0):          # after our newest send; before our first
+        assert a.incoming(LinkPacket(7.0, 3.0, t_echo, 0.0, 0.0), 10.002) is None
+    assert a.incoming(LinkPacket(7.0, 3.0, 10.0, 0.5, 0.0), 10.002) is None   # hold > round trip
+    assert a.rejected == 3 and a.count == 0
+    assert a.incoming(LinkPacket(7.0, 3.0, 10.0, 0.0005, 0.0), 10.002) == pytest.approx(0.0015)
+
+
+def test_the_echo_held_is_the_newest_peer_send_and_its_hold_is_timed():
+    a = DelayEstimator()
+    a.incoming(LinkPacket(5.0, 100.0, float('nan'), 0.0, 0.0), 1.0)
+    a.incoming(LinkPacket(5.0, 99.0, float('nan'), 0.0, 0.0), 1.001)   # reordered: older
+    p = a.outgoing(1.004)
+    assert (p.t_echo, p.hold) == (100.0, pytest.approx(0.004))
+
+
+def test_site_models_round_trip_and_bad_ones_are_refused_with_the_reason():
+    m = model('local')
+    assert SiteModel.from_json(m.to_json()) == m
+    good = json.loads(m.to_json())
+    for change, word in (({'k': float('nan')}, 'k'), ({'d': -1.0}, 'd'), ({'k': True}, 'k'),
+                         ({'Lambda': [1.0, 2.0]}, 'Lambda'), ({'role': 'middle'}, 'role'),
+                         ({'mode': 'fast'}, 'mode'), ({'urdf_sha256': 'abc'}, 'urdf_sha256'),
+                         ({'extra': 1}, 'unknown')):
+        with pytest.raises(ValueError, match=word):
+            SiteModel.from_json(json.dumps({**good, **change}))
+    with pytest.raises(ValueError, match='JSON'):
+        SiteModel.from_json('{not json')
+
+
+def test_the_prediction_is_the_analysis_of_the_two_models():
+    local, remote = model('local'), model('remote')
+    m = predicted_margin(local, remote, 0.002, DT)
+    cfg = stability.LoopConfig(k_l=local.k, d_l=local.d, k_r=remote.k, d_r=remote.d,
+                               Lambda_l=SHIPPED_LAMBDA, Lambda_r=SHIPPED_LAMBDA).resolved()
+    assert m.rho == pytest.approx(stability.spectral_radius(cfg.with_delay(1, 1)), rel=1e-9)
+    assert m.stable and 0 < m.margin < 1
+    paper = predicted_margin(model('local', PAPER_GAINS, PAPER_LAMBDA),
+                             model('remote', PAPER_GAINS, PAPER_LAMBDA), 0.002, DT)
+    assert paper.stable is False and paper.rho > 1.0
+
+
+def test_delay_in_samples_rounds_up_past_a_tenth_of_a_sample():
+    assert [delay_samples(x, DT) for x in (0.0, 0.00105, 0.00115, 0.00215)] == [0, 1, 2, 3]
+
+
+def test_the_guard_refuses_a_change_predicted_unstable_and_says_why():
+    g = Guard(model('local'), DT)
+    assert g.check(k=17.0, d=1.5) is None                 # no peer, no delay: nothing known
+    g.set_peer(model('remote'))
+    g.set_delay(0.002)
+    assert g.margin.stable is True
+    reason = g.check(k=17.0, d=1.5, Lambda=[1000.0])
+    assert reason is not None and 'predicted unstable' in reason and 'spectral radius' in reason
+    assert g.check(k=12.0) is None
+    g.enabled = False
+    assert g.check(k=17.0, d=1.5, Lambda=[1000.0]) is None
+
+
+def test_in_pspm_the_guard_only_warns():
+    g = Guard(model('local', PAPER_GAINS, PAPER_LAMBDA, mode='pspm'), DT)
+    g.set_peer(model('remote', PAPER_GAINS, PAPER_LAMBDA, mode='pspm'))
+    g.set_delay(0.002)
+    assert g.margin.stable is False                       # the law alone: unstable
+    assert g.check(k=17.0) is None
+
+
+def test_a_delay_change_re_evaluates_only_past_a_sample_and_ten_percent():
+    calls = []
+
+    def analysis(local, remote, rtt, dt):
+        calls.append(rtt)
+        return predicted_margin(local, remote, rtt, dt)
+    g = Guard(model('remote'), DT, analysis=analysis)
+    g.set_peer(model('local'))
+    assert g.set_delay(0.010) is not None
+    assert g.set_delay(0.0105) is None and g.set_delay(0.0109) is None
+    assert g.set_delay(0.0125) is not None
+    assert g.set_delay(0.010) is not None                 # re-evaluated from the memo:
+    assert len(calls) == 2                                # no second analysis of 10 samples
+
+
+def test_a_peer_urdf_that_differs_from_ours_is_not_predicted():
+    g = Guard(model('local'), DT)
+    odd = SiteModel('remote', URDF['remote'], '0' * 64, 10.0, 64.0, [2000.0], 1000.0)
+    m = g.set_peer(odd)
+    assert m.stable is None and g.set_delay(0.002).stable is None
+    assert 'differs' in g.margin.text
+
+
+def test_a_long_round_trip_is_not_predicted():
+    g = Guard(model('local'), DT)
+    g.set_peer(model('remote'))
+    t0 = time.perf_counter()
+    g.set_delay(MAX_ANALYSED_RTT * 2)
+    assert g.margin.stable is None and 'beyond' in g.margin.text
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason():
+    import rclpy
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+
+    from pd_teleop.nodes.controller import Controller
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=99)
+    k, d = SHIPPED_GAINS['local']
+    node = Controller(namespace='/local', context=ctx, parameter_overrides=[
+        Parameter('servo_priority', value=0), Parameter('k', value=k), Parameter('d', value=d),
+        Parameter('Lambda', value=[SHIPPED_LAMBDA] * 7)])
+    try:
+        node.servo.stop()
+        node._on_peer_model(String(data=model('remote').to_json()))
+        # the peer echoes our sends after a transport of 1 ms (the rest of the time it says it
+        # held them): the node's own link path measures the round trip
+        for _ in range(20):
+            sent = node.core.link_packet(time.monotonic())
+            msg = Float64MultiArray()
+            msg.layout.dim = [MultiArrayDimension(label='remote:' + ','.join(LinkPacket.FIELDS))]
+            while time.monotonic() - sent.t_send < 0.0015:
+                time.sleep(0.0002)
+            hold = time.monotonic() - sent.t_send - 0.001
+            msg.data = LinkPacket(42.0, 1.0, sent.t_send, hold, 0.0).as_list()
+            node._on_link(msg)
+        assert 0.001 <= node.core.delay.median() < 0.004
+        node._guard_submit(node.guard.set_delay, node.core.delay.round_trip())
+        deadline = time.monotonic() + 60
+        while node.guard.margin.stable is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert node.guard.margin.stable is True, node.guard.margin
+        res = node.set_parameters([Parameter('k', value=100.0)])   # rho 1.16 at 1 sample
+        assert not res[0].successful and 'predicted unstable' in res[0].reason
+        assert node.get_parameter('k').value == k                     # nothing changed
+        assert node.set_parameters([Parameter('guard_enabled', value=False)])[0].successful
+        assert node.set_parameters([Parameter('k', value=100.0)])[0].successful
+        deadline = time.monotonic() + 60                 # the worker takes the new model
+        while node.guard.own.k != 100.0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert node.guard.own.k == 100.0 and node.guard.margin.stable is False
+    finally:
+        node.close()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_a_forged_link_packet_is_counted_not_used():
+    from pd_teleop.experiment import ExperimentConfig, _site
+    _, core = _site('local', ExperimentConfig())
+    assert 'finite' in core.offer_link([1.0, float('inf'), 0.0, 0.0, 0.0], 0.0)
+    assert 'needs 5' in core.offer_link([1.0, 2.0], 0.0)
+    assert '>= 0' in core.offer_link([1.0, 2.0, float('nan'), -1.0, 0.0], 0.0)
+    assert core.rejected_link == 3 and core.delay.count == 0
+    assert core.offer_link([1.0, 2.0, float('nan'), 0.0, 0.0], 0.0) is None
