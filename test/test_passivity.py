@@ -1,0 +1,131 @@
+"""The delay-robust mode: passive set-position modulation, the energy exchange, the site path."""
+import numpy as np
+import pytest
+
+from pd_teleop.control import coupling_energy
+from pd_teleop.passivity import LinkPacket, SetPositionModulator, check_mode
+
+K = 20.0
+XI0 = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def rot_x(theta):
+    return np.array([np.cos(theta / 2), np.sin(theta / 2), 0.0, 0.0])
+
+
+def engaged(p_peer, **kw):
+    m = SetPositionModulator(**kw)
+    m.engage()
+    m.set_position(K, np.zeros(3), XI0, p_peer, XI0)      # the spring is created here
+    return m
+
+
+def test_the_first_set_position_of_a_coupling_is_the_received_pose():
+    m = SetPositionModulator()
+    m.engage()
+    p, xi = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], rot_x(0.2))
+    np.testing.assert_allclose(p, [0.05, 0.0, 0.0])
+    np.testing.assert_allclose(xi, rot_x(0.2))
+    assert m.E == 0.0 and m.spent == 0.0
+
+
+def test_a_move_the_tank_pays_for_is_taken_whole_and_costs_its_energy():
+    m = engaged([0.01, 0.0, 0.0])
+    m.E = 0.01
+    own = np.zeros(3)
+    p, _ = m.set_position(K, own, XI0, [0.02, 0.0, 0.0], XI0)
+    dW = coupling_energy(K, own, XI0, p, XI0) - coupling_energy(K, own, XI0, [0.01, 0, 0], XI0)
+    np.testing.assert_allclose(p, [0.02, 0.0, 0.0])
+    assert m.E == pytest.approx(0.01 - dW) and m.spent == pytest.approx(dW) and m.fraction == 1.0
+
+
+def test_a_short_tank_stops_the_set_position_on_the_way_and_empties():
+    m = engaged([0.01, 0.0, 0.0])
+    m.E = 0.5 * K * (0.015 ** 2 - 0.01 ** 2)              # pays for 0.01 -> 0.015 m only
+    p, _ = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], XI0)
+    assert 0.0149 < p[0] <= 0.015 + 1e-12 and m.E >= 0.0 and m.E < 1e-5
+    assert m.limited == 1 and 0 < m.fraction < 0.2
+    assert m.lag == pytest.approx(0.05 - p[0])
+    p2, _ = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], XI0)   # nothing left: stays
+    assert p2[0] == pytest.approx(p[0], abs=1e-4)
+
+
+def test_a_move_that_relaxes_the_spring_is_free_and_credited():
+    m = engaged([0.03, 0.0, 0.0])
+    p, _ = m.set_position(K, np.zeros(3), XI0, [0.01, 0.0, 0.0], XI0)
+    np.testing.assert_allclose(p, [0.01, 0.0, 0.0])
+    assert m.E == pytest.approx(0.5 * K * (0.03 ** 2 - 0.01 ** 2))
+
+
+def test_orientation_moves_are_paid_too():
+    m = engaged([0.0, 0.0, 0.0])
+    _, xi = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5))
+    assert np.allclose(xi, XI0, atol=1e-3)                # an empty tank: no rotation
+    m.E = 2.0                                             # W of 0.5 rad at k = 20: 1.24 J
+    _, xi = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5))
+    np.testing.assert_allclose(xi, rot_x(0.5))
+    assert m.E == pytest.approx(2.0 - coupling_energy(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5)))
+
+
+def test_the_filter_dissipation_is_credited_in_part_and_the_tank_is_capped():
+    m = SetPositionModulator(tank_max=0.01, credit=0.5)
+    y_dot = np.full(7, 0.01)
+    m.dissipated(2.0, np.full(7, 1000.0), y_dot, 1e-3)
+    assert m.E == pytest.approx(0.5 * 2.0 * 1000.0 * 7e-4 * 1e-3)
+    for _ in range(10000):
+        m.dissipated(2.0, np.full(7, 1000.0), np.ones(7), 1e-3)
+    assert m.E == 0.01 and m.discarded > 0
+
+
+def test_energy_packets_are_cumulative_lost_ones_lose_nothing_old_ones_add_nothing():
+    a, b = SetPositionModulator(), SetPositionModulator()
+    a.E = 0.1
+    totals = [a.send() for _ in range(5)]
+    assert a.E == pytest.approx(0.1 * (1 - a.share) ** 5)
+    assert b.receive(9.0, 0.0) == 0.0                     # first packet of a session: baseline
+    assert b.receive(9.0, totals[4]) == pytest.approx(totals[4])   # 1..3 lost: all arrive
+    assert b.receive(9.0, totals[2]) == 0.0               # reordered
+    assert b.receive(9.0, totals[4]) == 0.0               # repeated
+    assert a.E + b.E == pytest.approx(0.1)                # nothing created, nothing lost
+    assert b.receive(10.0, 50.0) == 0.0                   # a restarted peer: a new baseline
+    before = b.E
+    assert b.receive(10.0, 1e9) == pytest.approx(b.tank_max - before)
+    assert b.E == b.tank_max                              # a forged total fills at most the cap
+    with pytest.raises(ValueError, match='finite'):
+        b.receive(10.0, float('nan'))
+
+
+def test_link_packets_and_modes_are_checked():
+    assert LinkPacket.from_list(LinkPacket(1.0, 2.0, 3.0, 0.5, 0.1).as_list()) == \
+        LinkPacket(1.0, 2.0, 3.0, 0.5, 0.1)
+    for values, word in (([1, 2, 3], 'needs 5'), ([1, float('inf'), 3, 0, 0], 't_send'),
+                         ([1, 2, 3, -1, 0], '>= 0'), ([1, 2, 3, 0, -1], '>= 0')):
+        with pytest.raises(ValueError, match=word):
+            LinkPacket.from_list(values)
+    assert check_mode('pspm') == 'pspm'
+    with pytest.raises(ValueError, match='mode'):
+        check_mode('tdpa')
+    for kw in ({'tank_max': 0.0}, {'share': 1.5}, {'credit': -0.1}):
+        with pytest.raises(ValueError):
+            SetPositionModulator(**kw)
+
+
+def _run(mode, **kw):
+    from pd_teleop.experiment import ExperimentConfig, quiet, run, summarize
+    cfg = ExperimentConfig(t_end=5.0, human_t_on=2.5, human_t_off=3.5, delay=50, loss=0.1,
+                           seed=3, site_options={'mode': mode}, **kw)
+    rec = run(cfg)
+    return rec, summarize(rec), quiet
+
+
+def test_pspm_keeps_the_paper_gains_stable_at_100_ms_round_trip_and_10_percent_loss():
+    """On the experiment (continuous plant, the node's SiteCore): the arms couple, follow the
+    human, and are quiet and together in the last second after the human let go."""
+    rec, s, quiet = _run('pspm')
+    assert rec['lost_poses'] > 0.08 * 2 * len(rec['t'])
+    assert quiet(s), s['last_second_gimbal_torque_std_Nm']
+    assert s['final_position_error_m'] < 0.002 and s['final_orientation_error_rad'] < 0.01
+    t = rec['t']
+    twist = np.linalg.norm(rec['twist_r'], axis=1)
+    assert twist[t >= 4.0].max() < 0.05                   # at rest: no oscillation left
+    assert np.nanmax(rec['V'][t >= 4.0]) < np.nanmax(rec['V'][(t >= 2.0) & (t < 4.0)])
