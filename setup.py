@@ -38,6 +38,7 @@ setup(
             'experiment = pd_teleop.experiment:main',
             'channel = pd_teleop.nodes.channel:main',
             'stability_map = pd_teleop.stability:main',
+            'sweep = pd_teleop.sweep:main',
         ],
     },
 )
