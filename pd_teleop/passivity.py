@@ -205,9 +205,10 @@ class SetPositionModulator:
         if math.isfinite(amount) and amount > 0.0:
             self.credited += self._add(amount)
 
-    def send(self):
-        """Move ``share`` of the tank into the link; the cumulative total sent [J]."""
-        amount = self.share * max(self.E, 0.0)
+    def send(self, samples=1):
+        """Move ``share`` per sample of the tank, for ``samples`` samples since the last send,
+        into the link: 1 - (1 - share)^samples of it. The cumulative total sent [J]."""
+        amount = (1.0 - (1.0 - self.share) ** max(int(samples), 1)) * max(self.E, 0.0)
         self.E -= amount
         self.sent += amount
         return self.sent

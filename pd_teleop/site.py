@@ -144,6 +144,7 @@ class SiteCore:
         self._pose = None
         self.delay = DelayEstimator()
         self.rejected_link = 0        #: peer link packets dropped as implausible
+        self._link_sample = None      # ``samples`` at the last link packet
 
     # --- configuration (owner's thread between samples) --------------------------------------
     def set_enabled(self, enabled):
@@ -293,9 +294,12 @@ class SiteCore:
         return self.tank.set_position(self.ctrl.k, self._pose[0], self._pose[1], peer.p, peer.xi)
 
     def link_packet(self, t):
-        """The ``LinkPacket`` to send with this sample's pose (own time t [s])."""
-        tank = self.tank
-        energy = 0.0 if tank is None else (tank.send() if self.coupled else tank.sent)
+        """The ``LinkPacket`` to send with this sample's pose (own time t [s]); any number of
+        samples apart (the tank sends its share for each sample since the last packet)."""
+        tank, last = self.tank, self._link_sample
+        self._link_sample = self.samples
+        n = 1 if last is None else self.samples - last
+        energy = 0.0 if tank is None else (tank.send(n) if self.coupled else tank.sent)
         return self.delay.outgoing(t, energy)
 
     def offer_link(self, values, t):

@@ -93,6 +93,9 @@ def test_energy_packets_are_cumulative_lost_ones_lose_nothing_old_ones_add_nothi
     assert b.E == b.tank_max                              # a forged total fills at most the cap
     with pytest.raises(ValueError, match='finite'):
         b.receive(10.0, float('nan'))
+    c = SetPositionModulator(share=0.1)
+    c.E = 1.0
+    assert c.send(5) == pytest.approx(1.0 - 0.9 ** 5)     # five samples' share in one packet
 
 
 def test_link_packets_and_modes_are_checked():

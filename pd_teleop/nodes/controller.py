@@ -21,7 +21,7 @@ Topics (relative names resolve in the namespace; ``~`` is the node's own):
     ~/energy (Float64MultiArray)     ``pd_teleop.site.ENERGY_COLUMNS``
     /diagnostics (DiagnosticArray)   loop timing, coupling state, device state, 1 Hz
     link (out, Float64MultiArray)    ``passivity.LinkPacket`` for the peer (round-trip echo,
-                                     tank energy): each sample in mode pspm, every tenth in pd
+                                     tank energy) at ``link_rate_hz``
     <peer_link_topic> (in)           the peer's link packets
     ~/model (std_msgs/String, latched)   this site's ``guard.SiteModel`` as JSON (URDF name and
                                      SHA-256, k, d, Lambda, rate, mode), again on each change
@@ -66,7 +66,6 @@ from pd_teleop import passivity                                   # issue 10: gu
 from pd_teleop.guard import Guard, SiteModel, urdf_digest
 
 TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
-LINK_DECIMATION_PD = 10       #: in mode pd a link packet every this many samples (timing only)
 #: the site model: reliable, the last one kept for late subscribers (latched)
 QOS_MODEL = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -86,6 +85,8 @@ def link_rows(role):
         Param('tank_credit', passivity.CREDIT, "mode pspm: fraction of the filter's dissipation "
               'credited to the tank', read_only=True, lo=0.0, hi=1.0),
         Param('link_topic', 'link', 'own link packets (Float64MultiArray, out)', read_only=True),
+        Param('link_rate_hz', 200.0, 'rate of the link packets (round-trip echo, tank energy); '
+              'at most rate_hz', 'Hz', read_only=True, lo=1.0, hi=10000.0),
         Param('peer_link_topic', f'/{peer}/link', "the peer's link packets (in)", read_only=True),
         Param('peer_model_topic', f'/{peer}/controller/model', "the peer's site model "
               '(String, JSON, latched; in)', read_only=True),
@@ -258,7 +259,7 @@ class Controller(Node):
         if pose is not None:
             stamp = self.get_clock().now().to_msg()      # the sample time
             self.pub_pose.publish(pose_to_msg(pose[0], pose[1], stamp, self.frame_id))
-        if pose is not None and (core.tank is not None or n % LINK_DECIMATION_PD == 0):
+        if pose is not None and n % self._link_decimation == 0:
             self._link_msg.data = core.link_packet(now).as_list()
             self.pub_link.publish(self._link_msg)
         take_latest(self.sub_peer)
@@ -349,6 +350,7 @@ class Controller(Node):
 
     # --- issue 10: the guard, the link and the site models ------------------------------------
     def _setup_guard(self, s, v, g, urdf):
+        self._link_decimation = max(1, int(round(s['rate_hz'] / g['link_rate_hz'])))
         self._link_msg = Float64MultiArray()
         self._link_msg.layout.dim = [MultiArrayDimension(
             label=f'{self.role}:' + ','.join(passivity.LinkPacket.FIELDS),
