@@ -23,6 +23,7 @@ would fall behind and drop); the delays are timed on this process's monotonic cl
 measured hold (median, max) per direction.
 """
 import heapq
+import os
 import threading
 import time
 
@@ -56,6 +57,9 @@ def channel_rows():
         Param('suffix', '_delayed', 'appended to a relayed topic\'s name', read_only=True),
         Param('sites', list(ROLES), 'namespaces whose pose and link topics are relayed',
               read_only=True),
+        Param('priority', 45, 'SCHED_FIFO priority of the relay thread (root or CAP_SYS_NICE, '
+              'else normal scheduling), below the servo threads (50) so it never delays them; '
+              '0: normal scheduling', read_only=True, lo=0, hi=99),
     ]
 
 
@@ -84,6 +88,8 @@ class Channel(Node):
                 self.relays[src] = dst
         self.table.on_change(self._apply)
         self._tick = v['tick_ms'] * 1e-3
+        self._priority = v['priority']
+        self.scheduling = 'SCHED_OTHER'
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._relay, name='channel-relay', daemon=True)
         self._thread.start()
@@ -112,6 +118,13 @@ class Channel(Node):
 
     def _relay(self):
         """The relay thread: every tick take what arrived, release what is due."""
+        if self._priority > 0:          # a starved relay adds delay the sites did not ask for
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._priority))
+                self.scheduling = f'SCHED_FIFO {self._priority}'
+            except (OSError, AttributeError) as exc:
+                self.scheduling = f'SCHED_OTHER (SCHED_FIFO {self._priority} refused: {exc})'
+                self.get_logger().warn(f'relay thread: {self.scheduling}')
         deadline = time.monotonic()
         while not self._stop.is_set():
             for sub in self._subs:
@@ -141,7 +154,7 @@ class Channel(Node):
                                   hardware_id='channel', level=DiagnosticStatus.OK,
                                   message=f'delay {self.delay_ms} ms, jitter {self.jitter_ms} ms, '
                                           f'loss {self.loss}')
-        values = {'queued': str(len(self._queue))}
+        values = {'queued': str(len(self._queue)), 'scheduling': self.scheduling}
         for src, c in self.counts.items():
             values[f'{src} relayed'] = str(c['relayed'])
             values[f'{src} dropped'] = str(c['dropped'])
