@@ -298,7 +298,11 @@ class Guard:
 
     def evaluate(self):
         """Predict the current settings again; the new ``Margin``."""
-        self.margin = self._predict(self.own, self.rtt)
+        m = self._predict(self.own, self.rtt)
+        if self.peer is not None and self.peer.mode != self.own.mode:
+            m = replace(m, text=f'mixed modes (this site {self.own.mode}, the peer '
+                                f'{self.peer.mode}): not passive with delay; ' + m.text)
+        self.margin = m
         self.evaluations += 1
         return self.margin
 

@@ -115,6 +115,12 @@ def test_in_pspm_the_guard_only_warns():
     assert g.check(k=17.0) is None
 
 
+def test_mixed_modes_are_said():
+    g = Guard(model('local', mode='pspm'), DT)
+    g.set_peer(model('remote'))
+    assert g.margin.text.startswith('mixed modes (this site pspm, the peer pd)')
+
+
 def test_a_delay_change_re_evaluates_only_past_a_sample_and_ten_percent():
     calls = []
 
