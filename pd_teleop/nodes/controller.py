@@ -411,10 +411,8 @@ class Controller(Node):
         from rcl_interfaces.msg import SetParametersResult
         from pd_teleop.ros.parameters import plain
         changes = {p.name: plain(p.value) for p in params}
-        if 'guard_enabled' in changes:
-            self.guard.enabled = bool(changes['guard_enabled'])
         settings = {name: changes[name] for name in ('k', 'd', 'Lambda') if name in changes}
-        if not settings:
+        if not settings or not changes.get('guard_enabled', self.guard.enabled):
             return SetParametersResult(successful=True)
         try:
             reason = self.guard.check(**settings)
@@ -424,6 +422,8 @@ class Controller(Node):
 
     def _guard_changed(self, ch):
         """Accepted changes: the new model to the peer, the margin predicted again."""
+        if 'guard_enabled' in ch:
+            self.guard.enabled = bool(ch['guard_enabled'])
         settings = {name: ch[name] for name in ('k', 'd', 'Lambda') if name in ch}
         if settings:
             own = self.guard.own.with_settings(**settings)
