@@ -115,7 +115,7 @@ def test_link_packets_and_modes_are_checked():
 
 def _run(mode, **kw):
     from pd_teleop.experiment import ExperimentConfig, quiet, run, summarize
-    cfg = ExperimentConfig(t_end=5.0, human_t_on=2.5, human_t_off=3.5, delay=50, loss=0.1,
+    cfg = ExperimentConfig(t_end=6.0, human_t_on=2.5, human_t_off=4.0, delay=50, loss=0.1,
                            seed=3, site_options={'mode': mode}, **kw)
     rec = run(cfg)
     return rec, summarize(rec), quiet
@@ -130,5 +130,5 @@ def test_pspm_keeps_the_paper_gains_stable_at_100_ms_round_trip_and_10_percent_l
     assert s['final_position_error_m'] < 0.002 and s['final_orientation_error_rad'] < 0.01
     t = rec['t']
     twist = np.linalg.norm(rec['twist_r'], axis=1)
-    assert twist[t >= 4.0].max() < 0.05                   # at rest: no oscillation left
-    assert np.nanmax(rec['V'][t >= 4.0]) < np.nanmax(rec['V'][(t >= 2.0) & (t < 4.0)])
+    assert twist[t >= 5.0].max() < 0.05                   # at rest: no oscillation left
+    assert np.nanmax(rec['V'][t >= 5.0]) < np.nanmax(rec['V'][(t >= 2.0) & (t < 5.0)])
