@@ -14,7 +14,9 @@ remote controller, and so on; ``demo --delay-ms D`` does it). Each message is he
 (raw CDR, stamps untouched), in the order of its release time, so a jittered message can
 overtake an older one (the receiving site drops it as reordered) — except with
 ``jitter_ms`` 0. A message is dropped with probability ``loss``. QoS both ways as the pose
-exchange (``pd_teleop.ros.qos.QOS_LATEST``: best effort, keep last 1). The relay runs in a
+exchange (``pd_teleop.ros.qos.QOS_LATEST``: best effort, volatile, keep last), except that
+the channel's own subscriptions keep the last ``RELAY_DEPTH`` messages: between two ticks of
+the relay several poses arrive, and a network keeps them all. The relay runs in a
 thread of its own every ``tick_ms`` (the release resolution), taking the waiting messages
 itself (``pd_teleop.ros.servo_io``: at several kHz of messages an executor's callbacks
 would fall behind and drop); the delays are timed on this process's monotonic clock.
@@ -31,6 +33,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from std_msgs.msg import Float64MultiArray
 
 from pd_teleop.defaults import ROLES
@@ -39,6 +42,10 @@ from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import spin
 
+#: messages the relay's subscriptions keep between two of its ticks (20 ms at 1 kHz)
+RELAY_DEPTH = 20
+QOS_RELAY = QoSProfile(reliability=QOS_LATEST.reliability, durability=QOS_LATEST.durability,
+                       history=QOS_LATEST.history, depth=RELAY_DEPTH)
 #: relayed per site: (suffix of the site's topic, message type)
 STREAMS = (('pose', PoseStamped), ('link', Float64MultiArray))
 
@@ -81,7 +88,7 @@ class Channel(Node):
                 dst = src + v['suffix']
                 pub = self.create_publisher(msg_type, dst, QOS_LATEST)
                 handle = lambda raw, pub=pub, src=src: self._on_message(raw, pub, src)  # noqa: E731
-                sub = servo_subscription(self, msg_type, src, handle, QOS_LATEST, raw=True)
+                sub = servo_subscription(self, msg_type, src, handle, QOS_RELAY, raw=True)
                 self._subs.append(sub)
                 self.counts[src] = {'relayed': 0, 'dropped': 0}
                 self._holds[src] = []
