@@ -191,10 +191,11 @@ def run(cfg=None, progress=None):
             dev_l.set_human(True, cfg.human_t_off - cfg.human_t_on)
             human_on = True
         stamp = int(round(t * 1e9))
-        to_r.send(k, (core_l.sense(t), stamp))
-        to_l.send(k, (core_r.sense(t), stamp))
+        to_r.send(k, (core_l.sense(t), stamp, core_l.link_packet(t)))
+        to_l.send(k, (core_r.sense(t), stamp, core_r.link_packet(t)))
         for core, link in ((core_l, to_l), (core_r, to_r)):
-            for pose, s in link.deliver(k):
+            for pose, s, packet in link.deliver(k):
+                core.offer_link(packet, t)
                 if pose is not None:
                     core.offer_peer(pose[0], pose[1], s, t)
         res_l, res_r = core_l.act(t), core_r.act(t)
