@@ -414,8 +414,16 @@ def coupled(watcher, roles, since=0.0):
 
 
 def fields(d):
-    return {k: float(v) for k, v in d.items() if not k.startswith('_')
-            and k not in ('scheduling', 'coupled', 'enabled', 'saturated', 'peer_age_s', 'phase_lock_error_ms')}
+    """The numeric diagnostics values of one report (text values, e.g. the mode, left out)."""
+    out = {}
+    for k, v in d.items():
+        if k.startswith('_'):
+            continue
+        try:
+            out[k] = float(v)
+        except ValueError:
+            pass
+    return out
 
 
 def window(watcher, role, t0, t1):
