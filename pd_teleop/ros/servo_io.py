@@ -18,9 +18,23 @@ costs about four times as much per sample (measured here: 121 µs against 30 µs
 one PoseStamped), a tenth of the servo period. ``servo_subscription`` checks at start-up
 that the call exists, so an rclpy without it fails at once with a clear error, never in
 the loop.
+
+Who sent a message: rclpy 7 (Jazzy) hands a message info without the publisher's GID
+(``take_message`` returns ``source_timestamp``, ``received_timestamp``,
+``publication_sequence_number``, ``reception_sequence_number`` only), although rmw's
+``rmw_message_info_t`` has it. ``take_latest(..., with_info=True)`` therefore takes through
+rcl itself, ``rcl_take_serialized_message`` from the ``librcl.so`` rclpy has loaded
+(ctypes), and deserialises with ``rclpy.serialization``; the info then has
+``publisher_gid`` (bytes, the GID ``Node.get_publishers_info_by_topic`` lists as
+``endpoint_gid``). A layout mistake there cannot couple a site to the wrong publisher: a
+GID that matches no publisher of the graph is an unknown sender (the site stays
+decoupled).
 """
+import ctypes
+
 import rclpy
 from rclpy.callback_groups import CallbackGroup
+from rclpy.serialization import deserialize_message
 
 
 class ServoThreadGroup(CallbackGroup):
@@ -48,11 +62,26 @@ def servo_subscription(node, msg_type, topic, callback, qos, raw=False):
     return sub
 
 
-def take_latest(sub, handle=None):
+def take_latest(sub, handle=None, with_info=False):
     """Take every message waiting on ``sub`` now (non-blocking), each to handle(msg) (default:
-    the subscription's callback), in arrival order. Returns how many were taken."""
+    the subscription's callback), in arrival order. Returns how many were taken.
+
+    with_info: handle(msg, info) with info a dict: ``publisher_gid`` (bytes),
+    ``source_timestamp`` and ``received_timestamp`` [ns, the rmw's clock],
+    ``publication_sequence_number`` (``GidTaker``).
+    """
     handle = handle or sub.callback
     n = 0
+    if with_info:
+        taker = getattr(sub, '_gid_taker', None)
+        if taker is None:
+            taker = sub._gid_taker = GidTaker(sub)
+        while True:
+            taken = taker.take()
+            if taken is None:
+                return n
+            handle(*taken)
+            n += 1
     while True:
         with sub.handle:
             taken = sub.handle.take_message(sub.msg_type, sub.raw)
@@ -62,6 +91,109 @@ def take_latest(sub, handle=None):
         n += 1
 
 
+
+#: RMW_GID_STORAGE_SIZE of rmw 7 (Jazzy); checked against the graph's endpoint GIDs in tests
+GID_SIZE = 16
+RCL_RET_OK, RCL_RET_SUBSCRIPTION_TAKE_FAILED = 0, 401
+
+
+class _Allocator(ctypes.Structure):          # rcutils_allocator_t
+    _fields_ = [('allocate', ctypes.c_void_p), ('deallocate', ctypes.c_void_p),
+                ('reallocate', ctypes.c_void_p), ('zero_allocate', ctypes.c_void_p),
+                ('state', ctypes.c_void_p)]
+
+
+class _Uint8Array(ctypes.Structure):         # rcutils_uint8_array_t = rcl_serialized_message_t
+    _fields_ = [('buffer', ctypes.POINTER(ctypes.c_uint8)), ('buffer_length', ctypes.c_size_t),
+                ('buffer_capacity', ctypes.c_size_t), ('allocator', _Allocator)]
+
+
+class _Gid(ctypes.Structure):                # rmw_gid_t
+    _fields_ = [('implementation_identifier', ctypes.c_char_p),
+                ('data', ctypes.c_uint8 * GID_SIZE)]
+
+
+class _MessageInfo(ctypes.Structure):        # rmw_message_info_t
+    _fields_ = [('source_timestamp', ctypes.c_int64), ('received_timestamp', ctypes.c_int64),
+                ('publication_sequence_number', ctypes.c_uint64),
+                ('reception_sequence_number', ctypes.c_uint64),
+                ('publisher_gid', _Gid), ('from_intra_process', ctypes.c_bool)]
+
+
+def _loaded_library(name):
+    """The path of ``name`` as this process loaded it (rclpy's own copy), else ``name``."""
+    try:
+        with open('/proc/self/maps') as maps:
+            for line in maps:
+                path = line.split()[-1]
+                if path.endswith('/' + name):
+                    return path
+    except OSError:
+        pass
+    return name
+
+
+_RCL = None
+
+
+def _rcl():
+    global _RCL
+    if _RCL is None:
+        rcl = ctypes.CDLL(_loaded_library('librcl.so'))
+        rcutils = ctypes.CDLL(_loaded_library('librcutils.so'))
+        rcl.rcl_take_serialized_message.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Uint8Array),
+                                                    ctypes.POINTER(_MessageInfo), ctypes.c_void_p]
+        rcl.rcl_take_serialized_message.restype = ctypes.c_int
+        rcutils.rcutils_get_default_allocator.restype = _Allocator
+        rcutils.rcutils_uint8_array_init.argtypes = [ctypes.POINTER(_Uint8Array), ctypes.c_size_t,
+                                                     ctypes.POINTER(_Allocator)]
+        rcutils.rcutils_uint8_array_init.restype = ctypes.c_int
+        rcutils.rcutils_uint8_array_fini.argtypes = [ctypes.POINTER(_Uint8Array)]
+        rcutils.rcutils_uint8_array_fini.restype = ctypes.c_int
+        _RCL = (rcl, rcutils)
+    return _RCL
+
+
+class GidTaker:
+    """Takes from a subscription with the sender's GID: ``rcl_take_serialized_message``.
+
+    One reused serialised buffer (rcl grows it as needed); ``take()`` returns
+    (msg, info) or None when nothing waits. RuntimeError if rcl reports an error.
+    """
+
+    def __init__(self, sub, capacity=1024):
+        self.sub = sub
+        self.rcl, self.rcutils = _rcl()
+        self.buffer = _Uint8Array()
+        allocator = self.rcutils.rcutils_get_default_allocator()
+        if self.rcutils.rcutils_uint8_array_init(ctypes.byref(self.buffer), capacity,
+                                                 ctypes.byref(allocator)) != RCL_RET_OK:
+            raise RuntimeError('rcutils_uint8_array_init failed')
+        self.info = _MessageInfo()
+
+    def take(self):
+        with self.sub.handle:
+            ret = self.rcl.rcl_take_serialized_message(self.sub.handle.pointer,
+                                                       ctypes.byref(self.buffer),
+                                                       ctypes.byref(self.info), None)
+        if ret == RCL_RET_SUBSCRIPTION_TAKE_FAILED:
+            return None
+        if ret != RCL_RET_OK:
+            raise RuntimeError(f'rcl_take_serialized_message failed on {self.sub.topic_name} '
+                               f'(rcl_ret_t {ret})')
+        data = ctypes.string_at(self.buffer.buffer, self.buffer.buffer_length)
+        info = self.info
+        return deserialize_message(data, self.sub.msg_type), {
+            'publisher_gid': bytes(info.publisher_gid.data),
+            'source_timestamp': info.source_timestamp,
+            'received_timestamp': info.received_timestamp,
+            'publication_sequence_number': info.publication_sequence_number}
+
+    def __del__(self):
+        try:
+            self.rcutils.rcutils_uint8_array_fini(ctypes.byref(self.buffer))
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
 
 
 def servo_node(node):
