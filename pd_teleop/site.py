@@ -17,10 +17,19 @@ Rules, in the order ``act`` applies them:
 * **Device.** A ``DeviceError`` on reading makes the sample zero-torque with no pose sent
   (the peer then decouples too); the site reports it once and again when readings resume.
 * **Peer.** The coupling is applied while ``enabled`` and the newest peer pose arrived at
-  most ``peer_timeout`` seconds ago (reception time on the owner's clock, so the two sites'
-  clocks need not agree). A pose stamped older than the (still fresh) one held is a
-  reordered one and is dropped; a held pose that is stale no longer blocks newer stamps
-  (a peer restarted with its clock behind).
+  most ``peer_timeout`` seconds ago (reception time on the owner's clock). Every offered
+  pose passes ``pd_teleop.plausibility.PoseCheck`` first (finite, unit, frame, reach,
+  speed, stamp order, stamp not ahead of the local clock); a refused pose is counted by
+  cause in ``refused`` and changes nothing. A held pose that is stale no longer blocks
+  newer stamps (a peer restarted with its clock behind).
+* **Pinning.** Poses are offered with their ``sender`` (the publisher's GID). The first
+  accepted sender is pinned (or the one ``release(pin=...)`` names); a pose from another
+  sender is refused (cause 'publisher') and holds the coupling off, as ``hold(reason)``
+  does (the owner's graph check). Only ``release`` (an explicit ~/engage) lifts a hold.
+* **Own stalls.** A gap between two ``sense`` calls longer than ``stall_threshold``
+  seconds decouples: the filter (11) restarts from the current pose (zero output, its
+  state is as stale as the peer pose held, which is dropped), and the coupling comes back
+  through the engage ramp from the current error once a fresh peer pose arrives.
 * **Engage.** On each (re)coupling the coupling torque ramps from 0 to full with
   0.5 - 0.5 cos(pi s), s from 0 to 1 over ``engage_ramp`` seconds (0: the paper's step).
   The ramp's rate is fixed when it starts: a change of ``engage_ramp`` applies from the
@@ -43,11 +52,15 @@ from .control import SiteController, coupling_energy, lyapunov_V  # noqa: F401 -
 from .defaults import check_role
 from .devices.base import DeviceError
 from .phantom_model import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
+from .plausibility import CAUSES, PoseCheck
 
 #: columns of the energy row (``SiteCore.energy_row``, the node's ``~/energy``)
 ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
 GAIN_TAU = 0.05   #: time constant with which k and d approach a new value [s]
 GRAVITY_MODELS = ('urdf', 'paper')
+#: refusal causes of peer poses counted in ``SiteCore.refused``
+REFUSAL_CAUSES = CAUSES + ('publisher',)
+STALL_THRESHOLD = 0.05   #: default own-loop gap that decouples [s]
 
 
 def engage_scale(phase):
@@ -100,10 +113,13 @@ class SiteCore:
     gravity : 'urdf' or 'paper' (``gravity_model``).
     enabled : coupling wanted (``set_enabled``). engage_ramp [s], peer_timeout [s], gain_tau [s].
     log : callable(level, text) with level 'info', 'warn' or 'error' for the site's events.
+    check : the ``PoseCheck`` of peer poses (default: finite, unit and stamp order only).
+    stall_threshold : own-loop gap that decouples [s] (None: off).
     """
 
     def __init__(self, device, kin, role, k, d, Lambda, dt, tau_max, gravity='urdf',
-                 enabled=True, engage_ramp=0.5, peer_timeout=0.25, gain_tau=GAIN_TAU, log=None):
+                 enabled=True, engage_ramp=0.5, peer_timeout=0.25, gain_tau=GAIN_TAU, log=None,
+                 check=None, stall_threshold=None):
         self.device = device
         self.kin = kin
         self.role = check_role(role)
@@ -117,7 +133,19 @@ class SiteCore:
         self.gain_tau = float(gain_tau)
         self._gain_target = (self.ctrl.k, self.ctrl.d)
         self.peer = None              #: newest accepted ``PeerPose`` (or None)
-        self.reordered_peer = 0       #: peer poses dropped as older than the held one
+        self.check = check or PoseCheck(max_speed=None, future_tolerance=None)
+        self.check.expiry = self.peer_timeout
+        #: peer poses refused, by cause (keys fixed: safe to copy from another thread)
+        self.refused = dict.fromkeys(REFUSAL_CAUSES, 0)
+        self.last_refusal = None      #: (cause, detail) of the newest refusal
+        self.pinned = None            #: sender whose poses are accepted (None: the next one)
+        self.held = None              #: why the coupling is held off until ``release`` (or None)
+        self.stall_threshold = stall_threshold
+        self.stalls = 0               #: own-loop stalls that decoupled
+        self.longest_gap = 0.0        #: longest gap between two samples seen [s]
+        self._t_sense = None
+        self._was_coupled = False     # coupled at some time before (for 'coupled again')
+        self._why_decoupled = ''
         self.coupled = False          #: the coupling was applied in the last sample
         self.device_error = None      #: text of the device's failure, None while it reads
         self.last = None              #: ``StepResult`` of the last sample that computed one
@@ -160,19 +188,57 @@ class SiteCore:
         if not (math.isfinite(seconds) and seconds > 0.0):
             raise ValueError(f'peer_timeout must be finite and > 0 [s], got {seconds}')
         self.peer_timeout = float(seconds)
+        self.check.expiry = self.peer_timeout
+
+    def set_stall_threshold(self, seconds):
+        if seconds is not None and not (math.isfinite(seconds) and seconds > self.dt):
+            raise ValueError(f'stall_threshold must be finite and > dt = {self.dt:g} s, got {seconds}')
+        self.stall_threshold = None if seconds is None else float(seconds)
+
+    def hold(self, reason):
+        """Hold the coupling off until ``release`` (e.g. a second publisher on the peer topic)."""
+        if self.held is None:
+            self.held = str(reason)
+
+    def release(self, pin=None):
+        """Lift a hold (an explicit engage): pin ``pin`` (None: the next accepted sender),
+        forget the pose reference (the next pose is checked on its own)."""
+        self.held = None
+        self.pinned = pin
+        self.peer = None
+        self.check.forget()
 
     # --- the peer --------------------------------------------------------------------------------
-    def offer_peer(self, p, xi, stamp_ns, t):
-        """A peer pose received at time t [s] (p (3,) [m], unit xi (4,), its stamp [ns]).
+    @property
+    def reordered_peer(self):
+        """Peer poses dropped as older than the last accepted one."""
+        return self.refused['reordered']
 
-        Returns None if accepted, else the reason it was dropped ('reordered').
+    def offer_peer(self, p, xi, stamp_ns, t, frame_id=None, now_ns=None, sender=None):
+        """A peer pose received at time t [s] (p (3,) [m], xi (4,), its stamp [ns]).
+
+        frame_id: its header frame; now_ns: the local wall clock [ns]; sender: who sent it
+        (the publisher's GID; None: not known, no pinning). Returns None if accepted, else
+        the cause of the refusal (``REFUSAL_CAUSES``); ``last_refusal`` has the details.
         """
-        old = self.peer
-        if old is not None and stamp_ns < old.stamp_ns and t - old.received <= self.peer_timeout:
-            self.reordered_peer += 1
-            return 'reordered'
-        self.peer = PeerPose(p, xi, t, int(stamp_ns))
+        if sender is not None and self.pinned is not None and sender != self.pinned:
+            return self._refuse('publisher', f'from {sender!r}, pinned {self.pinned!r}',
+                                hold=True)
+        cause = self.check.check(p, xi, stamp_ns, t, frame_id=frame_id, now_ns=now_ns)
+        if cause is not None:
+            return self._refuse(cause, self.check.detail)
+        if sender is not None and self.pinned is None and self.held is None:
+            self.pinned = sender
+        self.peer = PeerPose(np.asarray(p, dtype=float), np.asarray(xi, dtype=float), t,
+                             int(stamp_ns))
         return None
+
+    def _refuse(self, cause, detail, hold=False):
+        self.refused[cause] += 1
+        self.last_refusal = (cause, detail)
+        if hold:
+            self.hold(f'a second publisher on the peer topic ({detail})')
+        return cause
 
     def peer_age(self, t):
         """Seconds since the held peer pose arrived (None without one)."""
@@ -183,6 +249,12 @@ class SiteCore:
     def sense(self, t):
         """Read the device and measure; the pose (p, xi) to send, or None (device failed)."""
         self._sensed = False
+        if self._t_sense is not None:
+            gap = t - self._t_sense
+            self.longest_gap = max(self.longest_gap, gap)
+            if self.stall_threshold is not None and gap > self.stall_threshold:
+                self._stalled(gap)
+        self._t_sense = t
         try:
             q = self.device.read_positions()
         except DeviceError as exc:
@@ -212,16 +284,19 @@ class SiteCore:
         self._sensed = False
         peer = self.peer
         fresh = peer is not None and t - peer.received <= self.peer_timeout
-        couple = self.enabled and fresh
+        couple = self.enabled and fresh and self.held is None
         if couple and not self.coupled:
             self._phase = 0.0
             self._rate = self.dt / self.engage_ramp if self.engage_ramp > 0 else 1.0
-            self.log('info', 'coupled' + (f' (engage ramp {self.engage_ramp:g} s)'
-                                          if self.engage_ramp > 0 else ''))
+            ramp = f' (engage ramp {self.engage_ramp:g} s)' if self.engage_ramp > 0 else ''
+            self.log('info', f'coupled again{ramp} after: {self._why_decoupled}'
+                     if self._was_coupled else f'coupled{ramp}')
+            self._was_coupled = True
         elif self.coupled and not couple:
-            self.log('warn', 'decoupled: ' + ('disabled' if not self.enabled else
-                                              'peer pose lost' if peer is None else
-                                              f'peer pose {t - peer.received:.3f} s old'))
+            self._decoupled('disabled' if not self.enabled else
+                            f'held: {self.held}' if self.held is not None else
+                            'peer pose lost' if peer is None else
+                            f'peer pose {t - peer.received:.3f} s old')
         self.coupled = couple
         self._approach_gains()
         try:
@@ -246,6 +321,21 @@ class SiteCore:
     def sync(self):
         """End of the sample: the device advances by dt (a simulator) or does nothing."""
         self.device.sync(self.dt)
+
+    def _decoupled(self, why):
+        self._why_decoupled = why
+        self.log('warn', 'decoupled: ' + why)
+
+    def _stalled(self, gap):
+        """Own loop stalled ``gap`` seconds: decouple, restart the filter, drop the peer pose."""
+        self.stalls += 1
+        if self.coupled:
+            self._decoupled(f'own servo loop stalled {gap:.3f} s (stall_threshold '
+                            f'{self.stall_threshold:g} s)')
+        self.coupled = False
+        self.ctrl.filter.reset()
+        self.peer = None
+        self.check.forget()
 
     def zero_torque(self):
         """Command zero torque now (shutdown, a failed loop); errors are the device's."""
@@ -278,6 +368,8 @@ class SiteCore:
                      f'waiting for the device: {exc}' if self.samples == 0 else
                      f'device lost, zero torque, not sending the pose: {exc}')
         self.device_error = str(exc)
+        if self.coupled:
+            self._why_decoupled = f'device lost ({exc})'
         self.coupled = False
         try:
             self.device.write_torques(np.zeros(self.kin.nq))
