@@ -96,6 +96,11 @@ class PeerPose:
     stamp_ns: int
 
 
+def _sender_text(sender):
+    """A sender id for a message: a GID as hex."""
+    return f'gid {sender.hex()}' if isinstance(sender, (bytes, bytearray)) else str(sender)
+
+
 def _quiet(level, text):
     """Default log sink of a core: nothing."""
 
@@ -222,8 +227,8 @@ class SiteCore:
         the cause of the refusal (``REFUSAL_CAUSES``); ``last_refusal`` has the details.
         """
         if sender is not None and self.pinned is not None and sender != self.pinned:
-            return self._refuse('publisher', f'from {sender!r}, pinned {self.pinned!r}',
-                                hold=True)
+            return self._refuse('publisher', f'from {_sender_text(sender)}, pinned '
+                                f'{_sender_text(self.pinned)}', hold=True)
         cause = self.check.check(p, xi, stamp_ns, t, frame_id=frame_id, now_ns=now_ns)
         if cause is not None:
             return self._refuse(cause, self.check.detail)

@@ -82,7 +82,7 @@ def test_a_malformed_peer_pose_is_counted_and_changes_nothing(node):
     m = peer_msg([0.0, 0.0, 0.0], time.time_ns())
     m.pose.orientation.w = 0.5                                     # not a unit quaternion
     node._on_peer(m)
-    assert node.rejected_peer == 1 and node.core.peer is None
+    assert node.core.refused['not_unit'] == 1 and node.core.peer is None
 
 
 def test_setting_the_engage_ramp_to_zero_mid_ramp_does_not_step_the_coupling(node):

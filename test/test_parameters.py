@@ -42,7 +42,48 @@ def test_good_values():
     r['Lambda'].validate([500.0])
     r['Lambda'].validate([100.0] * 7)
     r['tau_max'].validate([0.5] * 3 + [0.01] * 3)
-    check_lambda(2)
+
+
+def test_integer_lambda_is_refused_it_would_change_the_parameter_type():
+    for bad in (2, [1000] * 7):
+        with pytest.raises(ValueError, match=r'write 1000.0, not 1000\), got integers'):
+            check_lambda(bad)
+
+
+def test_refusals_show_plain_numbers():
+    import numpy as np
+    with pytest.raises(ValueError) as err:
+        rows()['tau_max'].validate([9.0] * 6)
+    assert 'np.' not in str(err.value) and '[1.72, 1.44, 1.44, 0.188, 0.188, 0.048]' in str(err.value)
+    with pytest.raises(ValueError) as err:
+        vector('x', 2, hi=np.array([1.0, 2.0]))([3.0, 3.0])
+    assert 'np.' not in str(err.value)
+
+
+def test_a_missing_role_names_the_namespace():
+    from pd_teleop.ros.rows import role_rows
+
+    class Bare:
+        def get_namespace(self):
+            return '/'
+    with pytest.raises(ValueError) as err:
+        role_rows(Bare())[0].validate('')
+    assert "namespace '/'" in str(err.value) and '__ns:=/local' in str(err.value)
+
+
+def test_params_files_missing_or_not_yaml_are_one_line(tmp_path):
+    from pd_teleop.ros.startup import StartupError, check_params_files
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('k: [1.0, 2.0\n')
+    text = tmp_path / 'text.yaml'
+    text.write_text('just words\n')
+    for path, words in ((tmp_path / 'none.yaml', 'not found'), (bad, 'is not YAML'),
+                        (text, 'not a parameters file')):
+        with pytest.raises(StartupError, match=words) as err:
+            check_params_files(['prog', '--ros-args', '--params-file', str(path)])
+        assert '\n' not in str(err.value)
+    with pytest.raises(StartupError, match='the installed one is .*local.yaml'):
+        check_params_files(['--params-file', 'nowhere/local.yaml'])
 
 
 def test_structural_rows_are_read_only_and_gains_are_live():

@@ -20,7 +20,20 @@ Topics (relative names resolve in the namespace; ``~`` is the node's own):
     ~/joint_state (JointState)       measured q [rad], commanded effort tau [N m]
     ~/energy (Float64MultiArray)     ``pd_teleop.site.ENERGY_COLUMNS``
     /diagnostics (DiagnosticArray)   loop timing, coupling state, device state, 1 Hz
-Service: ~/engage (std_srvs/SetBool) sets ``enabled``.
+Service: ~/engage (std_srvs/SetBool) sets ``enabled``; true also lifts a hold (below).
+
+Who may drive the arm: the site couples to one peer publisher only. The servo thread takes
+each peer pose with its sender's GID (``take_latest(with_info=True)``) and the core pins the
+first accepted sender; a pose from another GID is refused and holds the coupling off. The
+executor checks the graph (``peer_graph_rate_hz``): a second publisher on the peer topic,
+or a pinned publisher that left while another took its place, holds the coupling off too
+and is named (node and GID) in the log and on ``/diagnostics``. Only ``~/engage`` true
+lifts a hold, and only while a single publisher is left (it is pinned then). Every peer
+pose is checked by ``pd_teleop.plausibility`` (refusals by cause on ``/diagnostics``).
+
+Shutdown: SIGINT/SIGTERM stop the coupling at the next servo sample (zero torque is
+written from then on), then the servo loop stops and the device is left at zero torque
+(``pd_teleop.ros.startup``).
 """
 import queue
 import time
@@ -39,14 +52,17 @@ from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, URDF, peer_of
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.resources import data_path
 from pd_teleop.ros.backends import DEVICES, open_device
-from pd_teleop.ros.conversions import msg_to_pose, pose_to_msg, twist_to_msg
+from pd_teleop.plausibility import (FUTURE_TOLERANCE, JUMP_SLACK, MAX_RATE, MAX_SPEED,
+                                    REACH_MARGIN, PoseCheck, reach_of)
+from pd_teleop.ros.conversions import pose_to_msg, twist_to_msg
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import phantom_rows, priority_row, rate_row, role_rows, topic_device_rows
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
-from pd_teleop.ros.startup import StartupError, spin
+from pd_teleop.ros.startup import StartupError, refuse_unknown, spin
 from pd_teleop.servo import drain
-from pd_teleop.site import ENERGY_COLUMNS, GRAVITY_MODELS, SiteCore
+from pd_teleop.site import (ENERGY_COLUMNS, GRAVITY_MODELS, REFUSAL_CAUSES, STALL_THRESHOLD,
+                            SiteCore)
 
 TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
 
@@ -66,6 +82,20 @@ def structural_rows(role):
         Param('pose_topic', 'pose', 'own end-effector pose (PoseStamped, out)', read_only=True),
         Param('peer_pose_topic', f'/{peer_of(role)}/pose', "the peer's pose (PoseStamped, in)",
               read_only=True),
+        Param('peer_urdf', URDF[peer_of(role)], "URDF of the peer's arm: its reach bounds the "
+              'peer poses accepted', read_only=True),
+        Param('peer_frame_id', 'world', 'frame_id a peer pose must carry', read_only=True),
+        Param('reach_margin', REACH_MARGIN, "added to the peer arm's reach", 'm',
+              read_only=True, lo=0.0, hi=1.0),
+        Param('peer_max_speed', MAX_SPEED, 'fastest plausible peer end-effector speed', 'm/s',
+              read_only=True, lo=0.01, hi=100.0),
+        Param('peer_max_rate', MAX_RATE, 'fastest plausible peer end-effector rotation', 'rad/s',
+              read_only=True, lo=0.01, hi=1000.0),
+        Param('stamp_tolerance', FUTURE_TOLERANCE, 'a peer stamp further ahead of the local '
+              "clock is refused (the sites' clocks must agree within it)", 's',
+              read_only=True, lo=0.0, hi=10.0),
+        Param('peer_graph_rate_hz', 10.0, 'rate of the check for other publishers on the peer '
+              'topic', 'Hz', read_only=True, lo=0.1, hi=100.0),
     ] + topic_device_rows() + phantom_rows()
 
 
@@ -88,6 +118,8 @@ def live_rows(role, effort_limit):
               'engagement', 's', lo=0.0, hi=10.0),
         Param('peer_timeout', 0.25, 'a peer pose older than this decouples the arms', 's',
               lo=0.001, hi=10.0),
+        Param('stall_threshold', STALL_THRESHOLD, 'a servo period longer than this decouples; '
+              'the coupling comes back through the engage ramp', 's', lo=0.002, hi=10.0),
         Param('diagnostics_rate_hz', 100.0, 'rate of ~/pose_error, ~/velocity_estimate, '
               '~/joint_state, ~/energy', 'Hz', lo=1.0, hi=10000.0),
     ]
@@ -111,18 +143,35 @@ class Controller(Node):
         v = self.table.declare(live_rows(role, kin.effort_limit))
         self.role, self.dt, self.frame_id = role, 1.0 / s['rate_hz'], s['frame_id']
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
-        self.rejected_peer = 0
+        if v['stall_threshold'] <= self.dt:
+            raise StartupError(f"stall_threshold must be > the servo period {self.dt:g} s, got "
+                               f"{v['stall_threshold']:g}")
+        try:
+            peer_urdf = s['peer_urdf'] if s['peer_urdf'].startswith('/') else data_path(
+                'urdf', s['peer_urdf'])
+            reach = reach_of(ArmKinematics(peer_urdf), s['reach_margin'])
+        except (FileNotFoundError, ValueError) as exc:
+            raise StartupError(f'peer_urdf: {exc}') from exc
+        check = PoseCheck(frame_id=s['peer_frame_id'], reach=reach, max_speed=s['peer_max_speed'],
+                          max_rate=s['peer_max_rate'], slack=JUMP_SLACK,
+                          future_tolerance=s['stamp_tolerance'])
         self._pending = queue.SimpleQueue()   # work for the servo thread (parameter changes)
+        self._stopping = False                # a shutdown signal: zero torque from now on
         self.device, self.surroundings = open_device(self, s, kin, self.dt, self._pending)
         self.core = SiteCore(self.device, kin, role, v['k'], v['d'], v['Lambda'], self.dt,
                              v['tau_max'], gravity=s['gravity'], enabled=v['enabled'],
                              engage_ramp=v['engage_ramp'], peer_timeout=v['peer_timeout'],
-                             log=self._log)
+                             log=self._log, check=check, stall_threshold=v['stall_threshold'])
+        self.peer_topic = None
+        self._graph = {}                      # publishers on the peer topic: {gid: node name}
+        self._graph_held = None               # the hold the graph check asked for (or None)
         self.table.on_change(self._on_change)
 
         self.pub_pose = self.create_publisher(PoseStamped, s['pose_topic'], QOS_LATEST)
         self.sub_peer = servo_subscription(self, PoseStamped, s['peer_pose_topic'], self._on_peer,
                                            QOS_LATEST)
+        self.peer_topic = self.sub_peer.topic_name
+        self.create_timer(1.0 / s['peer_graph_rate_hz'], self._check_graph)
         self.pub_error = self.create_publisher(PoseStamped, '~/pose_error', 100)
         self.pub_twist = self.create_publisher(TwistStamped, '~/velocity_estimate', 100)
         self.pub_joint = self.create_publisher(JointState, '~/joint_state', 100)
@@ -135,6 +184,7 @@ class Controller(Node):
         self._energy_msg.layout.dim = [MultiArrayDimension(
             label=','.join(ENERGY_COLUMNS), size=len(ENERGY_COLUMNS), stride=len(ENERGY_COLUMNS))]
 
+        refuse_unknown(self)                  # a misspelt parameter before the device moves
         self.device.start()
         try:
             self.servo = self.device.servo_loop(self.dt, self._tick, name=f'{role}-servo',
@@ -163,16 +213,51 @@ class Controller(Node):
         else:
             logger.info(text)
 
-    def _on_peer(self, msg):
-        """A peer pose (taken by the servo thread): validated, then offered to the core."""
-        try:
-            p, xi = msg_to_pose(msg)
-        except ValueError as exc:
-            self.rejected_peer += 1
-            self.get_logger().warn(f'peer pose ignored: {exc}', throttle_duration_sec=1.0)
-            return
+    def _on_peer(self, msg, info=None):
+        """A peer pose (taken by the servo thread, with its message info): offered to the
+        core, which checks it (plausibility, pinned sender); refusals logged throttled."""
+        pos, ori = msg.pose.position, msg.pose.orientation
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        self.core.offer_peer(p, xi, stamp, time.monotonic())
+        sender = None if info is None else info['publisher_gid']
+        cause = self.core.offer_peer((pos.x, pos.y, pos.z), (ori.w, ori.x, ori.y, ori.z), stamp,
+                                     time.monotonic(), frame_id=msg.header.frame_id,
+                                     now_ns=time.time_ns(), sender=sender)
+        if cause is not None:
+            detail = self.core.last_refusal[1]
+            if cause == 'publisher':
+                detail = f'from {self._publisher_name(sender)}, pinned ' \
+                         f'{self._publisher_name(self.core.pinned)}'
+            self.get_logger().warn(f'peer pose refused ({cause}): {detail}',
+                                   throttle_duration_sec=1.0)
+
+    def _publisher_name(self, gid):
+        """'node (gid 01..)' of a publisher GID on the peer topic, from the last graph check."""
+        if gid is None:
+            return 'none'
+        return f"{self._graph.get(gid, 'a node not in the graph')} (gid {gid.hex()})"
+
+    def _check_graph(self):
+        """Publishers on the peer topic: a second one, or a new one in place of the pinned
+        one, holds the coupling off (until ~/engage) and is named."""
+        infos = self.get_publishers_info_by_topic(self.peer_topic)
+        graph = {bytes(i.endpoint_gid): (i.node_namespace.rstrip('/') + '/' + i.node_name)
+                 for i in infos}
+        self._graph = graph
+        pinned = self.core.pinned
+        reason = None
+        if len(graph) > 1:
+            others = [f'{n} (gid {g.hex()})' for g, n in graph.items() if g != pinned]
+            reason = (f'{len(graph)} publishers on {self.peer_topic}: pinned '
+                      f'{self._publisher_name(pinned)}, other: {", ".join(others)}')
+        elif pinned is not None and graph and pinned not in graph:
+            (gid, name), = graph.items()
+            reason = (f'the publisher on {self.peer_topic} changed: {name} (gid {gid.hex()}) '
+                      f'in place of the pinned gid {pinned.hex()}')
+        if reason is not None and self._graph_held is None and self.core.held is None:
+            self._pending.put(lambda: self.core.hold(reason))
+            self.get_logger().error(f'decoupling: {reason}; call ~/engage to re-engage once '
+                                    'only the peer publishes')
+        self._graph_held = reason
 
     def _on_change(self, ch):
         core, put = self.core, self._pending.put
@@ -188,6 +273,8 @@ class Controller(Node):
             put(lambda: core.set_engage_ramp(ch['engage_ramp']))
         if 'peer_timeout' in ch:
             put(lambda: core.set_peer_timeout(ch['peer_timeout']))
+        if 'stall_threshold' in ch:
+            put(lambda: core.set_stall_threshold(max(ch['stall_threshold'], 2 * self.dt)))
         if 'diagnostics_rate_hz' in ch:
             self._decimation = self._decimation_for(ch['diagnostics_rate_hz'])
         if self.surroundings is not None:
@@ -195,6 +282,20 @@ class Controller(Node):
         self.get_logger().info('parameters changed: ' + ', '.join(f'{k}={v}' for k, v in ch.items()))
 
     def _on_engage(self, request, response):
+        if request.data:                  # an explicit engage lifts a hold, pinning the peer
+            self._check_graph()
+            if len(self._graph) > 1:
+                response.success = False
+                response.message = (f'not engaged: {len(self._graph)} publishers on '
+                                    f'{self.peer_topic}: ' + ', '.join(
+                                        f'{n} (gid {g.hex()})' for g, n in self._graph.items()))
+                return response
+            pin = next(iter(self._graph), None)
+            self._pending.put(lambda: self.core.release(pin=pin))
+            release = getattr(self.device, 'release', None)
+            if release is not None:
+                self._pending.put(release)
+            self._graph_held = None
         result = self.set_parameters([Parameter('enabled', value=bool(request.data))])[0]
         response.success = result.successful
         response.message = ('coupling ' + ('engaged' if request.data else 'disengaged')
@@ -203,14 +304,17 @@ class Controller(Node):
 
     # --- servo thread ------------------------------------------------------------------------
     def _tick(self, n, t_ns):
-        drain(self._pending)
         core = self.core
+        if self._stopping:                 # shutdown signalled: no coupling, zero torque
+            core.zero_torque()
+            return
+        drain(self._pending)
         now = time.monotonic()
         pose = core.sense(now)
         if pose is not None:
             stamp = self.get_clock().now().to_msg()      # the sample time
             self.pub_pose.publish(pose_to_msg(pose[0], pose[1], stamp, self.frame_id))
-        take_latest(self.sub_peer)
+        take_latest(self.sub_peer, self._on_peer, with_info=True)
         res = core.act(now)
         if res is not None and n % self._decimation == 0:
             self._publish_state(res)
@@ -258,11 +362,14 @@ class Controller(Node):
         st = self.servo.stats.summary()
         # each shared value read once: the servo thread replaces them between our reads
         device_error, coupled, last = core.device_error, core.coupled, core.last
+        held, pinned, refused = core.held, core.pinned, dict(core.refused)
         age = core.peer_age(time.monotonic())
         status = DiagnosticStatus(name=f'pd_teleop: {self.get_fully_qualified_name()}',
                                   hardware_id=self.role)
         if device_error is not None:
             status.level, status.message = DiagnosticStatus.ERROR, f'device: {device_error}'
+        elif held is not None:
+            status.level, status.message = DiagnosticStatus.ERROR, f'decoupled, held: {held}'
         elif not coupled:
             status.level, status.message = DiagnosticStatus.WARN, 'decoupled (gravity only)'
         else:
@@ -278,8 +385,13 @@ class Controller(Node):
             'periods': str(st['periods']), 'scheduling': self.servo.scheduling,
             'coupled': str(coupled), 'enabled': str(core.enabled),
             'peer_age_s': f'{age:.4f}' if age is not None else 'none',
-            'rejected_peer_poses': str(self.rejected_peer),
-            'reordered_peer_poses': str(core.reordered_peer),
+            'refused_peer_poses': str(sum(refused.values())),
+            **{f'refused_{cause}': str(refused[cause]) for cause in REFUSAL_CAUSES},
+            'held': held if held is not None else 'no',
+            'pinned_peer': self._publisher_name(pinned),
+            'peer_publishers': ', '.join(self._graph.values()) or 'none',
+            'stalls': str(core.stalls),
+            'longest_period_ms': f'{core.longest_gap * 1e3:.1f}',
             'saturated': str(last.saturated) if last is not None else 'n/a',
         }
         mismatch = core.kinematics_mismatch()
@@ -294,8 +406,13 @@ class Controller(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)
 
+    def on_shutdown_signal(self):
+        """SIGINT/SIGTERM (signal thread): coupling off at the next servo sample."""
+        self._stopping = True
+
     def close(self):
         """Stop the servo loop and leave zero torque on the device."""
+        self._stopping = True
         if self.servo is not None:
             self.servo.stop()
         if self.device is not None:

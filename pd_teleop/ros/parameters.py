@@ -40,6 +40,7 @@ class Param:
     check: Optional[Callable[[Any], Any]] = None
     dynamic: bool = False
     choices: Optional[tuple] = None
+    hint: str = ''          #: added to a refusal of ``choices`` (where the value came from)
 
     def descriptor(self):
         text = self.description + (f' [{self.unit}]' if self.unit else '')
@@ -67,7 +68,8 @@ class Param:
             if not (self.lo <= value <= self.hi):
                 raise ValueError(f'{self.name} must be in [{self.lo}, {self.hi}] {self.unit}, got {value}')
         if self.choices is not None and value not in self.choices:
-            raise ValueError(f'{self.name} must be one of {self.choices}, got {value!r}')
+            raise ValueError(f'{self.name} must be one of {", ".join(self.choices)}, got '
+                             f'{value!r}' + (f' ({self.hint})' if self.hint else ''))
         if self.check is not None:
             self.check(value)
 
@@ -81,26 +83,36 @@ def positive(name):
 
 
 def check_lambda(value):
-    """check: Lambda as one value or 7 values, all finite and > 0 [1/s]."""
+    """check: Lambda as one double or 7 doubles, all finite and > 0 [1/s].
+
+    Integers are refused (``Lambda`` is dynamically typed: an integer array would change
+    the parameter's type from double[] for every later reader)."""
     items = value if isinstance(value, (list, tuple)) else [value]
-    if not items or any(isinstance(v, (bool, str)) or not isinstance(v, (int, float)) for v in items):
-        raise ValueError(f'Lambda must be a number or a list of 7 numbers, got {value!r}')
+    if not items or any(not isinstance(v, float) for v in items):
+        kind = 'integers' if items and all(isinstance(v, int) and not isinstance(v, bool)
+                                           for v in items) else 'not numbers'
+        shown = items if isinstance(value, (list, tuple)) else value
+        raise ValueError(f'Lambda must be a double or a list of 7 doubles (write 1000.0, not '
+                         f'1000), got {kind}: {shown}')
     as_lambda(value)
 
 
 def vector(name, n, lo=None, hi=None, unit='', unit_norm=False):
     """check: n finite values, optionally within [lo, hi] (scalars or (n,) arrays)."""
     def check(value):
+        if isinstance(value, (list, tuple)) and any(
+                isinstance(v, (bool, str)) or not isinstance(v, (int, float)) for v in value):
+            raise ValueError(f'{name} must be {n} numbers, got {list(value)}')
         arr = np.asarray(value, dtype=float)
         if arr.shape != (n,):
             raise ValueError(f'{name} must have {n} values, got {len(value)}')
         if lo is not None and np.any(arr < lo):
-            raise ValueError(f'{name} must be >= {lo} {unit}, got {list(arr)}')
+            raise ValueError(f'{name} must be >= {lo} {unit}, got {arr.tolist()}')
         if hi is not None and np.any(arr > hi):
-            raise ValueError(f'{name} must be <= {list(np.broadcast_to(hi, (n,)))} {unit}, '
-                             f'got {list(arr)}')
+            raise ValueError(f'{name} must be <= {np.broadcast_to(hi, (n,)).tolist()} {unit}, '
+                             f'got {arr.tolist()}')
         if unit_norm and not np.isclose(np.linalg.norm(arr), 1.0, atol=1e-6):
-            raise ValueError(f'{name} must be a unit vector, got {list(arr)}')
+            raise ValueError(f'{name} must be a unit vector, got {arr.tolist()}')
     return check
 
 

@@ -5,10 +5,13 @@ from pd_teleop.ros.parameters import Param, positive, vector
 
 def role_rows(node):
     """The ``role`` row; its default is the last namespace element if that is a role."""
-    ns_role = node.get_namespace().rstrip('/').rsplit('/', 1)[-1]
+    ns = node.get_namespace()
+    ns_role = ns.rstrip('/').rsplit('/', 1)[-1]
     return [Param('role', ns_role if ns_role in ROLES else '',
                   'which site this is; defaults to the namespace (/local, /remote)',
-                  read_only=True, choices=ROLES)]
+                  read_only=True, choices=ROLES,
+                  hint=f"no -p role:=... given and the namespace {ns!r} is not /local or "
+                  "/remote: run with -r __ns:=/local (or /remote) or -p role:=local")]
 
 
 def rate_row(default=1000.0):

@@ -1,11 +1,26 @@
-"""Start-up and shutdown of a node: the Jazzy ``main``, signals, one-line start-up errors."""
+"""Start-up and shutdown of a node: the Jazzy ``main``, signals, one-line start-up errors.
+
+Signals: SIGINT and SIGTERM are blocked in every thread of the process (the mask is set
+before rclpy and the servo threads start, so all of them inherit it) and taken by one
+thread of their own with ``sigwait``. On a signal that thread calls the node's
+``on_shutdown_signal`` at once (the controller's servo thread then writes zero torque from
+its next sample on), then ends the spin: KeyboardInterrupt in the main thread and a wake-up
+of the executor, which otherwise sleeps in its wait set until its next timer (Python runs a
+signal handler only between byte codes of the main thread: up to a second later). A second
+signal during the shutdown is ignored.
+"""
+import difflib
+import os
 import signal
 import sys
+import threading
 
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.signals import SignalHandlerOptions
+
+SHUTDOWN_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def handle_signals():
@@ -34,20 +49,114 @@ def interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+class SignalThread:
+    """SIGINT/SIGTERM taken by a thread of their own (see the module docstring)."""
+
+    def __init__(self):
+        self.node = None
+        self.wake = None
+        self.received = None              #: the first signal taken (or None)
+        self.stopping = False
+        signal.pthread_sigmask(signal.SIG_BLOCK, SHUTDOWN_SIGNALS)
+        self.thread = threading.Thread(target=self._run, name='signals', daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while True:
+            sig = signal.sigwait(SHUTDOWN_SIGNALS)
+            if self.received is not None or self.stopping:
+                continue                  # a second Ctrl-C must not skip close()
+            self.received = sig
+            node = self.node
+            hook = getattr(node, 'on_shutdown_signal', None)
+            if hook is not None:
+                try:
+                    hook()
+                except Exception:  # noqa: BLE001 - the shutdown goes on regardless
+                    pass
+            wake = self.wake
+            if wake is not None:
+                try:
+                    wake.trigger()        # the executor runs _end_spin at once
+                except Exception:  # noqa: BLE001 - already shut down
+                    pass
+
+    def attach(self, node):
+        """The node to notify; a guard condition on it ends the spin when a signal came."""
+        self.node = node
+        self.wake = node.create_guard_condition(self._end_spin)
+        if self.received is not None:
+            self.wake.trigger()
+
+    def _end_spin(self):
+        if self.received is not None:
+            raise KeyboardInterrupt
+
+
+def check_params_files(args):
+    """Each ``--params-file`` of the command line exists and is YAML; StartupError (one
+    line, with the installed file of the same name if there is one) otherwise."""
+    import yaml
+    argv = list(sys.argv if args is None else args)
+    for i, a in enumerate(argv[:-1]):
+        if a != '--params-file':
+            continue
+        path = argv[i + 1]
+        if not os.path.isfile(path):
+            hint = ''
+            try:
+                from pd_teleop.resources import data_path
+                hint = f'; the installed one is {data_path("config", os.path.basename(path))}'
+            except (FileNotFoundError, ValueError):
+                pass
+            raise StartupError(f'params file {path} not found (relative to {os.getcwd()}){hint}')
+        try:
+            with open(path) as f:
+                content = yaml.safe_load(f)
+        except (OSError, yaml.YAMLError) as exc:
+            first = ' '.join(str(exc).split())
+            raise StartupError(f'params file {path} is not YAML: {first}') from exc
+        if not isinstance(content, dict) or not all(
+                isinstance(v, dict) and isinstance(v.get('ros__parameters'), dict)
+                for v in content.values()):
+            raise StartupError(f'params file {path} is YAML but not a parameters file: expected '
+                               '{node name: {ros__parameters: {name: value}}}')
+
+
+def refuse_unknown(node):
+    """StartupError naming a parameter given to ``node`` (``-p``, ``--params-file``) that it
+    does not declare, with the nearest declared name."""
+    given = getattr(node, '_parameter_overrides', {}) or {}
+    unknown = sorted(n for n in given if not node.has_parameter(n))
+    if unknown:
+        known = list(node._parameters)
+        hints = []
+        for n in unknown:
+            near = difflib.get_close_matches(n, known, n=1, cutoff=0.5)
+            hints.append(f"'{n}'" + (f" (did you mean '{near[0]}'?)" if near else ''))
+        raise StartupError(f'{node.get_name()}: unknown parameter ' + ', '.join(hints))
+
+
 def spin(node_factory, args=None):
     """Jazzy entry point: init, build the node, spin, then close the node and shut down.
 
-    A start-up error (bad parameter, missing model or library) is printed as one line and
-    the process exits with status 2, so a wrong ``--ros-args`` is not a traceback.
-    SIGINT and SIGTERM end the spin with the context still valid, so ``close`` can still
-    publish (a zero effort command) before the shutdown.
+    A start-up error (bad parameter, params file missing or not YAML, missing model or
+    library) is printed as one line and the process exits with status 2, so a wrong
+    ``--ros-args`` is not a traceback. SIGINT and SIGTERM end the spin with the context
+    still valid, so ``close`` can still publish (a zero effort command) before the shutdown.
     """
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    handle_signals()
+    signals = SignalThread()
     node = None
     status = 0
     try:
+        check_params_files(args)
+        try:
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        except RuntimeError as exc:                      # rclpy's RCLError (a bad --ros-args)
+            raise StartupError(' '.join(str(exc).split(', at ')[0].split())) from exc
         node = node_factory()
+        signals.attach(node)
+        refuse_unknown(node)
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -55,7 +164,7 @@ def spin(node_factory, args=None):
         print(f'error: {exc}', file=sys.stderr)
         status = 2
     finally:
-        ignore_signals()                                 # a second Ctrl-C must not skip close()
+        signals.stopping = True                          # a second Ctrl-C must not skip close()
         if node is not None:
             node.close()
             node.destroy_node()
