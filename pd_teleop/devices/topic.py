@@ -10,6 +10,16 @@ position or with positions and names of different lengths is dropped with a warn
 counted. ``read_positions`` raises ``DeviceError`` until a first state arrives and when the
 newest one is older than ``timeout`` seconds (measured on reception, on this computer's
 monotonic clock, so the two computers' clocks need not agree).
+
+Flapping: once lost, the device is back only after joint states have arrived without a gap
+longer than ``timeout`` for ``recovery`` seconds (a hysteresis: a driver delivering in
+bursts under load is not declared back and lost again every few samples). The delivery
+gaps are measured (``gaps``: the longest, and counts above 10, 20, 50 and 100 ms).
+
+Pinning: the joint states of one publisher only (``pd_teleop.ros.pinning``): the first
+sender is pinned; states from any other GID are refused (counted in ``rejected`` by cause)
+and, while they come, the device reads as lost; only ``release`` (the controller's explicit
+``~/engage``) pins the publisher the graph then shows alone.
 """
 import time
 
@@ -17,49 +27,94 @@ import numpy as np
 from sensor_msgs.msg import JointState
 
 from pd_teleop.ros.conversions import joint_values
+from pd_teleop.ros.pinning import SenderPin
 from pd_teleop.devices.base import Device, DeviceError, check_torques
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 
 
 class TopicDevice(Device):
+    GAP_BINS = (0.01, 0.02, 0.05, 0.1)   #: delivery gaps counted above these [s]
+
     def __init__(self, node, joint_names, torque_limit, joint_states_topic, effort_command_topic,
-                 timeout):
+                 timeout, recovery=0.05):
         self.node = node
         self.joint_names = tuple(joint_names)
         self.nq = len(self.joint_names)
         self.torque_limit = np.asarray(torque_limit, dtype=float)
         self.timeout = float(timeout)
-        self.rejected = 0
+        self.recovery = float(recovery)
+        self.rejected = {'malformed': 0, 'publisher': 0}   #: refused joint states, by cause
+        self.gaps = {'max_s': 0.0, **{b: 0 for b in self.GAP_BINS}}
+        self.losses = 0              #: times the device was declared lost after reading
         self._latest = None          # (q, monotonic receive time)
+        self._lost = False           # lost and not yet back (hysteresis)
+        self._run_start = None       # reception time of the first state of the current run
+        self._intruder = None        # GID of the newest refused sender
         self._states_topic = joint_states_topic
         self._pub = node.create_publisher(JointState, effort_command_topic, QOS_LATEST)
         # taken by the servo thread in read_positions (the executor never runs it)
         self._sub = servo_subscription(node, JointState, joint_states_topic, self._on_state,
                                        QOS_LATEST)
+        self.pin = SenderPin(node, self._sub.topic_name)
         self._cmd = JointState(name=list(self.joint_names))
 
-    def _reject(self, why):
-        self.rejected += 1
+    def _reject(self, cause, why):
+        self.rejected[cause] += 1
         self.node.get_logger().warn(f'joint state on {self._states_topic} dropped: {why}',
                                     throttle_duration_sec=1.0)
 
-    def _on_state(self, msg):
+    def _on_state(self, msg, info=None):
+        gid = None if info is None else info['publisher_gid']
+        if not self.pin.accept(gid):
+            self._intruder = gid
+            return self._reject('publisher', f'from {self.pin.name(gid)}, not the pinned '
+                                f'{self.pin.name(self.pin.pinned)} (~/engage pins the sole '
+                                'publisher)')
         try:
             q = joint_values(msg, 'position', self.joint_names)
         except ValueError as exc:
-            return self._reject(str(exc))
-        self._latest = (q, time.monotonic())
+            return self._reject('malformed', str(exc))
+        now = time.monotonic()
+        if self._latest is not None:
+            gap = now - self._latest[1]
+            self.gaps['max_s'] = max(self.gaps['max_s'], gap)
+            for b in self.GAP_BINS:
+                if gap > b:
+                    self.gaps[b] += 1
+            if gap > self.timeout:
+                self._run_start = now
+        if self._run_start is None:
+            self._run_start = now
+        self._latest = (q, now)
+
+    def release(self):
+        """Explicit engage: pin the publisher the graph shows alone (None: the next sender)."""
+        self.pin.release(self.pin.sole_publisher())
+        self._intruder = None
 
     def read_positions(self):
-        take_latest(self._sub)
+        take_latest(self._sub, self._on_state, with_info=True)
         latest = self._latest
         if latest is None:
+            if self._intruder is not None:
+                raise DeviceError(f'joint states on {self._states_topic} only from an unpinned '
+                                  f'publisher {self.pin.name(self._intruder)}')
             raise DeviceError(f'no joint state received yet on {self._states_topic}')
-        age = time.monotonic() - latest[1]
+        now = time.monotonic()
+        age = now - latest[1]
         if age > self.timeout:
+            if not self._lost:
+                self.losses += 1
+            self._lost = True
             raise DeviceError(f'joint states on {self._states_topic} stale ({age:.3f} s old, '
-                              f'timeout {self.timeout} s)')
+                              f'timeout {self.timeout:g} s)')
+        if self._lost:
+            run = now - self._run_start
+            if run < self.recovery:
+                raise DeviceError(f'joint states on {self._states_topic} back for {run:.3f} s, '
+                                  f'waiting {self.recovery:g} s without a gap')
+            self._lost = False
         return latest[0].copy()
 
     def write_torques(self, tau):

@@ -184,7 +184,11 @@ class Controller(Node):
         self._energy_msg.layout.dim = [MultiArrayDimension(
             label=','.join(ENERGY_COLUMNS), size=len(ENERGY_COLUMNS), stride=len(ENERGY_COLUMNS))]
 
-        refuse_unknown(self)                  # a misspelt parameter before the device moves
+        try:
+            refuse_unknown(self)              # a misspelt parameter before the device moves
+        except StartupError:
+            self.device.stop()
+            raise
         self.device.start()
         try:
             self.servo = self.device.servo_loop(self.dt, self._tick, name=f'{role}-servo',
@@ -258,6 +262,11 @@ class Controller(Node):
             self.get_logger().error(f'decoupling: {reason}; call ~/engage to re-engage once '
                                     'only the peer publishes')
         self._graph_held = reason
+        pin = getattr(self.device, 'pin', None)         # device:=topic: names for the log
+        if pin is not None and len(pin.look()) > 1:
+            self.get_logger().warn(f'{len(pin.graph)} publishers of joint states on {pin.topic}: '
+                                   + ', '.join(pin.graph.values()) + f'; pinned '
+                                   f'{pin.name(pin.pinned)}', throttle_duration_sec=5.0)
 
     def _on_change(self, ch):
         core, put = self.core, self._pending.put
@@ -394,6 +403,14 @@ class Controller(Node):
             'longest_period_ms': f'{core.longest_gap * 1e3:.1f}',
             'saturated': str(last.saturated) if last is not None else 'n/a',
         }
+        rejected, gaps = getattr(self.device, 'rejected', None), getattr(self.device, 'gaps', None)
+        if isinstance(rejected, dict):                  # device:=topic
+            values.update({f'rejected_joint_states_{c}': str(n) for c, n in dict(rejected).items()})
+            gaps = dict(gaps)
+            values['joint_state_gap_max_ms'] = f"{gaps.pop('max_s') * 1e3:.1f}"
+            values.update({f'joint_state_gaps_over_{b * 1e3:g}_ms': str(n) for b, n in gaps.items()})
+            values['device_losses'] = str(self.device.losses)
+            values['joint_state_publisher'] = self.device.pin.name(self.device.pin.pinned)
         mismatch = core.kinematics_mismatch()
         if mismatch is not None:
             values['hd_transform_mismatch_mm'] = f'{mismatch * 1e3:.2f}'

@@ -9,6 +9,9 @@ when none arrived within ``command_timeout``, on a device error and on shutdown
 Topics (in the node's namespace, best effort, keep last 1):
     joint_states (out, sensor_msgs/JointState)   positions [rad], URDF convention
     effort_command (in, sensor_msgs/JointState)  effort [N m] by joint name, URDF convention
+
+Effort commands are taken from one publisher only, as in ``sim_device``
+(``pd_teleop.ros.pinning``).
 """
 import time
 
@@ -26,8 +29,9 @@ from pd_teleop.defaults import URDF
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import driver_topic_rows, phantom_rows, role_rows
+from pd_teleop.ros.pinning import SenderPin
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
-from pd_teleop.ros.startup import StartupError, spin, watch_failure
+from pd_teleop.ros.startup import StartupError, refuse_unknown, spin, watch_failure
 
 
 def driver_rows(role):
@@ -45,6 +49,7 @@ class PhantomDriver(Node):
         self.table = ParameterTable(self)
         role = self.table.declare(role_rows(self))['role']
         v = self.table.declare(driver_rows(role))
+        refuse_unknown(self)                  # a misspelt parameter before the device opens
         try:
             limits = ArmKinematics(data_path('urdf', v['urdf'])).effort_limit
             self.device = PhantomDevice(v['device_name'], limits, library=v['hd_library'] or None,
@@ -58,6 +63,9 @@ class PhantomDriver(Node):
         self.pub = self.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
         self.sub = servo_subscription(self, JointState, v['effort_command_topic'],
                                       self._on_command, QOS_LATEST)
+        self.pin = SenderPin(self, self.sub.topic_name)
+        self.rejected = 0
+        self.create_timer(0.5, self._follow_graph)
         self._msg = JointState(name=list(JOINT_NAMES))
         watch_failure(self)
         self.loop = self.device.servo_loop(1e-3, self._tick, on_error=self._on_error)
@@ -65,10 +73,23 @@ class PhantomDriver(Node):
         self.get_logger().info(f"PHANTOM {v['device_name'] or '(default)'} at 1 kHz (HD scheduler) "
                                f"on {self.pub.topic_name}")
 
-    def _on_command(self, msg):
+    def _follow_graph(self):
+        change = self.pin.follow_graph()
+        if change is not None:
+            self.get_logger().info(change)
+
+    def _on_command(self, msg, info=None):
+        gid = None if info is None else info['publisher_gid']
+        if not self.pin.accept(gid):
+            self.rejected += 1
+            self.get_logger().warn(f'effort command dropped: from {self.pin.name(gid)}, not the '
+                                   f'pinned {self.pin.name(self.pin.pinned)}',
+                                   throttle_duration_sec=1.0)
+            return
         try:
             tau = joint_values(msg, 'effort', JOINT_NAMES)
         except ValueError as exc:
+            self.rejected += 1
             self.get_logger().warn(f'effort command dropped: {exc}', throttle_duration_sec=1.0)
             return
         self._command = (tau, time.monotonic())
@@ -80,7 +101,7 @@ class PhantomDriver(Node):
             if self.device.fault is not None:
                 raise                                  # latched: reported, the node exits
             return                                     # no valid reading: zero torque, no state
-        take_latest(self.sub)
+        take_latest(self.sub, self._on_command, with_info=True)
         cmd = self._command
         if cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout:
             self.device.write_torques(cmd[0])        # not writing = zero torque (stale)

@@ -10,6 +10,11 @@ Topics (in the node's namespace, both best effort, keep last 1):
     joint_states (out, sensor_msgs/JointState)   positions [rad], URDF convention
     effort_command (in, sensor_msgs/JointState)  effort [N m] by joint name
     human_wrench (in, geometry_msgs/WrenchStamped)  pushes the end-effector
+
+Effort commands are taken from one publisher only (``pd_teleop.ros.pinning``): the first
+sender is pinned, commands from any other are dropped, counted and the sender named in a
+throttled warning; once the pinned publisher has left the graph (a controller restart) the
+next sole publisher is pinned.
 """
 import queue
 import time
@@ -24,8 +29,9 @@ from pd_teleop.phantom_model import JOINT_NAMES
 from pd_teleop.servo import ServoLoop, drain
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import driver_topic_rows, priority_row, rate_row, role_rows, sim_rows
+from pd_teleop.ros.pinning import SenderPin
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
-from pd_teleop.ros.startup import StartupError, spin, watch_failure
+from pd_teleop.ros.startup import StartupError, refuse_unknown, spin, watch_failure
 from pd_teleop.ros.surroundings import SimulatedSurroundings
 
 
@@ -59,8 +65,11 @@ class SimDevice(Node):
         self.pub = self.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
         self.sub = servo_subscription(self, JointState, v['effort_command_topic'],
                                       self._on_command, QOS_LATEST)
+        self.pin = SenderPin(self, self.sub.topic_name)
+        self.create_timer(0.5, self._follow_graph)
         self._msg = JointState(name=list(JOINT_NAMES))
         watch_failure(self)
+        refuse_unknown(self)
         self.device.start()
         self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-sim', on_error=self._on_error,
                               priority=v['servo_priority'])
@@ -72,7 +81,16 @@ class SimDevice(Node):
         self.command_timeout = ch.get('command_timeout', self.command_timeout)
         self._pending.put(self.surroundings.apply(ch))
 
-    def _on_command(self, msg):
+    def _follow_graph(self):
+        change = self.pin.follow_graph()
+        if change is not None:
+            self.get_logger().info(change)
+
+    def _on_command(self, msg, info=None):
+        gid = None if info is None else info['publisher_gid']
+        if not self.pin.accept(gid):
+            return self._reject(f'from {self.pin.name(gid)}, not the pinned '
+                                f'{self.pin.name(self.pin.pinned)}')
         try:
             tau = joint_values(msg, 'effort', JOINT_NAMES)
         except ValueError as exc:
@@ -86,7 +104,7 @@ class SimDevice(Node):
 
     def _tick(self, n, t_ns):
         drain(self._pending)
-        take_latest(self.sub)
+        take_latest(self.sub, self._on_command, with_info=True)
         cmd = self._command
         fresh = cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout
         self.device.write_torques(cmd[0] if fresh else np.zeros(self.device.nq))

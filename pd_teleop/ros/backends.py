@@ -27,7 +27,8 @@ def open_device(node, values, kin, dt, pending):
     if kind == 'topic':
         from pd_teleop.devices.topic import TopicDevice
         return TopicDevice(node, kin.joint_names, kin.effort_limit, values['joint_states_topic'],
-                           values['effort_command_topic'], values['device_timeout']), None
+                           values['effort_command_topic'], values['device_timeout'],
+                           recovery=values['device_recovery']), None
     if kind == 'phantom':
         from pd_teleop.devices.hd_api import HDLibraryError
         from pd_teleop.devices.openhaptics import PhantomDevice

@@ -2,6 +2,12 @@
 from pd_teleop.defaults import ROLES, SCENE
 from pd_teleop.ros.parameters import Param, positive, vector
 
+#: device:=topic: joint states older than this are a lost device [s] (docs/safety.md: the
+#: delivery gaps measured on this machine under load)
+DEVICE_TIMEOUT = 0.15
+#: device:=topic: joint states without a gap for this long before a lost device is back [s]
+DEVICE_RECOVERY = 0.05
+
 
 def role_rows(node):
     """The ``role`` row; its default is the last namespace element if that is a role."""
@@ -82,6 +88,10 @@ def topic_device_rows():
               '(JointState)', read_only=True),
         Param('effort_command_topic', 'effort_command', 'device:=topic: joint efforts out '
               '(JointState)', read_only=True),
-        Param('device_timeout', 0.05, 'device:=topic: joint states older than this are '
-              'a lost device', 's', read_only=True, lo=0.001, hi=10.0),
+        Param('device_timeout', DEVICE_TIMEOUT, 'device:=topic: joint states older than this '
+              'are a lost device (zero torque, no pose sent)', 's', read_only=True, lo=0.001,
+              hi=10.0),
+        Param('device_recovery', DEVICE_RECOVERY, 'device:=topic: a lost device is back after '
+              'joint states for this long without a gap above device_timeout', 's',
+              read_only=True, lo=0.0, hi=10.0),
     ]
