@@ -22,12 +22,16 @@ ROOT = Path(__file__).resolve().parents[1]
 class NodeProcess:
     """A pd_teleop node in its own Python process; output kept for failure messages."""
 
-    def __init__(self, module, domain, log_dir, name, ros_args=(), args=(), preexec_fn=None):
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
+    def __init__(self, module, domain, log_dir, name, ros_args=(), args=(), preexec_fn=None,
+                 prefix=(), env=None):
+        """prefix: a command the interpreter runs under (e.g. ``ip netns exec ns``); env: extra
+        environment variables."""
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1', **(env or {}))
         env['PYTHONPATH'] = os.pathsep.join(filter(None, [str(ROOT), env.get('PYTHONPATH')]))
         self.log = Path(log_dir) / f'{name}.log'
         self._f = open(self.log, 'w')
-        self.proc = subprocess.Popen([sys.executable, '-m', module, *args, '--ros-args', *ros_args],
+        self.proc = subprocess.Popen([*prefix, sys.executable, '-m', module, *args, '--ros-args',
+                                      *ros_args],
                                      stdout=self._f, stderr=subprocess.STDOUT, env=env,
                                      preexec_fn=preexec_fn)
 
@@ -48,11 +52,24 @@ class NodeProcess:
         return self.proc.returncode
 
 
-def controller(domain, log_dir, role, *params, name=None):
+def controller(domain, log_dir, role, *params, name=None, **kw):
     args = ['-r', f'__ns:=/{role}']
     for p in params:
         args += ['-p', p]
-    return NodeProcess('pd_teleop.nodes.controller', domain, log_dir, name or f'{role}_controller', args)
+    return NodeProcess('pd_teleop.nodes.controller', domain, log_dir, name or f'{role}_controller',
+                       args, **kw)
+
+
+def diagnostics_of(msg, node):
+    """{key: value} of the status of ``node`` (e.g. '/local/controller') in a DiagnosticArray
+    message, or None if the message is from another node."""
+    if msg is None:
+        return None
+    for st in msg.status:
+        if st.name.endswith(node):
+            return {kv.key: kv.value for kv in st.values} | {'_message': st.message,
+                                                              '_level': st.level}
+    return None
 
 
 def sim_device(domain, log_dir, role, *params):
@@ -79,11 +96,15 @@ class Client:
         self.latest = {}
         self.history = {}
 
-    def subscribe(self, msg_type, topic, qos=10, keep=False):
+    def subscribe(self, msg_type, topic, qos=10, keep=False, key=None, arrival=False):
+        """Keep the newest message in ``latest[key or topic]`` (and all in ``history`` with
+        keep; with arrival, as (time.monotonic(), msg))."""
+        key = key or topic
+
         def cb(msg):
-            self.latest[topic] = msg
+            self.latest[key] = msg
             if keep:
-                self.history.setdefault(topic, []).append(msg)
+                self.history.setdefault(key, []).append((time.monotonic(), msg) if arrival else msg)
         self.node.create_subscription(msg_type, topic, cb, qos)
 
     def spin_for(self, seconds):

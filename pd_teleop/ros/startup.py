@@ -1,12 +1,10 @@
 """Start-up and shutdown of a node: the Jazzy ``main``, signals, one-line start-up errors.
 
-Signals: SIGINT and SIGTERM are blocked in every thread of the process (the mask is set
-before rclpy and the servo threads start, so all of them inherit it) and taken by one
-thread of their own with ``sigwait``. On a signal that thread calls the node's
+Signals: on SIGINT or SIGTERM a thread of its own (``SignalThread``) calls the node's
 ``on_shutdown_signal`` at once (the controller's servo thread then writes zero torque from
-its next sample on), then ends the spin: KeyboardInterrupt in the main thread and a wake-up
-of the executor, which otherwise sleeps in its wait set until its next timer (Python runs a
-signal handler only between byte codes of the main thread: up to a second later). A second
+its next sample on) and wakes the executor, which otherwise sleeps in its wait set until
+its next timer (Python runs a signal handler only between byte codes of the main thread:
+up to a second later); the spin ends and ``close`` brings the device to rest. A second
 signal during the shutdown is ignored.
 """
 import difflib
@@ -50,34 +48,46 @@ def interrupt(signum, frame):
 
 
 class SignalThread:
-    """SIGINT/SIGTERM taken by a thread of their own (see the module docstring)."""
+    """Acts on SIGINT/SIGTERM at once, from a thread of its own (module docstring).
+
+    Python runs its signal handlers in the main thread only, between byte codes; the main
+    thread of a node waits in the executor's wait set, in C, until its next timer. Python's
+    C-level handler also writes the signal number to the wakeup fd (``signal.set_wakeup_fd``)
+    whichever thread the kernel interrupted: this thread reads it, calls the node's
+    ``on_shutdown_signal`` and wakes the executor through a guard condition whose callback
+    ends the spin. The Python handlers (``handle_signals``) stay as they were.
+    """
 
     def __init__(self):
         self.node = None
         self.wake = None
         self.received = None              #: the first signal taken (or None)
-        self.stopping = False
-        signal.pthread_sigmask(signal.SIG_BLOCK, SHUTDOWN_SIGNALS)
+        self._r, w = os.pipe()
+        os.set_blocking(w, False)
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
         self.thread = threading.Thread(target=self._run, name='signals', daemon=True)
         self.thread.start()
 
     def _run(self):
         while True:
-            sig = signal.sigwait(SHUTDOWN_SIGNALS)
-            if self.received is not None or self.stopping:
-                continue                  # a second Ctrl-C must not skip close()
-            self.received = sig
-            node = self.node
-            hook = getattr(node, 'on_shutdown_signal', None)
+            try:
+                data = os.read(self._r, 16)
+            except OSError:
+                return
+            if not data or self.received is not None:
+                continue
+            if not any(b in (signal.SIGINT, signal.SIGTERM) for b in data):
+                continue
+            self.received = data[0]
+            hook = getattr(self.node, 'on_shutdown_signal', None)
             if hook is not None:
                 try:
                     hook()
                 except Exception:  # noqa: BLE001 - the shutdown goes on regardless
                     pass
-            wake = self.wake
-            if wake is not None:
+            if self.wake is not None:
                 try:
-                    wake.trigger()        # the executor runs _end_spin at once
+                    self.wake.trigger()   # the executor runs _end_spin at once
                 except Exception:  # noqa: BLE001 - already shut down
                     pass
 
@@ -145,6 +155,7 @@ def spin(node_factory, args=None):
     ``--ros-args`` is not a traceback. SIGINT and SIGTERM end the spin with the context
     still valid, so ``close`` can still publish (a zero effort command) before the shutdown.
     """
+    handle_signals()
     signals = SignalThread()
     node = None
     status = 0
@@ -164,7 +175,7 @@ def spin(node_factory, args=None):
         print(f'error: {exc}', file=sys.stderr)
         status = 2
     finally:
-        signals.stopping = True                          # a second Ctrl-C must not skip close()
+        ignore_signals()                                 # a second Ctrl-C must not skip close()
         if node is not None:
             node.close()
             node.destroy_node()

@@ -1,0 +1,317 @@
+"""The link's faults with real nodes over DDS: an intruder on the peer topic, implausible peer
+poses, a stalled site, a flapping device, and the shutdown. Each test prints the figure that
+docs/safety.md quotes (measured on a loaded 2-core machine: timings vary with the load)."""
+import math
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import SetBool
+
+from pd_teleop.ros.qos import QOS_LATEST
+from pd_teleop.site import ENERGY_COLUMNS
+from ros_helpers import Client, controller, position_error
+
+COUPLED = ENERGY_COLUMNS.index('coupled')
+W = ENERGY_COLUMNS.index('W')
+NAMES = ['waist', 'shoulder', 'elbow', 'gimbal_yaw', 'gimbal_pitch', 'gimbal_roll']
+
+
+@pytest.fixture(scope='module')
+def domain():
+    return 2 + 2 * ((os.getpid() + 17) % 49)     # even ids in [2, 98], apart from test_nodes'
+
+
+@pytest.fixture
+def client(domain):
+    c = Client(domain)
+    c.diag = {}
+
+    def on_diag(msg):
+        for st in msg.status:
+            c.diag[st.name.split(': ', 1)[-1]] = (
+                {kv.key: kv.value for kv in st.values} | {'_message': st.message, '_level': st.level})
+    c.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
+    yield c
+    c.close()
+
+
+def coupled(client, site):
+    m = client.latest.get(f'/{site}/controller/energy')
+    return m is not None and m.data[COUPLED] == 1.0
+
+
+def engage(client, site, on=True):
+    cl = client.node.create_client(SetBool, f'/{site}/controller/engage')
+    assert cl.wait_for_service(timeout_sec=10)
+    return client.call(cl.call_async(SetBool.Request(data=on)))
+
+
+def pose_of(msg):
+    p = msg.pose.position
+    return np.array([p.x, p.y, p.z])
+
+
+def stamp_now(node):
+    return node.get_clock().now().to_msg()
+
+
+def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recouples(
+        domain, client, tmp_path):
+    local = controller(domain, tmp_path, 'local')
+    remote = controller(domain, tmp_path, 'remote')
+    procs = (local, remote)
+    intruder = Node('intruder', context=client.context)
+    client.executor.add_node(intruder)
+    try:
+        for site in ('local', 'remote'):
+            client.subscribe(Float64MultiArray, f'/{site}/controller/energy')
+            client.subscribe(PoseStamped, f'/{site}/pose', QOS_LATEST)
+        client.subscribe(PoseStamped, '/local/controller/pose_error')
+        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote')
+                        and position_error(client.latest['/local/controller/pose_error']) < 2e-3,
+                        60, 'both sites coupled and converged', procs)
+        p_local0 = pose_of(client.latest['/local/pose'])
+        # A third node publishes valid poses 30 mm off on /remote/pose at up to 1 kHz.
+        pub = intruder.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
+        fake = PoseStamped()
+        fake.header.frame_id = 'world'
+
+        def publish_fake():
+            real = client.latest['/remote/pose']
+            fake.pose = real.pose
+            fake.pose.position.x = real.pose.position.x + 0.03
+            fake.header.stamp = stamp_now(intruder)
+            pub.publish(fake)
+        intruder.create_timer(0.001, publish_fake)
+        t0 = time.monotonic()
+        client.wait_for(lambda: not coupled(client, 'local'), 10, 'the local site to decouple', procs)
+        t_decouple = time.monotonic() - t0
+        moved = []
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:                  # the intruder keeps publishing
+            client.executor.spin_once(timeout_sec=0.005)
+            moved.append(np.linalg.norm(pose_of(client.latest['/local/pose']) - p_local0))
+        client.wait_for(lambda: 'local/controller' in client.diag
+                        and client.diag['local/controller']['held'] != 'no', 5,
+                        'the hold on /diagnostics', procs)
+        diag = client.diag['local/controller']
+        print(f'\nintruder: decoupled after {t_decouple * 1e3:.0f} ms, the local arm moved at most '
+              f'{max(moved) * 1e3:.2f} mm, {diag["refused_publisher"]} intruder poses refused')
+        assert '/intruder' in diag['held'] and '/intruder' in diag['peer_publishers']
+        assert int(diag['refused_publisher']) > 0 or '2 publishers' in diag['held']
+        assert max(moved) < 0.005                      # not dragged the 30 mm
+        assert '/intruder' in local.output() and 'decoupling' in local.output()
+        res = engage(client, 'local')                  # refused while the intruder is there
+        assert not res.success and '/intruder' in res.message
+        intruder.destroy_publisher(pub)
+        client.wait_for(lambda: len(client.node.get_publishers_info_by_topic('/remote/pose')) == 1,
+                        10, 'the intruder to leave the graph')
+        client.spin_for(0.5)
+        assert not coupled(client, 'local')            # still held: no engage yet
+        res = engage(client, 'local')
+        assert res.success, res.message
+        client.wait_for(lambda: coupled(client, 'local'), 10, 'coupling again after ~/engage', procs)
+        client.wait_for(lambda: 'coupled again' in local.output(), 5, 'the INFO line', procs)
+    finally:
+        intruder.destroy_node()
+        assert local.stop() == 0, local.output()
+        assert remote.stop() == 0, remote.output()
+
+
+def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poison_it(
+        domain, client, tmp_path):
+    """x = 1e6 m, a wrong frame, a non-unit quaternion, stamps 10 s ahead (50 Hz each), mixed
+    into a genuine 10 mm offset stream at 200 Hz from the same publisher."""
+    local = controller(domain, tmp_path, 'local', 'engage_ramp:=0.0')
+    try:
+        client.subscribe(Float64MultiArray, '/local/controller/energy')
+        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+        client.subscribe(JointState, '/local/controller/joint_state', keep=True, qos=1000)
+        client.wait_for(lambda: '/local/pose' in client.latest, 40, 'the local pose', (local,))
+        own = client.latest['/local/pose']
+        pub = client.node.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
+        genuine = PoseStamped()
+        genuine.header.frame_id = 'world'
+        genuine.pose = own.pose
+        genuine.pose.position.x += 0.01
+        n = [0]
+
+        def publish():
+            n[0] += 1
+            genuine.header.stamp = stamp_now(client.node)
+            pub.publish(genuine)
+            if n[0] % 4:
+                return
+            bad = PoseStamped()
+            bad.header.frame_id = 'world'
+            bad.pose.position = genuine.pose.position
+            bad.pose.orientation = genuine.pose.orientation
+            bad.header.stamp = stamp_now(client.node)
+            kind = (n[0] // 4) % 4
+            if kind == 0:
+                bad.pose.position.x = 1e6
+            elif kind == 1:
+                bad.header.frame_id = 'map'
+            elif kind == 2:
+                bad.pose.orientation.w *= 1.5
+            else:
+                bad.header.stamp.sec += 10
+            pub.publish(bad)
+        client.node.create_timer(0.005, publish)
+        client.wait_for(lambda: coupled(client, 'local'), 10, 'coupling to the genuine poses', (local,))
+        client.history.pop('/local/controller/joint_state', None)
+        client.spin_for(3.0)
+        client.wait_for(lambda: int(client.diag.get('local/controller', {}).get('refused_future', 0)) > 20,
+                        5, 'refusals on /diagnostics', (local,))
+        d = client.diag['local/controller']
+        counts = {c: int(d[f'refused_{c}']) for c in ('reach', 'frame', 'not_unit', 'future',
+                                                      'reordered', 'speed', 'publisher')}
+        print(f'\nimplausible poses refused by cause: {counts}')
+        for cause in ('reach', 'frame', 'not_unit', 'future'):
+            assert counts[cause] > 20, counts
+        assert counts['reordered'] == 0 and counts['speed'] == 0, counts   # genuine never refused
+        assert coupled(client, 'local')
+        W_now = client.latest['/local/controller/energy'].data[W]
+        assert W_now < 0.5 * 17.0 * 0.012 ** 2                # the 10 mm offset, not 1e6 m
+        effort = np.array([m.effort for m in client.history['/local/controller/joint_state']])
+        print(f'largest |effort| over 3 s: {np.abs(effort).max():.3f} N m')
+        assert np.abs(effort).max() < 0.5                      # gravity and a 10 mm pull only
+        assert 'peer pose refused' in local.output()
+    finally:
+        assert local.stop() == 0, local.output()
+
+
+def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client, tmp_path):
+    """SIGSTOP the remote 2 s while the simulated human moves the local arm, then SIGCONT."""
+    local = controller(domain, tmp_path, 'local', 'human:=true', 'human_duration:=60.0')
+    remote = controller(domain, tmp_path, 'remote', 'diagnostics_rate_hz:=1000.0')
+    procs = (local, remote)
+    try:
+        for site in ('local', 'remote'):
+            client.subscribe(Float64MultiArray, f'/{site}/controller/energy')
+        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+        client.subscribe(JointState, '/remote/controller/joint_state', keep=True, qos=5000,
+                         arrival=True)
+        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote'), 60,
+                        'both sites coupled', procs)
+        client.spin_for(1.0)                           # past the engage ramps
+        p0 = pose_of(client.latest['/local/pose'])
+        remote.proc.send_signal(signal.SIGSTOP)
+        client.spin_for(2.0)
+        moved = np.linalg.norm(pose_of(client.latest['/local/pose']) - p0)
+        client.history['/remote/controller/joint_state'] = []
+        remote.proc.send_signal(signal.SIGCONT)
+        client.wait_for(lambda: len(client.history['/remote/controller/joint_state']) > 800, 20,
+                        'the remote samples after SIGCONT', procs)
+        msgs = [m for _, m in client.history['/remote/controller/joint_state']]
+        effort = np.array([m.effort for m in msgs])
+        stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in msgs])
+        resumed = int(np.argmax(np.diff(stamps) < 0.5)) if len(stamps) > 1 else 0
+        effort = effort[resumed:]
+        steps = np.abs(np.diff(effort, axis=0))
+        steps = steps[np.diff(stamps[resumed:]) < 0.0015]   # consecutive samples only
+        out = remote.output()
+        print(f'\nstall: the local arm moved {moved * 1e3:.0f} mm during the 2 s stop; after '
+              f'SIGCONT the largest per-sample change of the remote torque was '
+              f'{steps.max():.4f} N m (joints: {np.round(steps.max(axis=0), 4).tolist()})')
+        assert 'own servo loop stalled' in out, out[-3000:]
+        client.wait_for(lambda: coupled(client, 'remote'), 10, 'the remote coupled again', procs)
+        assert 'coupled again' in remote.output()
+        assert steps.max() < 0.05, steps.max(axis=0)
+    finally:
+        remote.proc.send_signal(signal.SIGCONT)
+        assert local.stop() == 0, local.output()
+        assert remote.stop() == 0, remote.output()
+
+
+def joint_state(q):
+    return JointState(name=NAMES, position=[float(v) for v in q])
+
+
+def test_diagnostics_survive_a_flapping_device_and_the_logs_are_throttled(domain, client, tmp_path):
+    """device:=topic with joint states that come for 0.3 s and stop for 0.2 s, for 6 s."""
+    local = controller(domain, tmp_path, 'local', 'device:=topic', 'enabled:=false')
+    try:
+        pub = client.node.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
+        q = [0.0, 0.0, 0.0, 0.0, 0.1, 0.0]
+        levels = set()
+        end = time.monotonic() + 6.0
+        while time.monotonic() < end:
+            phase = (time.monotonic() % 0.5) < 0.3
+            if phase:
+                pub.publish(joint_state(q))
+            client.executor.spin_once(timeout_sec=0.001)
+            d = client.diag.get('local/controller')
+            if d is not None:
+                levels.add(d['_level'])
+            assert local.proc.poll() is None, local.output()
+        d = client.diag['local/controller']
+        out = local.output()
+        losses = int(d['device_losses'])
+        lost_lines = out.count('device lost')
+        print(f'\nflapping: {losses} losses in 6 s, {lost_lines} "device lost" log lines, '
+              f'diagnostics levels seen {sorted(levels)}')
+        assert losses >= 8 and 'Traceback' not in out
+        assert lost_lines <= 8                              # throttled to one a second
+        assert ERROR in levels
+    finally:
+        assert local.stop() == 0, local.output()
+
+
+ERROR = 2   # DiagnosticStatus.ERROR
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tmp_path, sig):
+    """device:=topic: the test is the driver (joint states) and the peer (a pose 10 mm off);
+    the figure is the stamp of the first zero effort command after the signal."""
+    local = controller(domain, tmp_path, 'local', 'device:=topic', 'engage_ramp:=0.0',
+                       name=f'shutdown_{sig.name}')
+    try:
+        client.subscribe(JointState, '/local/effort_command', QOS_LATEST, keep=True)
+        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+        client.subscribe(Float64MultiArray, '/local/controller/energy')
+        states = client.node.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
+        peer_pub = client.node.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
+        q = [0.0, 0.0, 0.0, 0.0, 0.1, 0.0]
+        client.node.create_timer(0.002, lambda: states.publish(joint_state(q)))
+
+        def publish_peer():
+            own = client.latest.get('/local/pose')
+            if own is not None:
+                peer = PoseStamped()
+                peer.header.frame_id = 'world'
+                peer.header.stamp = stamp_now(client.node)
+                peer.pose = own.pose
+                peer.pose.position.x += 0.01
+                peer_pub.publish(peer)
+        client.node.create_timer(0.005, publish_peer)
+        client.wait_for(lambda: coupled(client, 'local'), 40, 'the coupling', (local,))
+        client.spin_for(0.5)
+        t_signal = time.time_ns()
+        local.proc.send_signal(sig)
+        end = time.monotonic() + 10
+        while local.proc.poll() is None and time.monotonic() < end:
+            client.executor.spin_once(timeout_sec=0.001)
+        client.spin_for(0.2)
+        assert local.proc.returncode == 0, local.output()
+        cmds = client.history['/local/effort_command']
+        stamp = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in cmds]
+        zero = [i for i, m in enumerate(cmds) if stamp[i] >= t_signal and not np.any(m.effort)]
+        assert zero, 'no zero effort command after the signal'
+        latency = (stamp[zero[0]] - t_signal) * 1e-9
+        after = [np.abs(m.effort).max() for m, s in zip(cmds, stamp) if s >= t_signal + 2e6]
+        print(f'\n{sig.name}: first zero effort command {latency * 1e3:.2f} ms after the signal; '
+              f'{len(after)} commands stamped later than 2 ms, largest {max(after, default=0):.3g} N m')
+        assert latency < 0.02                    # was 0.86-0.99 s (the 1 Hz timer)
+        assert max(after, default=0.0) == 0.0
+    finally:
+        local.stop()
