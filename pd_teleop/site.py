@@ -26,6 +26,11 @@ Rules, in the order ``act`` applies them:
   accepted sender is pinned (or the one ``release(pin=...)`` names); a pose from another
   sender is refused (cause 'publisher') and holds the coupling off, as ``hold(reason)``
   does (the owner's graph check). Only ``release`` (an explicit ~/engage) lifts a hold.
+* **Late samples.** A gap between two ``sense`` calls of more than 1.5 dt (a missed
+  deadline) first steps the filter (11) through the samples it missed, with the input
+  interpolated linearly from the last pose to this one: the velocity estimate is then the
+  average velocity over the gap, not the whole displacement over one dt (a damping kick
+  of d Lambda |dp| otherwise).
 * **Own stalls.** A gap between two ``sense`` calls longer than ``stall_threshold``
   seconds decouples: the filter (11) restarts from the current pose (zero output, its
   state is as stale as the peer pose held, which is dropped), and the coupling comes back
@@ -60,7 +65,8 @@ GAIN_TAU = 0.05   #: time constant with which k and d approach a new value [s]
 GRAVITY_MODELS = ('urdf', 'paper')
 #: refusal causes of peer poses counted in ``SiteCore.refused``
 REFUSAL_CAUSES = CAUSES + ('publisher',)
-STALL_THRESHOLD = 0.05   #: default own-loop gap that decouples [s]
+MAX_CATCH_UP = 10000     #: most filter samples stepped for one late sample
+STALL_THRESHOLD = 0.15   #: default own-loop gap that decouples [s] (docs/safety.md)
 
 
 def engage_scale(phase):
@@ -149,6 +155,13 @@ class SiteCore:
         self.stalls = 0               #: own-loop stalls that decoupled
         self.longest_gap = 0.0        #: longest gap between two samples seen [s]
         self._t_sense = None
+        #: largest per-sample change of the commanded torque, max_j |tau_j[k] - tau_j[k-1]|
+        #: [N m], over coupled samples (re-couplings included, the drop of a decoupling not),
+        #: since the owner last set it to 0 (diagnostics)
+        self.torque_step_max = 0.0
+        self._tau_prev = None
+        self._u_prev = None           # the filter input [p; xi] (7,) of the last sample
+        self.caught_up = 0            #: filter samples stepped for missed deadlines
         self._was_coupled = False     # coupled at some time before (for 'coupled again')
         self._why_decoupled = ''
         self.coupled = False          #: the coupling was applied in the last sample
@@ -254,11 +267,13 @@ class SiteCore:
     def sense(self, t):
         """Read the device and measure; the pose (p, xi) to send, or None (device failed)."""
         self._sensed = False
+        gap = None
         if self._t_sense is not None:
             gap = t - self._t_sense
             self.longest_gap = max(self.longest_gap, gap)
             if self.stall_threshold is not None and gap > self.stall_threshold:
                 self._stalled(gap)
+                gap = None
         self._t_sense = t
         try:
             q = self.device.read_positions()
@@ -271,12 +286,29 @@ class SiteCore:
         self.q = q
         self.samples += 1
         try:
+            if gap is not None and gap > 1.5 * self.dt and self._u_prev is not None:
+                self._catch_up(q, gap)
             pose = self.ctrl.sense(q)
         except (ValueError, FloatingPointError) as exc:
             self.log('error', f'measurement failed, gravity only: {exc}')
+            self._u_prev = None
             return None
+        self._u_prev = np.concatenate(pose)
         self._sensed = True
         return pose
+
+    def _catch_up(self, q, gap):
+        """Step the filter through the n - 1 samples missed in ``gap`` seconds, its input
+        interpolated linearly from the last [p; xi] to the one at q (first-order hold)."""
+        n = min(int(round(gap / self.dt)), MAX_CATCH_UP)
+        if n < 2:
+            return
+        p, xi = self.kin.pose(q)
+        u0 = self._u_prev
+        u1 = np.concatenate((p, quat.continuous(xi, u0[3:])))
+        for k in range(1, n):
+            self.ctrl.filter.update(u0 + (u1 - u0) * (k / n))
+        self.caught_up += n - 1
 
     def act(self, t):
         """Compute and write this sample's torque; the ``StepResult`` (None without one)."""
@@ -316,6 +348,11 @@ class SiteCore:
             self.device.write_torques(self.ctrl.gravity_only(self.q))
             return None
         self.device.write_torques(res.tau)
+        if self._tau_prev is not None and couple:
+            step = float(np.max(np.abs(res.tau - self._tau_prev)))
+            if step > self.torque_step_max:
+                self.torque_step_max = step
+        self._tau_prev = res.tau
         self.last = res
         if self._reference is None:
             ref = self.device.reference_position()
@@ -339,6 +376,7 @@ class SiteCore:
                             f'{self.stall_threshold:g} s)')
         self.coupled = False
         self.ctrl.filter.reset()
+        self._u_prev = None
         self.peer = None
         self.check.forget()
 

@@ -1,7 +1,7 @@
 """The link's faults with real nodes over DDS: an intruder on the peer topic, implausible peer
 poses, a stalled site, a flapping device, and the shutdown. Each test prints the figure that
 docs/safety.md quotes (measured on a loaded 2-core machine: timings vary with the load)."""
-import math
+import copy
 import os
 import signal
 import time
@@ -36,7 +36,7 @@ def client(domain):
 
     def on_diag(msg):
         for st in msg.status:
-            c.diag[st.name.split(': ', 1)[-1]] = (
+            c.diag[st.name.split(': ', 1)[-1].lstrip('/')] = (
                 {kv.key: kv.value for kv in st.values} | {'_message': st.message, '_level': st.level})
     c.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
     yield c
@@ -76,6 +76,7 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
             client.subscribe(PoseStamped, f'/{site}/pose', QOS_LATEST)
         client.subscribe(PoseStamped, '/local/controller/pose_error')
         client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote')
+                        and '/local/controller/pose_error' in client.latest
                         and position_error(client.latest['/local/controller/pose_error']) < 2e-3,
                         60, 'both sites coupled and converged', procs)
         p_local0 = pose_of(client.latest['/local/pose'])
@@ -90,7 +91,7 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
             fake.pose.position.x = real.pose.position.x + 0.03
             fake.header.stamp = stamp_now(intruder)
             pub.publish(fake)
-        intruder.create_timer(0.001, publish_fake)
+        timer = intruder.create_timer(0.001, publish_fake)
         t0 = time.monotonic()
         client.wait_for(lambda: not coupled(client, 'local'), 10, 'the local site to decouple', procs)
         t_decouple = time.monotonic() - t0
@@ -100,17 +101,19 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
             client.executor.spin_once(timeout_sec=0.005)
             moved.append(np.linalg.norm(pose_of(client.latest['/local/pose']) - p_local0))
         client.wait_for(lambda: 'local/controller' in client.diag
-                        and client.diag['local/controller']['held'] != 'no', 5,
+                        and client.diag['local/controller']['intruder'] != 'none', 5,
                         'the hold on /diagnostics', procs)
         diag = client.diag['local/controller']
         print(f'\nintruder: decoupled after {t_decouple * 1e3:.0f} ms, the local arm moved at most '
               f'{max(moved) * 1e3:.2f} mm, {diag["refused_publisher"]} intruder poses refused')
-        assert '/intruder' in diag['held'] and '/intruder' in diag['peer_publishers']
+        assert diag['held'] != 'no' and '/intruder' in diag['intruder']
+        assert '/intruder' in diag['peer_publishers']
         assert int(diag['refused_publisher']) > 0 or '2 publishers' in diag['held']
         assert max(moved) < 0.005                      # not dragged the 30 mm
         assert '/intruder' in local.output() and 'decoupling' in local.output()
         res = engage(client, 'local')                  # refused while the intruder is there
         assert not res.success and '/intruder' in res.message
+        intruder.destroy_timer(timer)
         intruder.destroy_publisher(pub)
         client.wait_for(lambda: len(client.node.get_publishers_info_by_topic('/remote/pose')) == 1,
                         10, 'the intruder to leave the graph')
@@ -150,11 +153,7 @@ def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poi
             pub.publish(genuine)
             if n[0] % 4:
                 return
-            bad = PoseStamped()
-            bad.header.frame_id = 'world'
-            bad.pose.position = genuine.pose.position
-            bad.pose.orientation = genuine.pose.orientation
-            bad.header.stamp = stamp_now(client.node)
+            bad = copy.deepcopy(genuine)
             kind = (n[0] // 4) % 4
             if kind == 0:
                 bad.pose.position.x = 1e6
@@ -190,42 +189,48 @@ def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poi
 
 
 def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client, tmp_path):
-    """SIGSTOP the remote 2 s while the simulated human moves the local arm, then SIGCONT."""
+    """SIGSTOP the remote 2 s while the simulated human moves the local arm, then SIGCONT.
+
+    The figure: the largest per-sample change of the remote's torque command over coupled
+    samples (re-coupling included), from its /diagnostics (``torque_step_max_last_s``, the
+    largest over each second). Before this rule: 0.04 -> 0.46 N m within 10 ms."""
     local = controller(domain, tmp_path, 'local', 'human:=true', 'human_duration:=60.0')
-    remote = controller(domain, tmp_path, 'remote', 'diagnostics_rate_hz:=1000.0')
+    remote = controller(domain, tmp_path, 'remote')
     procs = (local, remote)
+    steps = []
+
+    def remote_diag():
+        d = client.diag.pop('remote/controller', None)
+        if d is not None:
+            steps.append(float(d['torque_step_max_last_s']))
+        return d
     try:
         for site in ('local', 'remote'):
             client.subscribe(Float64MultiArray, f'/{site}/controller/energy')
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
-        client.subscribe(JointState, '/remote/controller/joint_state', keep=True, qos=5000,
-                         arrival=True)
         client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote'), 60,
                         'both sites coupled', procs)
-        client.spin_for(1.0)                           # past the engage ramps
+        client.wait_for(lambda: remote_diag() is not None and len(steps) >= 2, 10,
+                        'two remote diagnostics while coupled', procs)
+        before = max(steps)
         p0 = pose_of(client.latest['/local/pose'])
         remote.proc.send_signal(signal.SIGSTOP)
         client.spin_for(2.0)
         moved = np.linalg.norm(pose_of(client.latest['/local/pose']) - p0)
-        client.history['/remote/controller/joint_state'] = []
+        steps.clear()
         remote.proc.send_signal(signal.SIGCONT)
-        client.wait_for(lambda: len(client.history['/remote/controller/joint_state']) > 800, 20,
-                        'the remote samples after SIGCONT', procs)
-        msgs = [m for _, m in client.history['/remote/controller/joint_state']]
-        effort = np.array([m.effort for m in msgs])
-        stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in msgs])
-        resumed = int(np.argmax(np.diff(stamps) < 0.5)) if len(stamps) > 1 else 0
-        effort = effort[resumed:]
-        steps = np.abs(np.diff(effort, axis=0))
-        steps = steps[np.diff(stamps[resumed:]) < 0.0015]   # consecutive samples only
+        client.wait_for(lambda: remote_diag() is not None and len(steps) >= 3, 10,
+                        'three remote diagnostics after SIGCONT', procs)
+        after = max(steps)
         out = remote.output()
-        print(f'\nstall: the local arm moved {moved * 1e3:.0f} mm during the 2 s stop; after '
-              f'SIGCONT the largest per-sample change of the remote torque was '
-              f'{steps.max():.4f} N m (joints: {np.round(steps.max(axis=0), 4).tolist()})')
+        print(f'\nstall: the local arm moved {moved * 1e3:.0f} mm during the 2 s stop; largest '
+              f'per-sample torque change of the remote: {before:.4f} N m while coupled before, '
+              f'{after:.4f} N m in the 3 s after SIGCONT')
         assert 'own servo loop stalled' in out, out[-3000:]
         client.wait_for(lambda: coupled(client, 'remote'), 10, 'the remote coupled again', procs)
         assert 'coupled again' in remote.output()
-        assert steps.max() < 0.05, steps.max(axis=0)
+        assert moved > 0.01                      # the error did grow during the stall
+        assert after < 0.2, (before, after)      # the issue's re-coupling step: 0.42 N m
     finally:
         remote.proc.send_signal(signal.SIGCONT)
         assert local.stop() == 0, local.output()

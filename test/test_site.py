@@ -88,7 +88,7 @@ def core_on(role='remote', **kw):
     return core
 
 
-def sample(core, t, peer=None, sender=b'peer', stamp_ns=None):
+def sample(core, t, peer=None, sender='peer', stamp_ns=None):
     pose = core.sense(t)
     if peer is not None:
         core.offer_peer(peer, XI if len(peer) == 3 else peer[3:], stamp_ns or int(t * 1e9), t,
@@ -104,20 +104,20 @@ def test_pinning_a_second_sender_holds_the_coupling_until_release():
     p0, _ = sample(core, t)
     target = p0[0] + [0.01, 0, 0]
     for i in range(1, 50):
-        sample(core, i * DT, target, sender=b'genuine')
-    assert core.coupled and core.pinned == b'genuine'
+        sample(core, i * DT, target, sender='genuine')
+    assert core.coupled and core.pinned == 'genuine'
     t = 50 * DT
     core.sense(t)
-    assert core.offer_peer(target + [0.03, 0, 0], XI, int(t * 1e9), t, sender=b'intruder') == 'publisher'
+    assert core.offer_peer(target + [0.03, 0, 0], XI, int(t * 1e9), t, sender='intruder') == 'publisher'
     core.act(t)
     core.sync()
     assert not core.coupled and core.refused['publisher'] == 1 and 'intruder' in core.held
     for i in range(51, 80):                          # genuine poses keep coming: still held
-        sample(core, i * DT, target, sender=b'genuine')
+        sample(core, i * DT, target, sender='genuine')
     assert not core.coupled and any('decoupled: held' in text for _, text in core.logs)
-    core.release(pin=b'genuine')
+    core.release(pin='genuine')
     for i in range(80, 90):
-        sample(core, i * DT, target, sender=b'genuine')
+        sample(core, i * DT, target, sender='genuine')
     assert core.coupled and core.ramping
     assert any(text.startswith('coupled again') for _, text in core.logs)
     assert set(core.refused) == set(REFUSAL_CAUSES)
@@ -158,3 +158,49 @@ def test_an_own_stall_decouples_and_recouples_through_the_ramp_without_a_step():
     # Without the stall rule: the full coupling at once (and a damping kick from the filter).
     unguarded, before, _ = stalled_coupling(None)
     assert np.abs(unguarded[0] - before).max() > 0.5 * peak
+
+
+class HeldDevice:
+    """A device whose joint positions the test sets (no dynamics)."""
+
+    def __init__(self, q):
+        self.q = np.array(q, dtype=float)
+        self.tau = None
+
+    def read_positions(self):
+        return self.q.copy()
+
+    def write_torques(self, tau):
+        self.tau = np.array(tau)
+
+    def sync(self, dt):
+        pass
+
+    def kinetic_energy(self):
+        return float('nan')
+
+    def reference_position(self):
+        return None
+
+
+def test_a_late_sample_steps_the_filter_through_the_missed_ones():
+    """A 20 ms gap of a moving arm: the estimate is the velocity, not the jump over one dt."""
+    kin = ArmKinematics(data_path('urdf', URDF['local']))
+    dev = HeldDevice(Q0['local'])
+    core = SiteCore(dev, kin, 'local', 17.0, 1.5, 1000.0, DT, kin.effort_limit,
+                    stall_threshold=0.15)
+    qdot = np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])          # waist at 0.5 rad/s
+    t = 0.0
+    for _ in range(200):
+        t += DT
+        dev.q = dev.q + qdot * DT
+        core.sense(t)
+        res = core.act(t)
+    v_true = (kin.jacobian(dev.q) @ qdot)[:3]
+    np.testing.assert_allclose(core.velocity_estimate(res)[:3], v_true, rtol=0.02, atol=1e-4)
+    t += 0.020                                                # 19 samples missed
+    dev.q = dev.q + qdot * 0.020
+    core.sense(t)
+    res = core.act(t)
+    assert core.caught_up == 19 and core.stalls == 0
+    np.testing.assert_allclose(core.velocity_estimate(res)[:3], v_true, rtol=0.05, atol=1e-4)

@@ -257,7 +257,7 @@ class Controller(Node):
             (gid, name), = graph.items()
             reason = (f'the publisher on {self.peer_topic} changed: {name} (gid {gid.hex()}) '
                       f'in place of the pinned gid {pinned.hex()}')
-        if reason is not None and self._graph_held is None and self.core.held is None:
+        if reason is not None and self._graph_held is None:     # newly seen: hold and name it
             self._pending.put(lambda: self.core.hold(reason))
             self.get_logger().error(f'decoupling: {reason}; call ~/engage to re-engage once '
                                     'only the peer publishes')
@@ -372,6 +372,7 @@ class Controller(Node):
         # each shared value read once: the servo thread replaces them between our reads
         device_error, coupled, last = core.device_error, core.coupled, core.last
         held, pinned, refused = core.held, core.pinned, dict(core.refused)
+        step_max, core.torque_step_max = core.torque_step_max, 0.0   # over the last second
         age = core.peer_age(time.monotonic())
         status = DiagnosticStatus(name=f'pd_teleop: {self.get_fully_qualified_name()}',
                                   hardware_id=self.role)
@@ -398,8 +399,10 @@ class Controller(Node):
             **{f'refused_{cause}': str(refused[cause]) for cause in REFUSAL_CAUSES},
             'held': held if held is not None else 'no',
             'pinned_peer': self._publisher_name(pinned),
+            'intruder': self._graph_held or 'none',
             'peer_publishers': ', '.join(self._graph.values()) or 'none',
             'stalls': str(core.stalls),
+            'torque_step_max_last_s': f'{step_max:.4f}',
             'longest_period_ms': f'{core.longest_gap * 1e3:.1f}',
             'saturated': str(last.saturated) if last is not None else 'n/a',
         }
