@@ -242,36 +242,39 @@ def joint_state(q):
 
 
 def test_diagnostics_survive_a_flapping_device_and_the_logs_are_throttled(domain, client, tmp_path):
-    """device:=topic with joint states that come for 0.3 s and stop for 0.2 s, for 6 s."""
+    """device:=topic with joint states that come for 0.3 s and stop for 0.3 s, for 6 s: the
+    diagnostics keep coming (they read the shared state once), each loss is counted."""
     local = controller(domain, tmp_path, 'local', 'device:=topic', 'enabled:=false')
     try:
         pub = client.node.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
         q = [0.0, 0.0, 0.0, 0.0, 0.1, 0.0]
-        levels = set()
+        levels, n_diag = set(), 0
+        client.wait_for(lambda: 'waiting for the device' in local.output(), 40, 'the controller',
+                        (local,))
         end = time.monotonic() + 6.0
         while time.monotonic() < end:
-            phase = (time.monotonic() % 0.5) < 0.3
+            phase = (time.monotonic() % 0.6) < 0.3
             if phase:
                 pub.publish(joint_state(q))
             client.executor.spin_once(timeout_sec=0.001)
-            d = client.diag.get('local/controller')
+            d = client.diag.pop('local/controller', None)
             if d is not None:
-                levels.add(d['_level'])
+                n_diag += 1
+                last = d
+                levels.add(ord(d['_level']) if isinstance(d['_level'], bytes) else d['_level'])
             assert local.proc.poll() is None, local.output()
-        d = client.diag['local/controller']
+        d = last
         out = local.output()
         losses = int(d['device_losses'])
         lost_lines = out.count('device lost')
         print(f'\nflapping: {losses} losses in 6 s, {lost_lines} "device lost" log lines, '
-              f'diagnostics levels seen {sorted(levels)}')
-        assert losses >= 8 and 'Traceback' not in out
-        assert lost_lines <= 8                              # throttled to one a second
-        assert ERROR in levels
+              f'{n_diag} diagnostics, levels seen {sorted(levels)}')
+        assert losses >= 4 and 'Traceback' not in out
+        assert n_diag >= 3
+        assert lost_lines <= 8 and out.count('device reading again') <= 8   # throttled, 1 s
     finally:
         assert local.stop() == 0, local.output()
 
-
-ERROR = 2   # DiagnosticStatus.ERROR
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])

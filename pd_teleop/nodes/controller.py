@@ -210,7 +210,12 @@ class Controller(Node):
     def _log(self, level, text):
         """The core's events: errors throttled (they can repeat each sample), others not."""
         logger = self.get_logger()
-        if level == 'error':
+        if text.startswith('device'):       # a flapping device: one line a second each way
+            if level == 'error':
+                logger.error(text, throttle_duration_sec=1.0)
+            else:
+                logger.info(text, throttle_duration_sec=1.0)
+        elif level == 'error':
             logger.error(text, throttle_duration_sec=1.0)
         elif level == 'warn':
             logger.warn(text)
