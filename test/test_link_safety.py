@@ -323,3 +323,63 @@ def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tm
         assert max(after, default=0.0) == 0.0
     finally:
         local.stop()
+
+
+def test_joint_states_from_another_node_after_the_driver_died_are_refused_until_engage(
+        domain, client, tmp_path):
+    local = controller(domain, tmp_path, 'local', 'device:=topic', 'enabled:=false')
+    fake = Node('fake_driver', context=client.context)
+    client.executor.add_node(fake)
+    try:
+        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+        driver = client.node.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
+        q = [0.0, 0.0, 0.0, 0.0, 0.1, 0.0]
+        timer = client.node.create_timer(0.002, lambda: driver.publish(joint_state(q)))
+        client.wait_for(lambda: '/local/pose' in client.latest, 40, 'the pose from the driver',
+                        (local,))
+        client.node.destroy_timer(timer)              # the driver dies
+        client.node.destroy_publisher(driver)
+        pub = fake.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
+        fake.create_timer(0.002, lambda: pub.publish(joint_state(q)))
+        client.wait_for(lambda: 'device lost' in local.output(), 10, 'the device lost', (local,))
+        client.wait_for(lambda: int(client.diag.get('local/controller', {}).get(
+            'rejected_joint_states_publisher', 0)) > 100, 10, 'refused joint states', (local,))
+        client.latest.pop('/local/pose')
+        client.spin_for(1.0)
+        assert '/local/pose' not in client.latest      # the fake states drive nothing
+        d = client.diag['local/controller']
+        print(f"\nfake joint states: {d['rejected_joint_states_publisher']} refused; device "
+              f"{d['_message']}")
+        assert 'from /fake_driver' in local.output() and 'unpinned' in d['_message']
+        assert engage(client, 'local').success        # the operator accepts the new driver
+        client.wait_for(lambda: '/local/pose' in client.latest, 10, 'the pose again', (local,))
+    finally:
+        fake.destroy_node()
+        assert local.stop() == 0, local.output()
+
+
+def test_sim_device_takes_effort_commands_from_one_publisher(domain, client, tmp_path):
+    from ros_helpers import sim_device
+    sim = sim_device(domain, tmp_path, 'local')
+    other = Node('intruder', context=client.context)
+    client.executor.add_node(other)
+    try:
+        client.subscribe(JointState, '/local/joint_states', QOS_LATEST)
+        client.wait_for(lambda: '/local/joint_states' in client.latest, 40, 'the joint states',
+                        (sim,))
+        mine = client.node.create_publisher(JointState, '/local/effort_command', QOS_LATEST)
+        cmd = JointState(name=NAMES, effort=[0.0] * 6)
+        t1 = client.node.create_timer(0.005, lambda: mine.publish(cmd))
+        client.spin_for(0.5)
+        theirs = other.create_publisher(JointState, '/local/effort_command', QOS_LATEST)
+        big = JointState(name=NAMES, effort=[1.0, 1.0, 1.0, 0.1, 0.1, 0.04])
+        other.create_timer(0.005, lambda: theirs.publish(big))
+        client.wait_for(lambda: 'effort command dropped: from /intruder' in sim.output(), 10,
+                        'the intruder named', (sim,))
+        client.node.destroy_timer(t1)                 # the pinned controller leaves
+        client.node.destroy_publisher(mine)
+        client.wait_for(lambda: 'now pinned: /intruder' in sim.output(), 10,
+                        'the next sole publisher pinned', (sim,))
+    finally:
+        other.destroy_node()
+        assert sim.stop() == 0, sim.output()

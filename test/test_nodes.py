@@ -201,6 +201,29 @@ def test_bad_start_up_parameters_are_refused_with_a_reason(domain, tmp_path):
         p.stop()
 
 
+def test_start_up_errors_are_one_line_naming_the_value(domain, tmp_path):
+    """Params file missing or not YAML, a misspelt parameter, an integer Lambda, no namespace."""
+    from ros_helpers import NodeProcess
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('controller: [ros__parameters\n')
+    cases = (
+        (['-r', '__ns:=/local', '--params-file', 'config/nowhere.yaml'], 'params file config/nowhere.yaml not found'),
+        (['-r', '__ns:=/local', '--params-file', str(bad)], 'is not YAML'),
+        (['-r', '__ns:=/local', '-p', 'kk:=3.0'], "unknown parameter 'kk' (did you mean 'k'?)"),
+        (['-r', '__ns:=/local', '-p', 'Lambda:=[1000, 1000, 1000, 1000, 1000, 1000, 1000]'],
+         'write 1000.0, not 1000'),
+        ([], "the namespace '/' is not /local or /remote"),
+    )
+    for args, words in cases:
+        p = NodeProcess('pd_teleop.nodes.controller', domain, tmp_path, 'bad', args)
+        p.proc.wait(60)
+        out = p.output()
+        p.stop()
+        assert p.proc.returncode == 2, out
+        assert words in out and 'Traceback' not in out and 'np.' not in out, out
+        assert len([line for line in out.splitlines() if line.startswith('error:')]) == 1, out
+
+
 def test_a_wrench_topic_pushes_the_simulated_arm_and_bad_wrenches_are_ignored(domain, client, tmp_path):
     from geometry_msgs.msg import WrenchStamped
     local = controller(domain, tmp_path, 'local', 'enabled:=false')

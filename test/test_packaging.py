@@ -101,6 +101,7 @@ def test_readme_documents_every_node_parameter_topic_and_service():
     from pd_teleop.nodes.controller import live_rows, structural_rows
     from pd_teleop.nodes.sim_device import driver_rows
     readme = (ROOT / 'README.md').read_text()
+    readme += ''.join(p.read_text() for p in sorted((ROOT / 'docs').glob('*.md')))  # its pages
     rows = (structural_rows('local') + live_rows('local', [1.0] * 6) + sim_rows('local')
             + driver_rows())
     for name in ['role'] + [r.name for r in rows]:

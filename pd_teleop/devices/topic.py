@@ -107,8 +107,11 @@ class TopicDevice(Device):
             if not self._lost:
                 self.losses += 1
             self._lost = True
+            intruder = ('' if self._intruder is None else
+                        f'; states from the unpinned {self.pin.name(self._intruder)} refused '
+                        '(~/engage pins the sole publisher)')
             raise DeviceError(f'joint states on {self._states_topic} stale ({age:.3f} s old, '
-                              f'timeout {self.timeout:g} s)')
+                              f'timeout {self.timeout:g} s){intruder}')
         if self._lost:
             run = now - self._run_start
             if run < self.recovery:
