@@ -40,7 +40,7 @@ class Param:
     check: Optional[Callable[[Any], Any]] = None
     dynamic: bool = False
     choices: Optional[tuple] = None
-    hint: str = ''          #: added to a refusal of ``choices`` (where the value came from)
+    hint: str = ''          #: added to a refusal of an empty value by ``choices`` (where it came from)
 
     def descriptor(self):
         text = self.description + (f' [{self.unit}]' if self.unit else '')
@@ -69,7 +69,7 @@ class Param:
                 raise ValueError(f'{self.name} must be in [{self.lo}, {self.hi}] {self.unit}, got {value}')
         if self.choices is not None and value not in self.choices:
             raise ValueError(f'{self.name} must be one of {", ".join(self.choices)}, got '
-                             f'{value!r}' + (f' ({self.hint})' if self.hint else ''))
+                             f'{value!r}' + (f' ({self.hint})' if self.hint and value == '' else ''))
         if self.check is not None:
             self.check(value)
 
