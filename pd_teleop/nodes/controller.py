@@ -228,9 +228,14 @@ class Controller(Node):
         pos, ori = msg.pose.position, msg.pose.orientation
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         sender = None if info is None else info['publisher_gid']
+        now_ns, t = time.time_ns(), time.monotonic()
+        if info is not None and info['received_timestamp'] > 0:
+            # the age since this computer's DDS received it (both on the local wall clock):
+            # a pose that waited through our own stall is as old as it is, not fresh
+            t -= max(0.0, (now_ns - info['received_timestamp']) * 1e-9)
         cause = self.core.offer_peer((pos.x, pos.y, pos.z), (ori.w, ori.x, ori.y, ori.z), stamp,
-                                     time.monotonic(), frame_id=msg.header.frame_id,
-                                     now_ns=time.time_ns(), sender=sender)
+                                     t, frame_id=msg.header.frame_id, now_ns=now_ns,
+                                     sender=sender)
         if cause is not None:
             detail = self.core.last_refusal[1]
             if cause == 'publisher':
