@@ -183,7 +183,8 @@ class GidTaker:
                                f'(rcl_ret_t {ret})')
         data = ctypes.string_at(self.buffer.buffer, self.buffer.buffer_length)
         info = self.info
-        return deserialize_message(data, self.sub.msg_type), {
+        msg = data if self.sub.raw else deserialize_message(data, self.sub.msg_type)
+        return msg, {
             'publisher_gid': bytes(info.publisher_gid.data),
             'source_timestamp': info.source_timestamp,
             'received_timestamp': info.received_timestamp,
