@@ -169,7 +169,7 @@ def test_docs_document_every_node_parameter_topic_and_service():
     from pd_teleop.defaults import URDF
     from pd_teleop.kinematics import ArmKinematics
     from pd_teleop.nodes import phantom_device
-    from pd_teleop.nodes.controller import live_rows, structural_rows
+    from pd_teleop.nodes.controller import link_rows, live_rows, structural_rows
     from pd_teleop.nodes.sim_device import driver_rows
     from pd_teleop.resources import data_path
     from pd_teleop.ros.rows import sim_rows
@@ -177,7 +177,7 @@ def test_docs_document_every_node_parameter_topic_and_service():
     readme = (ROOT / 'README.md').read_text()
     install = (ROOT / 'docs' / 'install.md').read_text()
     limits = ArmKinematics(data_path('urdf', URDF['local'])).effort_limit
-    rows = (structural_rows('local') + live_rows('local', limits) + sim_rows('local')
+    rows = (structural_rows('local') + live_rows('local', limits) + link_rows('local') + sim_rows('local')
             + driver_rows() + phantom_device.driver_rows('local'))
     for name in ['role'] + [r.name for r in rows]:
         assert f'| `{name}` |' in nodes, name

@@ -2,13 +2,22 @@
 from pd_teleop.defaults import ROLES, SCENE
 from pd_teleop.ros.parameters import Param, positive, vector
 
+#: device:=topic: joint states older than this are a lost device [s] (docs/safety.md: the
+#: delivery gaps measured on this machine under load)
+DEVICE_TIMEOUT = 0.15
+#: device:=topic: joint states without a gap for this long before a lost device is back [s]
+DEVICE_RECOVERY = 0.05
+
 
 def role_rows(node):
     """The ``role`` row; its default is the last namespace element if that is a role."""
-    ns_role = node.get_namespace().rstrip('/').rsplit('/', 1)[-1]
+    ns = node.get_namespace()
+    ns_role = ns.rstrip('/').rsplit('/', 1)[-1]
     return [Param('role', ns_role if ns_role in ROLES else '',
                   'which site this is; defaults to the namespace (/local, /remote)',
-                  read_only=True, choices=ROLES)]
+                  read_only=True, choices=ROLES,
+                  hint=f"no -p role:=... given and the namespace {ns!r} is not /local or "
+                  "/remote: run with -r __ns:=/local (or /remote) or -p role:=local")]
 
 
 def rate_row(default=1000.0):
@@ -79,6 +88,10 @@ def topic_device_rows():
               '(JointState)', read_only=True),
         Param('effort_command_topic', 'effort_command', 'device:=topic: joint efforts out '
               '(JointState)', read_only=True),
-        Param('device_timeout', 0.05, 'device:=topic: joint states older than this are '
-              'a lost device', 's', read_only=True, lo=0.001, hi=10.0),
+        Param('device_timeout', DEVICE_TIMEOUT, 'device:=topic: joint states older than this '
+              'are a lost device (zero torque, no pose sent)', 's', read_only=True, lo=0.001,
+              hi=10.0),
+        Param('device_recovery', DEVICE_RECOVERY, 'device:=topic: a lost device is back after '
+              'joint states for this long without a gap above device_timeout', 's',
+              read_only=True, lo=0.0, hi=10.0),
     ]
