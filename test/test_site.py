@@ -138,7 +138,7 @@ def stalled_coupling(stall_threshold):
     t += 2.0                                         # 2 s with no sample; the peer moved 96 mm
     moved = p0 + [0.0, 0.096, 0.0]
     coupling = []
-    for i in range(600):
+    for _i in range(600):
         t += DT
         _, res = sample(core, t, moved)
         coupling.append(res.tau_raw - g(core.q))

@@ -15,7 +15,7 @@ import textwrap
 
 import pytest
 
-from ros_helpers import ROOT, NodeProcess, controller
+from ros_helpers import ROOT, controller
 
 pytestmark = pytest.mark.skipif(
     os.geteuid() != 0 or shutil.which('ip') is None,

@@ -32,7 +32,6 @@ decoupled).
 """
 import ctypes
 
-import rclpy
 from rclpy.callback_groups import CallbackGroup
 from rclpy.serialization import deserialize_message
 
@@ -89,7 +88,6 @@ def take_latest(sub, handle=None, with_info=False):
             return n
         handle(taken[0])
         n += 1
-
 
 
 #: RMW_GID_STORAGE_SIZE of rmw 7 (Jazzy); checked against the graph's endpoint GIDs in tests
@@ -195,14 +193,3 @@ class GidTaker:
             self.rcutils.rcutils_uint8_array_fini(ctypes.byref(self.buffer))
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
-
-
-def servo_node(node):
-    """A second node, ``<name>_servo``, that no executor spins (the recorder's raw takes).
-
-    Superseded by ``servo_subscription`` for the servo loops; kept for the recorder until it
-    moves to it.
-    """
-    return rclpy.create_node(node.get_name() + '_servo', namespace=node.get_namespace(),
-                             context=node.context, use_global_arguments=False,
-                             start_parameter_services=False, enable_rosout=False)
