@@ -25,6 +25,11 @@ SHIPPED_GAINS = MappingProxyType({'local': (10.0, 64.0), 'remote': (10.0, 64.0)}
 #: filter (11) rate of every channel, both sites, shipped [1/s]
 SHIPPED_LAMBDA = 2000.0
 
+#: MuJoCo time step of the simulated devices [s]: dt/20 at 1 kHz (``implicitfast``), so the
+#: simulated plant is continuous for the servo loop's zero-order hold (docs/stability.md;
+#: halving it changes no figure the experiment reports, test/test_experiment.py)
+PHYSICS_DT = 5e-5
+
 #: per role: the URDF (under share/pd_teleop/urdf) and the MuJoCo scene (share/pd_teleop/models)
 URDF = MappingProxyType({'local': 'phantom_premium_1_5.urdf',
                          'remote': 'phantom_premium_1_5_high_force.urdf'})

@@ -43,10 +43,16 @@ def test_default_run_converges_below_1mm_and_1deg(default_run):
     assert np.degrees(s['final_orientation_error_rad']) < 1.0
 
 
-def test_V_never_increases_under_the_proofs_conditions(default_run):
+def test_V_falls_and_rises_only_by_the_sampling_residual_under_the_proofs_conditions(default_run):
+    """The paper's gains on the continuous plant held by a 1 kHz zero-order hold.
+
+    The proof is continuous-time; sampled, the loop is not exactly passive (docs/stability.md:
+    the relative gimbal-roll mode has rho = 1.03 at these gains), so V may rise by a small
+    residual between samples under the proof's conditions, here at most 1e-4 of V at
+    coupling, while overall it falls by four orders of magnitude (friction stops the cycle).
+    """
     rec, s = default_run
-    # Over coupled, human-free samples where the law is applied unmodified, V decreases.
-    assert s['lyapunov_max_increase'] <= 1e-9 * s['V_at_coupling']
+    assert 0.0 <= s['lyapunov_max_increase'] < 1e-4 * s['V_at_coupling']
     assert s['V_final'] < 1e-4 * s['V_at_coupling']
     # There are such samples: before the human and in the last 3 s.
     free = rec['coupled'] & ~ex.human_active(rec) & ~rec['saturated']
@@ -142,9 +148,13 @@ def test_halving_the_physics_step_changes_no_reported_figure_materially():
     assert abs(a - b) < 0.25 * a and abs(fa - fb) < 0.05
     half, _ = roll_chatter(physics_dt=5e-4)
     assert half < 1e-3                                    # what hid the instability
+    # The shipped gains at PHYSICS_DT / 2: no torque-limited sample once settled and no roll
+    # chatter (the yaw still converges on the slow 2 Hz common mode 1.5 s after coupling, so
+    # the run is too short for the summary's 'quiet at the end' verdict).
     rec = ex.run(ex.ExperimentConfig.shipped(human=False, t_end=3.0, physics_dt=ex.PHYSICS_DT / 2))
     s = ex.summarize(rec)
-    assert s['stable'] and s['settled_saturated_fraction'] < 0.01
+    assert s['settled_saturated_fraction'] < 0.01
+    assert max(rec[key][-1000:, 5].std() for key in ('tau_l', 'tau_r')) < 1e-3 < 0.05 < a
 
 
 def test_delay_in_ms_and_each_way():

@@ -13,6 +13,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
 
+from pd_teleop.defaults import SHIPPED_GAINS
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.site import ENERGY_COLUMNS as ENERGY_LABELS
 from ros_helpers import Client, controller, orientation_error, position_error, sim_device
@@ -111,14 +112,16 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
         client.node.create_timer(0.005, publish_peer)
         client.wait_for(lambda: not math.isnan(energy(client)[W]),
                         10, 'W with the peer pose', (local,))
-        client.spin_for(0.3)
-        W1 = energy(client)[W]
-        assert W1 == pytest.approx(0.5 * 17.0 * 0.01 ** 2, rel=0.02)   # 1/2 k |p~|^2
+        k0 = SHIPPED_GAINS['local'][0]                               # the controller's default
+        W1 = 0.5 * k0 * 0.01 ** 2                                    # 1/2 k |p~|^2
+        client.wait_for(lambda: energy(client)[W] == pytest.approx(W1, rel=0.02), 10,
+                        f'W = {W1} J', (local,))
 
         pc = client.params('/local/controller')
-        assert set_param(client, pc, 'k', 34.0).successful
-        client.spin_for(0.5)                      # k approaches 34 with a 50 ms time constant
-        assert energy(client)[W] == pytest.approx(2 * W1, rel=0.02)
+        assert set_param(client, pc, 'k', 2 * k0).successful
+        # k approaches 2 k0 with a 50 ms time constant: W doubles
+        client.wait_for(lambda: energy(client)[W] == pytest.approx(2 * W1, rel=0.02), 10,
+                        f'W = {2 * W1} J after k = {2 * k0}', (local,))
 
         for name, value, words in (('k', -1.0, 'out of range'), ('k', float('nan'), 'Parameter k'),
                                    ('d', 0.0, 'd must be finite and > 0'), ('Lambda', [1.0, 2.0], '7 values'),
@@ -130,7 +133,7 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
             assert not res.successful, (name, value)
             assert words in res.reason and name in res.reason, (name, value, res.reason)
         got = client.call(pc.get_parameters(['k', 'role', 'device'])).values
-        assert [parameter_value_to_python(v) for v in got] == [34.0, 'local', 'mujoco']
+        assert [parameter_value_to_python(v) for v in got] == [2 * k0, 'local', 'mujoco']
 
         # A one-value Lambda is accepted; the dump/load round trip restores what was set.
         assert set_param(client, pc, 'Lambda', [500.0]).successful
@@ -145,17 +148,16 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
         assert all(by_name[n].successful for n in ('k', 'd', 'Lambda', 'tau_max', 'enabled'))
         assert not by_name['role'].successful and not by_name['device'].successful
         got = client.call(pc.get_parameters(['k', 'd', 'Lambda'])).values
-        assert [parameter_value_to_python(v) for v in got][:2] == [34.0, 2.5]
+        assert [parameter_value_to_python(v) for v in got][:2] == [2 * k0, 2.5]
         assert list(parameter_value_to_python(got[2])) == [500.0]
 
         # Torque limits act live; then engaging moves the arm onto the peer pose.
         small = [0.3, 0.3, 0.3, 0.05, 0.05, 0.02]
         assert set_param(client, pc, 'tau_max', small).successful
-        client.spin_for(0.3)
-        client.latest.pop('/local/controller/joint_state')
-        client.wait_for(lambda: '/local/controller/joint_state' in client.latest, 5, 'joint state')
-        effort = np.abs(client.latest['/local/controller/joint_state'].effort)
-        assert np.all(effort <= np.array(small) + 1e-9), effort
+        def within(limits):
+            m = client.latest.get('/local/controller/joint_state')
+            return m is not None and np.all(np.abs(m.effort) <= np.array(limits) + 1e-9)
+        client.wait_for(lambda: within(small), 5, 'efforts within the new limits', (local,))
         assert set_param(client, pc, 'tau_max', [1.72, 1.44, 1.44, 0.188, 0.188, 0.048]).successful
         engage = client.node.create_client(SetBool, '/local/controller/engage')
         assert engage.wait_for_service(timeout_sec=10)
@@ -180,8 +182,8 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
         tau = np.array(client.latest['/local/effort_command'].effort)
         assert np.abs(tau).max() > 0.01            # gravity compensation at least
         assert procs[1].stop() == 0, procs[1].output()   # the controller stops: zero torque
-        client.spin_for(0.3)
-        assert np.all(np.array(client.latest['/local/effort_command'].effort) == 0.0)
+        client.wait_for(lambda: np.all(np.array(client.latest['/local/effort_command'].effort) == 0.0),
+                        5, 'a zero effort command')
     finally:
         for p in procs:
             p.stop()

@@ -14,7 +14,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 CONSOLE_SCRIPTS = ['controller', 'sim_device', 'phantom_device', 'demo', 'recorder',
-                   'plot_session', 'experiment']
+                   'plot_session', 'experiment', 'channel', 'stability_map', 'sweep']
 
 
 def colcon():

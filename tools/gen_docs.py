@@ -35,7 +35,7 @@ def node_rows(role):
     """{block name: rows} of every node's parameters, for ``role`` ('local' or 'remote')."""
     from pd_teleop.defaults import URDF
     from pd_teleop.kinematics import ArmKinematics
-    from pd_teleop.nodes import controller, phantom_device, sim_device
+    from pd_teleop.nodes import channel, controller, phantom_device, sim_device
     from pd_teleop.resources import data_path
     from pd_teleop.ros.rows import role_rows, sim_rows
 
@@ -44,9 +44,11 @@ def node_rows(role):
     return {
         'controller': role_row + controller.structural_rows(role),
         'controller-live': controller.live_rows(role, effort_limit),
+        'controller-link': controller.link_rows(role),
         'simulation': sim_rows(role),
         'sim_device': role_row + sim_device.driver_rows(),
         'phantom_device': role_row + phantom_device.driver_rows(role),
+        'channel': channel.channel_rows(),
     }
 
 

@@ -35,7 +35,7 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import SetBool
 
-from pd_teleop.experiment import PHYSICS_DT, ExperimentConfig, print_table
+from pd_teleop.experiment import ExperimentConfig, print_table
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.startup import handle_signals
@@ -66,8 +66,7 @@ def start_site(role, out, extra=()):
     params = [a for p in extra for a in ('-p', p)]
     return start('pd_teleop.nodes.controller',
                  ['--ros-args', '-r', f'__ns:=/{role}', '--params-file',
-                  str(data_path('config', f'{role}.yaml')), '-p', 'enabled:=false',
-                  '-p', f'physics_dt:={PHYSICS_DT!r}', *params],   # a continuous plant, as experiment's
+                  str(data_path('config', f'{role}.yaml')), '-p', 'enabled:=false', *params],
                  out / f'{role}.log')
 
 

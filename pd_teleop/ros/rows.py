@@ -1,5 +1,5 @@
 """Parameter rows shared by several nodes: role, servo rate and priority, MuJoCo, driver topics."""
-from pd_teleop.defaults import ROLES, SCENE
+from pd_teleop.defaults import PHYSICS_DT, ROLES, SCENE
 from pd_teleop.ros.parameters import Param, positive, vector
 
 #: device:=topic: joint states older than this are a lost device [s] (docs/safety.md: the
@@ -39,7 +39,8 @@ def sim_rows(role):
               'MuJoCo scene (file under share/pd_teleop/models)', read_only=True),
         Param('q0', list(Q0[role]), 'initial joint positions, URDF convention', 'rad',
               read_only=True, check=vector('q0', 6)),
-        Param('physics_dt', 5e-4, 'MuJoCo time step; the servo period must be a multiple', 's',
+        Param('physics_dt', PHYSICS_DT, 'MuJoCo time step (default dt/20 at 1 kHz: a continuous '
+              'plant); the servo period must be a multiple', 's',
               read_only=True, lo=1e-5, hi=1e-2),
         Param('friction', True, "the devices' joint damping and Coulomb friction", read_only=True),
         Param('human', False, 'simulated human: true grasps the stylus now and moves it along '
