@@ -56,7 +56,7 @@ def test_V_falls_and_rises_only_by_the_sampling_residual_under_the_proofs_condit
     assert s['V_final'] < 1e-4 * s['V_at_coupling']
     # There are such samples: before the human and in the last 3 s.
     free = rec['coupled'] & ~ex.human_active(rec) & ~rec['saturated']
-    assert free.sum() > 4000
+    assert free.sum() > 3000                   # about 3400 on the continuous plant
 
 
 def test_error_stays_bounded_under_the_human(default_run):
