@@ -83,32 +83,19 @@ class LatencyStats:
                 'max_s': self.max_ns * 1e-9 if self.n else float('nan')}
 
 
-class PeriodStats:
-    """Histogram and recent window of loop periods [ns]."""
+class PeriodStats(LatencyStats):
+    """Histogram (``LatencyStats``'s) and recent window of loop periods [ns]."""
 
     def __init__(self, period_ns, window=1000):
+        super().__init__()
         self.period_ns = int(period_ns)
-        self.hist = np.zeros(N_BINS + 1, dtype=np.int64)
         self.window = np.zeros(int(window), dtype=np.int64)
-        self.n = 0            #: periods recorded
-        self.max_ns = 0
         self.overruns = 0     #: ticks that started more than one period late
         self.missed = 0       #: deadlines skipped because of overruns
 
     def add(self, period_ns):
-        self.hist[min(period_ns // BIN_NS, N_BINS)] += 1
         self.window[self.n % self.window.size] = period_ns
-        self.n += 1
-        if period_ns > self.max_ns:
-            self.max_ns = period_ns
-
-    def percentile(self, q):
-        """q-th percentile (0..100) of all periods [s], to the bin width (upper bin edge)."""
-        if self.n == 0:
-            return float('nan')
-        cum = np.cumsum(self.hist)
-        i = int(np.searchsorted(cum, np.ceil(q / 100.0 * self.n)))
-        return min((i + 1) * BIN_NS, self.max_ns) * 1e-9 if i < N_BINS else self.max_ns * 1e-9
+        super().add(period_ns)
 
     def recent(self):
         """Periods of the last window [s] (fewer at start-up)."""

@@ -19,20 +19,16 @@ from rclpy.parameter_client import AsyncParameterClient
 ROOT = Path(__file__).resolve().parents[1]
 
 
-class NodeProcess:
-    """A pd_teleop node in its own Python process; output kept for failure messages."""
+class LoggedProcess:
+    """A subprocess on ROS domain ``domain`` with this checkout on its path; its output goes
+    to the file ``log`` and is kept for failure messages."""
 
-    def __init__(self, module, domain, log_dir, name, ros_args=(), args=(), preexec_fn=None,
-                 prefix=(), env=None):
-        """prefix: a command the interpreter runs under (e.g. ``ip netns exec ns``); env: extra
-        environment variables."""
+    def __init__(self, args, domain, log, preexec_fn=None, env=None):
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1', **(env or {}))
         env['PYTHONPATH'] = os.pathsep.join(filter(None, [str(ROOT), env.get('PYTHONPATH')]))
-        self.log = Path(log_dir) / f'{name}.log'
+        self.log = Path(log)
         self._f = open(self.log, 'w')
-        self.proc = subprocess.Popen([*prefix, sys.executable, '-m', module, *args, '--ros-args',
-                                      *ros_args],
-                                     stdout=self._f, stderr=subprocess.STDOUT, env=env,
+        self.proc = subprocess.Popen(list(args), stdout=self._f, stderr=subprocess.STDOUT, env=env,
                                      preexec_fn=preexec_fn)
 
     def output(self):
@@ -50,6 +46,17 @@ class NodeProcess:
                 self.proc.wait()
         self._f.close()
         return self.proc.returncode
+
+
+class NodeProcess(LoggedProcess):
+    """A pd_teleop node in its own Python process; output kept for failure messages."""
+
+    def __init__(self, module, domain, log_dir, name, ros_args=(), args=(), preexec_fn=None,
+                 prefix=(), env=None):
+        """prefix: a command the interpreter runs under (e.g. ``ip netns exec ns``); env: extra
+        environment variables."""
+        super().__init__([*prefix, sys.executable, '-m', module, *args, '--ros-args', *ros_args],
+                         domain, Path(log_dir) / f'{name}.log', preexec_fn=preexec_fn, env=env)
 
 
 def controller(domain, log_dir, role, *params, name=None, **kw):

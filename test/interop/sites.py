@@ -4,40 +4,17 @@ a gain change on a stand-in, seen on ``/parameter_events``.
 Each is a subprocess ended by its own pid (``stop``); a hog also ends by itself after its
 time bound.
 """
-import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
+
+from ros_helpers import LoggedProcess
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 HOG = 'import time\nend = time.monotonic() + {t}\nwhile time.monotonic() < end:\n    pass\n'
 
 
-class Proc:
-    def __init__(self, args, domain, log):
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
-        env['PYTHONPATH'] = os.pathsep.join(filter(None, [str(ROOT), env.get('PYTHONPATH')]))
-        self.log = Path(log)
-        self._f = open(self.log, 'w')
-        self.proc = subprocess.Popen(args, stdout=self._f, stderr=subprocess.STDOUT, env=env)
-
-    def output(self):
-        if not self._f.closed:
-            self._f.flush()
-        return self.log.read_text()
-
-    def stop(self, sig=signal.SIGINT, timeout=10):
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._f.close()
-        return self.proc.returncode
+Proc = LoggedProcess      #: a stand-in or hog process logging to a file
 
 
 def site(domain, log_dir, role, *args):
