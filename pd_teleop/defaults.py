@@ -30,6 +30,11 @@ SHIPPED_LAMBDA = 2000.0
 #: halving it changes no figure the experiment reports, test/test_experiment.py)
 PHYSICS_DT = 5e-5
 
+#: per role: the initial joint angles [rad] (URDF convention) of the simulated arms, and the
+#: configuration the stability analysis linearises about
+Q0 = MappingProxyType({'local': (0.25, 0.15, 0.10, 0.30, -0.20, 0.10),
+                       'remote': (-0.20, 0.35, -0.15, -0.25, 0.25, -0.20)})
+
 #: per role: the URDF (under share/pd_teleop/urdf) and the MuJoCo scene (share/pd_teleop/models)
 URDF = MappingProxyType({'local': 'phantom_premium_1_5.urdf',
                          'remote': 'phantom_premium_1_5_high_force.urdf'})

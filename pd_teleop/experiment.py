@@ -31,12 +31,11 @@ import numpy as np
 
 from . import quaternion as quat
 from .control import lyapunov_V
-from .defaults import (PAPER_GAINS, PAPER_LAMBDA, PHYSICS_DT, ROLES, SCENE, SHIPPED_GAINS,  # noqa: F401
+from .defaults import (PAPER_GAINS, PAPER_LAMBDA, PHYSICS_DT, Q0, ROLES, SCENE, SHIPPED_GAINS,  # noqa: F401
                        SHIPPED_LAMBDA, URDF)
 from .kinematics import ArmKinematics
 from .resources import data_path
 from .site import SiteCore
-from pd_teleop_sim.models import Q0
 
 #: samples after the coupling's start outside which the torque-limited fraction is counted [s]
 SETTLE = 0.5

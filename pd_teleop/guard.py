@@ -136,7 +136,7 @@ class SiteModel:
 
     role 'local'/'remote'; urdf: file name; urdf_sha256: hex digest of its bytes; k [N/m,
     N m], d [N s/m, N m s] of (12); Lambda: 7 filter rates [1/s]; rate_hz: servo rate [Hz];
-    mode: 'pd' or 'tdpa'.
+    mode: 'pd' or 'pspm'.
     """
 
     role: str
@@ -214,7 +214,7 @@ def _plant(model):
     key = (model.urdf, model.urdf_sha256)
     if key not in _PLANTS:
         from .resources import data_path
-        from pd_teleop_sim.models import Q0
+        from pd_teleop.defaults import Q0
         path = model.urdf if model.urdf.startswith('/') else data_path('urdf', model.urdf)
         if urdf_digest(path) != model.urdf_sha256:
             raise ValueError(f'the {model.role} site runs a {model.urdf} that differs from '

@@ -37,7 +37,7 @@ import time
 import rclpy
 from geometry_msgs.msg import PoseStamped
 
-from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, SCENE, URDF, peer_of
+from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, Q0, SCENE, URDF, peer_of
 from pd_teleop.devices.mujoco_sim import MujocoDevice
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.resources import data_path
@@ -46,7 +46,6 @@ from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.servo import LatencyStats, PeriodStats, ServoLoop
 from pd_teleop.site import SiteCore
-from pd_teleop_sim.models import Q0
 
 
 class ServoProcess:

@@ -301,6 +301,8 @@ class SiteCore:
         if self.device_error is not None:
             self.log('info', f'device reading again (was: {self.device_error})')
             self.device_error = None
+            self._restart()                        # its state is as stale as after a stall
+            gap = None
         self.q = q
         self.samples += 1
         try:
@@ -360,12 +362,16 @@ class SiteCore:
         self._approach_gains()
         try:
             if couple:
-                p_set, xi_set = self._set_position(peer)     # the peer pose, or
-                res = self.ctrl.act(p_set, xi_set, engage_scale(self._phase))  # modulated
+                # the coupling's scale this sample: the spring and the damping the law applies
+                # are scale k and scale d, and the tank accounts for exactly those
+                scale = engage_scale(self._phase)
+                p_set, xi_set = self._set_position(peer, scale)   # the peer pose, or modulated
+                res = self.ctrl.act(p_set, xi_set, scale)
                 self._phase = min(1.0, self._phase + self._rate)
                 self._engaging = False
                 if self.tank is not None:
-                    self.tank.dissipated(self.ctrl.d, self.ctrl.filter.Lambda, res.y_dot, self.dt)
+                    self.tank.dissipated(scale * self.ctrl.d, self.ctrl.filter.Lambda, res.y_dot,
+                                         self.dt)
             else:
                 res = self.ctrl.act()
         except (ValueError, FloatingPointError) as exc:
@@ -401,6 +407,10 @@ class SiteCore:
             self._decoupled(f'own servo loop stalled {gap:.3f} s (stall_threshold '
                             f'{self.stall_threshold:g} s)')
         self.coupled = False
+        self._restart()
+
+    def _restart(self):
+        """Forget what a gap in the samples made stale: the filter, the last input, the peer."""
         self.ctrl.filter.reset()
         self._u_prev = None
         self.peer = None
@@ -422,13 +432,15 @@ class SiteCore:
         return (self.ctrl.k, self.ctrl.d) != self._gain_target
 
     # --- delay-robust mode and link ---------------------------------------------------
-    def _set_position(self, peer):
-        """The pose the law couples to: the peer's ('pd'), or the modulated one ('pspm')."""
+    def _set_position(self, peer, scale=1.0):
+        """The pose the law couples to: the peer's ('pd'), or the modulated one ('pspm'), its
+        spring energy at the stiffness the law applies (scale k)."""
         if self.tank is None:
             return peer.p, peer.xi
         if self._engaging:                         # first sample of a coupling
             self.tank.engage()
-        return self.tank.set_position(self.ctrl.k, self._pose[0], self._pose[1], peer.p, peer.xi)
+        return self.tank.set_position(scale * self.ctrl.k, self._pose[0], self._pose[1], peer.p,
+                                      peer.xi)
 
     def link_packet(self, t):
         """The ``LinkPacket`` to send with this sample's pose (own time t [s]); any number of

@@ -239,7 +239,7 @@ def package_plants(q_l=None, q_r=None, damping_l=None, damping_r=None):
     """
     from .resources import data_path
     if q_l is None or q_r is None:
-        from pd_teleop_sim.models import Q0
+        from pd_teleop.defaults import Q0
         q_l = Q0['local'] if q_l is None else q_l
         q_r = q_l if q_r is None else q_r
     return (ArmPlant.from_urdf(data_path('urdf', URDF['local']), q_l, damping=damping_l),

@@ -23,15 +23,12 @@ the wrist point with the stylus orientation (a URDF link and an MJCF site).
 """
 from pathlib import Path
 
-from pd_teleop.defaults import EE_FRAME, SCENE, URDF  # noqa: F401 - the names' one home
+from pd_teleop.defaults import EE_FRAME, Q0, SCENE, URDF  # noqa: F401 - the names' one home
 from pd_teleop.resources import data_path
 
 LOCAL_URDF, REMOTE_URDF = URDF['local'], URDF['remote']
 LOCAL_SCENE, REMOTE_SCENE = SCENE['local'], SCENE['remote']
 
-#: per role: the simulation's initial joint angles [rad] (URDF convention)
-Q0 = {'local': (0.25, 0.15, 0.10, 0.30, -0.20, 0.10),
-      'remote': (-0.20, 0.35, -0.15, -0.25, 0.25, -0.20)}
 
 
 def model_path(name: str) -> Path:

@@ -189,10 +189,11 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
         assert node.get_parameter('k').value == k                     # nothing changed
         assert node.set_parameters([Parameter('guard_enabled', value=False)])[0].successful
         assert node.set_parameters([Parameter('k', value=100.0)])[0].successful
-        deadline = time.monotonic() + 60                 # the worker takes the new model
-        while node.guard.own.k != 100.0 and time.monotonic() < deadline:
+        assert node.guard.own.k == 100.0                 # the own model, updated at once
+        deadline = time.monotonic() + 60                 # the worker predicts it again
+        while node.guard.margin.stable is not False and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert node.guard.own.k == 100.0 and node.guard.margin.stable is False
+        assert node.guard.margin.stable is False, node.guard.margin
     finally:
         node.close()
         node.destroy_node()

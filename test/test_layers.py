@@ -48,10 +48,18 @@ def test_nodes_holds_only_nodes():
 
 
 def test_the_hardware_path_does_not_import_the_simulation():
-    """The controller and phantom_device with device:=phantom need neither MuJoCo nor pd_teleop_sim."""
+    """The controller and phantom_device with device:=phantom need neither MuJoCo nor
+    pd_teleop_sim, also once the guard has built the linear plants of both sites' models."""
     code = ('import sys\n'
             'import pd_teleop.nodes.controller, pd_teleop.nodes.phantom_device\n'
             'import pd_teleop.devices.openhaptics, pd_teleop.devices.from_parameters, pd_teleop.site\n'
+            'from pd_teleop import guard\n'
+            'from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA, URDF\n'
+            'from pd_teleop.resources import data_path\n'
+            'for role in ("local", "remote"):\n'
+            '    k, d = SHIPPED_GAINS[role]\n'
+            '    guard._plant(guard.SiteModel(role, URDF[role], guard.urdf_digest(data_path("urdf", '
+            'URDF[role])), k, d, [SHIPPED_LAMBDA] * 7, 1000.0, "pd"))\n'
             "print(sorted(m for m in sys.modules if m.split('.')[0] in "
             "('pd_teleop_sim', 'mujoco', 'matplotlib')))\n")
     out = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True, text=True,

@@ -119,7 +119,7 @@ def test_shift_moves_the_following_ticks():
             loop.shift(500_000)                 # half a period later from now on
     loop = ServoLoop(0.002, tick)
     loop.start()
-    time.sleep(0.2)
+    wait_until(lambda: len(ticks) >= 60, 10.0, '60 ticks')
     loop.stop()
     t = np.array(ticks[:60], dtype=np.int64) - ticks[0]
     before = np.median((t[5:20] % 2_000_000))

@@ -6,7 +6,7 @@ scheduler's 1 kHz callback, one device frame per tick:
     hdBeginFrame -> joint + gimbal angles -> q (URDF convention) -> tick(n, t)
     -> torques (device convention, clamped, mN m) -> hdSetDoublev -> hdEndFrame -> hdGetError
 
-Units and conventions (``pd_teleop.phantom``, ``docs/models.md``): the HD API gives angles
+Units and conventions (``pd_teleop.phantom_model``, ``docs/models.md``): the HD API gives angles
 in rad with joint 3 the ABSOLUTE parallelogram angle (``device_to_urdf`` makes it the
 relative elbow), takes torques in mN m on the device's joints (``urdf_to_device_torque``,
 then x 1000), and gives ``HD_CURRENT_TRANSFORM`` as 16 doubles, column-major, translation

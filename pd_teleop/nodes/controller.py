@@ -145,9 +145,16 @@ def structural_rows(role):
     ] + topic_device_rows() + phantom_rows()
 
 
-def live_rows(role, effort_limit):
-    """Changeable at run time (ros2 param set); applied at the next servo sample."""
+def live_rows(role, effort_limit, period=None):
+    """Changeable at run time (ros2 param set); applied at the next servo sample.
+
+    period: the servo period [s], below which ``stall_threshold`` is refused (None: not known).
+    """
     k, d = SHIPPED_GAINS[role]
+
+    def above_period(value):
+        if period is not None and not value > period:
+            raise ValueError(f'stall_threshold must be > the servo period {period:g} s, got {value:g}')
     return [
         Param('k', k, 'stiffness gain k_i of (12), > 0', 'N/m, N m', lo=0.0, hi=1e4,
               check=lambda v: check_gain('k', v)),
@@ -165,7 +172,8 @@ def live_rows(role, effort_limit):
         Param('peer_timeout', 0.25, 'a peer pose older than this decouples the arms', 's',
               lo=0.001, hi=10.0),
         Param('stall_threshold', STALL_THRESHOLD, 'a servo period longer than this decouples; '
-              'the coupling comes back through the engage ramp', 's', lo=0.002, hi=10.0),
+              'the coupling comes back through the engage ramp; more than the servo period', 's',
+              lo=0.002, hi=10.0, check=above_period),
         Param('diagnostics_rate_hz', 100.0, 'rate of ~/pose_error, ~/velocity_estimate, '
               '~/joint_state, ~/energy', 'Hz', lo=1.0, hi=10000.0),
     ]
@@ -186,15 +194,12 @@ class Controller(Node):
             kin = ArmKinematics(urdf)
         except (FileNotFoundError, ValueError) as exc:
             raise StartupError(f'urdf: {exc}') from exc
-        v = self.table.declare(live_rows(role, kin.effort_limit))
+        v = self.table.declare(live_rows(role, kin.effort_limit, 1.0 / s['rate_hz']))
         g = self.table.declare(link_rows(role))            # mode, link, guard
         self.role, self.dt, self.frame_id = role, 1.0 / s['rate_hz'], s['frame_id']
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         self.peer_latency = LatencyStats()    # peer pose stamp -> taken for this sample [ns]
         self._peer_age, self.phase_lock = None, None
-        if v['stall_threshold'] <= self.dt:
-            raise StartupError(f"stall_threshold must be > the servo period {self.dt:g} s, got "
-                               f"{v['stall_threshold']:g}")
         try:
             peer_urdf = s['peer_urdf'] if s['peer_urdf'].startswith('/') else data_path(
                 'urdf', s['peer_urdf'])
@@ -285,9 +290,6 @@ class Controller(Node):
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         sender = None if info is None else info['publisher_gid']
         now_ns, t = time.time_ns(), time.monotonic()
-        self._peer_age = now_ns - stamp              # same clock as get_clock() (no sim time)
-        if self.core.coupled:                        # used by the law: its age
-            self.peer_latency.add(self._peer_age)
         if info is not None and info['received_timestamp'] > 0:
             # the age since this computer's DDS received it (both on the local wall clock):
             # a pose that waited through our own stall is as old as it is, not fresh
@@ -295,7 +297,11 @@ class Controller(Node):
         cause = self.core.offer_peer((pos.x, pos.y, pos.z), (ori.w, ori.x, ori.y, ori.z), stamp,
                                      t, frame_id=msg.header.frame_id, now_ns=now_ns,
                                      sender=sender)
-        if cause is not None:
+        if cause is None:                            # accepted: its age steers the phase lock
+            self._peer_age = now_ns - stamp          # same clock as get_clock() (no sim time)
+            if self.core.coupled:                    # used by the law: its age
+                self.peer_latency.add(self._peer_age)
+        else:
             detail = self.core.last_refusal[1]
             if cause == 'publisher':
                 detail = f'from {self._publisher_name(sender)}, pinned ' \
@@ -352,7 +358,7 @@ class Controller(Node):
         if 'peer_timeout' in ch:
             put(lambda: core.set_peer_timeout(ch['peer_timeout']))
         if 'stall_threshold' in ch:
-            put(lambda: core.set_stall_threshold(max(ch['stall_threshold'], 2 * self.dt)))
+            put(lambda: core.set_stall_threshold(ch['stall_threshold']))
         if 'diagnostics_rate_hz' in ch:
             self._decimation = self._decimation_for(ch['diagnostics_rate_hz'])
         if self.surroundings is not None:
@@ -533,8 +539,10 @@ class Controller(Node):
         model = SiteModel(self.role, s['urdf'], urdf_digest(urdf), v['k'], v['d'], v['Lambda'],
                           s['rate_hz'], g['mode'])
         self.guard = Guard(model, self.dt, enabled=g['guard_enabled'])
-        # the analysis runs in a worker of low priority: seconds for a long delay on a busy
-        # machine, never in the executor (services) nor competing with the servo thread
+        # the analysis runs in a worker of low priority (seconds for a long delay on a busy
+        # machine), never competing with the servo thread; the on-set check of a k, d or
+        # Lambda change (``_guard_check``) predicts the candidate in the executor itself,
+        # from the memo of the worker's evaluations where it can
         self._guard_pool = ThreadPoolExecutor(1, thread_name_prefix=f'{self.role}-guard',
                                               initializer=_lower_priority)
         self.rejected_models = 0
@@ -597,9 +605,12 @@ class Controller(Node):
             self.guard.enabled = bool(ch['guard_enabled'])
         settings = {name: ch[name] for name in ('k', 'd', 'Lambda') if name in ch}
         if settings:
-            own = self.guard.own.with_settings(**settings)
+            # the own model is updated here, in the executor, at once (a reference replaced
+            # whole): the next change and its check build on it even while the worker is
+            # still busy with an earlier evaluation; the worker only re-evaluates
+            own = self.guard.own = self.guard.own.with_settings(**settings)
             self.pub_model.publish(String(data=own.to_json()))
-            self._guard_submit(self.guard.set_own, own)
+            self._guard_submit(self.guard.evaluate)
 
     def _warn_unstable(self, margin):
         if margin.stable is False:

@@ -33,7 +33,7 @@ def priority_row():
 
 def sim_rows(role):
     """Parameters of the MuJoCo back-end (controller with device:=mujoco, and sim_device)."""
-    from pd_teleop_sim.models import Q0
+    from pd_teleop.defaults import Q0
     return [
         Param('model', SCENE[role],
               'MuJoCo scene (file under share/pd_teleop/models)', read_only=True),
