@@ -37,7 +37,7 @@ import time
 import rclpy
 from geometry_msgs.msg import PoseStamped
 
-from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, Q0, SCENE, URDF, peer_of
+from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, Q0, ROLES, SCENE, URDF, peer_of
 from pd_teleop.devices.mujoco_sim import MujocoDevice
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.resources import data_path
@@ -112,7 +112,7 @@ class ServoProcess:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog='servo_process', description=__doc__.splitlines()[0])
-    ap.add_argument('--role', required=True, choices=('local', 'remote'))
+    ap.add_argument('--role', required=True, choices=ROLES)
     ap.add_argument('--seconds', type=float, default=float('inf'), help='run time after the warm-up')
     ap.add_argument('--warmup', type=float, default=2.0,
                     help='seconds before the statistics start (and, with --wait-coupled, '

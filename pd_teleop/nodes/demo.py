@@ -38,9 +38,10 @@ from std_srvs.srv import SetBool
 from pd_teleop.experiment import ExperimentConfig, print_table
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
+from pd_teleop.defaults import ROLES
 from pd_teleop.ros.startup import handle_signals
 
-SITES = ('local', 'remote')
+SITES = ROLES
 
 
 def _die_with_parent():

@@ -61,12 +61,14 @@ from pd_teleop.ros.parameters import plain
 from pd_teleop.recording.mcap_session import INFINITE, ReorderBuffer, SessionWriter
 from pd_teleop.resources import data_path
 from pd_teleop.ros.servo_io import servo_subscription
+from pd_teleop.defaults import ROLES
 from pd_teleop.ros.startup import StartupError, spin, watch_failure
 
-SITES = ('local', 'remote')
+SITES = ROLES
 SITE_TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in (
     'pose', 'controller/pose_error', 'controller/velocity_estimate', 'controller/joint_state',
-    'controller/energy', 'joint_states', 'effort_command', 'human_wrench')) + (
+    'controller/energy', 'controller/model', 'link', 'joint_states', 'effort_command',
+    'human_wrench')) + (
     '/diagnostics', '/parameter_events')
 RECORDED_NODES = tuple(f'/{s}/{n}' for s in SITES for n in ('controller', 'sim_device'))
 DEPTH = 1000          #: transport history per topic: 1 s of a 1 kHz topic

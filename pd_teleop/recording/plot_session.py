@@ -33,9 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from pd_teleop.experiment import print_table, summarize
+from pd_teleop.defaults import ROLES
 from pd_teleop.recording.session_arrays import experiment_record
 
-SITES = ('local', 'remote')
+SITES = ROLES
 #: what plot_session reads (anything else in the recording is skipped, not decoded)
 TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in ('pose', 'controller/energy')) + (
     '/diagnostics', '/parameter_events')
