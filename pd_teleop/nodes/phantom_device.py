@@ -18,7 +18,6 @@ import time
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from pd_teleop.ros.conversions import joint_values
 from pd_teleop.devices import DeviceError
 from pd_teleop.devices.hd_api import HDLibraryError
 from pd_teleop.kinematics import ArmKinematics
@@ -29,7 +28,7 @@ from pd_teleop.defaults import URDF
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import driver_topic_rows, phantom_rows, role_rows
-from pd_teleop.ros.pinning import SenderPin
+from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, refuse_unknown, spin, watch_failure
 
@@ -65,7 +64,7 @@ class PhantomDriver(Node):
                                       self._on_command, QOS_LATEST)
         self.pin = SenderPin(self, self.sub.topic_name)
         self.rejected = 0
-        self.create_timer(0.5, self._follow_graph)
+        follow_graph_timer(self, self.pin)
         self._msg = JointState(name=list(JOINT_NAMES))
         watch_failure(self)
         self.loop = self.device.servo_loop(1e-3, self._tick, on_error=self._on_error)
@@ -73,21 +72,9 @@ class PhantomDriver(Node):
         self.get_logger().info(f"PHANTOM {v['device_name'] or '(default)'} at 1 kHz (HD scheduler) "
                                f"on {self.pub.topic_name}")
 
-    def _follow_graph(self):
-        change = self.pin.follow_graph()
-        if change is not None:
-            self.get_logger().info(change)
-
     def _on_command(self, msg, info=None):
-        gid = None if info is None else info['publisher_gid']
-        if not self.pin.accept(gid):
-            self.rejected += 1
-            self.get_logger().warn(f'effort command dropped: from {self.pin.name(gid)}, not the '
-                                   f'pinned {self.pin.name(self.pin.pinned)}',
-                                   throttle_duration_sec=1.0)
-            return
         try:
-            tau = joint_values(msg, 'effort', JOINT_NAMES)
+            tau = pinned_efforts(self.pin, msg, info, JOINT_NAMES)
         except ValueError as exc:
             self.rejected += 1
             self.get_logger().warn(f'effort command dropped: {exc}', throttle_duration_sec=1.0)

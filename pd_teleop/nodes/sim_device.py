@@ -23,13 +23,12 @@ import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from pd_teleop.ros.conversions import joint_values
 from pd_teleop.ros.parameters import ParameterTable
 from pd_teleop.phantom_model import JOINT_NAMES
 from pd_teleop.servo import ServoLoop, drain
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import driver_topic_rows, priority_row, rate_row, role_rows, sim_rows
-from pd_teleop.ros.pinning import SenderPin
+from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, refuse_unknown, spin, watch_failure
 from pd_teleop.devices.from_parameters import SimulatedSurroundings
@@ -66,7 +65,7 @@ class SimDevice(Node):
         self.sub = servo_subscription(self, JointState, v['effort_command_topic'],
                                       self._on_command, QOS_LATEST)
         self.pin = SenderPin(self, self.sub.topic_name)
-        self.create_timer(0.5, self._follow_graph)
+        follow_graph_timer(self, self.pin)
         self._msg = JointState(name=list(JOINT_NAMES))
         watch_failure(self)
         refuse_unknown(self)
@@ -81,18 +80,9 @@ class SimDevice(Node):
         self.command_timeout = ch.get('command_timeout', self.command_timeout)
         self._pending.put(self.surroundings.apply(ch))
 
-    def _follow_graph(self):
-        change = self.pin.follow_graph()
-        if change is not None:
-            self.get_logger().info(change)
-
     def _on_command(self, msg, info=None):
-        gid = None if info is None else info['publisher_gid']
-        if not self.pin.accept(gid):
-            return self._reject(f'from {self.pin.name(gid)}, not the pinned '
-                                f'{self.pin.name(self.pin.pinned)}')
         try:
-            tau = joint_values(msg, 'effort', JOINT_NAMES)
+            tau = pinned_efforts(self.pin, msg, info, JOINT_NAMES)
         except ValueError as exc:
             return self._reject(str(exc))
         self._command = (np.clip(tau, -self.device.torque_limit, self.device.torque_limit),

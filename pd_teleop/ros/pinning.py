@@ -81,3 +81,25 @@ class SenderPin:
         """The GID of the only publisher of the topic now, None if there is none or several."""
         graph = self.look()
         return next(iter(graph)) if len(graph) == 1 else None
+
+
+def pinned_efforts(pin, msg, info, names):
+    """A driver's effort command (n,) [N m] in the order ``names``, from ``pin``'s sender only.
+
+    ValueError with the reason when another publisher sent it or the message is malformed
+    (``conversions.joint_values``).
+    """
+    from pd_teleop.ros.conversions import joint_values
+    gid = None if info is None else info['publisher_gid']
+    if not pin.accept(gid):
+        raise ValueError(f'from {pin.name(gid)}, not the pinned {pin.name(pin.pinned)}')
+    return joint_values(msg, 'effort', names)
+
+
+def follow_graph_timer(node, pin, period=0.5):
+    """A timer of ``node`` applying the driver rule (``SenderPin.follow_graph``), logged."""
+    def follow():
+        change = pin.follow_graph()
+        if change is not None:
+            node.get_logger().info(change)
+    return node.create_timer(period, follow)
