@@ -74,32 +74,32 @@ def documented(text, name):
     return f'| `{name}`' in text
 
 
-@pytest.mark.parametrize('device', ['mujoco', 'topic'])
-def test_every_controller_topic_and_service_is_in_its_table(context, device):
-    from pd_teleop.nodes.controller import Controller
-    node = Controller(namespace='/local', context=context, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('device', value=device)])
+def undocumented(node, name):
+    """(topics, services) of a live ``node`` (closed after), and those of them that its
+    section ``name`` of docs/nodes.md does not name."""
     try:
         topics, services = endpoints(node)
     finally:
         node.close()
         node.destroy_node()
-    text = section(NODES_MD.read_text(), 'controller')
+    text = section(NODES_MD.read_text(), name)
+    return topics, services, [n for n in sorted(topics | services) if not documented(text, n)]
+
+
+@pytest.mark.parametrize('device', ['mujoco', 'topic'])
+def test_every_controller_topic_and_service_is_in_its_table(context, device):
+    from pd_teleop.nodes.controller import Controller
+    node = Controller(namespace='/local', context=context, parameter_overrides=[
+        Parameter('servo_priority', value=0), Parameter('device', value=device)])
+    topics, services, missing = undocumented(node, 'controller')
     assert {'pose', '/remote/pose', '~/energy', '~/engage'} <= topics | services
-    for name in sorted(topics | services):
-        assert documented(text, name), f'controller ({device}): {name} is not in docs/nodes.md'
+    assert missing == [], f'controller ({device}): {missing} not in docs/nodes.md'
 
 
 def test_every_sim_device_topic_is_in_its_table(context):
     from pd_teleop.nodes.sim_device import SimDevice
     node = SimDevice(namespace='/local', context=context,
                      parameter_overrides=[Parameter('servo_priority', value=0)])
-    try:
-        topics, services = endpoints(node)
-    finally:
-        node.close()
-        node.destroy_node()
-    text = section(NODES_MD.read_text(), 'sim_device')
+    topics, _, missing = undocumented(node, 'sim_device')
     assert {'joint_states', 'effort_command', 'human_wrench'} <= topics
-    for name in sorted(topics | services):
-        assert documented(text, name), f'sim_device: {name} is not in docs/nodes.md'
+    assert missing == [], f'sim_device: {missing} not in docs/nodes.md'
