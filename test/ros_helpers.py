@@ -131,10 +131,19 @@ class Client:
         logs = '\n'.join(f'--- {p.log.name}\n{p.output()[-3000:]}' for p in procs)
         raise AssertionError(f'timed out after {timeout} s waiting for {what}\n{logs}')
 
-    def call(self, future, timeout=10.0):
-        self.executor.spin_until_future_complete(future, timeout_sec=timeout)
-        assert future.done(), 'service call timed out'
-        return future.result()
+    def call(self, send, timeout=20.0, attempts=4):
+        """The response to ``send()`` (a zero-argument callable returning a service future).
+
+        A service can be discovered before its response writer has matched this client's
+        reader (DDS discovery is not symmetric), and that first response is lost; the request
+        is sent again, up to ``attempts`` times within ``timeout`` seconds. Every request the
+        tests send is idempotent."""
+        for _ in range(attempts):
+            future = send()
+            self.executor.spin_until_future_complete(future, timeout_sec=timeout / attempts)
+            if future.done():
+                return future.result()
+        raise AssertionError(f'service call timed out ({attempts} requests in {timeout} s)')
 
     def params(self, node_name):
         client = AsyncParameterClient(self.node, node_name)

@@ -93,9 +93,9 @@ def test_parameters_out_of_range_are_refused_and_changes_apply(channel):
     start, client = channel
     proc = start()
     params = client.params('/channel')
-    res = client.call(params.set_parameters([Parameter('loss', value=1.5)]))
+    res = client.call(lambda: params.set_parameters([Parameter('loss', value=1.5)]))
     assert not res.results[0].successful and 'loss' in res.results[0].reason
-    res = client.call(params.set_parameters([Parameter('delay_ms', value=20.0)]))
+    res = client.call(lambda: params.set_parameters([Parameter('delay_ms', value=20.0)]))
     assert res.results[0].successful
     out = relay(client, proc, 60)
     assert min(b - a for a, b in out.values()) >= 0.019

@@ -51,7 +51,7 @@ def coupled(client, site):
 def engage(client, site, on=True):
     cl = client.node.create_client(SetBool, f'/{site}/controller/engage')
     assert cl.wait_for_service(timeout_sec=10)
-    return client.call(cl.call_async(SetBool.Request(data=on)))
+    return client.call(lambda: cl.call_async(SetBool.Request(data=on)))
 
 
 def pose_of(msg):

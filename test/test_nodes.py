@@ -60,7 +60,7 @@ def test_two_controller_processes_converge_over_dds_and_decouple_when_the_peer_i
         for site in ('local', 'remote'):
             engage = client.node.create_client(SetBool, f'/{site}/controller/engage')
             assert engage.wait_for_service(timeout_sec=10)
-            assert client.call(engage.call_async(SetBool.Request(data=True))).success
+            assert client.call(lambda: engage.call_async(SetBool.Request(data=True))).success
         client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 20,
                         'the arms to agree within 1 mm and 1 deg', (local, remote))
         assert energy(client)[COUPLED] == 1.0
@@ -78,8 +78,8 @@ def test_two_controller_processes_converge_over_dds_and_decouple_when_the_peer_i
 def dump(client, node_name):
     """What ``ros2 param dump`` writes: {node: {ros__parameters: {name: value}}}."""
     pc = client.params(node_name)
-    names = client.call(pc.list_parameters([], 0)).result.names
-    values = client.call(pc.get_parameters(names)).values
+    names = client.call(lambda: pc.list_parameters([], 0)).result.names
+    values = client.call(lambda: pc.get_parameters(names)).values
     params = {n: parameter_value_to_python(v) for n, v in zip(names, values)}
     params = {n: (list(v) if not isinstance(v, (str, bool, int, float)) else v)
               for n, v in params.items()}
@@ -87,7 +87,7 @@ def dump(client, node_name):
 
 
 def set_param(client, pc, name, value):
-    return client.call(pc.set_parameters([Parameter(name, value=value)])).results[0]
+    return client.call(lambda: pc.set_parameters([Parameter(name, value=value)])).results[0]
 
 
 def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
@@ -132,7 +132,7 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
             res = set_param(client, pc, name, value)
             assert not res.successful, (name, value)
             assert words in res.reason and name in res.reason, (name, value, res.reason)
-        got = client.call(pc.get_parameters(['k', 'role', 'device'])).values
+        got = client.call(lambda: pc.get_parameters(['k', 'role', 'device'])).values
         assert [parameter_value_to_python(v) for v in got] == [2 * k0, 'local', 'mujoco']
 
         # A one-value Lambda is accepted; the dump/load round trip restores what was set.
@@ -143,11 +143,11 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
         assert set_param(client, pc, 'k', 10.0).successful
         assert set_param(client, pc, 'Lambda', [800.0] * 7).successful
         loaded = parameter_dict_from_yaml_file(str(path))
-        results = client.call(pc.set_parameters(list(loaded.values()))).results
+        results = client.call(lambda: pc.set_parameters(list(loaded.values()))).results
         by_name = dict(zip(loaded, results))
         assert all(by_name[n].successful for n in ('k', 'd', 'Lambda', 'tau_max', 'enabled'))
         assert not by_name['role'].successful and not by_name['device'].successful
-        got = client.call(pc.get_parameters(['k', 'd', 'Lambda'])).values
+        got = client.call(lambda: pc.get_parameters(['k', 'd', 'Lambda'])).values
         assert [parameter_value_to_python(v) for v in got][:2] == [2 * k0, 2.5]
         assert list(parameter_value_to_python(got[2])) == [500.0]
 
@@ -161,7 +161,7 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
         assert set_param(client, pc, 'tau_max', [1.72, 1.44, 1.44, 0.188, 0.188, 0.048]).successful
         engage = client.node.create_client(SetBool, '/local/controller/engage')
         assert engage.wait_for_service(timeout_sec=10)
-        res = client.call(engage.call_async(SetBool.Request(data=True)))
+        res = client.call(lambda: engage.call_async(SetBool.Request(data=True)))
         assert res.success, res.message
         client.wait_for(lambda: energy(client)[W] < 0.05 * W1,
                         10, 'the arm to follow the peer pose', (local,))
