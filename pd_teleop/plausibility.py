@@ -55,8 +55,11 @@ class Reach:
     centre: np.ndarray
     radius: float
 
+    def __post_init__(self):
+        object.__setattr__(self, 'centre_tuple', tuple(float(c) for c in self.centre))
+
     def contains(self, p):
-        return float(np.linalg.norm(np.asarray(p) - self.centre)) <= self.radius
+        return math.dist([float(v) for v in p], self.centre_tuple) <= self.radius
 
 
 def reach_of(kin, margin=REACH_MARGIN):
@@ -85,12 +88,28 @@ def reach_of(kin, margin=REACH_MARGIN):
 
 @dataclass(frozen=True)
 class Accepted:
-    """The reference of the next checks: p (3,) [m], xi (4,), received [s], stamp [ns]."""
+    """The reference of the next checks: p (3,) [m], xi (4,) (float tuples), received [s],
+    stamp [ns]."""
 
-    p: np.ndarray
-    xi: np.ndarray
+    p: tuple
+    xi: tuple
     received: float
     stamp_ns: int
+
+
+def turn_angle(xi, xi_ref):
+    """``quat.angle(quat.disparity(xi, xi_ref))`` on two 4-tuples [rad], in [0, pi].
+
+    For xi (x) xi_ref* the scalar part is eta eta_r + beta . beta_r and the vector part
+    eta_r beta - eta beta_r - beta x beta_r, whose two terms are orthogonal: its norm needs
+    no product to be formed.
+    """
+    w, x, y, z = xi
+    a, b, c, d = xi_ref
+    s = w * a + x * b + y * c + z * d
+    u, v, r = a * x - w * b, a * y - w * c, a * z - w * d
+    cx, cy, cz = y * d - z * c, z * b - x * d, x * c - y * b
+    return 2.0 * math.atan2(math.sqrt(u * u + v * v + r * r + cx * cx + cy * cy + cz * cz), abs(s))
 
 
 class PoseCheck:
@@ -131,22 +150,27 @@ class PoseCheck:
         header frame, now_ns the local wall clock [ns] (None: the stamp is not compared).
         ``detail`` then says what was wrong, with plain numbers.
         """
-        p = np.asarray(p, dtype=float)
-        xi = np.asarray(xi, dtype=float)
-        if p.shape != (3,) or xi.shape != (4,) or not (np.all(np.isfinite(p))
-                                                       and np.all(np.isfinite(xi))):
-            return self._refuse('non_finite', f'p {p.tolist()}, xi {xi.tolist()}')
-        norm = float(math.sqrt(xi @ xi))
+        # scalars throughout: this runs in the servo thread for every peer pose
+        if len(p) != 3 or len(xi) != 4:
+            return self._refuse('non_finite', f'p {list(p)}, xi {list(xi)} (expected 3 and 4 values)')
+        px, py, pz = (float(v) for v in p)
+        w, x, y, z = (float(v) for v in xi)
+        if not all(map(math.isfinite, (px, py, pz, w, x, y, z))):
+            return self._refuse('non_finite', f'p {[px, py, pz]}, xi {[w, x, y, z]}')
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
         if abs(norm - 1.0) > self.unit_tolerance:
             return self._refuse('not_unit', f'|xi| = {norm:.6g} (tolerance {self.unit_tolerance:g})')
         if self.frame_id is not None and frame_id != self.frame_id:
             return self._refuse('frame', f'frame_id {frame_id!r}, expected {self.frame_id!r}')
-        if self.reach is not None and not self.reach.contains(p):
-            dist = float(np.linalg.norm(p - self.reach.centre))
-            return self._refuse('reach', f'{dist:.4g} m from the arm\'s base, reach '
-                                f'{self.reach.radius:.4g} m')
+        pt = (px, py, pz)
+        if self.reach is not None:
+            dist = math.dist(pt, self.reach.centre_tuple)
+            if dist > self.reach.radius:
+                return self._refuse('reach', f'{dist:.4g} m from the arm\'s base, reach '
+                                    f'{self.reach.radius:.4g} m')
+        stamp_ns = int(stamp_ns)
         if self.future_tolerance is not None and now_ns is not None:
-            ahead = (int(stamp_ns) - int(now_ns)) * 1e-9
+            ahead = (stamp_ns - int(now_ns)) * 1e-9
             if ahead > self.future_tolerance:
                 return self._refuse('future', f'stamp {ahead:.4g} s ahead of the local clock '
                                     f'(tolerance {self.future_tolerance:g} s)')
@@ -154,19 +178,19 @@ class PoseCheck:
         if last is not None and t - last.received > self.expiry:
             last = self.last = None
         if last is not None:
-            if int(stamp_ns) < last.stamp_ns:
-                return self._refuse('reordered', f'stamp {(last.stamp_ns - int(stamp_ns)) * 1e-9:.4g} s '
+            if stamp_ns < last.stamp_ns:
+                return self._refuse('reordered', f'stamp {(last.stamp_ns - stamp_ns) * 1e-9:.4g} s '
                                     'older than the last accepted')
             if self.max_speed is not None:
-                dt = max(t - last.received, (int(stamp_ns) - last.stamp_ns) * 1e-9, 0.0)
-                jump = float(np.linalg.norm(p - last.p))
+                dt = max(t - last.received, (stamp_ns - last.stamp_ns) * 1e-9, 0.0)
+                jump = math.dist(pt, last.p)
                 allowed = self.max_speed * dt + self.slack
-                turn = quat.angle(quat.disparity(xi, last.xi))
+                turn = turn_angle((w, x, y, z), last.xi)
                 allowed_turn = self.max_rate * dt + self.slack / 0.1
                 if jump > allowed or turn > allowed_turn:
                     return self._refuse('speed', f'jump {jump:.4g} m, {turn:.4g} rad in {dt:.4g} s '
                                         f'(at most {allowed:.4g} m, {allowed_turn:.4g} rad)')
-        self.last = Accepted(p, xi, t, int(stamp_ns))
+        self.last = Accepted(pt, (w, x, y, z), t, stamp_ns)
         return None
 
     def _refuse(self, cause, detail):

@@ -92,6 +92,17 @@ class PeriodStats(LatencyStats):
         self.window = np.zeros(int(window), dtype=np.int64)
         self.overruns = 0     #: ticks that started more than one period late
         self.missed = 0       #: deadlines skipped because of overruns
+        #: CPU time of the loop's thread per wall time over the last window (NaN until known)
+        self.cpu_share = float('nan')
+        self._cpu_ref = None
+
+    def sample_cpu(self, now_ns):
+        """Called by the loop's own thread once a window: updates ``cpu_share``."""
+        cpu = time.thread_time_ns()
+        if self._cpu_ref is not None:
+            cpu0, wall0 = self._cpu_ref
+            self.cpu_share = (cpu - cpu0) / max(1, now_ns - wall0)
+        self._cpu_ref = (cpu, now_ns)
 
     def add(self, period_ns):
         self.window[self.n % self.window.size] = period_ns
@@ -115,6 +126,7 @@ class PeriodStats(LatencyStats):
             'overruns': self.overruns, 'missed': self.missed,
             'over_1_5ms': count_over(self.hist, 1_500_000),   # periods > 1.5 ms (bin width)
             'over_2ms': count_over(self.hist, 2_000_000),     # periods > 2 ms
+            'cpu_share': self.cpu_share,
         }
 
 
@@ -224,6 +236,8 @@ class ServoLoop:
                     self.stats.add(now - last)
                 last = now
                 self.tick(n, now)
+                if n % 1000 == 0:
+                    self.stats.sample_cpu(now)
                 n += 1
                 deadline += T
                 if self._shift_ns:                 # a phase shift asked for by the tick

@@ -20,7 +20,8 @@ Rules, in the order ``act`` applies them:
   most ``peer_timeout`` seconds ago (reception time on the owner's clock). Every offered
   pose passes ``pd_teleop.plausibility.PoseCheck`` first (finite, unit, frame, reach,
   speed, stamp order, stamp not ahead of the local clock); a refused pose is counted by
-  cause in ``refused`` and changes nothing. A held pose that is stale no longer blocks
+  cause in ``refused`` and changes nothing (bytes that are no pose at all: cause
+  'malformed', ``refuse_malformed``). A held pose that is stale no longer blocks
   newer stamps (a peer restarted with its clock behind).
 * **Pinning.** Poses are offered with their ``sender`` (the publisher's GID). The first
   accepted sender is pinned (or the one ``release(pin=...)`` names); a pose from another
@@ -72,7 +73,7 @@ ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
 GAIN_TAU = 0.05   #: time constant with which k and d approach a new value [s]
 GRAVITY_MODELS = ('urdf', 'paper')
 #: refusal causes of peer poses counted in ``SiteCore.refused``
-REFUSAL_CAUSES = CAUSES + ('publisher',)
+REFUSAL_CAUSES = CAUSES + ('publisher', 'malformed')
 MAX_CATCH_UP = 10000     #: most filter samples stepped for one late sample
 STALL_THRESHOLD = 0.15   #: default own-loop gap that decouples [s] (docs/safety.md)
 
@@ -268,6 +269,10 @@ class SiteCore:
         self.peer = PeerPose(np.asarray(p, dtype=float), np.asarray(xi, dtype=float), t,
                              int(stamp_ns))
         return None
+
+    def refuse_malformed(self, detail):
+        """Count a peer message that could not be decoded as a pose (cause 'malformed')."""
+        return self._refuse('malformed', detail)
 
     def _refuse(self, cause, detail, hold=False):
         self.refused[cause] += 1

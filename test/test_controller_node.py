@@ -11,6 +11,7 @@ import pytest
 import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message, serialize_message
 
 from pd_teleop.nodes.controller import Controller
 from pd_teleop.site import GAIN_TAU, engage_scale
@@ -36,7 +37,7 @@ def peer_msg(p, stamp_ns):
     m.header.frame_id = 'world'
     m.pose.position.x, m.pose.position.y, m.pose.position.z = p
     m.pose.orientation.w = 1.0
-    return m
+    return serialize_message(m)           # the servo thread takes the CDR bytes
 
 
 def tick(node, n=1, peer=None):
@@ -79,10 +80,19 @@ def test_reordered_peer_poses_are_dropped_but_a_stale_one_does_not_block(node):
 
 
 def test_a_malformed_peer_pose_is_counted_and_changes_nothing(node):
-    m = peer_msg([0.0, 0.0, 0.0], time.time_ns())
+    m = deserialize_message(peer_msg([0.0, 0.0, 0.0], time.time_ns()), PoseStamped)
     m.pose.orientation.w = 0.5                                     # not a unit quaternion
-    node._on_peer(m)
+    node._on_peer(serialize_message(m))
     assert node.core.refused['not_unit'] == 1 and node.core.peer is None
+
+
+def test_bytes_that_are_no_pose_are_refused_as_malformed(node):
+    good = peer_msg([0.0, 0.0, 0.0], time.time_ns())
+    for bad in (good[:-8], good + b'\0' * 8, b'\x00\x07' + good[2:], b''):
+        node._on_peer(bad)
+    assert node.core.refused['malformed'] == 4 and node.core.peer is None
+    node._on_peer(good)                                            # a good one still counts
+    assert node.core.peer is not None and node.core.refused['malformed'] == 4
 
 
 def test_setting_the_engage_ramp_to_zero_mid_ramp_does_not_step_the_coupling(node):

@@ -1,4 +1,5 @@
 """The servo loop thread and its period statistics."""
+import math
 import time
 
 import numpy as np
@@ -126,3 +127,19 @@ def test_shift_moves_the_following_ticks():
     after = np.median(((t[25:60] - 500_000) % 2_000_000))
     d = (after - before + 1_000_000) % 2_000_000 - 1_000_000     # circular difference
     assert abs(d) < 300_000                        # on the shifted grid, not the old one
+
+
+def test_cpu_share_tells_a_busy_thread_from_a_sleeping_one():
+    from pd_teleop.servo import PeriodStats
+    st = PeriodStats(1_000_000)
+    assert math.isnan(st.summary()['cpu_share'])
+    st.sample_cpu(time.monotonic_ns())
+    end = time.monotonic() + 0.05
+    while time.monotonic() < end:                # busy
+        pass
+    st.sample_cpu(time.monotonic_ns())
+    busy = st.summary()['cpu_share']
+    time.sleep(0.05)                             # idle
+    st.sample_cpu(time.monotonic_ns())
+    idle = st.summary()['cpu_share']
+    assert busy > 0.3 and idle < 0.1, (busy, idle)

@@ -7,7 +7,7 @@ from pd_teleop import quaternion as quat
 from pd_teleop.defaults import URDF
 from pd_teleop.devices.mujoco_sim import MujocoDevice
 from pd_teleop.kinematics import ArmKinematics
-from pd_teleop.plausibility import CAUSES, PoseCheck, reach_of
+from pd_teleop.plausibility import CAUSES, PoseCheck, reach_of, turn_angle
 from pd_teleop.resources import data_path
 from pd_teleop.site import REFUSAL_CAUSES, SiteCore
 from pd_teleop_sim.models import Q0
@@ -205,3 +205,15 @@ def test_a_late_sample_steps_the_filter_through_the_missed_ones():
     res = core.act(t)
     assert core.caught_up == 19 and core.stalls == 0
     np.testing.assert_allclose(core.velocity_estimate(res)[:3], steady, rtol=0.05, atol=1e-4)
+
+
+def test_turn_angle_is_the_angle_of_the_disparity_for_either_sign():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        a, b = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 4)))
+        b = b * rng.uniform(0.999, 1.001)                        # within the unit tolerance
+        expected = quat.angle(quat.disparity(a, b))
+        assert turn_angle(tuple(a), tuple(b)) == pytest.approx(expected, abs=1e-12)
+        assert turn_angle(tuple(-a), tuple(b)) == pytest.approx(expected, abs=1e-12)
+    assert turn_angle((1.0, 0.0, 0.0, 0.0), tuple(quat.from_axis_angle([0, 0, 1], 0.3))) \
+        == pytest.approx(0.3)

@@ -54,6 +54,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
@@ -71,7 +72,7 @@ from pd_teleop.resources import data_path
 from pd_teleop.devices.from_parameters import DEVICES, open_device
 from pd_teleop.plausibility import (FUTURE_TOLERANCE, JUMP_SLACK, MAX_RATE, MAX_SPEED,
                                     REACH_MARGIN, PoseCheck, reach_of)
-from pd_teleop.ros.conversions import pose_to_msg, twist_to_msg
+from pd_teleop.ros.conversions import PoseCdr, pose_from_cdr, twist_to_msg
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import phantom_rows, priority_row, rate_row, role_rows, topic_device_rows
@@ -226,8 +227,9 @@ class Controller(Node):
         self._setup_guard(s, v, g, urdf)
 
         self.pub_pose = self.create_publisher(PoseStamped, s['pose_topic'], QOS_LATEST)
+        self._pose_cdr = PoseCdr(self.frame_id)   # the servo thread publishes CDR bytes
         self.sub_peer = servo_subscription(self, PoseStamped, s['peer_pose_topic'], self._on_peer,
-                                           QOS_LATEST)
+                                           QOS_LATEST, raw=True)
         self.peer_topic = self.sub_peer.topic_name
         self.create_timer(1.0 / s['peer_graph_rate_hz'], self._check_graph)
         self.pub_error = self.create_publisher(PoseStamped, '~/pose_error', 100)
@@ -283,19 +285,23 @@ class Controller(Node):
         else:
             logger.info(text)
 
-    def _on_peer(self, msg, info=None):
-        """A peer pose (taken by the servo thread, with its message info): offered to the
-        core, which checks it (plausibility, pinned sender); refusals logged throttled."""
-        pos, ori = msg.pose.position, msg.pose.orientation
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    def _on_peer(self, data, info=None):
+        """A peer pose, CDR bytes taken by the servo thread with its message info: decoded,
+        offered to the core, which checks it (plausibility, pinned sender); refusals logged
+        throttled."""
         sender = None if info is None else info['publisher_gid']
+        try:
+            stamp, frame_id, p, xi = pose_from_cdr(data)
+        except ValueError as exc:
+            self.core.refuse_malformed(str(exc))
+            self.get_logger().warn(f'peer pose refused (malformed): {exc}', throttle_duration_sec=1.0)
+            return
         now_ns, t = time.time_ns(), time.monotonic()
         if info is not None and info['received_timestamp'] > 0:
             # the age since this computer's DDS received it (both on the local wall clock):
             # a pose that waited through our own stall is as old as it is, not fresh
             t -= max(0.0, (now_ns - info['received_timestamp']) * 1e-9)
-        cause = self.core.offer_peer((pos.x, pos.y, pos.z), (ori.w, ori.x, ori.y, ori.z), stamp,
-                                     t, frame_id=msg.header.frame_id, now_ns=now_ns,
+        cause = self.core.offer_peer(p, xi, stamp, t, frame_id=frame_id, now_ns=now_ns,
                                      sender=sender)
         if cause is None:                            # accepted: its age steers the phase lock
             self._peer_age = now_ns - stamp          # same clock as get_clock() (no sim time)
@@ -393,12 +399,12 @@ class Controller(Node):
         if self._stopping:                 # shutdown signalled: no coupling, zero torque
             core.zero_torque()
             return
-        drain(self._pending)
+        if self._pending.qsize():
+            drain(self._pending)
         now = time.monotonic()
         pose = core.sense(now)
-        if pose is not None:
-            stamp = self.get_clock().now().to_msg()      # the sample time
-            self.pub_pose.publish(pose_to_msg(pose[0], pose[1], stamp, self.frame_id))
+        if pose is not None:              # stamped with the sample time (the system clock)
+            self.pub_pose.publish(self._pose_cdr.pack(pose[0], pose[1], time.time_ns()))
         if pose is not None and n % self._link_decimation == 0:
             self._link_msg.data = core.link_packet(now).as_list()
             self.pub_link.publish(self._link_msg)
@@ -421,11 +427,12 @@ class Controller(Node):
         """The state topics of ``res``: all four (part None) or one (0 error, 1 twist, 2 joints,
         3 energy), so a decimated sample is not one long servo tick."""
         core = self.core
-        stamp = self.get_clock().now().to_msg()
+        now_ns = time.time_ns()
+        stamp = Time(sec=now_ns // 1_000_000_000, nanosec=now_ns % 1_000_000_000)
         peer, xi_peer = core.peer, core.peer_orientation(res)
         if part in (None, 0) and xi_peer is not None:
-            self.pub_error.publish(pose_to_msg(res.p - peer.p, quat.disparity(res.xi, xi_peer),
-                                               stamp, self.frame_id))
+            self.pub_error.publish(self._pose_cdr.pack(res.p - peer.p,
+                                                       quat.disparity(res.xi, xi_peer), now_ns))
         if part in (None, 1):
             self.pub_twist.publish(twist_to_msg(core.velocity_estimate(res), stamp, self.frame_id))
         if part in (None, 2):
@@ -481,6 +488,7 @@ class Controller(Node):
             'period_p99_last_1000_ms': f"{st['recent_p99_s'] * 1e3:.3f}",
             'period_max_last_1000_ms': f"{st['recent_max_s'] * 1e3:.3f}",
             'overruns': str(st['overruns']), 'missed_deadlines': str(st['missed']),
+            'servo_cpu_share': f"{st['cpu_share']:.3f}",
             'periods': str(st['periods']), 'scheduling': self.servo.scheduling,
             'coupled': str(coupled), 'enabled': str(core.enabled),
             'peer_age_s': f'{age:.4f}' if age is not None else 'none',

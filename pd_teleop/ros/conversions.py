@@ -5,7 +5,15 @@ fields x, y, z, w); inside the package they are ``p`` (3,) and ``xi = [eta, bx, 
 Twists and wrenches are ``[v; omega]`` and ``[f; m]`` (6,); joint states are read by joint
 name. Incoming messages are validated: a non-finite value, a non-unit quaternion or a
 missing joint raises ValueError naming the field, and nothing is normalised silently.
+
+The servo thread's own PoseStamped traffic (its pose out, the peer's in) skips the message
+objects: ``PoseCdr`` packs one in CDR (the serialised form ``Publisher.publish`` also takes)
+and ``pose_from_cdr`` reads one, each in well under a microsecond against about 20 and 30 µs
+for building or deserialising the Python message. Tests check both byte for byte against
+``rclpy.serialization``.
 """
+import struct
+
 import numpy as np
 from geometry_msgs.msg import PoseStamped, TwistStamped
 
@@ -70,3 +78,65 @@ def joint_values(msg, field, names):
     if not np.all(np.isfinite(out)):
         raise ValueError(f'non-finite {field} {out}')
     return out
+
+
+# --- PoseStamped in CDR (XCDR1), for the servo thread ------------------------------------------
+#: encapsulation header of plain CDR, little endian (the two options bytes are zero)
+CDR_LE = b'\x00\x01\x00\x00'
+_CDR_HEAD = {0: '>', 1: '<'}       # representation identifier (second byte): CDR_BE, CDR_LE
+_POSE_TAIL = struct.Struct('<7d')   # position x, y, z; orientation x, y, z, w
+
+
+class PoseCdr:
+    """``geometry_msgs/PoseStamped`` with one fixed ``frame_id``, packed as CDR bytes.
+
+    Layout (offsets after the 4-byte encapsulation header): stamp sec int32, nanosec uint32,
+    frame_id (uint32 length with the NUL, the bytes, NUL), padding to 8, then seven float64:
+    position x, y, z and orientation x, y, z, w. The padding is written as zeros.
+    """
+
+    def __init__(self, frame_id):
+        fid = frame_id.encode() + b'\0'
+        pad = -(12 + len(fid)) % 8
+        self.frame_id = frame_id
+        self._struct = struct.Struct(f'<4siI I{len(fid)}s{pad}x 7d')
+        self._fid = fid
+
+    def pack(self, p, xi, stamp_ns):
+        """CDR bytes of the pose p (3,) [m], xi = [eta, bx, by, bz], stamped stamp_ns [ns]."""
+        sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        px, py, pz = p.tolist() if isinstance(p, np.ndarray) else p      # floats pack fastest
+        w, x, y, z = xi.tolist() if isinstance(xi, np.ndarray) else xi
+        return self._struct.pack(CDR_LE, sec, nanosec, len(self._fid), self._fid,
+                                 px, py, pz, x, y, z, w)
+
+
+def pose_from_cdr(data):
+    """(stamp_ns, frame_id, p (px, py, pz), xi (eta, bx, by, bz)) of CDR PoseStamped bytes.
+
+    ValueError naming what is wrong with a buffer that is not one: too short, an unknown
+    encapsulation, a frame_id that runs past the end or lacks its NUL, bytes left over, a
+    nanosec of 1e9 or more. The values themselves are not judged here (finite, unit:
+    ``msg_to_pose``, the site's plausibility check).
+    """
+    n = len(data)
+    if n < 16 or data[0] != 0 or data[1] not in _CDR_HEAD:
+        raise ValueError(f'not a CDR PoseStamped ({n} bytes, header {bytes(data[:4]).hex()})')
+    order = _CDR_HEAD[data[1]]
+    sec, nanosec, length = struct.unpack_from(order + 'iII', data, 4)
+    end = 16 + length
+    if length < 1 or end > n or data[end - 1] != 0:
+        raise ValueError(f'PoseStamped frame_id of length {length} does not fit {n} bytes')
+    start = end + (-(end - 4) % 8)
+    if n != start + 56:
+        raise ValueError(f'PoseStamped of {n} bytes, expected {start + 56} for a frame_id of '
+                         f'length {length}')
+    if nanosec >= 1_000_000_000:
+        raise ValueError(f'PoseStamped stamp nanosec {nanosec} is not below 1e9')
+    try:
+        frame_id = bytes(data[16:end - 1]).decode()
+    except UnicodeDecodeError as exc:
+        raise ValueError(f'PoseStamped frame_id is not UTF-8: {exc}') from None
+    px, py, pz, x, y, z, w = (_POSE_TAIL if order == '<' else struct.Struct('>7d')).unpack_from(
+        data, start)
+    return sec * 1_000_000_000 + nanosec, frame_id, (px, py, pz), (w, x, y, z)

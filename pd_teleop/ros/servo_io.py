@@ -33,6 +33,7 @@ decoupled).
 import ctypes
 
 from rclpy.callback_groups import CallbackGroup
+from rclpy.qos import HistoryPolicy
 from rclpy.serialization import deserialize_message
 
 
@@ -62,32 +63,43 @@ def servo_subscription(node, msg_type, topic, callback, qos, raw=False):
 
 
 def take_latest(sub, handle=None, with_info=False):
-    """Take every message waiting on ``sub`` now (non-blocking), each to handle(msg) (default:
+    """Take the messages waiting on ``sub`` now (non-blocking), each to handle(msg) (default:
     the subscription's callback), in arrival order. Returns how many were taken.
+
+    At most the subscription's history depth are taken (KEEP_LAST; one for ``QOS_LATEST``):
+    that many can wait when the call starts, so a publisher faster than this loop never
+    keeps it taking, and a depth-1 stream costs one take per sample.
 
     with_info: handle(msg, info) with info a dict: ``publisher_gid`` (bytes),
     ``source_timestamp`` and ``received_timestamp`` [ns, the rmw's clock],
     ``publication_sequence_number`` (``GidTaker``).
     """
     handle = handle or sub.callback
+    limit = getattr(sub, '_take_limit', None)
+    if limit is None:
+        qos = sub.qos_profile
+        limit = sub._take_limit = max(1, qos.depth) if qos.history == HistoryPolicy.KEEP_LAST \
+            else 1000
     n = 0
     if with_info:
         taker = getattr(sub, '_gid_taker', None)
         if taker is None:
             taker = sub._gid_taker = GidTaker(sub)
-        while True:
+        while n < limit:
             taken = taker.take()
             if taken is None:
                 return n
             handle(*taken)
             n += 1
-    while True:
+        return n
+    while n < limit:
         with sub.handle:
             taken = sub.handle.take_message(sub.msg_type, sub.raw)
         if taken is None:
             return n
         handle(taken[0])
         n += 1
+    return n
 
 
 #: RMW_GID_STORAGE_SIZE of rmw 7 (Jazzy); checked against the graph's endpoint GIDs in tests
@@ -168,12 +180,11 @@ class GidTaker:
                                                  ctypes.byref(allocator)) != RCL_RET_OK:
             raise RuntimeError('rcutils_uint8_array_init failed')
         self.info = _MessageInfo()
+        self._args = (ctypes.byref(self.buffer), ctypes.byref(self.info), None)
 
     def take(self):
         with self.sub.handle:
-            ret = self.rcl.rcl_take_serialized_message(self.sub.handle.pointer,
-                                                       ctypes.byref(self.buffer),
-                                                       ctypes.byref(self.info), None)
+            ret = self.rcl.rcl_take_serialized_message(self.sub.handle.pointer, *self._args)
         if ret == RCL_RET_SUBSCRIPTION_TAKE_FAILED:
             return None
         if ret != RCL_RET_OK:
