@@ -150,12 +150,25 @@ def bench_step(n):
         t2, c2 = clock(), cpu()
         fast[i], ref[i], fast_cpu[i], ref_cpu[i] = t1 - t0, t2 - t1, c1 - c0, c2 - c1
         saturated += res.alpha < 1.0
+    paced = np.empty(min(n // 4, 3000))           # as the servo thread: one sample per 1 ms sleep
+    deadline = time.monotonic_ns()
+    for i in range(paced.size):
+        deadline += 1_000_000
+        wait = deadline - time.monotonic_ns()
+        if wait > 0:
+            time.sleep(wait * 1e-9)
+        t0 = clock()
+        ctrl.sense(qs[i])
+        ctrl.act(*peers[i], 1.0)
+        paced[i] = clock() - t0
     skip = min(200, n // 10)                 # the first samples (caches, allocator)
+    paced = paced[min(200, paced.size // 10):] * 1e-3
     fast, ref = fast[skip:] * 1e-3, ref[skip:] * 1e-3
     fast_cpu, ref_cpu = fast_cpu[skip:] * 1e-3, ref_cpu[skip:] * 1e-3
     before = before[skip:] * 1e-3
     return {'step_us_median': pct(fast, 50), 'step_us_p99': pct(fast, 99),
             'step_cpu_us_median': pct(fast_cpu, 50), 'step_cpu_us_p99': pct(fast_cpu, 99),
+            'step_paced_us_median': pct(paced, 50), 'step_paced_us_p99': pct(paced, 99),
             'reference_step_cpu_us_median': pct(ref_cpu, 50),
             'before_step_us_median': pct(before, 50), 'before_step_us_p99': pct(before, 99),
             'step_period_share': pct(fast, 50) * 1e-3 / PERIOD_MS,
@@ -164,85 +177,76 @@ def bench_step(n):
 
 
 def bench_tick(n, domain):
-    """The controller's servo tick with the MuJoCo device: read + step + publish [µs].
+    """The controller's own servo tick, ``Controller._tick`` [µs], hot and paced.
 
-    As ``Controller._tick``: drain, sense, publish the pose, take the peer's, act, and on
-    four of every ten samples (``diagnostics_rate_hz`` 100) one of the four state messages;
-    then the physics.
+    The node is built in this process with its servo thread stopped, and its tick is called
+    here (as ``test/test_controller_node.py`` does): drain, sense, the pose published, the
+    peer's taken (a second node of this process publishes one each sample), act, the state
+    messages, the MuJoCo physics (``device.sync``, timed apart). Hot: ticks back to back.
+    Paced: at 1 kHz, sleeping to each deadline as the servo thread does; that is what the
+    live loop pays (a core that slept runs the same tick slower: caches, the hypervisor).
     """
-    import queue
-
     import rclpy
-    from geometry_msgs.msg import PoseStamped, TwistStamped
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray
-    from pd_teleop import quaternion as quat
-    from pd_teleop.ros.conversions import twist_to_msg
-    from pd_teleop.defaults import SCENE, URDF
-    from pd_teleop.devices.mujoco_sim import MujocoDevice
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.parameter import Parameter
+    from pd_teleop.defaults import URDF
     from pd_teleop.kinematics import ArmKinematics
+    from pd_teleop.nodes.controller import Controller
     from pd_teleop.resources import data_path
-    from pd_teleop.ros.conversions import pose_to_msg
+    from pd_teleop.ros.conversions import PoseCdr
     from pd_teleop.ros.qos import QOS_LATEST
-    from pd_teleop.ros.servo_io import servo_subscription, take_latest
-    from pd_teleop.servo import drain
-    from pd_teleop.site import SiteCore
     from pd_teleop_sim.models import Q0
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain)
-    node = rclpy.create_node('bench_tick', context=ctx)
+    node = Controller(namespace='/local', context=ctx,
+                      parameter_overrides=[Parameter('servo_priority', value=0)])
     try:
-        pub = node.create_publisher(PoseStamped, '/bench_tick/pose', QOS_LATEST)
-        sub = servo_subscription(node, PoseStamped, '/bench_tick/peer', lambda m: None, QOS_LATEST)
-        kin = ArmKinematics(data_path('urdf', URDF['local']))
-        dev = MujocoDevice(SCENE['local'], Q0['local'])
-        dev.start()
-        core = SiteCore(dev, kin, 'local', 17.0, 1.5, 1000.0, 1e-3, dev.torque_limit)
+        node.servo.stop()
+        peer = rclpy.create_node('peer_replay', namespace='/remote', context=ctx)
+        pub = peer.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
+        cdr = PoseCdr('world')
         p_peer, xi_peer = ArmKinematics(data_path('urdf', URDF['remote'])).pose(Q0['remote'])
-        pending, clock = queue.SimpleQueue(), time.perf_counter_ns
-        ros_clock = node.get_clock()
-        pubs = [node.create_publisher(t, f'/bench_tick/{name}', 100) for t, name in (
-            (PoseStamped, 'pose_error'), (TwistStamped, 'twist'), (JointState, 'joint_state'),
-            (Float64MultiArray, 'energy'))]
-        joint, energy = JointState(name=list(kin.joint_names)), Float64MultiArray()
+        clock = time.perf_counter_ns
+        dev, physics = node.device, [0]
+        real_sync = dev.sync
 
-        def publish_state(res, part):          # as Controller._publish_state: one per sample
-            stamp = ros_clock.now().to_msg()
-            peer, xi_peer = core.peer, core.peer_orientation(res)
-            if part == 0:
-                pubs[0].publish(pose_to_msg(res.p - peer.p, quat.disparity(res.xi, xi_peer),
-                                            stamp, 'world'))
-            elif part == 1:
-                pubs[1].publish(twist_to_msg(core.velocity_estimate(res), stamp, 'world'))
-            elif part == 2:
-                joint.header.stamp, joint.position, joint.effort = stamp, core.q.tolist(), res.tau.tolist()
-                pubs[2].publish(joint)
-            else:
-                energy.data = core.energy_row(res)
-                pubs[3].publish(energy)
-        bare, whole = np.empty(n), np.empty(n)
-        for i in range(n):
+        def timed_sync(dt):
             t0 = clock()
-            drain(pending)
-            now = time.monotonic()
-            pose = core.sense(now)
-            pub.publish(pose_to_msg(pose[0], pose[1], ros_clock.now().to_msg(), 'world'))
-            take_latest(sub)
-            core.offer_peer(p_peer, xi_peer, i, now)        # a fresh peer pose each sample
-            res = core.act(now)
-            if res is not None and i % 10 < 4:
-                publish_state(res, i % 10)
-            t1 = clock()
-            core.sync()
-            t2 = clock()
-            bare[i], whole[i] = t1 - t0, t2 - t0
-        skip = min(200, n // 10)
-        bare, whole = bare[skip:] * 1e-3, whole[skip:] * 1e-3
-        return {'tick_us_median': pct(bare, 50), 'tick_us_p99': pct(bare, 99),
-                'tick_period_share': pct(bare, 50) * 1e-3 / PERIOD_MS,
-                'tick_with_physics_us_median': pct(whole, 50),
-                'tick_with_physics_us_p99': pct(whole, 99)}
+            real_sync(dt)
+            physics[0] += clock() - t0
+        dev.sync = timed_sync
+
+        def run(count, paced):
+            whole, phys = np.empty(count), np.empty(count)
+            deadline = time.monotonic_ns()
+            for i in range(count):
+                pub.publish(cdr.pack(p_peer, xi_peer, time.time_ns()))
+                deadline += 1_000_000
+                if paced:
+                    wait = deadline - time.monotonic_ns()
+                    if wait > 0:
+                        time.sleep(wait * 1e-9)
+                physics[0] = 0
+                t0 = clock()
+                node._tick(i, time.monotonic_ns())
+                whole[i], phys[i] = clock() - t0, physics[0]
+            skip = min(200, count // 10)
+            return whole[skip:] * 1e-3, phys[skip:] * 1e-3
+        run(min(n, 1000), False)                              # couple (engage ramp) and warm up
+        coupled = bool(node.core.coupled)
+        hot, hot_phys = run(n, False)
+        paced, paced_phys = run(n, True)
+        return {'tick_us_median': pct(paced - paced_phys, 50), 'tick_us_p99': pct(paced - paced_phys, 99),
+                'tick_period_share': pct(paced - paced_phys, 50) * 1e-3 / PERIOD_MS,
+                'tick_with_physics_us_median': pct(paced, 50),
+                'tick_with_physics_us_p99': pct(paced, 99),
+                'tick_physics_us_median': pct(paced_phys, 50),
+                'tick_hot_us_median': pct(hot - hot_phys, 50),
+                'tick_hot_with_physics_us_median': pct(hot, 50),
+                'tick_hot_physics_us_median': pct(hot_phys, 50),
+                'tick_coupled': coupled}
     finally:
+        node.close()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
 
@@ -449,7 +453,8 @@ def window(watcher, role, t0, t1):
             'overruns_per_min': (b['overruns'] - a['overruns']) / minutes,
             'peer_latency_ms_p50': b['peer_latency_p50_ms'],
             'peer_latency_ms_p99': b['peer_latency_p99_ms'],
-            'peer_latency_ms_max': b['peer_latency_max_ms']}
+            'peer_latency_ms_max': b['peer_latency_max_ms'],
+            'servo_cpu_share': float(np.nanmean([r.get('servo_cpu_share', np.nan) for r in rows[1:]]))}
 
 
 def measure_sites(watcher, procs, roles, seconds, startup=90.0):
@@ -544,6 +549,7 @@ def bench_pair(domain, seconds, log_dir):
            'pair_period_ms_max': worst('period_ms_max'),
            'pair_over_2ms_per_min': worst('over_2ms_per_min'),
            'pair_missed_per_min': worst('missed_per_min'),
+           'pair_servo_cpu_share': worst('servo_cpu_share'),
            'baseline_timer_period_ms_p50': pct(timer, 50),
            'baseline_timer_period_ms_p99': pct(timer, 99),
            'baseline_timer_period_ms_max': float(timer.max()) if timer.size else float('nan'),
@@ -588,10 +594,15 @@ ROWS = (  # (section, label, key, unit)
     ('step', f'before (the step at {BASELINE_COMMIT}), p99', 'before_step_us_p99', 'µs'),
     ('step', 'reference law (readable functions), median', 'reference_step_us_median', 'µs'),
     ('step', 'reference law (readable functions), p99', 'reference_step_us_p99', 'µs'),
-    ('step', 'servo tick (read, step, publish), median', 'tick_us_median', 'µs'),
-    ('step', 'servo tick, p99', 'tick_us_p99', 'µs'),
-    ('step', 'servo tick + MuJoCo physics, median', 'tick_with_physics_us_median', 'µs'),
-    ('step', 'servo tick + MuJoCo physics, p99', 'tick_with_physics_us_p99', 'µs'),
+    ('step', 'servo step, paced at 1 kHz (sleeping between samples), median', 'step_paced_us_median', 'µs'),
+    ('tick', 'Controller._tick without the physics, paced at 1 kHz, median', 'tick_us_median', 'µs'),
+    ('tick', 'Controller._tick without the physics, paced, p99', 'tick_us_p99', 'µs'),
+    ('tick', 'MuJoCo physics of the tick (device.sync, 20 steps), paced, median', 'tick_physics_us_median', 'µs'),
+    ('tick', 'Controller._tick with the physics, paced, median', 'tick_with_physics_us_median', 'µs'),
+    ('tick', 'Controller._tick with the physics, paced, p99', 'tick_with_physics_us_p99', 'µs'),
+    ('tick', 'the same, hot (back to back): without the physics, median', 'tick_hot_us_median', 'µs'),
+    ('tick', 'hot: the physics, median', 'tick_hot_physics_us_median', 'µs'),
+    ('tick', 'hot: with the physics, median', 'tick_hot_with_physics_us_median', 'µs'),
     ('alone', 'rate', 'alone_rate_hz', 'Hz'),
     ('alone', 'period p50', 'alone_period_ms_p50', 'ms'),
     ('alone', 'period p99', 'alone_period_ms_p99', 'ms'),
@@ -599,6 +610,7 @@ ROWS = (  # (section, label, key, unit)
     ('alone', 'periods > 1.5 ms', 'alone_over_1_5ms_per_min', '/min'),
     ('alone', 'periods > 2 ms', 'alone_over_2ms_per_min', '/min'),
     ('alone', 'missed deadlines', 'alone_missed_per_min', '/min'),
+    ('alone', "servo thread's CPU time per wall time", 'alone_servo_cpu_share', '%'),
     ('isolated', 'rate', 'isolated_rate_hz', 'Hz'),
     ('isolated', 'period p50', 'isolated_period_ms_p50', 'ms'),
     ('isolated', 'period p99', 'isolated_period_ms_p99', 'ms'),
@@ -611,6 +623,7 @@ ROWS = (  # (section, label, key, unit)
     ('pair', 'servo period max (worse site, window)', 'pair_period_ms_max', 'ms'),
     ('pair', 'periods > 2 ms (worse site)', 'pair_over_2ms_per_min', '/min'),
     ('pair', 'missed deadlines (worse site)', 'pair_missed_per_min', '/min'),
+    ('pair', "servo thread's CPU time per wall time (busier site)", 'pair_servo_cpu_share', '%'),
     ('pair', 'plain rclpy 1 kHz timer: period p99', 'baseline_timer_period_ms_p99', 'ms'),
     ('pair', 'plain rclpy 1 kHz timer: rate', 'baseline_timer_rate_hz', 'Hz'),
     ('pair', 'plain rclpy PoseStamped round trip p50', 'baseline_roundtrip_ms_p50', 'ms'),
@@ -629,7 +642,9 @@ ROWS = (  # (section, label, key, unit)
     ('recorder', 'recorder: messages written per second', 'recorder_msgs_per_s', '1/s'),
     ('recorder', 'recorder: messages lost', 'recorder_dropped', ''),
 )
-SECTIONS = {'step': 'Step cost (in-process)', 'alone': 'One site alone (peer replayed on the other core)',
+SECTIONS = {'step': 'Step cost (in-process)',
+            'tick': "The controller's servo tick (in-process, the node's own Controller._tick)",
+            'alone': 'One site alone (peer replayed on the other core)',
             'isolated': 'One site alone, the servo loop in a process of its own (pd_teleop.servo_process)',
             'pair': 'Both sites and the recorder (as the demo), baselines in the same run',
             'latency': 'Cross-site latency (same clock, loopback)', 'topic': 'device:=topic',
@@ -746,6 +761,44 @@ NOTES = """## How far each target is, and why
 """
 
 
+README_BEGIN = '<!-- bench:begin (written by `make bench`, benchmarks/bench.py: edit the text there) -->'
+README_END = '<!-- bench:end -->'
+
+
+def readme_section(res):
+    """The README's performance section: the targets of one run, measured, and why in brief."""
+    m = res['machine']
+    out = [README_BEGIN,
+           f"`make bench` (under 5 minutes) at commit `{m['commit'][:12]}`, {m['time'][:10]}, "
+           f"{m['cores']} cores, load average {m['loadavg_before'][0]:.2f} before the run; "
+           'all figures and the reasons: [docs/performance.md](docs/performance.md).', '',
+           '| target | measured | |', '|---|---:|---|']
+    for key, target, op, unit, what in TARGETS:
+        out.append(f"| {what} {op} {target:g} {unit} | {fmt(key, res.get(key))} {unit} | "
+                   f"{verdict(key, res.get(key)).split(' (')[0]} |")
+    out += ['', README_WHY.format(
+        tick=fmt('tick_us_median', res.get('tick_us_median')),
+        physics=fmt('tick_physics_us_median', res.get('tick_physics_us_median')),
+        hot=fmt('tick_hot_us_median', res.get('tick_hot_us_median')),
+        share=fmt('pair_servo_cpu_share', res.get('pair_servo_cpu_share'))), README_END]
+    return '\n'.join(out)
+
+
+README_WHY = """Why, in brief: the servo tick, paced at 1 kHz as the loop runs it, costs {tick} µs of
+Python (the same tick back to back: {hot} µs; a core that slept between samples runs it
+slower) plus {physics} µs of the simulated arm's physics (20 MuJoCo steps per sample, the
+continuous plant). Each site's servo thread then uses {share} % of a core, so two sites, the
+recorder and the baselines overload these 2 cores; on the hardware each site has its own
+computer and no physics to integrate."""
+
+
+def write_readme(res, path=ROOT / 'README.md'):
+    """Replace the README's section between the bench markers with ``readme_section(res)``."""
+    text = path.read_text()
+    a, b = text.index(README_BEGIN), text.index(README_END) + len(README_END)
+    path.write_text(text[:a] + readme_section(res) + text[b:])
+
+
 def run_part(res, name, fn, *args):
     t0 = time.monotonic()
     print(f'bench: {name} ...', flush=True)
@@ -776,7 +829,8 @@ def main(argv=None):
         res = json.loads(args.page_from.read_text())
         print(table(res))
         args.doc.write_text(markdown(res))
-        print(f'\nwrote {args.doc} from {args.page_from}')
+        write_readme(res)
+        print(f'\nwrote {args.doc} and the README section from {args.page_from}')
         return 0
     smoke = args.smoke
     seconds = {'alone': 2.0 if smoke else args.alone, 'pair': 2.0 if smoke else args.pair,
@@ -813,7 +867,9 @@ def main(argv=None):
         with open(args.history, 'a') as f:
             f.write(json.dumps(res) + '\n')
         args.doc.write_text(markdown(res))
-        print(f'\nwrote {args.out / "bench.json"}, {args.doc}; appended to {args.history}')
+        write_readme(res)
+        print(f'\nwrote {args.out / "bench.json"}, {args.doc}, the README section; appended to '
+              f'{args.history}')
     else:
         print(f'\nwrote {args.out / "bench.json"} (smoke: no history, no page)')
     return 1 if res.get('errors') else 0

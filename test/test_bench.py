@@ -17,7 +17,8 @@ KEYS = ('step_us_median', 'step_us_p99', 'tick_us_median', 'tick_us_p99', 'alone
         'baseline_timer_period_ms_p99', 'baseline_roundtrip_ms_p99', 'cross_site_latency_ms_p50',
         'cross_site_latency_ms_p99', 'cross_site_latency_ms_max', 'topic_device_period_ms_p99',
         'hd_callback_period_ms_p99', 'lockstep_realtime_factor', 'recorder_msgs_per_s',
-        'recorder_dropped')
+        'recorder_dropped', 'tick_physics_us_median', 'step_paced_us_median', 'alone_servo_cpu_share',
+        'pair_servo_cpu_share')
 
 
 @pytest.fixture(scope='module')
