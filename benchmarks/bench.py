@@ -704,60 +704,69 @@ def markdown(res):
 
 NOTES = """## How far each target is, and why
 
-- **Step** (target median <= 20 µs, p99 <= 50 µs). The step is Pinocchio's in-place calls
-  (about 1 µs each: joint Jacobians with the forward kinematics, the `ee` placement, the
-  frame Jacobian, the gravity), one pose conversion, the filter advanced in place, the pose
-  error and Psi y_dot on scalars and one product with J. What remains is CPython's cost of
-  a few dozen small numpy calls (0.3-0.8 µs each) and attribute look-ups. "Before" is the
-  step of the code base before this work, loaded from git and run on the same samples in
-  the same run; the reference law is today's readable functions (which build U, S and Psi
-  per sample), the arithmetic the servo path is tested against. On a loaded machine the
-  p99 is the scheduler's, not the step's; the thread CPU time leaves out the time the
-  thread was not running.
+- **Step** (target median <= 20 µs, p99 <= 50 µs, measured back to back). The step is
+  Pinocchio's in-place calls (about 1 µs each: joint Jacobians with the forward
+  kinematics, the `ee` placement, the frame Jacobian, the gravity), one pose conversion,
+  the filter advanced in place, the pose error and Psi y_dot on scalars and one product
+  with J. What remains is CPython's cost of a few dozen small numpy calls (0.3-0.8 µs
+  each) and attribute look-ups. "Before" is the step of the code base before this work,
+  loaded from git and run on the same samples in the same run; the reference law is
+  today's readable functions (which build U, S and Psi per sample), the arithmetic the
+  servo path is tested against. "Paced" is the same step once per 1 ms sleep, as the servo
+  thread runs it: on these virtual cores a thread that slept runs the same code two to
+  three times slower (measured: ten `struct.pack` calls take 5 µs back to back and 17 µs
+  right after a 1 ms sleep, and only a core kept busy through the whole period stays
+  fast), so the paced figures are the ones the loop's period budget has to hold.
+- **The tick** is the node's own `Controller._tick`, called in this process with the
+  servo thread stopped. Paced, its Python part (drain, sense and act of `SiteCore`, the
+  pose published as CDR bytes, the peer's taken with its sender's GID, decoded and
+  checked, the link packet, one of the four state messages) costs the first row; the
+  simulated arm's physics (`device.sync`: 20 MuJoCo steps of 0.05 ms, the continuous plant
+  of [stability.md](stability.md)) the third. Together they take most of the 1 ms
+  period, and the tick's p99 is close to the period itself.
 - **One site alone / both sites** (p99 <= 1.05 / 1.1 ms, max < 2 ms, <= 1 / 10 missed
-  deadlines per minute). The servo thread sleeps to absolute deadlines and runs at
-  SCHED_FIFO where permitted. It shares the interpreter (GIL) with the node's executor:
-  a woken servo thread waits for the executor to release the GIL (at most the 0.1 ms
-  switch interval, longer inside a C call that keeps it). The worst gaps come from the
-  executor's work (diagnostics, parameter services, discovery) and, with two sites and
-  the recorder on two cores, from the other processes: with 2 cores and 3+ busy
-  processes, a period > 2 ms is the kernel's time slice, not Python's. The step itself
-  is a small part of the period (see above).
-- **Thread or process.** The "process of its own" rows run the same per-sample work
-  (`pd_teleop.servo_process`: SiteCore, MuJoCo, pose publish and take) with no executor
-  in the interpreter, beside the controller's thread in the same run and with the same
-  replayed peer. The gap between the two rows is what the GIL shared with the executor
-  costs; what is left in the process rows is the machine (scheduling, other processes),
-  which no Python design removes. Wiring it into the controller (one `servo_process`
-  parameter; the node keeps parameters, services and diagnostics and passes changes
-  through a `multiprocessing` queue and the state through shared memory) is described in
-  that module's docstring; it is worth doing where the process rows meet the targets
-  and the thread rows do not.
+  deadlines per minute). The servo thread sleeps to absolute deadlines at SCHED_FIFO where
+  permitted; the sleep itself is precise (the HD callback rows: the same kind of loop with
+  a light tick). A missed deadline is a tick that ran past the next one: with a tick whose
+  median is well over half the period and whose tail reaches it, every stall of a few
+  hundred microseconds (the executor holding the interpreter lock, a DDS thread, another
+  process) costs a deadline. The "servo thread's CPU time" rows are the share of a core the
+  servo thread used over the run (its `servo_cpu_share` in /diagnostics). Two sites at
+  that share, the recorder (about 2,400 messages a second) and the bench's own baselines
+  (a 1 kHz timer, a round trip and both 1 kHz pose streams in one more Python process)
+  need more than these 2 cores; the plain rclpy timer beside them shows what every other
+  process is left with. On the hardware, each site runs on its own computer and has no
+  physics to integrate (the PHANTOM's HD callback reads encoders and writes currents).
+- **Thread or process.** The "process of its own" rows run `pd_teleop.servo_process`: the
+  same `SiteCore` and MuJoCo device at the same physics step and gains, the pose published
+  and the peer's taken, in a process with no executor. It leaves out what the controller
+  adds per sample (the link packets, the state topics, pinning by GID, diagnostics,
+  parameter changes), so the gap between the two rows is the executor's share of the
+  interpreter lock plus that work. Wiring it into the controller would need a second ROS
+  node (or an IPC relay) per site; it is described in that module's docstring and not done.
 - **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
   at sensing) to the servo sample that takes the pose, for poses taken while coupled. Two
   free-running loops drift in phase, so a pose would wait anything up to one period for
   the receiver's next sample (transport plus 0-1 ms). The remote site therefore locks its
   phase half a period after the local's stamps (`pd_teleop.servo.PhaseLock`, at most 20 µs
   of deadline shift per sample): each pose is then about 0.5 ms old when used, in both
-  directions, and the p99 is 0.5 ms plus the transport's and the loops' jitter. This
-  holds while the transport takes less than half a period: with a transport of 0.5-1.5 ms
-  (an overloaded machine) the lock settles at an age of 1.5 ms (T/2 plus one period), no
-  better than free running; the "third process" row tells which case a run was. The
-  "third process" row is the transport (publication to reception) alone, taken by the
-  bench's own executor, which also runs the plain timer (so it is a pessimistic figure).
+  directions, and the p99 is 0.5 ms plus the transport's and the loops' jitter. This holds
+  while the transport takes less than half a period; on an overloaded machine (the pair
+  rows) the transport itself is late: the "third process" row is the transport
+  (publication to reception) alone, taken by the bench's own executor, which also runs
+  the plain timer (a pessimistic figure).
 - **Lock step** (>= 20× real time: at most 50 µs of wall time per servo sample for both
-  sites together). Per sample: two SiteCores (two steps as above), four MuJoCo physics
-  steps (two per arm at 0.5 ms; the collision pipeline is skipped, no geom pair can
-  collide) with the position stage after each arm's sample, the simulated hand, the energy
-  V and the experiment's recording of every sample. The "physics alone" rows bound the
-  speed from above: the four MuJoCo steps alone take about as long as the whole 50 µs
-  budget, so the target is out of reach while the experiment integrates both arms at
-  0.5 ms; the rest is CPython's per-sample cost in `experiment.run` (recording, V, the
-  pose error of the decoupled phase).
+  sites together). Per sample: two SiteCores, both arms' physics at `PHYSICS_DT` (20 MuJoCo
+  steps each, the continuous plant the stability conclusions need), the simulated hand,
+  the energy V and the experiment's record of every sample. The "physics alone" rows bound
+  the speed from above: both arms' 40 MuJoCo steps alone take several times the 50 µs
+  budget, so the target is out of reach on a continuous plant; a coarser physics step
+  would meet it only by changing the plant the results are about.
 - **Recorder**: messages written per second of the whole session (both sites' 1 kHz
   poses, the 100 Hz state topics, diagnostics) and the messages lost: transport gaps in
   the publishers' sequence numbers plus received-but-not-written. Losses appear when the
-  machine is overloaded (the recorder's batches fall behind its 1000-deep histories).
+  machine is overloaded (the publishers' best-effort samples are dropped before they
+  reach the recorder).
 """
 
 

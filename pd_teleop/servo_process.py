@@ -6,8 +6,9 @@ The ``controller`` node runs its servo loop in a thread beside the node's execut
 share one interpreter lock, so every executor wake-up (diagnostics, parameter services,
 discovery, the DDS listener's Python callbacks) can delay a servo sample. This module is
 the other design, measured by ``benchmarks/bench.py`` (part ``isolated``) beside the
-controller in the same run: the same per-sample work (``SiteCore`` with the MuJoCo device:
-read, step, publish the own ``PoseStamped``, take the newest peer pose, act, physics) in a
+controller in the same run: the core of its per-sample work (``SiteCore`` with the MuJoCo
+device at ``PHYSICS_DT`` and the shipped gains: read, step, publish the own
+``PoseStamped``, take the newest peer pose, act, physics) in a
 process whose only Python thread besides the servo thread sleeps. ROS is used for the pose
 exchange only (a node without parameter services or rosout, its peer subscription in the
 servo-thread callback group, ``pd_teleop.ros.servo_io``), never spun.
@@ -37,11 +38,11 @@ import time
 import rclpy
 from geometry_msgs.msg import PoseStamped
 
-from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, Q0, ROLES, SCENE, URDF, peer_of
+from pd_teleop.defaults import Q0, ROLES, SCENE, SHIPPED_GAINS, SHIPPED_LAMBDA, URDF, peer_of
 from pd_teleop.devices.mujoco_sim import MujocoDevice
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.resources import data_path
-from pd_teleop.ros.conversions import msg_to_pose, pose_to_msg
+from pd_teleop.ros.conversions import PoseCdr, pose_from_cdr
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.servo import LatencyStats, PeriodStats, ServoLoop
@@ -57,34 +58,37 @@ class ServoProcess:
                                       start_parameter_services=False, enable_rosout=False)
         kin = ArmKinematics(data_path('urdf', URDF[role]))
         self.device = MujocoDevice(SCENE[role], Q0[role])
-        k, d = PAPER_GAINS[role]
-        self.core = SiteCore(self.device, kin, role, k, d, PAPER_LAMBDA, self.dt,
+        k, d = SHIPPED_GAINS[role]                 # as config/<role>.yaml, the controller's
+        self.core = SiteCore(self.device, kin, role, k, d, SHIPPED_LAMBDA, self.dt,
                              self.device.torque_limit)
         self.pub = self.node.create_publisher(PoseStamped, 'pose', QOS_LATEST)
         self.sub = servo_subscription(self.node, PoseStamped, f'/{peer_of(role)}/pose',
-                                      self._on_peer, QOS_LATEST)
-        self.clock = self.node.get_clock()
+                                      self._on_peer, QOS_LATEST, raw=True)
+        self.cdr = PoseCdr('world')                # CDR bytes in and out, as the controller
         self.peer_latency = LatencyStats()
         self.rejected = 0
         self.device.start()
         self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-servo-process', priority=priority)
 
-    def _on_peer(self, msg):
+    def _on_peer(self, data):
         try:
-            p, xi = msg_to_pose(msg)
+            stamp, frame_id, p, xi = pose_from_cdr(data)
         except ValueError:
             self.rejected += 1
             return
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        self.peer_latency.add(time.time_ns() - stamp)
-        self.core.offer_peer(p, xi, stamp, time.monotonic())
+        now_ns = time.time_ns()
+        if self.core.offer_peer(p, xi, stamp, time.monotonic(), frame_id=frame_id,
+                                now_ns=now_ns) is None:
+            self.peer_latency.add(now_ns - stamp)
+        else:
+            self.rejected += 1
 
     def _tick(self, n, t_ns):
         core = self.core
         now = time.monotonic()
         pose = core.sense(now)
         if pose is not None:
-            self.pub.publish(pose_to_msg(pose[0], pose[1], self.clock.now().to_msg(), 'world'))
+            self.pub.publish(self.cdr.pack(pose[0], pose[1], time.time_ns()))
         take_latest(self.sub)
         core.act(now)
         core.sync()

@@ -215,7 +215,8 @@ def test_every_console_script_points_at_a_module():
 ROSDEP = {'rclpy': 'rclpy', 'ament_index_python': 'ament_index_python',
           'geometry_msgs': 'geometry_msgs', 'sensor_msgs': 'sensor_msgs', 'std_msgs': 'std_msgs',
           'std_srvs': 'std_srvs', 'diagnostic_msgs': 'diagnostic_msgs',
-          'rcl_interfaces': 'rcl_interfaces', 'numpy': 'python3-numpy', 'pinocchio': 'pinocchio',
+          'rcl_interfaces': 'rcl_interfaces', 'builtin_interfaces': 'builtin_interfaces',
+          'numpy': 'python3-numpy', 'pinocchio': 'pinocchio',
           'matplotlib': 'python3-matplotlib', 'yaml': 'python3-yaml',
           'mujoco': None, 'mcap': None, 'mcap_ros2': None}
 

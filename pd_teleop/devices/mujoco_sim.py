@@ -19,6 +19,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from pd_teleop.defaults import PHYSICS_DT
 from pd_teleop.devices.base import Device, DeviceError
 
 from pd_teleop_sim.arm import MujocoArm
@@ -32,13 +33,14 @@ class MujocoDevice(Device):
     ----------
     scene : MuJoCo scene file name (``pd_teleop_sim.models.LOCAL_SCENE`` / ``REMOTE_SCENE``).
     q0 : (6,) initial joint positions [rad] (URDF convention), at rest.
-    physics_dt : MuJoCo time step [s]; the servo period must be a multiple of it.
+    physics_dt : MuJoCo time step [s] (default ``PHYSICS_DT``, the continuous plant); the servo
+        period must be a multiple of it.
     friction : keep the devices' damping and Coulomb friction.
     external_timeout : an external wrench older than this (simulated time) is dropped [s].
     torque_limits : keep the actuators' torque ranges (False: unlimited, for analysis).
     """
 
-    def __init__(self, scene, q0, physics_dt=5e-4, friction=True, external_timeout=0.1,
+    def __init__(self, scene, q0, physics_dt=PHYSICS_DT, friction=True, external_timeout=0.1,
                  torque_limits=True):
         self.sim = MujocoArm(scene, timestep=physics_dt, friction=friction,
                              torque_limits=torque_limits)

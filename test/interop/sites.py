@@ -35,7 +35,7 @@ def set_gain(client, node, k):
     from rclpy.parameter import Parameter
     client.subscribe(ParameterEvent, '/parameter_events', keep=True)
     params = client.params(node)
-    assert client.call(params.set_parameters([Parameter('k', value=k)])).results[0].successful
+    assert client.call(lambda: params.set_parameters([Parameter('k', value=k)])).results[0].successful
     client.wait_for(lambda: any(ev.node == node and ev.changed_parameters
                                 for ev in client.history.get('/parameter_events', [])),
                     30, f'the change of k on {node}')
