@@ -182,9 +182,11 @@ def bench_tick(n, domain):
     The node is built in this process with its servo thread stopped, and its tick is called
     here (as ``test/test_controller_node.py`` does): drain, sense, the pose published, the
     peer's taken (a second node of this process publishes one each sample), act, the state
-    messages, the MuJoCo physics (``device.sync``, timed apart). Hot: ticks back to back.
-    Paced: at 1 kHz, sleeping to each deadline as the servo thread does; that is what the
-    live loop pays (a core that slept runs the same tick slower: caches, the hypervisor).
+    messages, then ``device.sync``. The physics (``MujocoArm.step``) is timed apart. Hot: ticks
+    back to back, the physics in the tick. Paced: at 1 kHz, sleeping to each deadline as the
+    servo thread does, the physics in the device's own thread as in the live nodes; that is
+    what the live loop pays (a core that slept runs the same tick slower: caches, the
+    hypervisor).
     """
     import rclpy
     from geometry_msgs.msg import PoseStamped
@@ -208,16 +210,21 @@ def bench_tick(n, domain):
         p_peer, xi_peer = ArmKinematics(data_path('urdf', URDF['remote'])).pose(Q0['remote'])
         clock = time.perf_counter_ns
         dev, physics = node.device, [0]
-        real_sync = dev.sync
+        real_step = dev.sim.step
 
-        def timed_sync(dt):
+        def timed_step(dt):                   # in the device's physics thread when concurrent
             t0 = clock()
-            real_sync(dt)
-            physics[0] += clock() - t0
-        dev.sync = timed_sync
+            real_step(dt)
+            physics[0] = clock() - t0
+        dev.sim.step = timed_step
 
         def run(count, paced):
-            whole, phys = np.empty(count), np.empty(count)
+            """(tick, physics) [µs] per sample. Paced: the device concurrent, as in the live
+            nodes (the tick is the servo thread's path, the physics runs beside it); hot: in
+            the tick (sequential), so tick - physics is the Python part."""
+            dev.read_positions()                              # no step under way
+            dev.concurrent = paced
+            tick, phys = np.empty(count), np.empty(count)
             deadline = time.monotonic_ns()
             for i in range(count):
                 pub.publish(cdr.pack(p_peer, xi_peer, time.time_ns()))
@@ -226,20 +233,21 @@ def bench_tick(n, domain):
                     wait = deadline - time.monotonic_ns()
                     if wait > 0:
                         time.sleep(wait * 1e-9)
-                physics[0] = 0
                 t0 = clock()
                 node._tick(i, time.monotonic_ns())
-                whole[i], phys[i] = clock() - t0, physics[0]
+                tick[i] = clock() - t0
+                dev.read_positions()                          # the physics of this sample done
+                phys[i] = physics[0]
             skip = min(200, count // 10)
-            return whole[skip:] * 1e-3, phys[skip:] * 1e-3
+            return tick[skip:] * 1e-3, phys[skip:] * 1e-3
         run(min(n, 1000), False)                              # couple (engage ramp) and warm up
         coupled = bool(node.core.coupled)
         hot, hot_phys = run(n, False)
         paced, paced_phys = run(n, True)
-        return {'tick_us_median': pct(paced - paced_phys, 50), 'tick_us_p99': pct(paced - paced_phys, 99),
-                'tick_period_share': pct(paced - paced_phys, 50) * 1e-3 / PERIOD_MS,
-                'tick_with_physics_us_median': pct(paced, 50),
-                'tick_with_physics_us_p99': pct(paced, 99),
+        return {'tick_us_median': pct(paced, 50), 'tick_us_p99': pct(paced, 99),
+                'tick_period_share': pct(paced, 50) * 1e-3 / PERIOD_MS,
+                'tick_with_physics_us_median': pct(paced + paced_phys, 50),
+                'tick_with_physics_us_p99': pct(paced + paced_phys, 99),
                 'tick_physics_us_median': pct(paced_phys, 50),
                 'tick_hot_us_median': pct(hot - hot_phys, 50),
                 'tick_hot_with_physics_us_median': pct(hot, 50),
@@ -595,14 +603,16 @@ ROWS = (  # (section, label, key, unit)
     ('step', 'reference law (readable functions), median', 'reference_step_us_median', 'µs'),
     ('step', 'reference law (readable functions), p99', 'reference_step_us_p99', 'µs'),
     ('step', 'servo step, paced at 1 kHz (sleeping between samples), median', 'step_paced_us_median', 'µs'),
-    ('tick', 'Controller._tick without the physics, paced at 1 kHz, median', 'tick_us_median', 'µs'),
-    ('tick', 'Controller._tick without the physics, paced, p99', 'tick_us_p99', 'µs'),
-    ('tick', 'MuJoCo physics of the tick (device.sync, 20 steps), paced, median', 'tick_physics_us_median', 'µs'),
-    ('tick', 'Controller._tick with the physics, paced, median', 'tick_with_physics_us_median', 'µs'),
-    ('tick', 'Controller._tick with the physics, paced, p99', 'tick_with_physics_us_p99', 'µs'),
-    ('tick', 'the same, hot (back to back): without the physics, median', 'tick_hot_us_median', 'µs'),
+    ('tick', 'Controller._tick paced at 1 kHz (the physics beside it), median', 'tick_us_median', 'µs'),
+    ('tick', 'Controller._tick paced, p99', 'tick_us_p99', 'µs'),
+    ('tick', "the sample's MuJoCo physics (20 steps, in the device's thread), median", 'tick_physics_us_median',
+     'µs'),
+    ('tick', 'tick + physics (the CPU time of a sample), paced, median', 'tick_with_physics_us_median', 'µs'),
+    ('tick', 'tick + physics, paced, p99', 'tick_with_physics_us_p99', 'µs'),
+    ('tick', 'hot (back to back, the physics in the tick): the tick without it, median', 'tick_hot_us_median',
+     'µs'),
     ('tick', 'hot: the physics, median', 'tick_hot_physics_us_median', 'µs'),
-    ('tick', 'hot: with the physics, median', 'tick_hot_with_physics_us_median', 'µs'),
+    ('tick', 'hot: the tick with the physics, median', 'tick_hot_with_physics_us_median', 'µs'),
     ('alone', 'rate', 'alone_rate_hz', 'Hz'),
     ('alone', 'period p50', 'alone_period_ms_p50', 'ms'),
     ('alone', 'period p99', 'alone_period_ms_p99', 'ms'),

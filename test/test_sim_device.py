@@ -88,3 +88,49 @@ def test_stop_leaves_zero_torque(dev):
     assert np.all(dev.sim.data.ctrl == 0.0)
     with pytest.raises(DeviceError):
         dev.read_positions()
+
+
+def test_concurrent_physics_gives_the_same_trajectory_as_the_servo_threads():
+    """The same torques, the human on: bit-identical positions and energies, sample by sample."""
+    kin = ArmKinematics(str(urdf_path(LOCAL_URDF)))
+    runs = []
+    for concurrent in (False, True):
+        d = MujocoDevice(LOCAL_SCENE, Q0['local'], concurrent=concurrent)
+        d.start()
+        d.set_human(True, duration=1.0, params=None)
+        qs = []
+        for i in range(300):
+            q = d.read_positions()
+            d.write_torques(kin.gravity(q) + 0.02 * np.sin(0.05 * i))
+            qs.append(np.concatenate((q, [d.kinetic_energy()])))
+            d.sync(1e-3)
+        qs.append(d.read_positions())
+        d.stop()
+        runs.append(qs)
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)
+    assert np.ptp([q[0] for q in runs[1][:-1]]) > 1e-4          # the arm did move
+
+
+def test_concurrent_physics_runs_in_its_own_thread_and_hands_back_its_error():
+    import threading
+    d = MujocoDevice(LOCAL_SCENE, Q0['local'], concurrent=True)
+    d.start()
+    where = []
+    step = d.sim.step
+
+    def spy(dt):
+        where.append(threading.current_thread())
+        step(dt)
+    d.sim.step = spy
+    d.write_torques(np.zeros(6))
+    d.sync(1e-3)
+    d.read_positions()
+    assert where and where[0] is not threading.current_thread()
+    d.sim.step = lambda dt: (_ for _ in ()).throw(RuntimeError('physics failed'))
+    d.sync(1e-3)
+    with pytest.raises(RuntimeError, match='physics failed'):
+        d.read_positions()                   # the next call raises what the step raised
+    d.read_positions()                       # once
+    d.stop()
+    assert not d._started and np.all(d.sim.data.ctrl == 0.0)

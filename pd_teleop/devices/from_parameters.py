@@ -69,8 +69,9 @@ class SimulatedSurroundings:
                              f"{values['physics_dt']} s")
         self.node = node
         self.pending = pending
+        # the live nodes integrate each sample's physics beside the servo thread (concurrent)
         self.device = MujocoDevice(values['model'], values['q0'], physics_dt=values['physics_dt'],
-                                   friction=values['friction'])
+                                   friction=values['friction'], concurrent=True)
         self.values = dict(values)
         self.apply(values)()
         node.create_subscription(WrenchStamped, values['human_wrench_topic'], self._on_wrench,

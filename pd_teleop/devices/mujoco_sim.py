@@ -14,7 +14,19 @@ The surroundings are switched by the owner at run time:
   pass without a new one (a silent publisher does not keep pushing).
 
 All wrenches are [f; m] (6,) [N, N m] in the site's world frame, applied at the ``ee`` point.
+
+With ``concurrent=True`` (the live nodes) ``sync`` starts the sample's physics in a thread of
+the device's own and returns; the next ``read_positions`` (or ``sync``, ``stop``, or a read of
+the simulated state) waits for it. A real arm moves while its controller computes; so does
+this one, in the time the servo thread would otherwise sleep (MuJoCo's ``mj_step`` releases
+the interpreter lock). The numbers are those of ``concurrent=False``: the same calls on the
+same data in the same order, only not in the servo thread. The thread is started by the first
+``sync``, from the servo thread, so it inherits that thread's scheduling; under SCHED_FIFO
+it then steps one priority below, so another site's servo thread on the same core preempts
+it (its own servo thread is asleep or waiting for it).
 """
+import os
+import threading
 from dataclasses import replace
 
 import numpy as np
@@ -38,10 +50,11 @@ class MujocoDevice(Device):
     friction : keep the devices' damping and Coulomb friction.
     external_timeout : an external wrench older than this (simulated time) is dropped [s].
     torque_limits : keep the actuators' torque ranges (False: unlimited, for analysis).
+    concurrent : integrate each sample's physics in a thread of its own (module docstring).
     """
 
     def __init__(self, scene, q0, physics_dt=PHYSICS_DT, friction=True, external_timeout=0.1,
-                 torque_limits=True):
+                 torque_limits=True, concurrent=False):
         self.sim = MujocoArm(scene, timestep=physics_dt, friction=friction,
                              torque_limits=torque_limits)
         self.nq = self.sim.nq
@@ -54,11 +67,19 @@ class MujocoDevice(Device):
         self._started = False
         self.u_h = np.zeros(6)   #: hand + external wrench applied during the last sample
         self.u_e = np.zeros(6)   #: environment wrench u_e of the last sample
+        self.concurrent = bool(concurrent)
+        self._stepper = None
 
     @property
     def time(self):
         """Simulated time [s]."""
+        self._settle()
         return float(self.sim.data.time)
+
+    def _settle(self):
+        """Wait for the physics a concurrent ``sync`` started (re-raising what it raised)."""
+        if self._stepper is not None:
+            self._stepper.wait()
 
     def start(self):
         self._started = True
@@ -66,18 +87,24 @@ class MujocoDevice(Device):
     def read_positions(self):
         if not self._started:
             raise DeviceError('MuJoCo device not started')
+        self._settle()
         return self.sim.read_positions()
 
     def write_torques(self, tau):
         if not self._started:
             raise DeviceError('MuJoCo device stopped: no torque accepted')
+        self._settle()
         self.sim.write_torques(tau)                  # validates count and finiteness
 
     def stop(self):
+        stepper, self._stepper = self._stepper, None
+        if stepper is not None:
+            stepper.close()               # waits for a step under way; never raises
         self.sim.data.ctrl[:] = 0.0
         self._started = False
 
     def kinetic_energy(self):
+        self._settle()
         return self.sim.kinetic_energy()
 
     # --- surroundings ---------------------------------------------------------------------
@@ -108,6 +135,7 @@ class MujocoDevice(Device):
 
     def ee_pose(self):
         """(p (3,) [m], xi (4,)) of the ``ee`` site: the true pose, for the surroundings."""
+        self._settle()
         d, s = self.sim.data, self.sim.ee_site
         return d.site_xpos[s].copy(), self.sim.ee_quaternion()
 
@@ -130,5 +158,68 @@ class MujocoDevice(Device):
             u_h += w
         self.u_h = u_h
         self.sim.apply_ee_wrench(u_h - self.u_e)
-        self.sim.step(dt)
+        if not self.concurrent:
+            self.sim.step(dt)
+            return
+        if self._stepper is None:
+            self._stepper = _Stepper(lambda dt: self.sim.step(dt))
+        self._stepper.start(dt)
+
+
+class _Stepper:
+    """A thread that runs ``step(dt)`` when started; ``wait`` for it to finish.
+
+    One step at a time: ``start`` after ``wait``. An exception of the step is kept and raised
+    by the next ``wait`` (so by the device call after it), as a synchronous step would have
+    raised it one call earlier.
+    """
+
+    def __init__(self, step):
+        self._step = step
+        self._go = threading.Lock()
+        self._go.acquire()                # released by start()
+        self._idle = threading.Event()
+        self._idle.set()
+        self._dt = None
+        self._error = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name='mujoco-physics', daemon=True)
+        self._thread.start()
+
+    def start(self, dt):
+        self.wait()
+        self._dt = dt
+        self._idle.clear()
+        self._go.release()
+
+    def wait(self):
+        self._idle.wait()
+        if self._error is not None:
+            exc, self._error = self._error, None
+            raise exc
+
+    def close(self):
+        self._idle.wait()
+        self._error = None
+        self._closed = True
+        self._go.release()
+        self._thread.join(1.0)
+
+    def _run(self):
+        try:                              # one below the servo thread it inherited SCHED_FIFO from
+            if os.sched_getscheduler(0) == os.SCHED_FIFO:
+                priority = os.sched_getparam(0).sched_priority
+                if priority > 1:
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority - 1))
+        except (OSError, AttributeError):
+            pass
+        while True:
+            self._go.acquire()
+            if self._closed:
+                return
+            try:
+                self._step(self._dt)
+            except Exception as exc:  # noqa: BLE001 - handed to the device's caller
+                self._error = exc
+            self._idle.set()
 
