@@ -728,25 +728,30 @@ NOTES = """## How far each target is, and why
   right after a 1 ms sleep, and only a core kept busy through the whole period stays
   fast), so the paced figures are the ones the loop's period budget has to hold.
 - **The tick** is the node's own `Controller._tick`, called in this process with the
-  servo thread stopped. Paced, its Python part (drain, sense and act of `SiteCore`, the
-  pose published as CDR bytes, the peer's taken with its sender's GID, decoded and
-  checked, the link packet, one of the four state messages) costs the first row; the
-  simulated arm's physics (`device.sync`: 20 MuJoCo steps of 0.05 ms, the continuous plant
-  of [stability.md](stability.md)) the third. Together they take most of the 1 ms
-  period, and the tick's p99 is close to the period itself.
+  servo thread stopped: drain, sense and act of `SiteCore`, the pose published as CDR
+  bytes, the peer's taken with its sender's GID, decoded and checked, the link packet, one
+  of the four state messages, and `device.sync`. The simulated arm's physics (20 MuJoCo
+  steps of 0.05 ms, the continuous plant of [stability.md](stability.md)) runs in the
+  device's own thread (`MujocoDevice(concurrent=True)`, as in the live nodes: `mj_step`
+  releases the interpreter lock), so a paced tick is the servo thread's own path and the
+  physics row is the CPU time beside it. Hot, the physics is stepped inside the tick, so
+  the hot rows split the same work the other way. In the lock-step experiment the physics
+  stays in the loop: handing it to two threads each sample made the experiment slower.
 - **One site alone / both sites** (p99 <= 1.05 / 1.1 ms, max < 2 ms, <= 1 / 10 missed
   deadlines per minute). The servo thread sleeps to absolute deadlines at SCHED_FIFO where
   permitted; the sleep itself is precise (the HD callback rows: the same kind of loop with
-  a light tick). A missed deadline is a tick that ran past the next one: with a tick whose
-  median is well over half the period and whose tail reaches it, every stall of a few
-  hundred microseconds (the executor holding the interpreter lock, a DDS thread, another
-  process) costs a deadline. The "servo thread's CPU time" rows are the share of a core the
-  servo thread used over the run (its `servo_cpu_share` in /diagnostics). Two sites at
-  that share, the recorder (about 2,400 messages a second) and the bench's own baselines
-  (a 1 kHz timer, a round trip and both 1 kHz pose streams in one more Python process)
-  need more than these 2 cores; the plain rclpy timer beside them shows what every other
-  process is left with. On the hardware, each site runs on its own computer and has no
-  physics to integrate (the PHANTOM's HD callback reads encoders and writes currents).
+  a light tick). A missed deadline is a sample that started more than a period late: the
+  tick ran past the next deadline, or the thread was kept from running (the other site's
+  servo thread, of the same priority, on its core; the interpreter lock held by the
+  executor; a page fault). The "servo thread's CPU time" rows are the share of a core the
+  servo thread used over the run (its `servo_cpu_share` in /diagnostics; the physics thread
+  is not in it). Two sites with their physics, the recorder (about 3,000 messages a
+  second) and the bench's own baselines (a 1 kHz timer, a round trip and both 1 kHz pose
+  streams in one more Python process) need about all of these 2 cores; the plain rclpy
+  timer beside them shows what every other process is left with. On the hardware each
+  site runs on its own computer and has no physics to integrate (the PHANTOM's HD callback
+  reads encoders and writes currents). Runs vary with the machine: the same step took
+  24 µs in one run and 50 µs in another an hour apart, so compare figures within a run.
 - **Thread or process.** The "process of its own" rows run `pd_teleop.servo_process`: the
   same `SiteCore` and MuJoCo device at the same physics step and gains, the pose published
   and the peer's taken, in a process with no executor. It leaves out what the controller
@@ -803,12 +808,12 @@ def readme_section(res):
     return '\n'.join(out)
 
 
-README_WHY = """Why, in brief: the servo tick, paced at 1 kHz as the loop runs it, costs {tick} µs of
-Python (the same tick back to back: {hot} µs; a core that slept between samples runs it
-slower) plus {physics} µs of the simulated arm's physics (20 MuJoCo steps per sample, the
-continuous plant). Each site's servo thread then uses {share} % of a core, so two sites, the
-recorder and the baselines overload these 2 cores; on the hardware each site has its own
-computer and no physics to integrate."""
+README_WHY = """Why, in brief: the servo tick, paced at 1 kHz as the loop runs it, costs {tick} µs
+(the same tick back to back: {hot} µs; a core that slept between samples runs it slower).
+The simulated arm's physics (20 MuJoCo steps per sample, the continuous plant) adds
+{physics} µs in a thread of its own, beside the servo thread. Each site's servo thread uses
+{share} % of a core; two sites with their physics, the recorder and the baselines overload
+these 2 cores. On the hardware each site has its own computer and no physics to integrate."""
 
 
 def write_readme(res, path=ROOT / 'README.md'):
