@@ -151,10 +151,13 @@ class PoseCheck:
         ``detail`` then says what was wrong, with plain numbers.
         """
         # scalars throughout: this runs in the servo thread for every peer pose
-        if len(p) != 3 or len(xi) != 4:
-            return self._refuse('non_finite', f'p {list(p)}, xi {list(xi)} (expected 3 and 4 values)')
-        px, py, pz = (float(v) for v in p)
-        w, x, y, z = (float(v) for v in xi)
+        try:
+            if len(p) != 3 or len(xi) != 4:
+                raise TypeError
+            px, py, pz = (float(v) for v in p)
+            w, x, y, z = (float(v) for v in xi)
+        except (TypeError, ValueError):
+            return self._refuse('non_finite', f'p {p!r}, xi {xi!r} (expected 3 and 4 numbers)')
         if not all(map(math.isfinite, (px, py, pz, w, x, y, z))):
             return self._refuse('non_finite', f'p {[px, py, pz]}, xi {[w, x, y, z]}')
         norm = math.sqrt(w * w + x * x + y * y + z * z)

@@ -136,14 +136,20 @@ class Client:
 
         A service can be discovered before its response writer has matched this client's
         reader (DDS discovery is not symmetric), and that first response is lost; the request
-        is sent again, up to ``attempts`` times within ``timeout`` seconds. Every request the
-        tests send is idempotent."""
-        for _ in range(attempts):
-            future = send()
-            self.executor.spin_until_future_complete(future, timeout_sec=timeout / attempts)
-            if future.done():
-                return future.result()
-        raise AssertionError(f'service call timed out ({attempts} requests in {timeout} s)')
+        is sent again every ``timeout / attempts`` seconds, and the first response to any of
+        them is returned (a slow service is not abandoned). Every request the tests send is
+        idempotent."""
+        futures, end = [], time.monotonic() + timeout
+        while time.monotonic() < end:
+            if len(futures) < attempts:
+                futures.append(send())
+            until = min(end, time.monotonic() + timeout / attempts)
+            while time.monotonic() < until:
+                self.executor.spin_once(timeout_sec=0.01)
+                for f in futures:
+                    if f.done():
+                        return f.result()
+        raise AssertionError(f'service call timed out ({len(futures)} requests in {timeout} s)')
 
     def params(self, node_name):
         client = AsyncParameterClient(self.node, node_name)

@@ -134,3 +134,33 @@ def test_concurrent_physics_runs_in_its_own_thread_and_hands_back_its_error():
     d.read_positions()                       # once
     d.stop()
     assert not d._started and np.all(d.sim.data.ctrl == 0.0)
+
+
+def test_stop_from_another_thread_mid_loop_leaves_no_stepper_and_zero_torque():
+    import threading
+    for _ in range(5):
+        d = MujocoDevice(LOCAL_SCENE, Q0['local'], concurrent=True)
+        d.start()
+        errors, running = [], threading.Event()
+
+        def loop():
+            try:
+                while True:
+                    d.read_positions()
+                    d.write_torques(np.full(6, 0.01))
+                    d.sync(1e-3)
+                    running.set()
+            except DeviceError:
+                return                                  # stopped: what a loop should see
+            except Exception as exc:  # noqa: BLE001 - anything else is the failure
+                errors.append(exc)
+        t = threading.Thread(target=loop)
+        t.start()
+        assert running.wait(5.0)
+        d.stop()
+        t.join(5.0)
+        assert not t.is_alive() and not errors, errors
+        assert d._stepper is None and np.all(d.sim.data.ctrl == 0.0)
+        d.stop()                                        # twice: harmless
+    alive = [th for th in threading.enumerate() if th.name == 'mujoco-physics']
+    assert not alive, alive

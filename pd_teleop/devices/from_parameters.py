@@ -28,7 +28,7 @@ def open_device(node, values, kin, dt, pending):
     if kind == 'mujoco':
         sv = node.table.declare(sim_rows(values['role']))
         try:
-            surroundings = SimulatedSurroundings(node, sv, dt, pending)
+            surroundings = SimulatedSurroundings(node, sv, dt, pending, concurrent=True)
         except (FileNotFoundError, ValueError) as exc:
             raise StartupError(f'device mujoco: {exc}') from exc
         return surroundings.device, surroundings
@@ -61,7 +61,7 @@ class SimulatedSurroundings:
     go through ``pending`` (the owner's queue of work for that thread) too.
     """
 
-    def __init__(self, node, values, period, pending):
+    def __init__(self, node, values, period, pending, concurrent=False):
         from pd_teleop.devices.mujoco_sim import MujocoDevice
         ratio = period / values['physics_dt']
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
@@ -69,9 +69,10 @@ class SimulatedSurroundings:
                              f"{values['physics_dt']} s")
         self.node = node
         self.pending = pending
-        # the live nodes integrate each sample's physics beside the servo thread (concurrent)
+        # concurrent: the sample's physics beside the servo thread (the controller's in-process
+        # arm, whose tick has work to overlap; sim_device's loop reads right after its sync)
         self.device = MujocoDevice(values['model'], values['q0'], physics_dt=values['physics_dt'],
-                                   friction=values['friction'], concurrent=True)
+                                   friction=values['friction'], concurrent=concurrent)
         self.values = dict(values)
         self.apply(values)()
         node.create_subscription(WrenchStamped, values['human_wrench_topic'], self._on_wrench,

@@ -22,8 +22,8 @@ this one, in the time the servo thread would otherwise sleep (MuJoCo's ``mj_step
 the interpreter lock). The numbers are those of ``concurrent=False``: the same calls on the
 same data in the same order, only not in the servo thread. The thread is started by the first
 ``sync``, from the servo thread, so it inherits that thread's scheduling; under SCHED_FIFO
-it then steps one priority below, so another site's servo thread on the same core preempts
-it (its own servo thread is asleep or waiting for it).
+it then steps one priority below (at priority 1: at 1), so another site's servo thread on
+the same core preempts it (its own servo thread is asleep or waiting for it).
 """
 import os
 import threading
@@ -69,17 +69,20 @@ class MujocoDevice(Device):
         self.u_e = np.zeros(6)   #: environment wrench u_e of the last sample
         self.concurrent = bool(concurrent)
         self._stepper = None
+        self._lock = threading.Lock()     # the stepper's life and _started: sync against stop
 
     @property
     def time(self):
         """Simulated time [s]."""
-        self._settle()
+        self._settle(raise_error=False)
         return float(self.sim.data.time)
 
-    def _settle(self):
-        """Wait for the physics a concurrent ``sync`` started (re-raising what it raised)."""
-        if self._stepper is not None:
-            self._stepper.wait()
+    def _settle(self, raise_error=True):
+        """Wait for the physics a concurrent ``sync`` started. What that step raised is raised
+        here by the next read, write or sync (``raise_error``; kept until then otherwise)."""
+        stepper = self._stepper
+        if stepper is not None:
+            stepper.wait(raise_error)
 
     def start(self):
         self._started = True
@@ -94,17 +97,23 @@ class MujocoDevice(Device):
         if not self._started:
             raise DeviceError('MuJoCo device stopped: no torque accepted')
         self._settle()
-        self.sim.write_torques(tau)                  # validates count and finiteness
+        with self._lock:                             # never after a stop() of another thread
+            if not self._started:
+                raise DeviceError('MuJoCo device stopped: no torque accepted')
+            self.sim.write_torques(tau)              # validates count and finiteness
 
     def stop(self):
-        stepper, self._stepper = self._stepper, None
-        if stepper is not None:
-            stepper.close()               # waits for a step under way; never raises
-        self.sim.data.ctrl[:] = 0.0
-        self._started = False
+        """Zero torque and no more samples; waits for a step under way. Any thread, any times."""
+        with self._lock:
+            self._started = False         # a sync racing this one now refuses to step
+            stepper = self._stepper
+            if stepper is not None:
+                stepper.close()           # waits (bounded) for a step under way; never raises
+            self._stepper = None
+            self.sim.data.ctrl[:] = 0.0
 
     def kinetic_energy(self):
-        self._settle()
+        self._settle(raise_error=False)
         return self.sim.kinetic_energy()
 
     # --- surroundings ---------------------------------------------------------------------
@@ -135,7 +144,7 @@ class MujocoDevice(Device):
 
     def ee_pose(self):
         """(p (3,) [m], xi (4,)) of the ``ee`` site: the true pose, for the surroundings."""
-        self._settle()
+        self._settle(raise_error=False)
         d, s = self.sim.data, self.sim.ee_site
         return d.site_xpos[s].copy(), self.sim.ee_quaternion()
 
@@ -143,6 +152,7 @@ class MujocoDevice(Device):
         """Apply the surroundings' wrenches for this sample and advance the physics by dt."""
         if not self._started:
             raise DeviceError('MuJoCo device not started')
+        self._settle()
         t = self.time
         u_h = np.zeros(6)
         if self._hand is not None or self._wall is not None:
@@ -161,18 +171,25 @@ class MujocoDevice(Device):
         if not self.concurrent:
             self.sim.step(dt)
             return
-        if self._stepper is None:
-            self._stepper = _Stepper(lambda dt: self.sim.step(dt))
-        self._stepper.start(dt)
+        with self._lock:
+            if not self._started:         # stopped meanwhile (another thread)
+                raise DeviceError('MuJoCo device stopped')
+            if self._stepper is None:
+                self._stepper = _Stepper(lambda dt: self.sim.step(dt))
+            self._stepper.start(dt)
 
 
 class _Stepper:
     """A thread that runs ``step(dt)`` when started; ``wait`` for it to finish.
 
     One step at a time: ``start`` after ``wait``. An exception of the step is kept and raised
-    by the next ``wait`` (so by the device call after it), as a synchronous step would have
-    raised it one call earlier.
+    by the next ``wait`` that asks for it (so by the device call after it), as a synchronous
+    step would have raised it one call earlier. A step that does not end within ``timeout``
+    seconds makes ``wait`` raise DeviceError (the loop then fails, and the torque is zeroed)
+    instead of blocking the servo thread for ever.
     """
+
+    timeout = 2.0   #: longest wait for one sample's physics [s]
 
     def __init__(self, step):
         self._step = step
@@ -192,17 +209,21 @@ class _Stepper:
         self._idle.clear()
         self._go.release()
 
-    def wait(self):
-        self._idle.wait()
-        if self._error is not None:
+    def wait(self, raise_error=True):
+        if not self._idle.wait(self.timeout):
+            raise DeviceError(f'MuJoCo physics step did not end within {self.timeout:g} s')
+        if raise_error and self._error is not None:
             exc, self._error = self._error, None
             raise exc
 
     def close(self):
-        self._idle.wait()
+        self._idle.wait(self.timeout)
         self._error = None
         self._closed = True
-        self._go.release()
+        try:
+            self._go.release()            # the idle thread waits in acquire: it now exits
+        except RuntimeError:              # released by a start it has not taken up yet
+            pass
         self._thread.join(1.0)
 
     def _run(self):
@@ -221,5 +242,6 @@ class _Stepper:
                 self._step(self._dt)
             except Exception as exc:  # noqa: BLE001 - handed to the device's caller
                 self._error = exc
-            self._idle.set()
+            finally:
+                self._idle.set()
 

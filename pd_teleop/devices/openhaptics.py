@@ -252,6 +252,8 @@ class HDServoLoop:
             self._stopped.set()
             return hd.HD_CALLBACK_DONE
         failure = dev._frame(self.tick, self._n, now)
+        if self._n % 1000 == 0:
+            self.stats.sample_cpu(now)                 # the HD scheduler thread's CPU share
         self._n += 1
         if failure is not None and str(failure) not in self._reported:
             self._reported.add(str(failure))          # report each distinct error once
