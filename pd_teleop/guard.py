@@ -43,10 +43,21 @@ model, or the delay (by more than ``delay_step`` [s]), and ``check`` says why a 
 setting would be refused. In ``mode='pspm'`` (either site) the energy tanks keep the loop
 passive whatever the linear prediction of the law, so a predicted-unstable setting warns
 there but is not refused.
+
+Where the analysis runs
+-----------------------
+A node runs it through ``AnalysisProcess``: in a process of its own, with its own
+interpreter lock. In the node's process it would run in a thread that shares the servo
+thread's lock, at low priority: on a machine whose cores the real-time threads keep busy,
+that thread is preempted while it holds the lock, and the servo thread, which needs the
+lock for its next sample, waits until the low-priority thread runs again (a priority
+inversion; hundreds of milliseconds were measured with two sites on 2 cores).
 """
 import hashlib
 import json
 import math
+import os
+import threading
 from collections import deque
 from dataclasses import asdict, dataclass, replace
 
@@ -246,6 +257,62 @@ def predicted_margin(local, remote, rtt, dt):
     return Margin(float(rho), bool(rho < 1.0), rtt,
                   f'spectral radius {rho:.4f} at a round trip of {n} samples '
                   f'({rtt * 1e3:.2f} ms measured)')
+
+
+def _nice(increment):
+    try:
+        os.nice(increment)
+    except OSError:
+        pass
+
+
+class AnalysisProcess:
+    """``analysis`` (default ``predicted_margin``) in a worker process (module docstring).
+
+    Called as ``Guard``'s ``analysis``: ``(local, remote, rtt, dt) -> Margin``, from any
+    thread; the caller waits, without the interpreter lock, for the worker. The worker is
+    started (``spawn``: no copy of this process's threads) by the first call, at ``nice``.
+    ValueError and LinAlgError of the analysis reach the caller as they are (``Guard``
+    reports them); a worker that fails, or takes longer than ``timeout`` [s], gives a Margin
+    that predicts nothing, with the reason. ``close`` ends the worker at once.
+    """
+
+    def __init__(self, analysis=None, nice=19, timeout=120.0):
+        self.analysis = analysis or predicted_margin
+        self.nice, self.timeout = int(nice), float(timeout)
+        self._pool = None
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def _worker(self):
+        with self._lock:
+            if self._closed:
+                raise RuntimeError('closed')
+            if self._pool is None:
+                import multiprocessing
+                self._pool = multiprocessing.get_context('spawn').Pool(
+                    1, initializer=_nice, initargs=(self.nice,))
+            return self._pool
+
+    def __call__(self, local, remote, rtt, dt):
+        import multiprocessing
+        try:
+            return self._worker().apply_async(self.analysis, (local, remote, rtt, dt)).get(
+                self.timeout)
+        except (ValueError, np.linalg.LinAlgError):
+            raise
+        except multiprocessing.TimeoutError:
+            return Margin(float('nan'), None, rtt,
+                          f'stability analysis took more than {self.timeout:g} s: not predicted')
+        except Exception as exc:  # noqa: BLE001 - a failed worker predicts nothing, says why
+            return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {exc!r}')
+
+    def close(self):
+        with self._lock:
+            self._closed = True
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.terminate()
 
 
 class Guard:

@@ -6,7 +6,8 @@ import pytest
 
 from pd_teleop import stability
 from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, SHIPPED_GAINS, SHIPPED_LAMBDA, URDF
-from pd_teleop.guard import (MAX_ANALYSED_RTT, DelayEstimator, Guard, SiteModel, delay_samples,
+from pd_teleop.guard import (MAX_ANALYSED_RTT, AnalysisProcess, DelayEstimator, Guard, SiteModel,
+                             delay_samples,
                              predicted_margin, urdf_digest)
 from pd_teleop.passivity import LinkPacket
 from pd_teleop.resources import data_path
@@ -208,3 +209,48 @@ def test_a_forged_link_packet_is_counted_not_used():
     assert '>= 0' in core.offer_link([1.0, 2.0, float('nan'), -1.0, 0.0], 0.0)
     assert core.rejected_link == 3 and core.delay.count == 0
     assert core.offer_link([1.0, 2.0, float('nan'), 0.0, 0.0], 0.0) is None
+
+
+def _refuse_analysis(local, remote, rtt, dt):
+    raise ValueError('no analysis of this pair')
+
+
+def _exit_analysis(local, remote, rtt, dt):
+    import os
+    os._exit(3)                           # the worker dies
+
+
+def test_the_analysis_process_gives_the_same_margin_in_another_process():
+    import os
+    local, remote = model('local'), model('remote')
+    proc = AnalysisProcess()
+    try:
+        m = proc(local, remote, 0.002, DT)
+        assert m == predicted_margin(local, remote, 0.002, DT)
+        pids = [p.pid for p in proc._pool._pool]
+        assert pids and os.getpid() not in pids
+        g = Guard(local, DT, analysis=proc)
+        g.set_peer(remote)
+        assert g.set_delay(0.002) == m and g.check(k=200.0) is not None
+    finally:
+        proc.close()
+    assert proc(local, remote, 0.002, DT).stable is None      # closed: predicts nothing
+
+
+def test_the_analysis_process_passes_analysis_errors_and_survives_a_dead_worker():
+    local, remote = model('local'), model('remote')
+    failing = AnalysisProcess(analysis=_refuse_analysis)
+    try:
+        with pytest.raises(ValueError, match='no analysis of this pair'):
+            failing(local, remote, 0.002, DT)
+        g = Guard(local, DT, analysis=failing)
+        g.set_peer(remote)
+        assert 'stability analysis failed: no analysis of this pair' in g.set_delay(0.002).text
+    finally:
+        failing.close()
+    dying = AnalysisProcess(analysis=_exit_analysis, timeout=3.0)
+    try:
+        m = dying(local, remote, 0.002, DT)
+        assert m.stable is None and 'not predicted' in m.text
+    finally:
+        dying.close()

@@ -48,9 +48,7 @@ Shutdown: SIGINT/SIGTERM stop the coupling at the next servo sample (zero torque
 written from then on), then the servo loop stops and the device is left at zero torque
 (``pd_teleop.ros.startup``).
 """
-import os
 import queue
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -82,7 +80,7 @@ from pd_teleop.servo import LatencyStats, PhaseLock, drain
 from pd_teleop.site import (ENERGY_COLUMNS, GRAVITY_MODELS, REFUSAL_CAUSES, STALL_THRESHOLD,
                             SiteCore)
 from pd_teleop import passivity                                   # guard and mode
-from pd_teleop.guard import Guard, SiteModel, urdf_digest
+from pd_teleop.guard import AnalysisProcess, Guard, SiteModel, urdf_digest
 
 TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
 #: the site model: reliable, the last one kept for late subscribers (latched)
@@ -546,13 +544,13 @@ class Controller(Node):
                                            self._on_link, QOS_LATEST)
         model = SiteModel(self.role, s['urdf'], urdf_digest(urdf), v['k'], v['d'], v['Lambda'],
                           s['rate_hz'], g['mode'])
-        self.guard = Guard(model, self.dt, enabled=g['guard_enabled'])
-        # the analysis runs in a worker of low priority (seconds for a long delay on a busy
-        # machine), never competing with the servo thread; the on-set check of a k, d or
-        # Lambda change (``_guard_check``) predicts the candidate in the executor itself,
-        # from the memo of the worker's evaluations where it can
-        self._guard_pool = ThreadPoolExecutor(1, thread_name_prefix=f'{self.role}-guard',
-                                              initializer=_lower_priority)
+        # the analysis (seconds for a long delay on a busy machine) runs in a process of its
+        # own at nice 19, never holding the servo thread's interpreter lock
+        # (``guard.AnalysisProcess``); the guard's updates wait for it in a worker thread, and
+        # the on-set check of a k, d or Lambda change (``_guard_check``) in the executor, from
+        # the memo of earlier evaluations where it can
+        self.guard = Guard(model, self.dt, enabled=g['guard_enabled'], analysis=AnalysisProcess())
+        self._guard_pool = ThreadPoolExecutor(1, thread_name_prefix=f'{self.role}-guard')
         self.rejected_models = 0
         self.pub_model = self.create_publisher(String, '~/model', QOS_MODEL)
         self.pub_model.publish(String(data=model.to_json()))
@@ -660,16 +658,9 @@ class Controller(Node):
             self.servo.stop()
         if getattr(self, '_guard_pool', None) is not None:
             self._guard_pool.shutdown(wait=False, cancel_futures=True)
+            self.guard.analysis.close()
         if self.device is not None:
             self.device.stop()
-
-
-def _lower_priority():
-    """In the guard's worker thread: the lowest scheduling priority (Linux: nice 19)."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
-    except (OSError, AttributeError):
-        pass
 
 
 def main(args=None):
