@@ -296,14 +296,21 @@ class AnalysisProcess:
 
     def __call__(self, local, remote, rtt, dt):
         import multiprocessing
+        import time
         try:
-            return self._worker().apply_async(self.analysis, (local, remote, rtt, dt)).get(
-                self.timeout)
+            result = self._worker().apply_async(self.analysis, (local, remote, rtt, dt))
+            end = time.monotonic() + self.timeout
+            while True:                   # in steps, so that close() ends the wait at once
+                try:
+                    return result.get(0.1)
+                except multiprocessing.TimeoutError:
+                    if self._closed:
+                        raise RuntimeError('closed') from None
+                    if time.monotonic() > end:
+                        return Margin(float('nan'), None, rtt, f'stability analysis took more '
+                                      f'than {self.timeout:g} s: not predicted')
         except (ValueError, np.linalg.LinAlgError):
             raise
-        except multiprocessing.TimeoutError:
-            return Margin(float('nan'), None, rtt,
-                          f'stability analysis took more than {self.timeout:g} s: not predicted')
         except Exception as exc:  # noqa: BLE001 - a failed worker predicts nothing, says why
             return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {exc!r}')
 

@@ -254,3 +254,22 @@ def test_the_analysis_process_passes_analysis_errors_and_survives_a_dead_worker(
         assert m.stable is None and 'not predicted' in m.text
     finally:
         dying.close()
+
+
+def _slow_analysis(local, remote, rtt, dt):
+    time.sleep(30)
+
+
+def test_closing_the_analysis_process_ends_a_wait_at_once():
+    import threading
+    local, remote = model('local'), model('remote')
+    proc = AnalysisProcess(analysis=_slow_analysis)
+    out = []
+    t = threading.Thread(target=lambda: out.append(proc(local, remote, 0.002, DT)))
+    t.start()
+    time.sleep(1.0)                       # the worker started and took the call
+    t0 = time.monotonic()
+    proc.close()
+    t.join(5.0)
+    assert not t.is_alive() and time.monotonic() - t0 < 2.0
+    assert out[0].stable is None and 'unavailable' in out[0].text
