@@ -759,6 +759,15 @@ NOTES = """## How far each target is, and why
   parameter changes), so the gap between the two rows is the executor's share of the
   interpreter lock plus that work. Wiring it into the controller would need a second ROS
   node (or an IPC relay) per site; it is described in that module's docstring and not done.
+- **Tried, measured, not kept** (A/B pair runs of 25 s, alternated): the controller's
+  executor thread at SCHED_FIFO 1 (so that a GIL it holds is never starved behind normal
+  threads): the cross-site latency p99 went from 3.7-5.5 ms to 540-710 ms, because the DDS
+  threads, at normal priority, then starve; the physics thread at the servo thread's own
+  priority instead of one below: no difference beyond the run-to-run spread; the lock-step
+  experiment's two arms stepped in two threads: slower (2.3 against 1.6-1.9× real time).
+  Kept: the guard's stability analysis in a process of its own (`guard.AnalysisProcess`);
+  in a low-priority thread of the node it was preempted while holding the GIL, and both
+  sites' servo threads stalled 330-380 ms in some pair runs.
 - **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
   at sensing) to the servo sample that takes the pose, for poses taken while coupled. Two
   free-running loops drift in phase, so a pose would wait anything up to one period for

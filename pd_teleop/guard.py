@@ -261,6 +261,8 @@ def predicted_margin(local, remote, rtt, dt):
 
 def _nice(increment):
     try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:     # not a real-time parent's policy
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         os.nice(increment)
     except OSError:
         pass
