@@ -189,7 +189,8 @@ class _Stepper:
     instead of blocking the servo thread for ever.
     """
 
-    timeout = 2.0   #: longest wait for one sample's physics [s]
+    timeout = 2.0   #: longest wait for one sample's physics [s], in slices of SLICE
+    SLICE = 0.05
 
     def __init__(self, step):
         self._step = step
@@ -210,7 +211,12 @@ class _Stepper:
         self._go.release()
 
     def wait(self, raise_error=True):
-        if not self._idle.wait(self.timeout):
+        # in slices: a process stopped and continued (SIGSTOP, a debugger) expires one slice,
+        # not the whole timeout, while the step it interrupted still ends by itself
+        for _ in range(int(self.timeout / self.SLICE)):
+            if self._idle.wait(self.SLICE):
+                break
+        else:
             raise DeviceError(f'MuJoCo physics step did not end within {self.timeout:g} s')
         if raise_error and self._error is not None:
             exc, self._error = self._error, None

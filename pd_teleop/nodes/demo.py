@@ -111,6 +111,15 @@ class Demo(Node):
             self._pose_subs = []
         return up
 
+    #: the topics the summary needs from the start of the coupling (session_arrays)
+    RECORDED = tuple(f'/{s}/{t}' for s in SITES for t in ('pose', 'controller/energy'))
+
+    def recorder_ready(self):
+        """The recorder subscribes to every topic of ``RECORDED`` (so the recording holds the
+        engagement: a recorder that discovers the topics late would miss its start)."""
+        return all(any(i.node_name == 'recorder' for i in self.get_subscriptions_info_by_topic(t))
+                   for t in self.RECORDED)
+
     def _on_diag(self, msg):
         for st in msg.status:
             self.diagnostics[st.hardware_id] = {kv.key: kv.value for kv in st.values}
@@ -185,7 +194,7 @@ def main(argv=None):
     node = Demo()
     status = 0
     try:
-        t0 = _wait_for_sites(node, procs, args.startup_timeout)
+        t0 = _wait_for_sites(node, {**procs, 'recorder': recorder}, args.startup_timeout)
         _run_timeline(node, procs, cfg, t0)
     except KeyboardInterrupt:
         print('\ndemo: interrupted, stopping the sites and the recorder', flush=True)
@@ -211,15 +220,15 @@ def _wait_for_sites(node, procs, timeout):
     print('  starting the local and remote controllers (MuJoCo arms, gravity compensation only)',
           flush=True)
     deadline = time.monotonic() + timeout
-    while not node.sites_up():
+    while not (node.sites_up() and node.recorder_ready()):
         for s, p in procs.items():
             if p.poll() is not None:
-                raise RuntimeError(f'the {s} controller exited with status {p.returncode}; '
-                                   f'see its log')
+                raise RuntimeError(f'{s} exited with status {p.returncode}; see its log')
         if time.monotonic() > deadline:
-            raise RuntimeError(f'the sites did not start publishing within {timeout:.0f} s')
+            what = 'start publishing' if not node.sites_up() else 'be recorded'
+            raise RuntimeError(f'the sites did not {what} within {timeout:.0f} s')
         rclpy.spin_once(node, timeout_sec=0.05)
-    print('  both sites are up and publishing their poses', flush=True)
+    print('  both sites are up and publishing their poses, and recorded', flush=True)
     return node.get_clock().now().nanoseconds * 1e-9
 
 
