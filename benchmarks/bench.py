@@ -182,10 +182,9 @@ def bench_tick(n, domain):
     The node is built in this process with its servo thread stopped, and its tick is called
     here (as ``test/test_controller_node.py`` does): drain, sense, the pose published, the
     peer's taken (a second node of this process publishes one each sample), act, the state
-    messages, then ``device.sync``. The physics (``MujocoArm.step``) is timed apart. Hot: ticks
-    back to back, the physics in the tick. Paced: at 1 kHz, sleeping to each deadline as the
-    servo thread does, the physics in the device's own thread as in the live nodes; that is
-    what the live loop pays (a core that slept runs the same tick slower: caches, the
+    messages, then ``device.sync`` (the physics, ``MujocoArm.step``, timed apart). Hot: ticks
+    back to back. Paced: at 1 kHz, sleeping to each deadline as the servo thread does; that
+    is what the live loop pays (a core that slept runs the same tick slower: caches, the
     hypervisor).
     """
     import rclpy
@@ -212,18 +211,15 @@ def bench_tick(n, domain):
         dev, physics = node.device, [0]
         real_step = dev.sim.step
 
-        def timed_step(dt):                   # in the device's physics thread when concurrent
+        def timed_step(dt):
             t0 = clock()
             real_step(dt)
             physics[0] = clock() - t0
         dev.sim.step = timed_step
 
         def run(count, paced):
-            """(tick, physics) [µs] per sample. Paced: the device concurrent, as in the live
-            nodes (the tick is the servo thread's path, the physics runs beside it); hot: in
-            the tick (sequential), so tick - physics is the Python part."""
-            dev.read_positions()                              # no step under way
-            dev.concurrent = paced
+            """(tick, physics) [µs] per sample, the physics stepped in the tick as in the
+            nodes (tick - physics is the Python part); paced: one sample per 1 ms sleep."""
             tick, phys = np.empty(count), np.empty(count)
             deadline = time.monotonic_ns()
             for i in range(count):
@@ -235,19 +231,18 @@ def bench_tick(n, domain):
                         time.sleep(wait * 1e-9)
                 t0 = clock()
                 node._tick(i, time.monotonic_ns())
-                tick[i] = clock() - t0
-                dev.read_positions()                          # the physics of this sample done
-                phys[i] = physics[0]
+                tick[i], phys[i] = clock() - t0, physics[0]
             skip = min(200, count // 10)
             return tick[skip:] * 1e-3, phys[skip:] * 1e-3
         run(min(n, 1000), False)                              # couple (engage ramp) and warm up
         coupled = bool(node.core.coupled)
         hot, hot_phys = run(n, False)
         paced, paced_phys = run(n, True)
-        return {'tick_us_median': pct(paced, 50), 'tick_us_p99': pct(paced, 99),
-                'tick_period_share': pct(paced, 50) * 1e-3 / PERIOD_MS,
-                'tick_with_physics_us_median': pct(paced + paced_phys, 50),
-                'tick_with_physics_us_p99': pct(paced + paced_phys, 99),
+        return {'tick_us_median': pct(paced - paced_phys, 50),
+                'tick_us_p99': pct(paced - paced_phys, 99),
+                'tick_period_share': pct(paced - paced_phys, 50) * 1e-3 / PERIOD_MS,
+                'tick_with_physics_us_median': pct(paced, 50),
+                'tick_with_physics_us_p99': pct(paced, 99),
                 'tick_physics_us_median': pct(paced_phys, 50),
                 'tick_hot_us_median': pct(hot - hot_phys, 50),
                 'tick_hot_with_physics_us_median': pct(hot, 50),
@@ -603,14 +598,13 @@ ROWS = (  # (section, label, key, unit)
     ('step', 'reference law (readable functions), median', 'reference_step_us_median', 'µs'),
     ('step', 'reference law (readable functions), p99', 'reference_step_us_p99', 'µs'),
     ('step', 'servo step, paced at 1 kHz (sleeping between samples), median', 'step_paced_us_median', 'µs'),
-    ('tick', 'Controller._tick paced at 1 kHz (the physics beside it), median', 'tick_us_median', 'µs'),
-    ('tick', 'Controller._tick paced, p99', 'tick_us_p99', 'µs'),
-    ('tick', "the sample's MuJoCo physics (20 steps, in the device's thread), median", 'tick_physics_us_median',
+    ('tick', 'Controller._tick without the physics, paced at 1 kHz, median', 'tick_us_median', 'µs'),
+    ('tick', 'Controller._tick without the physics, paced, p99', 'tick_us_p99', 'µs'),
+    ('tick', "the sample's MuJoCo physics (device.sync, 20 steps), paced, median", 'tick_physics_us_median',
      'µs'),
-    ('tick', 'tick + physics (the CPU time of a sample), paced, median', 'tick_with_physics_us_median', 'µs'),
-    ('tick', 'tick + physics, paced, p99', 'tick_with_physics_us_p99', 'µs'),
-    ('tick', 'hot (back to back, the physics in the tick): the tick without it, median', 'tick_hot_us_median',
-     'µs'),
+    ('tick', 'Controller._tick with the physics, paced, median', 'tick_with_physics_us_median', 'µs'),
+    ('tick', 'Controller._tick with the physics, paced, p99', 'tick_with_physics_us_p99', 'µs'),
+    ('tick', 'hot (back to back): the tick without the physics, median', 'tick_hot_us_median', 'µs'),
     ('tick', 'hot: the physics, median', 'tick_hot_physics_us_median', 'µs'),
     ('tick', 'hot: the tick with the physics, median', 'tick_hot_with_physics_us_median', 'µs'),
     ('alone', 'rate', 'alone_rate_hz', 'Hz'),
@@ -730,13 +724,9 @@ NOTES = """## How far each target is, and why
 - **The tick** is the node's own `Controller._tick`, called in this process with the
   servo thread stopped: drain, sense and act of `SiteCore`, the pose published as CDR
   bytes, the peer's taken with its sender's GID, decoded and checked, the link packet, one
-  of the four state messages, and `device.sync`. The simulated arm's physics (20 MuJoCo
-  steps of 0.05 ms, the continuous plant of [stability.md](stability.md)) runs in the
-  device's own thread (`MujocoDevice(concurrent=True)`, as in the live nodes: `mj_step`
-  releases the interpreter lock), so a paced tick is the servo thread's own path and the
-  physics row is the CPU time beside it. Hot, the physics is stepped inside the tick, so
-  the hot rows split the same work the other way. In the lock-step experiment the physics
-  stays in the loop: handing it to two threads each sample made the experiment slower.
+  of the four state messages, and `device.sync`, the simulated arm's physics (20 MuJoCo
+  steps of 0.05 ms, the continuous plant of [stability.md](stability.md)), timed apart.
+  Together they take most of the 1 ms period when paced.
 - **One site alone / both sites** (p99 <= 1.05 / 1.1 ms, max < 2 ms, <= 1 / 10 missed
   deadlines per minute). The servo thread sleeps to absolute deadlines at SCHED_FIFO where
   permitted; the sleep itself is precise (the HD callback rows: the same kind of loop with
@@ -744,10 +734,9 @@ NOTES = """## How far each target is, and why
   tick ran past the next deadline, or the thread was kept from running (the other site's
   servo thread, of the same priority, on its core; the interpreter lock held by the
   executor; a page fault). The "servo thread's CPU time" rows are the share of a core the
-  servo thread used over the run (its `servo_cpu_share` in /diagnostics; the physics thread
-  is not in it). Two sites with their physics, the recorder (about 3,000 messages a
-  second) and the bench's own baselines (a 1 kHz timer, a round trip and both 1 kHz pose
-  streams in one more Python process) need about all of these 2 cores; the plain rclpy
+  servo thread used over the run (its `servo_cpu_share` in /diagnostics). Two sites, the
+  recorder (about 3,000 messages a second) and the bench's own baselines (a 1 kHz timer, a
+  round trip and both 1 kHz pose streams in one more Python process) need about all of these 2 cores; the plain rclpy
   timer beside them shows what every other process is left with. On the hardware each
   site runs on its own computer and has no physics to integrate (the PHANTOM's HD callback
   reads encoders and writes currents). Runs vary with the machine: the same step took
@@ -762,12 +751,16 @@ NOTES = """## How far each target is, and why
 - **Tried, measured, not kept** (A/B pair runs of 25 s, alternated): the controller's
   executor thread at SCHED_FIFO 1 (so that a GIL it holds is never starved behind normal
   threads): the cross-site latency p99 went from 3.7-5.5 ms to 540-710 ms, because the DDS
-  threads, at normal priority, then starve; the physics thread at the servo thread's own
-  priority instead of one below: no difference beyond the run-to-run spread; the lock-step
+  threads, at normal priority, then starve; the lock-step
   experiment's two arms stepped in two threads: slower (2.3 against 1.6-1.9× real time).
   Kept: the guard's stability analysis in a process of its own (`guard.AnalysisProcess`);
   in a low-priority thread of the node it was preempted while holding the GIL, and both
-  sites' servo threads stalled 330-380 ms in some pair runs.
+  sites' servo threads stalled 330-380 ms in some pair runs. Tried and not kept either: the
+  physics in a thread of its own beside the servo thread (`MujocoDevice(concurrent=True)`,
+  `mj_step` releases the GIL; the same numbers, tested). One site alone missed fewer
+  deadlines (9.8 -> 2.9 per minute, runs an hour apart), but in `make demo` the executors'
+  answers to ~/engage slowed, up to 240 ms, so the two sites coupled that far apart; the
+  option stays in `MujocoDevice`, off in the nodes.
 - **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
   at sensing) to the servo sample that takes the pose, for poses taken while coupled. Two
   free-running loops drift in phase, so a pose would wait anything up to one period for
@@ -818,11 +811,11 @@ def readme_section(res):
 
 
 README_WHY = """Why, in brief: the servo tick, paced at 1 kHz as the loop runs it, costs {tick} µs
-(the same tick back to back: {hot} µs; a core that slept between samples runs it slower).
-The simulated arm's physics (20 MuJoCo steps per sample, the continuous plant) adds
-{physics} µs in a thread of its own, beside the servo thread. Each site's servo thread uses
-{share} % of a core; two sites with their physics, the recorder and the baselines overload
-these 2 cores. On the hardware each site has its own computer and no physics to integrate."""
+of Python (the same tick back to back: {hot} µs; a core that slept between samples runs it
+slower) plus {physics} µs of the simulated arm's physics (20 MuJoCo steps per sample, the
+continuous plant). Each site's servo thread then uses {share} % of a core, so two sites, the
+recorder and the baselines overload these 2 cores. On the hardware each site has its own
+computer and no physics to integrate."""
 
 
 def write_readme(res, path=ROOT / 'README.md'):

@@ -57,7 +57,7 @@ class ServoProcess:
         self.node = rclpy.create_node('servo', namespace=f'/{role}', context=context,
                                       start_parameter_services=False, enable_rosout=False)
         kin = ArmKinematics(data_path('urdf', URDF[role]))
-        self.device = MujocoDevice(SCENE[role], Q0[role], concurrent=True)   # as the live nodes
+        self.device = MujocoDevice(SCENE[role], Q0[role])   # as the live nodes
         k, d = SHIPPED_GAINS[role]                 # as config/<role>.yaml, the controller's
         self.core = SiteCore(self.device, kin, role, k, d, SHIPPED_LAMBDA, self.dt,
                              self.device.torque_limit)

@@ -28,7 +28,7 @@ def open_device(node, values, kin, dt, pending):
     if kind == 'mujoco':
         sv = node.table.declare(sim_rows(values['role']))
         try:
-            surroundings = SimulatedSurroundings(node, sv, dt, pending, concurrent=True)
+            surroundings = SimulatedSurroundings(node, sv, dt, pending)
         except (FileNotFoundError, ValueError) as exc:
             raise StartupError(f'device mujoco: {exc}') from exc
         return surroundings.device, surroundings
@@ -69,8 +69,8 @@ class SimulatedSurroundings:
                              f"{values['physics_dt']} s")
         self.node = node
         self.pending = pending
-        # concurrent: the sample's physics beside the servo thread (the controller's in-process
-        # arm, whose tick has work to overlap; sim_device's loop reads right after its sync)
+        # concurrent physics (MujocoDevice) stays off in the nodes: measured in make demo, the
+        # extra real-time thread slowed the executor's service answers (engage) under load
         self.device = MujocoDevice(values['model'], values['q0'], physics_dt=values['physics_dt'],
                                    friction=values['friction'], concurrent=concurrent)
         self.values = dict(values)

@@ -15,7 +15,7 @@ The surroundings are switched by the owner at run time:
 
 All wrenches are [f; m] (6,) [N, N m] in the site's world frame, applied at the ``ee`` point.
 
-With ``concurrent=True`` (the live nodes) ``sync`` starts the sample's physics in a thread of
+With ``concurrent=True`` (an option; the nodes leave it off) ``sync`` starts the sample's physics in a thread of
 the device's own and returns; the next ``read_positions`` (or ``sync``, ``stop``, or a read of
 the simulated state) waits for it. A real arm moves while its controller computes; so does
 this one, in the time the servo thread would otherwise sleep (MuJoCo's ``mj_step`` releases

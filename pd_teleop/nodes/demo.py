@@ -133,9 +133,21 @@ class Demo(Node):
             raise RuntimeError(f'service {client.srv_name} did not answer')
         return future.result()
 
-    def set_engaged(self, value):
+    def set_engaged(self, value, timeout=5.0):
+        """Both sites' ~/engage at once (requests sent together, then both answers awaited),
+        so the two couple within a servo sample or two of each other, not a round trip apart."""
         for s in SITES:
-            res = self.call(self.engage[s], SetBool.Request(data=value))
+            if not self.engage[s].wait_for_service(timeout_sec=timeout):
+                raise RuntimeError(f'service {self.engage[s].srv_name} not available')
+        futures = {s: self.engage[s].call_async(SetBool.Request(data=value)) for s in SITES}
+        deadline = time.monotonic() + timeout
+        while not all(f.done() for f in futures.values()):
+            if time.monotonic() > deadline:
+                raise RuntimeError('~/engage did not answer: ' + ', '.join(
+                    s for s, f in futures.items() if not f.done()))
+            rclpy.spin_once(self, timeout_sec=0.01)
+        for s, f in futures.items():
+            res = f.result()
             if not res.success:
                 raise RuntimeError(f'{s}: engage refused: {res.message}')
 
