@@ -756,11 +756,10 @@ NOTES = """## How far each target is, and why
   Kept: the guard's stability analysis in a process of its own (`guard.AnalysisProcess`);
   in a low-priority thread of the node it was preempted while holding the GIL, and both
   sites' servo threads stalled 330-380 ms in some pair runs. Tried and not kept either: the
-  physics in a thread of its own beside the servo thread (`MujocoDevice(concurrent=True)`,
-  `mj_step` releases the GIL; the same numbers, tested). One site alone missed fewer
-  deadlines (9.8 -> 2.9 per minute, runs an hour apart), but in `make demo` the executors'
-  answers to ~/engage slowed, up to 240 ms, so the two sites coupled that far apart; the
-  option stays in `MujocoDevice`, off in the nodes.
+  simulated arm's physics in a thread of its own beside the servo thread (`mj_step` releases
+  the GIL; the same numbers, sample by sample). One site alone missed fewer deadlines (9.8 ->
+  2.9 per minute, runs an hour apart), but in `make demo` the executors' answers to ~/engage
+  slowed, up to 240 ms, so the two sites coupled that far apart.
 - **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
   at sensing) to the servo sample that takes the pose, for poses taken while coupled. Two
   free-running loops drift in phase, so a pose would wait anything up to one period for

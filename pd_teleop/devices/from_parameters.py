@@ -61,7 +61,7 @@ class SimulatedSurroundings:
     go through ``pending`` (the owner's queue of work for that thread) too.
     """
 
-    def __init__(self, node, values, period, pending, concurrent=False):
+    def __init__(self, node, values, period, pending):
         from pd_teleop.devices.mujoco_sim import MujocoDevice
         ratio = period / values['physics_dt']
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
@@ -69,10 +69,8 @@ class SimulatedSurroundings:
                              f"{values['physics_dt']} s")
         self.node = node
         self.pending = pending
-        # concurrent physics (MujocoDevice) stays off in the nodes: measured in make demo, the
-        # extra real-time thread slowed the executor's service answers (engage) under load
         self.device = MujocoDevice(values['model'], values['q0'], physics_dt=values['physics_dt'],
-                                   friction=values['friction'], concurrent=concurrent)
+                                   friction=values['friction'])
         self.values = dict(values)
         self.apply(values)()
         node.create_subscription(WrenchStamped, values['human_wrench_topic'], self._on_wrench,
