@@ -33,7 +33,6 @@ decoupled).
 import ctypes
 
 from rclpy.callback_groups import CallbackGroup
-from rclpy.qos import HistoryPolicy
 from rclpy.serialization import deserialize_message
 
 
@@ -63,43 +62,32 @@ def servo_subscription(node, msg_type, topic, callback, qos, raw=False):
 
 
 def take_latest(sub, handle=None, with_info=False):
-    """Take the messages waiting on ``sub`` now (non-blocking), each to handle(msg) (default:
+    """Take every message waiting on ``sub`` now (non-blocking), each to handle(msg) (default:
     the subscription's callback), in arrival order. Returns how many were taken.
-
-    At most the subscription's history depth are taken (KEEP_LAST; one for ``QOS_LATEST``):
-    that many can wait when the call starts, so a publisher faster than this loop never
-    keeps it taking, and a depth-1 stream costs one take per sample.
 
     with_info: handle(msg, info) with info a dict: ``publisher_gid`` (bytes),
     ``source_timestamp`` and ``received_timestamp`` [ns, the rmw's clock],
     ``publication_sequence_number`` (``GidTaker``).
     """
     handle = handle or sub.callback
-    limit = getattr(sub, '_take_limit', None)
-    if limit is None:
-        qos = sub.qos_profile
-        limit = sub._take_limit = max(1, qos.depth) if qos.history == HistoryPolicy.KEEP_LAST \
-            else 1000
     n = 0
     if with_info:
         taker = getattr(sub, '_gid_taker', None)
         if taker is None:
             taker = sub._gid_taker = GidTaker(sub)
-        while n < limit:
+        while True:
             taken = taker.take()
             if taken is None:
                 return n
             handle(*taken)
             n += 1
-        return n
-    while n < limit:
+    while True:
         with sub.handle:
             taken = sub.handle.take_message(sub.msg_type, sub.raw)
         if taken is None:
             return n
         handle(taken[0])
         n += 1
-    return n
 
 
 #: RMW_GID_STORAGE_SIZE of rmw 7 (Jazzy); checked against the graph's endpoint GIDs in tests
