@@ -3,33 +3,20 @@ from builtin_interfaces.msg import Time
 from numpy.testing import assert_allclose
 
 from pd_teleop import quaternion as quat
-from pd_teleop.ros.conversions import msg_to_pose, pose_to_msg
+from pd_teleop.ros.conversions import pose_from_cdr, pose_to_msg
 
 
 def test_round_trip_keeps_order_and_fields():
+    from rclpy.serialization import serialize_message
     xi = quat.from_axis_angle([1.0, 2.0, 3.0], 0.7)
     msg = pose_to_msg([0.1, -0.2, 0.3], xi, Time(sec=3, nanosec=5), 'local_world')
     assert msg.pose.orientation.w == pytest.approx(xi[0])
     assert msg.pose.orientation.z == pytest.approx(xi[3])
     assert (msg.header.frame_id, msg.header.stamp.sec, msg.header.stamp.nanosec) == ('local_world', 3, 5)
-    p, xi2 = msg_to_pose(msg)
+    stamp, frame_id, p, xi2 = pose_from_cdr(serialize_message(msg))
+    assert (stamp, frame_id) == (3_000_000_005, 'local_world')
     assert_allclose(p, [0.1, -0.2, 0.3])
     assert_allclose(xi2, xi)
-
-
-def test_zero_quaternion_is_refused():
-    # The ROS default orientation (w = 1) is valid; an all-zero quaternion is not.
-    msg = pose_to_msg([0, 0, 0], [1, 0, 0, 0], Time(), 'w')
-    msg.pose.orientation.w = 0.0
-    with pytest.raises(ValueError, match='pose.orientation is not a unit'):
-        msg_to_pose(msg)
-
-
-def test_nan_position_is_refused():
-    msg = pose_to_msg([0, 0, 0], [1, 0, 0, 0], Time(), 'w')
-    msg.pose.position.y = float('nan')
-    with pytest.raises(ValueError, match='position'):
-        msg_to_pose(msg)
 
 
 # --- PoseStamped as CDR bytes (the servo thread's path), against rclpy.serialization ------------
@@ -57,13 +44,13 @@ def test_pose_cdr_is_the_bytes_rclpy_serialises(frame_id):
     assert all(ours[i] == 0 for i in pad)
     back = deserialize_message(ours, PoseStamped)
     assert back.header.frame_id == frame_id and back.header.stamp.nanosec == 456_789_012
-    assert_allclose(msg_to_pose(back)[1], xi, rtol=0, atol=0)
+    o = back.pose.orientation
+    assert_allclose([o.w, o.x, o.y, o.z], xi, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize('frame_id', FRAMES)
 def test_pose_from_cdr_reads_what_rclpy_serialises(frame_id):
     from rclpy.serialization import serialize_message
-    from pd_teleop.ros.conversions import pose_from_cdr
     xi = quat.from_axis_angle([0.3, 0.2, -1.0], -1.1)
     data = serialize_message(pose_to_msg([1.5, -0.25, 3e-3], xi, Time(sec=-3, nanosec=999_999_999),
                                          frame_id))
@@ -74,7 +61,6 @@ def test_pose_from_cdr_reads_what_rclpy_serialises(frame_id):
 
 def test_pose_from_cdr_reads_big_endian_too():
     import struct
-    from pd_teleop.ros.conversions import pose_from_cdr
     data = (b'\x00\x00\x00\x00' + struct.pack('>iII', 4, 5, 2) + b'w\x00' + b'\x00' * 2
             + struct.pack('>7d', 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0))
     assert pose_from_cdr(data) == (4_000_000_005, 'w', (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0))

@@ -3,8 +3,9 @@
 Poses travel as ``geometry_msgs/PoseStamped`` (position in metres, orientation with named
 fields x, y, z, w); inside the package they are ``p`` (3,) and ``xi = [eta, bx, by, bz]``.
 Twists and wrenches are ``[v; omega]`` and ``[f; m]`` (6,); joint states are read by joint
-name. Incoming messages are validated: a non-finite value, a non-unit quaternion or a
-missing joint raises ValueError naming the field, and nothing is normalised silently.
+name. Incoming wrenches and joint states are validated: a non-finite value or a missing
+joint raises ValueError naming the field, and nothing is normalised silently. Peer poses are
+judged by the site (``pd_teleop.plausibility``: finite, unit, frame, reach, speed, stamp).
 
 The servo thread's own PoseStamped traffic (its pose out, the peer's in) skips the message
 objects: ``PoseCdr`` packs one in CDR (the serialised form ``Publisher.publish`` also takes)
@@ -17,7 +18,6 @@ import struct
 import numpy as np
 from geometry_msgs.msg import PoseStamped, TwistStamped
 
-from pd_teleop import quaternion as quat
 
 
 def pose_to_msg(p, xi, stamp, frame_id):
@@ -29,16 +29,6 @@ def pose_to_msg(p, xi, stamp, frame_id):
     pos.x, pos.y, pos.z = (float(v) for v in p)
     ori.w, ori.x, ori.y, ori.z = (float(v) for v in xi)
     return msg
-
-
-def msg_to_pose(msg):
-    """(p (3,), xi (4,)) from a PoseStamped; ValueError on non-finite or non-unit values."""
-    pos, ori = msg.pose.position, msg.pose.orientation
-    p = np.array([pos.x, pos.y, pos.z], dtype=float)
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f'pose.position must be finite, got {p}')
-    xi = quat.check_unit([ori.w, ori.x, ori.y, ori.z], 'pose.orientation')
-    return p, xi
 
 
 def twist_to_msg(twist, stamp, frame_id):
@@ -116,8 +106,8 @@ def pose_from_cdr(data):
 
     ValueError naming what is wrong with a buffer that is not one: too short, an unknown
     encapsulation, a frame_id that runs past the end or lacks its NUL, bytes left over, a
-    nanosec of 1e9 or more. The values themselves are not judged here (finite, unit:
-    ``msg_to_pose``, the site's plausibility check).
+    nanosec of 1e9 or more. The values themselves are not judged here (finite, unit: the
+    site's plausibility check, ``pd_teleop.plausibility.PoseCheck``).
     """
     n = len(data)
     if n < 16 or data[0] != 0 or data[1] not in _CDR_HEAD:
