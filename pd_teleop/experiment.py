@@ -71,6 +71,8 @@ class ExperimentConfig:
     jitter: int = 0          #: extra delay, uniform in 0..jitter [servo samples]
     loss: float = 0.0        #: probability that a pose is lost, each way
     seed: int = 0            #: of the link's random jitter and loss (deterministic runs)
+    lag_l: int = 0           #: local device lag: its torques drive the arm lag samples late
+    lag_r: int = 0           #: remote device lag (a driver node over topics: ``TorqueLag``)
     #: extra keyword arguments of both ``SiteCore`` s (e.g. a mode of the site); {} = none
     site_options: dict = field(default_factory=dict)
     q0_local: list = field(default_factory=lambda: list(Q0['local']))
@@ -132,12 +134,39 @@ class Link:
         return out
 
 
+class TorqueLag:
+    """A device whose torques drive the arm ``lag`` samples after they are written.
+
+    What a driver node over topics does to the loop (``stability.LoopConfig.lag_l``): the
+    torque written in sample k is applied over sample k + lag (zero before the first).
+    Everything else is the wrapped device's.
+    """
+
+    def __init__(self, device, lag):
+        from collections import deque
+        if int(lag) != lag or lag < 0:
+            raise ValueError(f'device lag must be a whole number of samples >= 0, got {lag}')
+        self._device = device
+        self._queue = deque([np.zeros(device.nq)] * int(lag))
+        self.loop_lag = int(lag)
+
+    def write_torques(self, tau):
+        self._queue.append(self._device.check_torques(tau))
+        self._device.write_torques(self._queue.popleft())
+
+    def __getattr__(self, name):
+        return getattr(self._device, name)
+
+
 def _site(role, cfg):
     """(device, core) of one site: the MuJoCo device and the node's ``SiteCore``."""
     from .devices.mujoco_sim import MujocoDevice
     q0 = cfg.q0_local if role == 'local' else cfg.q0_remote
     device = MujocoDevice(SCENE[role], q0, physics_dt=cfg.physics_dt, friction=cfg.friction,
                           torque_limits=cfg.torque_limits)
+    lag = cfg.lag_l if role == 'local' else cfg.lag_r
+    if lag:
+        device = TorqueLag(device, lag)
     kin = ArmKinematics(data_path('urdf', URDF[role]))
     k, d = (cfg.k_l, cfg.d_l) if role == 'local' else (cfg.k_r, cfg.d_r)
     tau_max = device.torque_limit if cfg.torque_limits else np.full(6, 1e6)
@@ -310,7 +339,8 @@ def predicted(cfg):
     plants = stability.package_plants(q_l=cfg['q0_local'], q_r=cfg['q0_local'])
     lr = ExperimentConfig(**{k: v for k, v in cfg.items()}).link_delays()
     loop = stability.LoopConfig(cfg['k_l'], cfg['d_l'], cfg['k_r'], cfg['d_r'], cfg['Lambda'],
-                                cfg['Lambda'], cfg['dt'], lr[0], lr[1], plants[0], plants[1])
+                                cfg['Lambda'], cfg['dt'], lr[0], lr[1], plants[0], plants[1],
+                                lag_l=cfg.get('lag_l', 0), lag_r=cfg.get('lag_r', 0))
     mode = stability.dominant_mode(loop)
     # the critical gain scale (a bisection) only where the pose history is short
     scale = stability.critical_gain_scale(loop) if sum(lr) <= 10 else None

@@ -147,7 +147,8 @@ class SiteModel:
 
     role 'local'/'remote'; urdf: file name; urdf_sha256: hex digest of its bytes; k [N/m,
     N m], d [N s/m, N m s] of (12); Lambda: 7 filter rates [1/s]; rate_hz: servo rate [Hz];
-    mode: 'pd' or 'pspm'.
+    mode: 'pd' or 'pspm'; lag: samples from a joint reading to its torque (the device's
+    ``loop_lag``: 0 in-process, 1 for a driver node).
     """
 
     role: str
@@ -158,10 +159,14 @@ class SiteModel:
     Lambda: tuple
     rate_hz: float
     mode: str = 'pd'
+    lag: int = 0
 
     def __post_init__(self):
         check_role(self.role)
         check_mode(self.mode)
+        if isinstance(self.lag, bool) or not isinstance(self.lag, int) or not 0 <= self.lag <= 10:
+            raise ValueError(f'model lag must be a whole number of samples in [0, 10], '
+                             f'got {self.lag!r}')
         for name in ('k', 'd', 'rate_hz'):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
@@ -246,17 +251,20 @@ def predicted_margin(local, remote, rtt, dt):
 
     The one call into ``pd_teleop.stability``: the spectral radius of the two-site loop
     (exact ZOH plant from the two URDFs, filter (11), law (12), the round trip split into
-    ceil and floor halves). Returns a ``Margin``.
+    ceil and floor halves, each site's device lag). Returns a ``Margin``.
     """
     from . import stability
     n = delay_samples(rtt, dt)
     cfg = stability.LoopConfig(k_l=local.k, d_l=local.d, k_r=remote.k, d_r=remote.d,
                                Lambda_l=list(local.Lambda), Lambda_r=list(remote.Lambda), dt=dt,
-                               plant_l=_plant(local), plant_r=_plant(remote))
+                               plant_l=_plant(local), plant_r=_plant(remote),
+                               lag_l=local.lag, lag_r=remote.lag)
     rho = stability.spectral_radius(cfg.with_delay(*stability.split_round_trip(n)))
+    lags = (f', device lag {local.lag} (local) and {remote.lag} (remote) samples'
+            if local.lag or remote.lag else '')
     return Margin(float(rho), bool(rho < 1.0), rtt,
                   f'spectral radius {rho:.4f} at a round trip of {n} samples '
-                  f'({rtt * 1e3:.2f} ms measured)')
+                  f'({rtt * 1e3:.2f} ms measured){lags}')
 
 
 def _nice(increment):

@@ -165,6 +165,83 @@ class PhaseLock:
         return max(-self.max_step_ns, min(self.max_step_ns, int(-self.gain * self.error_ns)))
 
 
+class LoopLag:
+    """A driver's count of how late the controller's answers drive the arm, in samples.
+
+    The driver publishes its joint state at the end of its sample n (``published(n,
+    stamp_ns)``); the controller's effort command carries that state's stamp
+    (``devices.topic``); applying a command first in its sample m (``applied(m,
+    stamp_ns)``), the driver counts lag m - n - 1 (0: the answer came in time for the next
+    sample, as a device in the controller's process; ``stability.LoopConfig.lag_l``).
+
+    ``counts[i]``: commands first applied i samples late (the last bin: that many or more);
+    ``unknown``: commands whose stamp is none of the last ``window`` published (a zero stamp,
+    a controller answering another driver). Each command counts once.
+    """
+
+    BINS = 4
+
+    def __init__(self, window=64):
+        self._sent = {}                  # stamp [ns] -> sample n
+        self._order = []
+        self.window = int(window)
+        self.counts = [0] * self.BINS
+        self.unknown = 0
+        self._last = None
+
+    def published(self, n, stamp_ns):
+        self._sent[stamp_ns] = n
+        self._order.append(stamp_ns)
+        if len(self._order) > self.window:
+            self._sent.pop(self._order.pop(0), None)
+
+    def applied(self, m, stamp_ns):
+        if stamp_ns == self._last:
+            return
+        self._last = stamp_ns
+        n = self._sent.get(stamp_ns)
+        if n is None:
+            self.unknown += 1
+            return
+        self.counts[min(self.BINS - 1, max(0, m - n - 1))] += 1
+
+    def summary(self):
+        """{'loop_lag_0': count, ..., 'loop_lag_3_or_more': count, 'loop_lag_unknown': count}"""
+        out = {f'loop_lag_{i}': c for i, c in enumerate(self.counts[:-1])}
+        out[f'loop_lag_{self.BINS - 1}_or_more'] = self.counts[-1]
+        out['loop_lag_unknown'] = self.unknown
+        return out
+
+
+def raise_threads(match, priority):
+    """SCHED_FIFO at ``priority`` for this process's threads whose name ``match(name)`` accepts.
+
+    Returns (raised names, refusal or None): no permission (root or CAP_SYS_NICE needed) is
+    a refusal with the reason; a thread that ends meanwhile is skipped.
+    """
+    raised = []
+    try:
+        tasks = os.listdir('/proc/self/task')
+    except OSError as exc:
+        return raised, f'no /proc/self/task: {exc}'
+    for tid in tasks:
+        try:
+            with open(f'/proc/self/task/{tid}/comm') as f:
+                name = f.read().strip()
+        except OSError:
+            continue
+        if not match(name):
+            continue
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(int(priority)))
+        except ProcessLookupError:
+            continue
+        except (PermissionError, OSError) as exc:
+            return raised, str(exc)
+        raised.append(name)
+    return raised, None
+
+
 class ServoLoop:
     """Call ``tick(n, t_ns)`` every ``period`` seconds from a dedicated thread.
 

@@ -28,7 +28,11 @@ Model (both sites i, j in {l, r}, i != j; joint space, SI units, world frame of 
   history (6 joint angles per sample in flight).
 
 The sample's torque is computed from the positions read at its start and held for dt (no
-computation delay), as in ``experiment`` and the controller node.
+computation delay), as in ``experiment`` and the controller node with an in-process device.
+A device driven over topics (``device:=topic``) answers later: its joint reading reaches the
+controller and the torque comes back over DDS, so the torque computed from the reading of
+sample k drives the arm from sample k + lag on (``lag_l``, ``lag_r``; the state then holds
+the torques in flight).
 
 Entry points, all ROS-free (numpy and pinocchio only):
 
@@ -254,7 +258,10 @@ class LoopConfig:
     k_* [N/m, N m], d_* [N s/m, N m s]; Lambda_* one value or 7 [1/s]; dt [s]; delay_lr:
     samples from the local pose's measurement to its use at the remote site, delay_rl the
     other way (round trip = (delay_lr + delay_rl) dt); plants: ``ArmPlant``; substeps: None
-    for the exact ZOH of the continuous plant, n for MuJoCo's integrator at dt/n.
+    for the exact ZOH of the continuous plant, n for MuJoCo's integrator at dt/n; lag_l,
+    lag_r: samples from a site's joint reading to the sample its torque is first applied in
+    (0: the same sample, a device in the controller's process; 1 or more: a driver over
+    topics, ``device:=topic``).
     """
 
     k_l: float = PAPER_GAINS['local'][0]
@@ -269,6 +276,8 @@ class LoopConfig:
     plant_l: ArmPlant = None
     plant_r: ArmPlant = None
     substeps: object = None
+    lag_l: int = 0
+    lag_r: int = 0
 
     def scaled(self, s):
         """The same loop with k and d of both sites multiplied by s."""
@@ -291,7 +300,7 @@ def _check(cfg):
         v = getattr(cfg, name)
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f'{name} must be finite and > 0, got {v}')
-    for name in ('delay_lr', 'delay_rl'):
+    for name in ('delay_lr', 'delay_rl', 'lag_l', 'lag_r'):
         v = getattr(cfg, name)
         if int(v) != v or v < 0:
             raise ValueError(f'{name} must be a whole number of samples >= 0, got {v}')
@@ -313,25 +322,33 @@ def _discrete(plant, dt, substeps):
     return hit[1]
 
 
+def _layout(cfg):
+    """Offsets in the state of ``transition_matrix``: (n, ox, oy, ob, ot, N) per site pair."""
+    n = (cfg.plant_l.n, cfg.plant_r.n)
+    delay = (int(cfg.delay_lr), int(cfg.delay_rl))   # delay of the pose *sent by* site 0, 1
+    lag = (int(cfg.lag_l), int(cfg.lag_r))
+    ox = (0, 2 * n[0])
+    oy = (2 * (n[0] + n[1]), 2 * (n[0] + n[1]) + 7)
+    ob = (oy[1] + 7, oy[1] + 7 + delay[0] * n[0])
+    ot = (ob[1] + delay[1] * n[1], ob[1] + delay[1] * n[1] + lag[0] * n[0])
+    return n, delay, lag, ox, oy, ob, ot, ot[1] + lag[1] * n[1]
+
+
 def transition_matrix(cfg):
     """Closed-loop transition matrix A (N, N) of the linearised sampled loop, z[k+1] = A z[k].
 
     State z = [dq_l, dq_l', dq_r, dq_r', y_l, y_r, local poses in flight (delay_lr x n),
-    remote poses in flight (delay_rl x n)]; see the module docstring for the model.
+    remote poses in flight (delay_rl x n), local torques in flight (lag_l x n), remote
+    torques in flight (lag_r x n)]; see the module docstring for the model. With a lag, the
+    torque computed at sample k enters the lag's first slot, moves one slot per sample, and
+    the plant is driven over sample k by the last slot: the torque computed at k - lag.
     """
     cfg = cfg.resolved()
     _check(cfg)
     P = (cfg.plant_l, cfg.plant_r)
-    n = (P[0].n, P[1].n)
-    delay = (int(cfg.delay_lr), int(cfg.delay_rl))   # delay of the pose *sent by* site 0, 1
+    n, delay, lag, ox, oy, ob, ot, N = _layout(cfg)
     k, d = (cfg.k_l, cfg.k_r), (cfg.d_l, cfg.d_r)
     lam = (as_lambda(cfg.Lambda_l), as_lambda(cfg.Lambda_r))
-    # offsets
-    ox = (0, 2 * n[0])
-    oy = (2 * (n[0] + n[1]), 2 * (n[0] + n[1]) + 7)
-    ob0 = oy[1] + 7
-    ob = (ob0, ob0 + delay[0] * n[0])
-    N = ob[1] + delay[1] * n[1]
     A = np.zeros((N, N))
     for i in (0, 1):
         j = 1 - i
@@ -354,7 +371,15 @@ def transition_matrix(cfg):
             T[:, c:c + n[j]] += peer
         rows = slice(ox[i], ox[i] + 2 * n[i])
         A[rows, ox[i]:ox[i] + 2 * n[i]] += Phi
-        A[rows] += Gam @ T
+        if lag[i] == 0:
+            A[rows] += Gam @ T
+        else:                           # torques in flight: slot 0 = T z[k], slot m = slot m-1
+            A[ot[i]:ot[i] + n[i]] = T
+            for m in range(1, lag[i]):
+                r = ot[i] + m * n[i]
+                A[r:r + n[i], r - n[i]:r] = np.eye(n[i])
+            last = ot[i] + (lag[i] - 1) * n[i]
+            A[rows, last:last + n[i]] += Gam
         # filter (11), exact ZOH
         a = np.exp(-lam[i] * cfg.dt)
         b = -np.expm1(-lam[i] * cfg.dt) / lam[i]
@@ -390,9 +415,9 @@ def equilibrium_basis(cfg):
 
     Any common displacement is an equilibrium of (12) (e = 0, y_dot = 0): dq_l = a,
     dq_r = J_r^-1 J_l a, zero velocities, the filters at their steady state y = G dq / Lambda,
-    every pose in flight equal to the arm's. A maps each such state to itself (n eigenvalues
-    exactly 1): the paper's result is convergence to *a* common pose, so stability is decided
-    by the other eigenvalues (``reduced_matrix``).
+    every pose in flight equal to the arm's, every torque in flight zero. A maps each such
+    state to itself (n eigenvalues exactly 1): the paper's result is convergence to *a*
+    common pose, so stability is decided by the other eigenvalues (``reduced_matrix``).
     """
     cfg = cfg.resolved()
     P = (cfg.plant_l, cfg.plant_r)
@@ -402,12 +427,8 @@ def equilibrium_basis(cfg):
     lam = (as_lambda(cfg.Lambda_l), as_lambda(cfg.Lambda_r))
     dq_r = np.linalg.solve(P[1].J, P[0].J)          # dq_r per unit dq_l
     A = transition_matrix(cfg)
-    N = A.shape[0]
-    B = np.zeros((N, 6))
-    ox, oy = (0, 2 * n[0]), (2 * (n[0] + n[1]), 2 * (n[0] + n[1]) + 7)
-    ob0 = oy[1] + 7
-    ob = (ob0, ob0 + int(cfg.delay_lr) * n[0])
-    delay = (int(cfg.delay_lr), int(cfg.delay_rl))
+    _, delay, _, ox, oy, ob, _, N = _layout(cfg)
+    B = np.zeros((N, 6))                             # torques in flight: zero at rest
     for i, dq in ((0, np.eye(6)), (1, dq_r)):
         B[ox[i]:ox[i] + 6] = dq
         B[oy[i]:oy[i] + 7] = (P[i].G() @ dq) / lam[i][:, None]

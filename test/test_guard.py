@@ -71,7 +71,8 @@ def test_site_models_round_trip_and_bad_ones_are_refused_with_the_reason():
     for change, word in (({'k': float('nan')}, 'k'), ({'d': -1.0}, 'd'), ({'k': True}, 'k'),
                          ({'Lambda': [1.0, 2.0]}, 'Lambda'), ({'role': 'middle'}, 'role'),
                          ({'mode': 'fast'}, 'mode'), ({'urdf_sha256': 'abc'}, 'urdf_sha256'),
-                         ({'extra': 1}, 'unknown')):
+                         ({'extra': 1}, 'unknown'), ({'lag': -1}, 'lag'), ({'lag': 1.5}, 'lag'),
+                         ({'lag': True}, 'lag')):
         with pytest.raises(ValueError, match=word):
             SiteModel.from_json(json.dumps({**good, **change}))
     with pytest.raises(ValueError, match='JSON'):
@@ -88,6 +89,21 @@ def test_the_prediction_is_the_analysis_of_the_two_models():
     paper = predicted_margin(model('local', PAPER_GAINS, PAPER_LAMBDA),
                              model('remote', PAPER_GAINS, PAPER_LAMBDA), 0.002, DT)
     assert paper.stable is False and paper.rho > 1.0
+
+
+def test_the_prediction_models_each_sites_device_lag():
+    """A driver node over topics (lag 1) at the local site: the analysis with lag_l = 1, and
+    the text says so; two samples of lag put the shipped gains' gimbal roll past the edge."""
+    from dataclasses import replace
+    local, remote = replace(model('local'), lag=1), model('remote')
+    assert SiteModel.from_json(local.to_json()) == local
+    m = predicted_margin(local, remote, 0.002, DT)
+    cfg = stability.LoopConfig(k_l=local.k, d_l=local.d, k_r=remote.k, d_r=remote.d,
+                               Lambda_l=SHIPPED_LAMBDA, Lambda_r=SHIPPED_LAMBDA,
+                               lag_l=1).resolved()
+    assert m.rho == pytest.approx(stability.spectral_radius(cfg.with_delay(1, 1)), rel=1e-9)
+    assert m.stable and 'device lag 1 (local) and 0 (remote)' in m.text
+    assert predicted_margin(replace(local, lag=2), remote, 0.002, DT).stable is False
 
 
 def test_delay_in_samples_rounds_up_past_a_tenth_of_a_sample():

@@ -16,7 +16,8 @@ from std_srvs.srv import SetBool
 from pd_teleop.defaults import SHIPPED_GAINS
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.site import ENERGY_COLUMNS as ENERGY_LABELS
-from ros_helpers import Client, controller, orientation_error, position_error, sim_device
+from ros_helpers import (Client, controller, diagnostics_of, orientation_error, position_error,
+                         sim_device)
 
 W = ENERGY_LABELS.index('W')
 COUPLED = ENERGY_LABELS.index('coupled')
@@ -176,9 +177,23 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
     try:
         client.subscribe(PoseStamped, '/local/controller/pose_error')
         client.subscribe(JointState, '/local/effort_command', QOS_LATEST)
-        client.subscribe(DiagnosticArray, '/diagnostics')
+        client.subscribe(DiagnosticArray, '/diagnostics', keep=True)
         client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 60,
                         'the arms to agree within 1 mm and 1 deg', procs)
+        # the controller reads each joint state as it comes (its phase locked to the
+        # driver), so its answers drive the arm at most a sample late, nearly always
+        def newest(node):
+            found = [d for d in (diagnostics_of(m, node) for m in client.history.get('/diagnostics', []))
+                     if d is not None]
+            return found[-1] if found else None
+        client.wait_for(lambda: newest('/local/sim_device') is not None
+                        and newest('/local/controller') is not None, 5, 'both diagnostics')
+        lags = newest('/local/sim_device')
+        counts = [int(lags[k]) for k in ('loop_lag_0', 'loop_lag_1', 'loop_lag_2',
+                                         'loop_lag_3_or_more')]
+        assert sum(counts) > 1000 and sum(counts[2:]) < 0.1 * sum(counts), lags
+        assert newest('/local/controller')['phase_lock'] == 'device'
+        assert newest('/local/controller')['dds_scheduling'].startswith(('SCHED_FIFO 60', 'SCHED_OTHER'))
         tau = np.array(client.latest['/local/effort_command'].effort)
         assert np.abs(tau).max() > 0.01            # gravity compensation at least
         assert procs[1].stop() == 0, procs[1].output()   # the controller stops: zero torque

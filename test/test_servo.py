@@ -143,3 +143,59 @@ def test_cpu_share_tells_a_busy_thread_from_a_sleeping_one():
     st.sample_cpu(time.monotonic_ns())
     idle = st.summary()['cpu_share']
     assert busy > 0.3 and idle < 0.1, (busy, idle)
+
+
+def test_loop_lag_counts_each_answer_once_by_how_late_it_drives_the_arm():
+    """States published at the end of samples 0..9 (stamps 1000 + n); answers applied first
+    in sample m count m - n - 1; a repeated answer counts once; an unknown stamp is counted
+    apart; lags of 3 and more share the last bin."""
+    from pd_teleop.servo import LoopLag
+    lag = LoopLag(window=8)
+    for n in range(10):
+        lag.published(n, 1000 + n)
+    lag.applied(10, 1009)          # the newest state, answered for the next sample: 0
+    lag.applied(11, 1009)          # the same answer again: not counted
+    lag.applied(11, 1008)          # an older state's answer: 11 - 8 - 1 = 2
+    lag.published(10, 1010)
+    lag.applied(12, 1010)          # 1
+    lag.applied(15, 1004)          # 10 samples late: the last bin
+    lag.applied(16, 1001)          # out of the window of 8: unknown
+    lag.applied(16, 0)             # a zero stamp: unknown
+    assert lag.counts == [1, 1, 1, 1] and lag.unknown == 2
+    assert lag.summary() == {'loop_lag_0': 1, 'loop_lag_1': 1, 'loop_lag_2': 1,
+                             'loop_lag_3_or_more': 1, 'loop_lag_unknown': 2}
+
+
+def test_raise_threads_sets_fifo_on_the_named_threads_only():
+    """A thread that names itself like Fast DDS's reception threads is raised to SCHED_FIFO;
+    this one is not. Without the permission the refusal says why and nothing is raised."""
+    import ctypes
+    import os
+    import threading
+    from pd_teleop.ros.startup import fastdds_reception
+    from pd_teleop.servo import raise_threads
+    assert fastdds_reception('dds.shm.7411') and fastdds_reception('dds.udp.7400')
+    assert not any(fastdds_reception(n) for n in ('dds.shm.wdog', 'dds.ev.0', 'python', 'dds.udp.'))
+    libc = ctypes.CDLL(None, use_errno=True)
+    named, done, tid = threading.Event(), threading.Event(), []
+
+    def body():
+        libc.prctl(15, b'dds.shm.65000', 0, 0, 0)         # PR_SET_NAME
+        tid.append(threading.get_native_id())
+        named.set()
+        done.wait(10)
+    t = threading.Thread(target=body)
+    t.start()
+    try:
+        assert named.wait(5)
+        raised, refused = raise_threads(fastdds_reception, 7)
+        if refused is None:
+            assert raised == ['dds.shm.65000']
+            assert os.sched_getscheduler(tid[0]) == os.SCHED_FIFO
+            assert os.sched_getparam(tid[0]).sched_priority == 7
+            assert os.sched_getscheduler(0) == os.SCHED_OTHER
+        else:
+            assert raised == [] and os.sched_getscheduler(tid[0]) == os.SCHED_OTHER
+    finally:
+        done.set()
+        t.join()

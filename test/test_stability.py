@@ -117,7 +117,67 @@ def test_boundary_agrees_with_nonlinear_runs(paper, scale, rtt):
                                         s['last_second_gimbal_torque_std_Nm'])
 
 
+def with_torque_lag(cfg, lag):
+    """Independent construction of the local device lag: the lag-free A's torque rows
+    recovered through the plant's input matrix (A_x = Phi + Gam T, Gam of full column rank),
+    then fed through ``lag`` torque slots of our own."""
+    cfg = cfg.resolved()
+    A = st.transition_matrix(cfg)
+    N, n = A.shape[0], cfg.plant_l.n
+    Phi, Gam = cfg.plant_l.discretise(cfg.dt)
+    rows = slice(0, 2 * n)
+    plant_part = np.zeros((2 * n, N))
+    plant_part[:, :2 * n] = Phi
+    T = np.linalg.lstsq(Gam, A[rows] - plant_part, rcond=None)[0]
+    B = np.zeros((N + lag * n, N + lag * n))
+    B[:N, :N] = A
+    B[rows, :N] = plant_part
+    B[N:N + n, :N] = T
+    for m in range(1, lag):
+        B[N + m * n:N + (m + 1) * n, N + (m - 1) * n:N + m * n] = np.eye(n)
+    B[rows, N + (lag - 1) * n:N + lag * n] = Gam
+    return B
+
+
+def nontrivial_radius(A, n_equilibria=6):
+    """Largest |eigenvalue| apart from the equilibria's (the n eigenvalues nearest 1, which
+    are exactly 1)."""
+    ev = np.linalg.eigvals(A)
+    ones = np.argsort(np.abs(ev - 1.0))[:n_equilibria]
+    assert_allclose(ev[ones], 1.0, atol=1e-7)
+    return np.abs(np.delete(ev, ones)).max()
+
+
+@pytest.mark.parametrize('lag, rtt', [(1, 0), (2, 2), (3, 1)])
+def test_device_lag_matches_an_independent_construction(shipped, lag, rtt):
+    cfg = shipped.with_delay(*st.split_round_trip(rtt))
+    A = st.transition_matrix(replace(cfg, lag_l=lag))
+    B = with_torque_lag(cfg, lag)
+    assert A.shape == B.shape
+    assert_allclose(A, B, atol=1e-9 * np.abs(B).max())
+    assert st.spectral_radius(replace(cfg, lag_l=lag)) == pytest.approx(nontrivial_radius(B), abs=1e-9)
+    assert_allclose(st.transition_matrix(replace(cfg, lag_l=0)), st.transition_matrix(cfg))
+
+
+@pytest.mark.parametrize('lag', [1, 2])
+def test_shipped_gains_tolerate_one_sample_of_device_lag_not_two(shipped, lag):
+    """device:=topic (a driver node) delays the torque by a sample or more: the shipped gains
+    are predicted stable with one and unstable with two (the gimbal roll), and the nonlinear
+    experiment on the continuous plant, its torques held back as many samples, agrees."""
+    cfg = replace(shipped, lag_l=lag)
+    m = st.dominant_mode(cfg)
+    assert (m.rho < 1.0) == (lag == 1), m.describe()
+    if lag == 2:
+        assert m.joints[0][1] == 'gimbal_roll', m.describe()
+    rec = ex.run(ex.ExperimentConfig.shipped(human=False, t_end=3.5, lag_l=lag))
+    s = ex.summarize(rec)
+    assert s['stable'] == (lag == 1), (s['last_second_saturated_fraction'],
+                                       s['last_second_gimbal_torque_std_Nm'])
+
+
 def test_loop_config_is_validated(paper):
+    with pytest.raises(ValueError, match='lag_l'):
+        st.spectral_radius(replace(paper, lag_l=-1))
     with pytest.raises(ValueError, match='delay_lr'):
         st.spectral_radius(replace(paper, delay_lr=-1))
     with pytest.raises(ValueError, match='k_l'):

@@ -73,9 +73,10 @@ from pd_teleop.plausibility import (FUTURE_TOLERANCE, JUMP_SLACK, MAX_RATE, MAX_
 from pd_teleop.ros.conversions import PoseCdr, pose_from_cdr, twist_to_msg
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.ros.rows import phantom_rows, priority_row, rate_row, role_rows, topic_device_rows
+from pd_teleop.ros.rows import (dds_priority_row, phantom_rows, priority_row, rate_row, role_rows,
+                                topic_device_rows)
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
-from pd_teleop.ros.startup import StartupError, refuse_unknown, spin
+from pd_teleop.ros.startup import StartupError, raise_dds_threads, refuse_unknown, spin
 from pd_teleop.servo import LatencyStats, PhaseLock, drain
 from pd_teleop.site import (ENERGY_COLUMNS, GRAVITY_MODELS, REFUSAL_CAUSES, STALL_THRESHOLD,
                             SiteCore)
@@ -122,6 +123,7 @@ def structural_rows(role):
               read_only=True, choices=GRAVITY_MODELS),
         rate_row(),
         priority_row(),
+        dds_priority_row(),
         Param('frame_id', 'world', 'frame of the published poses (the site\'s world)',
               read_only=True),
         Param('pose_topic', 'pose', 'own end-effector pose (PoseStamped, out)', read_only=True),
@@ -198,7 +200,7 @@ class Controller(Node):
         self.role, self.dt, self.frame_id = role, 1.0 / s['rate_hz'], s['frame_id']
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         self.peer_latency = LatencyStats()    # peer pose stamp -> taken for this sample [ns]
-        self._peer_age, self.phase_lock = None, None
+        self._peer_age, self.phase_lock, self._lock_to = None, None, None
         try:
             peer_urdf = s['peer_urdf'] if s['peer_urdf'].startswith('/') else data_path(
                 'urdf', s['peer_urdf'])
@@ -256,8 +258,15 @@ class Controller(Node):
         except (ValueError, RuntimeError) as exc:      # e.g. an HDError starting the scheduler
             self.device.stop()
             raise StartupError(f"device {s['device']}: the servo loop did not start: {exc}") from exc
-        if role == 'remote' and callable(getattr(self.servo, 'shift', None)):  # not the HD scheduler
-            self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))   # samples T/2 after the local's
+        self.dds_scheduling = raise_dds_threads(self, s['dds_priority'])
+        if callable(getattr(self.servo, 'shift', None)):          # not the HD scheduler
+            if self.device.loop_lag > 0:           # a driver node: read its states as they come
+                self.phase_lock = PhaseLock(int(round(self.dt * 1e9)),
+                                            target_ns=self.device.PHASE_TARGET_NS)
+                self._lock_to = 'device'
+            elif role == 'remote':                 # samples T/2 after the local's
+                self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))
+                self._lock_to = 'peer'
         if 'refused' in self.servo.scheduling:
             self.get_logger().warn(f'servo thread: {self.servo.scheduling}; running with normal '
                                    'scheduling (more period jitter)')
@@ -265,7 +274,7 @@ class Controller(Node):
             f"{role} site: device {s['device']}, {s['rate_hz']:.0f} Hz, k={v['k']}, d={v['d']}, "
             f"Lambda={v['Lambda']}, peer {s['peer_pose_topic']}, "
             f"{'enabled' if v['enabled'] else 'disabled'}"
-            f"{', phase-locked to the peer' if self.phase_lock else ''}")
+            f"{f', phase-locked to the {self._lock_to}' if self.phase_lock else ''}")
 
     # --- executor side ---------------------------------------------------------------------
     def _log(self, level, text):
@@ -408,8 +417,10 @@ class Controller(Node):
             self.pub_link.publish(self._link_msg)
         take_latest(self.sub_peer, self._on_peer, with_info=True)
         take_latest(self.sub_link)
-        if self.phase_lock is not None and self._peer_age is not None:
-            self.servo.shift(self.phase_lock.update(self._peer_age))
+        if self.phase_lock is not None:
+            age = self.device.reading_age_ns() if self._lock_to == 'device' else self._peer_age
+            if age is not None:
+                self.servo.shift(self.phase_lock.update(age))
             self._peer_age = None
         res = core.act(now)
         k, dec = n % self._decimation, self._decimation
@@ -488,6 +499,7 @@ class Controller(Node):
             'overruns': str(st['overruns']), 'missed_deadlines': str(st['missed']),
             'servo_cpu_share': f"{st['cpu_share']:.3f}",
             'periods': str(st['periods']), 'scheduling': self.servo.scheduling,
+            'dds_scheduling': self.dds_scheduling,
             'coupled': str(coupled), 'enabled': str(core.enabled),
             'peer_age_s': f'{age:.4f}' if age is not None else 'none',
             'refused_peer_poses': str(sum(refused.values())),
@@ -508,6 +520,7 @@ class Controller(Node):
                        'peer_latency_p50_ms': f"{lat['p50_s'] * 1e3:.3f}",
                        'peer_latency_p99_ms': f"{lat['p99_s'] * 1e3:.3f}",
                        'peer_latency_max_ms': f"{lat['max_s'] * 1e3:.3f}",
+                       'phase_lock': self._lock_to or 'off',
                        'phase_lock_error_ms': (f'{self.phase_lock.error_ns * 1e-6:.3f}'
                                                if self.phase_lock else 'off')})
         values.update(self._guard_diagnostics(status))
@@ -543,7 +556,7 @@ class Controller(Node):
         self.sub_link = servo_subscription(self, Float64MultiArray, g['peer_link_topic'],
                                            self._on_link, QOS_LATEST)
         model = SiteModel(self.role, s['urdf'], urdf_digest(urdf), v['k'], v['d'], v['Lambda'],
-                          s['rate_hz'], g['mode'])
+                          s['rate_hz'], g['mode'], lag=self.device.loop_lag)
         # the analysis (seconds for a long delay on a busy machine) runs in a process of its
         # own at nice 19, never holding the servo thread's interpreter lock
         # (``guard.AnalysisProcess``); the guard's updates wait for it in a worker thread, and

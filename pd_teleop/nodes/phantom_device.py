@@ -11,7 +11,8 @@ Topics (in the node's namespace, best effort, keep last 1):
     effort_command (in, sensor_msgs/JointState)  effort [N m] by joint name, URDF convention
 
 Effort commands are taken from one publisher only, as in ``sim_device``
-(``pd_teleop.ros.pinning``).
+(``pd_teleop.ros.pinning``), and how many samples late they answer a state is counted and
+published on ``/diagnostics``, as there (``ros.driver_status``).
 """
 import time
 
@@ -27,14 +28,17 @@ from pd_teleop.devices.openhaptics import PhantomDevice
 from pd_teleop.defaults import URDF
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.ros.rows import driver_topic_rows, phantom_rows, role_rows
+from pd_teleop.ros.rows import dds_priority_row, driver_topic_rows, phantom_rows, role_rows
 from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
-from pd_teleop.ros.startup import StartupError, refuse_unknown, spin, watch_failure
+from pd_teleop.ros.driver_status import driver_diagnostics
+from pd_teleop.servo import LoopLag
+from pd_teleop.ros.startup import (StartupError, raise_dds_threads, refuse_unknown, spin,
+                                   watch_failure)
 
 
 def driver_rows(role):
-    return phantom_rows(prefix='') + [
+    return phantom_rows(prefix='') + [dds_priority_row()] + [
         Param('urdf', URDF[role], 'URDF whose effort limits clamp the torques',
               read_only=True),
     ] + driver_topic_rows()
@@ -58,7 +62,8 @@ class PhantomDriver(Node):
         self.command_timeout = v['command_timeout']
         self.table.on_change(lambda ch: setattr(self, 'command_timeout',
                                                 ch.get('command_timeout', self.command_timeout)))
-        self._command = None
+        self._command = None         # (tau, monotonic receive time, stamp it answers [ns])
+        self.lag = LoopLag()
         self.pub = self.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
         self.sub = servo_subscription(self, JointState, v['effort_command_topic'],
                                       self._on_command, QOS_LATEST)
@@ -69,6 +74,8 @@ class PhantomDriver(Node):
         watch_failure(self)
         self.loop = self.device.servo_loop(1e-3, self._tick, on_error=self._on_error)
         self.loop.start()
+        raise_dds_threads(self, v['dds_priority'])
+        driver_diagnostics(self, self.lag, lambda: self.rejected, None, role)
         self.get_logger().info(f"PHANTOM {v['device_name'] or '(default)'} at 1 kHz (HD scheduler) "
                                f"on {self.pub.topic_name}")
 
@@ -79,7 +86,8 @@ class PhantomDriver(Node):
             self.rejected += 1
             self.get_logger().warn(f'effort command dropped: {exc}', throttle_duration_sec=1.0)
             return
-        self._command = (tau, time.monotonic())
+        stamp = msg.header.stamp
+        self._command = (tau, time.monotonic(), stamp.sec * 1_000_000_000 + stamp.nanosec)
 
     def _tick(self, n, t_ns):
         try:
@@ -92,9 +100,12 @@ class PhantomDriver(Node):
         cmd = self._command
         if cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout:
             self.device.write_torques(cmd[0])        # not writing = zero torque (stale)
-        self._msg.header.stamp = self.get_clock().now().to_msg()
+            self.lag.applied(n, cmd[2])
+        now = self.get_clock().now()
+        self._msg.header.stamp = now.to_msg()
         self._msg.position = q.tolist()
         self.pub.publish(self._msg)
+        self.lag.published(n, now.nanoseconds)
 
     def _on_error(self, exc):
         if self.context.ok():

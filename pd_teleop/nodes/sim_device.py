@@ -11,6 +11,10 @@ Topics (in the node's namespace, both best effort, keep last 1):
     effort_command (in, sensor_msgs/JointState)  effort [N m] by joint name
     human_wrench (in, geometry_msgs/WrenchStamped)  pushes the end-effector
 
+Each effort command's header stamp names the joint state it answers (``devices.topic``);
+the node counts how many samples late the answers drive the arm (``servo.LoopLag``) and
+publishes the counts on ``/diagnostics`` once a second (``ros.driver_status``).
+
 Effort commands are taken from one publisher only (``pd_teleop.ros.pinning``): the first
 sender is pinned, commands from any other are dropped, counted and the sender named in a
 throttled warning; once the pinned publisher has left the graph (a controller restart) the
@@ -25,12 +29,15 @@ from sensor_msgs.msg import JointState
 
 from pd_teleop.ros.parameters import ParameterTable
 from pd_teleop.phantom_model import JOINT_NAMES
-from pd_teleop.servo import ServoLoop, drain
+from pd_teleop.servo import LoopLag, ServoLoop, drain
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.ros.rows import driver_topic_rows, priority_row, rate_row, role_rows, sim_rows
+from pd_teleop.ros.rows import (dds_priority_row, driver_topic_rows, priority_row, rate_row,
+                                role_rows, sim_rows)
 from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
-from pd_teleop.ros.startup import StartupError, refuse_unknown, spin, watch_failure
+from pd_teleop.ros.driver_status import driver_diagnostics
+from pd_teleop.ros.startup import (StartupError, raise_dds_threads, refuse_unknown, spin,
+                                   watch_failure)
 from pd_teleop.devices.from_parameters import SimulatedSurroundings
 
 
@@ -38,6 +45,7 @@ def driver_rows():
     return [
         rate_row(),
         priority_row(),
+        dds_priority_row(),
     ] + driver_topic_rows()
 
 
@@ -58,7 +66,8 @@ class SimDevice(Node):
             raise StartupError(str(exc)) from exc
         self.device = self.surroundings.device
         self.command_timeout = v['command_timeout']
-        self._command = None         # (tau, monotonic receive time)
+        self._command = None         # (tau, monotonic receive time, stamp it answers [ns])
+        self.lag = LoopLag()
         self.rejected = 0
         self.table.on_change(self._on_change)
         self.pub = self.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
@@ -73,6 +82,8 @@ class SimDevice(Node):
         self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-sim', on_error=self._on_error,
                               priority=v['servo_priority'])
         self.loop.start()
+        raise_dds_threads(self, v['dds_priority'])
+        driver_diagnostics(self, self.lag, lambda: self.rejected, self.loop, role)
         self.get_logger().info(f"{role} simulated arm ({sv['model']}) at {v['rate_hz']:.0f} Hz on "
                                f"{self.pub.topic_name}, efforts from {v['effort_command_topic']}")
 
@@ -85,8 +96,9 @@ class SimDevice(Node):
             tau = pinned_efforts(self.pin, msg, info, JOINT_NAMES)
         except ValueError as exc:
             return self._reject(str(exc))
+        stamp = msg.header.stamp
         self._command = (np.clip(tau, -self.device.torque_limit, self.device.torque_limit),
-                         time.monotonic())
+                         time.monotonic(), stamp.sec * 1_000_000_000 + stamp.nanosec)
 
     def _reject(self, why):
         self.rejected += 1
@@ -98,10 +110,14 @@ class SimDevice(Node):
         cmd = self._command
         fresh = cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout
         self.device.write_torques(cmd[0] if fresh else np.zeros(self.device.nq))
+        if fresh:
+            self.lag.applied(n, cmd[2])
         self.device.sync(self.dt)
-        self._msg.header.stamp = self.get_clock().now().to_msg()
+        now = self.get_clock().now()
+        self._msg.header.stamp = now.to_msg()
         self._msg.position = self.device.read_positions().tolist()
         self.pub.publish(self._msg)
+        self.lag.published(n, now.nanoseconds)
 
     def _on_error(self, exc):
         if self.context.ok():

@@ -31,6 +31,13 @@ def priority_row():
                  read_only=True, lo=0, hi=99)
 
 
+def dds_priority_row():
+    return Param('dds_priority', 60, "SCHED_FIFO priority of Fast DDS's reception threads (as "
+                 'servo_priority); above it, a message is delivered when it arrives, not when the '
+                 'servo thread next sleeps (docs/performance.md); 0: leave them as they are',
+                 read_only=True, lo=0, hi=99)
+
+
 def sim_rows(role):
     """Parameters of the MuJoCo back-end (controller with device:=mujoco, and sim_device)."""
     from pd_teleop.defaults import Q0

@@ -21,6 +21,31 @@ from rclpy.signals import SignalHandlerOptions
 SHUTDOWN_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
+def fastdds_reception(name):
+    """Fast DDS 2.14's transport reception threads: ``dds.shm.<port>``, ``dds.udp.<port>``."""
+    kind, _, port = name.rpartition('.')
+    return kind in ('dds.shm', 'dds.udp') and port.isdigit()
+
+
+def raise_dds_threads(node, priority):
+    """SCHED_FIFO ``priority`` for the process's DDS reception threads, logged; a short text
+    of the outcome (for /diagnostics). 0 leaves them."""
+    from pd_teleop.servo import raise_threads
+    if priority <= 0:
+        return 'unchanged (dds_priority 0)'
+    raised, refused = raise_threads(fastdds_reception, priority)
+    if refused is not None:
+        node.get_logger().warn(f'DDS reception threads: SCHED_FIFO {priority} refused '
+                               f'({refused}); message delivery waits for the servo thread')
+        return f'SCHED_OTHER (SCHED_FIFO {priority} refused: {refused})'
+    if not raised:
+        node.get_logger().warn('DDS reception threads: none found (not Fast DDS?); '
+                               'dds_priority has no effect')
+        return 'none found'
+    node.get_logger().info(f"DDS reception threads at SCHED_FIFO {priority}: {', '.join(sorted(raised))}")
+    return f'SCHED_FIFO {priority} ({len(raised)} threads)'
+
+
 def handle_signals():
     """SIGINT and SIGTERM raise KeyboardInterrupt in the main thread (also when started in
     the background by a shell, which would leave SIGINT ignored)."""
