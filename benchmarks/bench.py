@@ -366,6 +366,8 @@ class Watcher:
 
     def _on_diag(self, msg):
         for st in msg.status:
+            if not st.name.endswith('/controller'):      # a driver node's (sim_device) status
+                continue
             d = {kv.key: kv.value for kv in st.values}
             d['_time'] = time.monotonic()
             self.diag[st.hardware_id] = d

@@ -280,11 +280,12 @@ def test_diagnostics_survive_a_flapping_device_and_the_logs_are_throttled(domain
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tmp_path, sig):
     """device:=topic: the test is the driver (joint states) and the peer (a pose 10 mm off);
-    the figure is the stamp of the first zero effort command after the signal."""
+    the figure is the arrival of the first zero effort command after the signal (a command's
+    stamp is that of the joint state it answers, so arrival times are compared)."""
     local = controller(domain, tmp_path, 'local', 'device:=topic', 'engage_ramp:=0.0',
                        name=f'shutdown_{sig.name}')
     try:
-        client.subscribe(JointState, '/local/effort_command', QOS_LATEST, keep=True)
+        client.subscribe(JointState, '/local/effort_command', QOS_LATEST, keep=True, arrival=True)
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
         client.subscribe(Float64MultiArray, '/local/controller/energy')
         states = client.node.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
@@ -304,21 +305,20 @@ def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tm
         client.node.create_timer(0.005, publish_peer)
         client.wait_for(lambda: coupled(client, 'local'), 40, 'the coupling', (local,))
         client.spin_for(0.5)
-        t_signal = time.time_ns()
+        t_signal = time.monotonic()
         local.proc.send_signal(sig)
         end = time.monotonic() + 10
         while local.proc.poll() is None and time.monotonic() < end:
             client.executor.spin_once(timeout_sec=0.001)
         client.spin_for(0.2)
         assert local.proc.returncode == 0, local.output()
-        cmds = client.history['/local/effort_command']
-        stamp = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in cmds]
-        zero = [i for i, m in enumerate(cmds) if stamp[i] >= t_signal and not np.any(m.effort)]
+        cmds = [(t, m) for t, m in client.history['/local/effort_command'] if t >= t_signal]
+        zero = [t for t, m in cmds if not np.any(m.effort)]
         assert zero, 'no zero effort command after the signal'
-        latency = (stamp[zero[0]] - t_signal) * 1e-9
-        after = [np.abs(m.effort).max() for m, s in zip(cmds, stamp) if s >= t_signal + 2e6]
-        print(f'\n{sig.name}: first zero effort command {latency * 1e3:.2f} ms after the signal; '
-              f'{len(after)} commands stamped later than 2 ms, largest {max(after, default=0):.3g} N m')
+        latency = zero[0] - t_signal
+        after = [np.abs(m.effort).max() for t, m in cmds if t > zero[0]]
+        print(f'\n{sig.name}: first zero effort command arrived {latency * 1e3:.2f} ms after the '
+              f'signal; {len(after)} commands after it, largest {max(after, default=0):.3g} N m')
         assert latency < 0.02                    # was 0.86-0.99 s (the 1 Hz timer)
         assert max(after, default=0.0) == 0.0
     finally:

@@ -178,20 +178,31 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
         client.subscribe(PoseStamped, '/local/controller/pose_error')
         client.subscribe(JointState, '/local/effort_command', QOS_LATEST)
         client.subscribe(DiagnosticArray, '/diagnostics', keep=True)
-        client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 60,
-                        'the arms to agree within 1 mm and 1 deg', procs)
-        # the controller reads each joint state as it comes (its phase locked to the
-        # driver), so its answers drive the arm at most a sample late, nearly always
+
         def newest(node):
             found = [d for d in (diagnostics_of(m, node) for m in client.history.get('/diagnostics', []))
                      if d is not None]
             return found[-1] if found else None
-        client.wait_for(lambda: newest('/local/sim_device') is not None
-                        and newest('/local/controller') is not None, 5, 'both diagnostics')
-        lags = newest('/local/sim_device')
-        counts = [int(lags[k]) for k in ('loop_lag_0', 'loop_lag_1', 'loop_lag_2',
-                                         'loop_lag_3_or_more')]
-        assert sum(counts) > 1000 and sum(counts[2:]) < 0.1 * sum(counts), lags
+        try:
+            client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 60,
+                            'the arms to agree within 1 mm and 1 deg', procs)
+        except AssertionError as exc:
+            m = client.latest.get('/local/controller/pose_error')
+            last = 'none' if m is None else (f'{position_error(m) * 1e3:.3f} mm, '
+                                             f'{math.degrees(orientation_error(m)):.3f} deg')
+            raise AssertionError(f'{exc}\nlast pose error: {last}\nsim_device: '
+                                 f"{newest('/local/sim_device')}\ncontroller: "
+                                 f"{newest('/local/controller')}") from None
+        # the controller reads each joint state as it comes (its phase locked to the
+        # driver), so its answers drive the arm at most a sample late, nearly always
+        def counts():
+            lags = newest('/local/sim_device')
+            return [0] if lags is None else [int(lags[k]) for k in (
+                'loop_lag_0', 'loop_lag_1', 'loop_lag_2', 'loop_lag_3_or_more')]
+        client.wait_for(lambda: sum(counts()) > 1000 and newest('/local/controller') is not None,
+                        10, 'a thousand answers counted by the driver')
+        c = counts()
+        assert sum(c[2:]) < 0.1 * sum(c), newest('/local/sim_device')
         assert newest('/local/controller')['phase_lock'] == 'device'
         assert newest('/local/controller')['dds_scheduling'].startswith(('SCHED_FIFO 60', 'SCHED_OTHER'))
         tau = np.array(client.latest['/local/effort_command'].effort)

@@ -122,7 +122,8 @@ class Demo(Node):
 
     def _on_diag(self, msg):
         for st in msg.status:
-            self.diagnostics[st.hardware_id] = {kv.key: kv.value for kv in st.values}
+            if st.name.endswith('/controller'):          # not a driver node's status
+                self.diagnostics[st.hardware_id] = {kv.key: kv.value for kv in st.values}
 
     def call(self, client, request, timeout=5.0):
         if not client.wait_for_service(timeout_sec=timeout):

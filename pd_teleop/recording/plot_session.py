@@ -193,6 +193,8 @@ def diagnostics_series(msgs, t0):
     for _, _, arr in msgs:
         t = stamp_seconds(arr.header) - t0
         for st in arr.status:
+            if not st.name.endswith('/controller'):     # a driver node's status (sim_device)
+                continue
             site = out.setdefault(st.hardware_id, {})
             for kv in st.values:
                 try:
