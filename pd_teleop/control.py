@@ -105,17 +105,24 @@ def limit_torques(tau_c, g_bar, tau_max):
 
 
 def _limited(tau_c, g_bar, tau_max, total, work):
-    """``limit_torques`` given total = tau_c + g_bar and a scratch array ``work`` like it."""
+    """``limit_torques`` given total = tau_c + g_bar and a scratch array ``work`` like it.
+
+    The scale is found on scalars (n is 6: a loop of Python floats costs less than the
+    boolean indexing it replaces); the result is clipped with two ufuncs.
+    """
     np.abs(total, out=work)
     if (work <= tau_max).all():                      # the usual case (and all finite)
         return total.copy(), 1.0
-    over = (work > tau_max) & (tau_c != 0.0)
     alpha = 1.0
-    if over.any():
-        c = tau_c[over]
-        a = (np.copysign(tau_max[over], c) - g_bar[over]) / c
-        alpha = min(1.0, float(np.maximum(a, 0.0).min()))
-    return np.clip(alpha * tau_c + g_bar, -tau_max, tau_max), alpha
+    for c, g, m, w in zip(tau_c.tolist(), g_bar.tolist(), tau_max.tolist(), work.tolist()):
+        if w > m and c != 0.0:                       # this joint over its limit
+            a = (math.copysign(m, c) - g) / c        # the scale that brings it to the limit
+            alpha = min(alpha, max(a, 0.0))
+    out = alpha * tau_c
+    out += g_bar
+    np.minimum(out, tau_max, out=out)
+    np.maximum(out, -tau_max, out=out)
+    return out, alpha
 
 
 def check_gain(name, value):
@@ -265,7 +272,8 @@ class SiteController:
         if (work <= self.tau_max).all():              # within the limits, hence finite
             tau, alpha = total.copy(), 1.0
         else:
-            if not (np.all(np.isfinite(tau_c)) and np.all(np.isfinite(g_bar))):
+            if not math.isfinite(_sum(tau_c) + _sum(g_bar)) and not (
+                    np.all(np.isfinite(tau_c)) and np.all(np.isfinite(g_bar))):
                 raise FloatingPointError(f'non-finite torque computed: coupling {tau_c}, '
                                          f'gravity {g_bar}')
             tau, alpha = _limited(tau_c, g_bar, self.tau_max, total, work)

@@ -33,6 +33,7 @@ class MujocoArm:
 
     def __init__(self, scene, timestep=None, friction=True, torque_limits=True):
         self.model = mujoco.MjModel.from_xml_path(str(model_path(scene)))
+        self._wrench_applied = True        # qfrc_applied may hold a wrench (cleared on first use)
         if timestep is not None:
             if not (np.isfinite(timestep) and timestep > 0):
                 raise ValueError(f'timestep must be > 0 [s], got {timestep}')
@@ -84,6 +85,12 @@ class MujocoArm:
 
         Held until the next call (it replaces the previous one).
         """
+        if not any(wrench):                           # none (the usual case): nothing to apply
+            if self._wrench_applied:
+                self.data.qfrc_applied[:] = 0.0
+                self._wrench_applied = False
+            return
+        self._wrench_applied = True
         self.data.qfrc_applied[:] = 0.0
         mujoco.mj_applyFT(self.model, self.data, np.asarray(wrench[:3], dtype=float),
                           np.asarray(wrench[3:], dtype=float), self.data.site_xpos[self.ee_site],
