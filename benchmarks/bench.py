@@ -762,6 +762,17 @@ NOTES = """## How far each target is, and why
   the GIL; the same numbers, sample by sample). One site alone missed fewer deadlines (9.8 ->
   2.9 per minute, runs an hour apart), but in `make demo` the executors' answers to ~/engage
   slowed, up to 240 ms, so the two sites coupled that far apart.
+- **Kept: Fast DDS's reception threads above the servo thread** (`dds_priority`, SCHED_FIFO
+  60 against the servo's 50). At normal scheduling they wait while the real-time servo
+  threads fill both cores, and a message is delivered when a servo thread next sleeps.
+  A/B pair runs of 30 s, alternated (`dds_priority:=0`, then 60, twice): the cross-site
+  latency p99 went from 3.88 and 2.76 ms to 1.25 and 1.13 ms, its max from 80.8 and
+  10.6 ms to 5.7 and 7.5 ms. The servo periods got a little worse: p99 2.76 and 2.27 ms
+  against 3.08 and 2.52 ms, missed deadlines 2,701 and 1,308 against 3,046 and 1,862 per
+  minute. With `device:=topic` the loop lag (the samples between a joint reading and its
+  torque reaching the arm; [stability.md](stability.md#a-device-over-topics-the-loop-lag))
+  went from 2 or more for 65 % of the answers to 0.2 %. What a flooding node can then do is
+  in [safety.md](safety.md#a-flooding-node).
 - **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
   at sensing) to the servo sample that takes the pose, for poses taken while coupled. Two
   free-running loops drift in phase, so a pose would wait anything up to one period for
@@ -816,7 +827,9 @@ of Python (the same tick back to back: {hot} µs; a core that slept between samp
 slower) plus {physics} µs of the simulated arm's physics (20 MuJoCo steps per sample, the
 continuous plant). Each site's servo thread then uses {share} % of a core, so two sites, the
 recorder and the baselines overload these 2 cores. On the hardware each site has its own
-computer and no physics to integrate."""
+computer and no physics to integrate. A peer pose reaches the other site's servo about half
+a period after it was sensed (the phase lock), plus what the transport adds; Fast DDS's
+reception threads run above the servo threads (`dds_priority`), so that it adds little."""
 
 
 def write_readme(res, path=ROOT / 'README.md'):
