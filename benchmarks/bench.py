@@ -366,7 +366,8 @@ class Watcher:
 
     def _on_diag(self, msg):
         for st in msg.status:
-            if not st.name.endswith('/controller'):      # a driver node's (sim_device) status
+            from pd_teleop.defaults import DRIVER_STATUS_PREFIX
+            if st.name.startswith(DRIVER_STATUS_PREFIX):   # a driver node's (sim_device)
                 continue
             d = {kv.key: kv.value for kv in st.values}
             d['_time'] = time.monotonic()
@@ -769,10 +770,10 @@ NOTES = """## How far each target is, and why
   latency p99 went from 3.88 and 2.76 ms to 1.25 and 1.13 ms, its max from 80.8 and
   10.6 ms to 5.7 and 7.5 ms. The servo periods got a little worse: p99 2.76 and 2.27 ms
   against 3.08 and 2.52 ms, missed deadlines 2,701 and 1,308 against 3,046 and 1,862 per
-  minute. With `device:=topic` the loop lag (the samples between a joint reading and its
-  torque reaching the arm; [stability.md](stability.md#a-device-over-topics-the-loop-lag))
-  went from 2 or more for 65 % of the answers to 0.2 %. What a flooding node can then do is
-  in [safety.md](safety.md#a-flooding-node).
+  minute. With `device:=topic` the loop lag (how many samples old the reading behind a
+  sample's torque is; [stability.md](stability.md#a-device-over-topics-the-loop-lag)) was 2
+  or more in 90 % of the driver's samples before, and in about a third after. What a
+  flooding node can then do is in [safety.md](safety.md#a-flooding-node).
 - **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
   at sensing) to the servo sample that takes the pose, for poses taken while coupled. Two
   free-running loops drift in phase, so a pose would wait anything up to one period for

@@ -41,6 +41,9 @@ URDF = MappingProxyType({'local': 'phantom_premium_1_5.urdf',
 SCENE = MappingProxyType({'local': 'scene_local.xml', 'remote': 'scene_remote.xml'})
 #: name of the end-effector frame (URDF link and MJCF site): the wrist point, stylus axes
 EE_FRAME = 'ee'
+#: start of a driver node's (sim_device, phantom_device) /diagnostics status name; the
+#: controllers' start 'pd_teleop: ' (readers of the controllers' figures skip the drivers')
+DRIVER_STATUS_PREFIX = 'pd_teleop driver: '
 
 
 def check_role(role):

@@ -29,7 +29,8 @@ the estimate beyond the packets we actually sent.
 The peer's model
 ----------------
 The analysis of the sampled loop needs both sites' models: URDF, gains k, d, Lambda, servo
-rate and the mode. Each site publishes its own as a ``SiteModel`` (JSON text, validated
+rate, the mode and the device lag (samples from a joint reading to its torque: 1 for a
+driver node over topics). Each site publishes its own as a ``SiteModel`` (JSON text, validated
 field by field on receipt) on a latched topic, again on each accepted change
 (``controller`` node). The URDF is named and hashed (SHA-256 of the file), so a peer with a
 differently edited file of the same name is noticed.

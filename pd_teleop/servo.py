@@ -19,6 +19,7 @@ import queue
 import sys
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
@@ -157,56 +158,57 @@ class PhaseLock:
                              f'got {gain}, {max_step_ns}, {period_ns}')
         self.gain, self.max_step_ns = float(gain), int(max_step_ns)
         self.error_ns = 0    #: the last phase error [ns]
+        self.updates = 0     #: ages taken so far (0: the lock has not acted yet)
 
     def update(self, age_ns):
         """Deadline shift [ns] for the age [ns] of the newest peer sample just taken."""
         T = self.period_ns
+        self.updates += 1
         self.error_ns = (int(age_ns) - self.target_ns + T // 2) % T - T // 2
         return max(-self.max_step_ns, min(self.max_step_ns, int(-self.gain * self.error_ns)))
 
 
 class LoopLag:
-    """A driver's count of how late the controller's answers drive the arm, in samples.
+    """A driver's count, per sample, of how old the reading is that the torque it applies was
+    computed from, in samples (``stability.LoopConfig.lag_l``).
 
-    The driver publishes its joint state at the end of its sample n (``published(n,
-    stamp_ns)``); the controller's effort command carries that state's stamp
-    (``devices.topic``); applying a command first in its sample m (``applied(m,
-    stamp_ns)``), the driver counts lag m - n - 1 (0: the answer came in time for the next
-    sample, as a device in the controller's process; ``stability.LoopConfig.lag_l``).
+    ``published(k, stamp_ns)``: the driver published the reading of sample k (the joint
+    positions the torque of sample k would be computed from in the controller's own
+    process) with this stamp. The controller's effort command carries that state's stamp
+    (``devices.topic``). ``applied(m, stamp_ns)``: in sample m the driver drives the arm
+    with the command answering ``stamp_ns``; the lag is m - k (0: as a device in the
+    controller's process). A command held over several samples counts once per sample, one
+    sample older each time.
 
-    ``counts[i]``: commands first applied i samples late (the last bin: that many or more);
-    ``unknown``: commands whose stamp is none of the last ``window`` published (a zero stamp,
-    a controller answering another driver). Each command counts once.
+    ``counts[i]``: samples driven at lag i (the last bin: that many or more); ``unknown``:
+    samples whose command answers none of the last ``window`` readings (a zero stamp, a
+    controller answering another driver, or older than the window).
     """
 
     BINS = 4
 
-    def __init__(self, window=64):
-        self._sent = {}                  # stamp [ns] -> sample n
-        self._order = []
+    def __init__(self, window=256):
+        self._sent = {}                  # stamp [ns] -> sample k of the reading
+        self._order = deque()
         self.window = int(window)
         self.counts = [0] * self.BINS
         self.unknown = 0
-        self._last = None
 
-    def published(self, n, stamp_ns):
-        self._sent[stamp_ns] = n
+    def published(self, k, stamp_ns):
+        self._sent[stamp_ns] = k
         self._order.append(stamp_ns)
         if len(self._order) > self.window:
-            self._sent.pop(self._order.pop(0), None)
+            self._sent.pop(self._order.popleft(), None)
 
     def applied(self, m, stamp_ns):
-        if stamp_ns == self._last:
-            return
-        self._last = stamp_ns
-        n = self._sent.get(stamp_ns)
-        if n is None:
+        k = self._sent.get(stamp_ns)
+        if k is None:
             self.unknown += 1
             return
-        self.counts[min(self.BINS - 1, max(0, m - n - 1))] += 1
+        self.counts[min(self.BINS - 1, max(0, m - k))] += 1
 
     def summary(self):
-        """{'loop_lag_0': count, ..., 'loop_lag_3_or_more': count, 'loop_lag_unknown': count}"""
+        """{'loop_lag_0': samples, ..., 'loop_lag_3_or_more': samples, 'loop_lag_unknown': samples}"""
         out = {f'loop_lag_{i}': c for i, c in enumerate(self.counts[:-1])}
         out[f'loop_lag_{self.BINS - 1}_or_more'] = self.counts[-1]
         out['loop_lag_unknown'] = self.unknown

@@ -323,7 +323,12 @@ def _discrete(plant, dt, substeps):
 
 
 def _layout(cfg):
-    """Offsets in the state of ``transition_matrix``: (n, ox, oy, ob, ot, N) per site pair."""
+    """The state's layout of ``transition_matrix``: (n, delay, lag, ox, oy, ob, ot, N).
+
+    Per site (pairs, local first): n joints, delay of its poses and lag of its torques
+    [samples], offsets of its joint state, filter state, poses and torques in flight; N the
+    state's size.
+    """
     n = (cfg.plant_l.n, cfg.plant_r.n)
     delay = (int(cfg.delay_lr), int(cfg.delay_rl))   # delay of the pose *sent by* site 0, 1
     lag = (int(cfg.lag_l), int(cfg.lag_r))

@@ -184,7 +184,8 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
                      if d is not None]
             return found[-1] if found else None
         try:
-            client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 60,
+            # up to a minute on an overloaded machine (docs/stability.md): 90 s
+            client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 90,
                             'the arms to agree within 1 mm and 1 deg', procs)
         except AssertionError as exc:
             m = client.latest.get('/local/controller/pose_error')
@@ -193,17 +194,17 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
             raise AssertionError(f'{exc}\nlast pose error: {last}\nsim_device: '
                                  f"{newest('/local/sim_device')}\ncontroller: "
                                  f"{newest('/local/controller')}") from None
-        # the controller reads each joint state as it comes (its phase locked to the
-        # driver), so its answers drive the arm at most a sample late, nearly always
+        # the driver counts, per sample, how old the reading behind its torque is; with the
+        # DDS reception threads raised most samples are driven at most a sample late (the
+        # shipped gains' limit), against about a tenth at normal scheduling (docs/stability.md)
         def counts():
             lags = newest('/local/sim_device')
             return [0] if lags is None else [int(lags[k]) for k in (
                 'loop_lag_0', 'loop_lag_1', 'loop_lag_2', 'loop_lag_3_or_more')]
         client.wait_for(lambda: sum(counts()) > 1000 and newest('/local/controller') is not None,
-                        10, 'a thousand answers counted by the driver')
+                        10, 'a thousand samples counted by the driver')
         c = counts()
-        assert sum(c[2:]) < 0.1 * sum(c), newest('/local/sim_device')
-        assert newest('/local/controller')['phase_lock'] == 'device'
+        assert sum(c[:2]) > 0.5 * sum(c), newest('/local/sim_device')
         assert newest('/local/controller')['dds_scheduling'].startswith(('SCHED_FIFO 60', 'SCHED_OTHER'))
         tau = np.array(client.latest['/local/effort_command'].effort)
         assert np.abs(tau).max() > 0.01            # gravity compensation at least

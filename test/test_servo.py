@@ -145,25 +145,25 @@ def test_cpu_share_tells_a_busy_thread_from_a_sleeping_one():
     assert busy > 0.3 and idle < 0.1, (busy, idle)
 
 
-def test_loop_lag_counts_each_answer_once_by_how_late_it_drives_the_arm():
-    """States published at the end of samples 0..9 (stamps 1000 + n); answers applied first
-    in sample m count m - n - 1; a repeated answer counts once; an unknown stamp is counted
-    apart; lags of 3 and more share the last bin."""
+def test_loop_lag_counts_each_sample_by_the_age_of_the_reading_behind_its_torque():
+    """Readings of samples 0..9 (stamps 1000 + k); sample m driven by the answer to reading
+    k counts lag m - k, once per sample (a held answer ages by one each sample); stamps
+    that are not among the last ``window`` readings are counted apart; lags of 3 and more
+    share the last bin."""
     from pd_teleop.servo import LoopLag
     lag = LoopLag(window=8)
-    for n in range(10):
-        lag.published(n, 1000 + n)
-    lag.applied(10, 1009)          # the newest state, answered for the next sample: 0
-    lag.applied(11, 1009)          # the same answer again: not counted
-    lag.applied(11, 1008)          # an older state's answer: 11 - 8 - 1 = 2
-    lag.published(10, 1010)
-    lag.applied(12, 1010)          # 1
-    lag.applied(15, 1004)          # 10 samples late: the last bin
+    for k in range(10):
+        lag.published(k, 1000 + k)
+    lag.applied(9, 1009)           # the reading of this very sample: 0 (as in-process)
+    lag.applied(10, 1009)          # the same answer held over the next sample: 1
+    lag.applied(11, 1009)          # and the one after: 2
+    lag.applied(11, 1008)          # 3
+    lag.applied(15, 1004)          # 11: the last bin
     lag.applied(16, 1001)          # out of the window of 8: unknown
     lag.applied(16, 0)             # a zero stamp: unknown
-    assert lag.counts == [1, 1, 1, 1] and lag.unknown == 2
+    assert lag.counts == [1, 1, 1, 2] and lag.unknown == 2
     assert lag.summary() == {'loop_lag_0': 1, 'loop_lag_1': 1, 'loop_lag_2': 1,
-                             'loop_lag_3_or_more': 1, 'loop_lag_unknown': 2}
+                             'loop_lag_3_or_more': 2, 'loop_lag_unknown': 2}
 
 
 def test_raise_threads_sets_fifo_on_the_named_threads_only():

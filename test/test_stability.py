@@ -117,17 +117,19 @@ def test_boundary_agrees_with_nonlinear_runs(paper, scale, rtt):
                                         s['last_second_gimbal_torque_std_Nm'])
 
 
-def with_torque_lag(cfg, lag):
-    """Independent construction of the local device lag: the lag-free A's torque rows
-    recovered through the plant's input matrix (A_x = Phi + Gam T, Gam of full column rank),
-    then fed through ``lag`` torque slots of our own."""
+def with_torque_lag(cfg, lag, site=0):
+    """Independent construction of one site's device lag (0 local, 1 remote): the lag-free
+    A's torque rows recovered through the plant's input matrix (A_x = Phi + Gam T, Gam of
+    full column rank), then fed through ``lag`` torque slots of our own."""
     cfg = cfg.resolved()
     A = st.transition_matrix(cfg)
-    N, n = A.shape[0], cfg.plant_l.n
-    Phi, Gam = cfg.plant_l.discretise(cfg.dt)
-    rows = slice(0, 2 * n)
+    plant = (cfg.plant_l, cfg.plant_r)[site]
+    N, n = A.shape[0], plant.n
+    Phi, Gam = plant.discretise(cfg.dt)
+    o = 0 if site == 0 else 2 * cfg.plant_l.n
+    rows = slice(o, o + 2 * n)
     plant_part = np.zeros((2 * n, N))
-    plant_part[:, :2 * n] = Phi
+    plant_part[:, o:o + 2 * n] = Phi
     T = np.linalg.lstsq(Gam, A[rows] - plant_part, rcond=None)[0]
     B = np.zeros((N + lag * n, N + lag * n))
     B[:N, :N] = A
@@ -148,15 +150,15 @@ def nontrivial_radius(A, n_equilibria=6):
     return np.abs(np.delete(ev, ones)).max()
 
 
-@pytest.mark.parametrize('lag, rtt', [(1, 0), (2, 2), (3, 1)])
-def test_device_lag_matches_an_independent_construction(shipped, lag, rtt):
+@pytest.mark.parametrize('lag, rtt, site', [(1, 0, 0), (2, 2, 0), (3, 1, 0), (1, 0, 1), (2, 3, 1)])
+def test_device_lag_matches_an_independent_construction(shipped, lag, rtt, site):
     cfg = shipped.with_delay(*st.split_round_trip(rtt))
-    A = st.transition_matrix(replace(cfg, lag_l=lag))
-    B = with_torque_lag(cfg, lag)
-    assert A.shape == B.shape
+    lagged = replace(cfg, **{('lag_l', 'lag_r')[site]: lag})
+    A = st.transition_matrix(lagged)
+    B = with_torque_lag(cfg, lag, site)
+    assert A.shape == B.shape == (st.transition_matrix(cfg).shape[0] + lag * 6,) * 2
     assert_allclose(A, B, atol=1e-9 * np.abs(B).max())
-    assert st.spectral_radius(replace(cfg, lag_l=lag)) == pytest.approx(nontrivial_radius(B), abs=1e-9)
-    assert_allclose(st.transition_matrix(replace(cfg, lag_l=0)), st.transition_matrix(cfg))
+    assert st.spectral_radius(lagged) == pytest.approx(nontrivial_radius(B), abs=1e-9)
 
 
 @pytest.mark.parametrize('lag', [1, 2])

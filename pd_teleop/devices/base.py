@@ -17,13 +17,10 @@ and declares what it can do beyond that (defaults here, overridden where it can)
     kinetic_energy()        1/2 q_dot^T M q_dot [J] (a simulator knows it), else NaN
     reference_position()    the device's own end-effector point [m], world axes, to check
                             the URDF kinematics against (the PHANTOM's HD transform), else None
-    loop_lag                samples from a reading to the first sample its torque drives the
-                            arm in (0: in the controller's process; 1: a driver node over
-                            topics, with the servo loop phase-locked to it); the stability
-                            analysis models it (``stability.LoopConfig.lag_l``)
-    reading_age_ns()        for a driver node: how long before this call [ns] the reading the
-                            last ``read_positions`` returned arrived (None if it was not new):
-                            the servo loop locks its phase to it; else None
+    loop_lag                samples from a reading to the first sample its torque can drive
+                            the arm in (0: in the controller's process; 1: a driver node over
+                            topics); the stability analysis models it
+                            (``stability.LoopConfig.lag_l``)
 
 ``read_positions`` raises ``DeviceError`` when the device cannot give a valid reading
 (not started, no data, stale data, a fault); the controller then commands zero torque and
@@ -72,10 +69,6 @@ class Device:
         return None
 
     loop_lag = 0
-
-    def reading_age_ns(self):
-        """Age [ns] of the newest reading of a driver node when it was read, or None."""
-        return None
 
     def check_torques(self, tau):
         """tau as a float (nq,) array; ValueError on a wrong count or a non-finite value."""

@@ -16,15 +16,10 @@ longer than ``timeout`` for ``recovery`` seconds (a hysteresis: a driver deliver
 bursts under load is not declared back and lost again every few samples). The delivery
 gaps are measured (``gaps``: the longest, and counts above 10, 20, 50 and 100 ms).
 
-Timing: the controller's servo loop locks its phase (``servo.PhaseLock``) to the arrival of
-the joint states (``reading_age_ns``: the time since this computer's DDS received the newest
-one, on this computer's clock): it reads each state ``PHASE_TARGET_NS`` after it arrived, so
-that the torque computed from it reaches the driver before the driver's next sample but one
-(``loop_lag`` = 1: the stability analysis models it). A free-running loop would sit at a
-phase fixed at start-up, and at some phases the answer misses that sample under load
-(two samples of lag: the shipped gains' gimbal roll goes unstable, ``docs/stability.md``).
-Each effort command carries, as its header stamp, the stamp of the joint state it answers,
-so the driver measures the lag (``servo.LoopLag``, on its ``/diagnostics``).
+Loop lag (``loop_lag`` = 1, which the stability analysis models): the torque computed from a
+joint state reaches the driver a sample later at best. Each effort command carries, as its
+header stamp, the stamp of the joint state it answers, so the driver counts the lag of every
+sample it drives (``servo.LoopLag``, on its ``/diagnostics``; ``docs/stability.md``).
 
 Pinning: the joint states of one publisher only (``pd_teleop.ros.pinning``): the first
 sender is pinned; states from any other GID are refused (counted in ``rejected`` by cause)
@@ -45,7 +40,6 @@ from pd_teleop.ros.servo_io import servo_subscription, take_latest
 
 class TopicDevice(Device):
     GAP_BINS = (0.01, 0.02, 0.05, 0.1)   #: delivery gaps counted above these [s]
-    PHASE_TARGET_NS = 200_000            #: read each joint state this long after it arrived
     loop_lag = 1
 
     def __init__(self, node, joint_names, torque_limit, joint_states_topic, effort_command_topic,
@@ -61,8 +55,6 @@ class TopicDevice(Device):
         self.losses = 0              #: times the device was declared lost after reading
         self._latest = None          # (q, monotonic receive time)
         self._stamp = None           # header stamp of the newest state (echoed in commands)
-        self._received_ns = None     # DDS reception time of a state taken this sample
-        self._age_ns = None          # its age when read [ns] (reading_age_ns)
         self._lost = False           # lost and not yet back (hysteresis)
         self._run_start = None       # reception time of the first state of the current run
         self._intruder = None        # GID of the newest refused sender
@@ -103,22 +95,14 @@ class TopicDevice(Device):
             self._run_start = now
         self._latest = (q, now)
         self._stamp = msg.header.stamp
-        if info is not None and info['received_timestamp'] > 0:
-            self._received_ns = info['received_timestamp']
 
     def release(self):
         """Explicit engage: pin the publisher the graph shows alone (None: the next sender)."""
         self.pin.release(self.pin.sole_publisher())
         self._intruder = None
 
-    def reading_age_ns(self):
-        return self._age_ns
-
     def read_positions(self):
-        self._received_ns = None
         take_latest(self._sub, self._on_state, with_info=True)
-        self._age_ns = (None if self._received_ns is None
-                        else time.time_ns() - self._received_ns)   # both the rmw's system clock
         latest = self._latest
         if latest is None:
             if self._intruder is not None:

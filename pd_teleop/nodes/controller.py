@@ -10,9 +10,9 @@ thread of its own, apart from the executor (or in the PHANTOM's HD scheduler); p
 The pose exchange belongs to the servo thread: the executor never runs its subscription
 (``pd_teleop.ros.servo_io``); the servo thread takes the newest peer pose itself. The remote
 site's own servo thread holds its samples half a period after the local pose stamps
-(``pd_teleop.servo.PhaseLock``), so each pose is about T/2 old when the other site uses it. Parameter changes
-are validated by the executor and applied by the servo thread at the start of its next
-sample.
+(``pd_teleop.servo.PhaseLock``), so each pose is about T/2 old when the other site uses it.
+Parameter changes are validated by the executor and applied by the servo thread at the
+start of its next sample.
 
 Topics (relative names resolve in the namespace; ``~`` is the node's own):
     pose (out, PoseStamped)          own end-effector pose, each sample, best effort
@@ -26,7 +26,7 @@ Topics (relative names resolve in the namespace; ``~`` is the node's own):
                                      tank energy) at ``link_rate_hz``
     <peer_link_topic> (in)           the peer's link packets
     ~/model (std_msgs/String, latched)   this site's ``guard.SiteModel`` as JSON (URDF name and
-                                     SHA-256, k, d, Lambda, rate, mode), again on each change
+                                     SHA-256, k, d, Lambda, rate, mode, device lag), again on each change
     <peer_model_topic> (in)          the peer's model, for the guard
 
 Guard (``pd_teleop.guard``): the round trip measured from the link echoes and the margin
@@ -259,14 +259,9 @@ class Controller(Node):
             self.device.stop()
             raise StartupError(f"device {s['device']}: the servo loop did not start: {exc}") from exc
         self.dds_scheduling = raise_dds_threads(self, s['dds_priority'])
-        if callable(getattr(self.servo, 'shift', None)):          # not the HD scheduler
-            if self.device.loop_lag > 0:           # a driver node: read its states as they come
-                self.phase_lock = PhaseLock(int(round(self.dt * 1e9)),
-                                            target_ns=self.device.PHASE_TARGET_NS)
-                self._lock_to = 'device'
-            elif role == 'remote':                 # samples T/2 after the local's
-                self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))
-                self._lock_to = 'peer'
+        if role == 'remote' and callable(getattr(self.servo, 'shift', None)):  # not the HD scheduler
+            self._lock_to = 'peer'                 # samples T/2 after the local's
+            self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))
         if 'refused' in self.servo.scheduling:
             self.get_logger().warn(f'servo thread: {self.servo.scheduling}; running with normal '
                                    'scheduling (more period jitter)')
@@ -417,10 +412,8 @@ class Controller(Node):
             self.pub_link.publish(self._link_msg)
         take_latest(self.sub_peer, self._on_peer, with_info=True)
         take_latest(self.sub_link)
-        if self.phase_lock is not None:
-            age = self.device.reading_age_ns() if self._lock_to == 'device' else self._peer_age
-            if age is not None:
-                self.servo.shift(self.phase_lock.update(age))
+        if self.phase_lock is not None and self._peer_age is not None:
+            self.servo.shift(self.phase_lock.update(self._peer_age))
             self._peer_age = None
         res = core.act(now)
         k, dec = n % self._decimation, self._decimation
@@ -521,8 +514,9 @@ class Controller(Node):
                        'peer_latency_p99_ms': f"{lat['p99_s'] * 1e3:.3f}",
                        'peer_latency_max_ms': f"{lat['max_s'] * 1e3:.3f}",
                        'phase_lock': self._lock_to or 'off',
-                       'phase_lock_error_ms': (f'{self.phase_lock.error_ns * 1e-6:.3f}'
-                                               if self.phase_lock else 'off')})
+                       'phase_lock_error_ms': ('off' if not self.phase_lock else
+                                               'none yet' if not self.phase_lock.updates else
+                                               f'{self.phase_lock.error_ns * 1e-6:.3f}')})
         values.update(self._guard_diagnostics(status))
         rejected, gaps = getattr(self.device, 'rejected', None), getattr(self.device, 'gaps', None)
         if isinstance(rejected, dict):                  # device:=topic
@@ -589,7 +583,7 @@ class Controller(Node):
             self.get_logger().warn(f'peer model ignored: {exc}')
             return
         self.get_logger().info(f'peer model: {peer.role} {peer.urdf}, k={peer.k}, d={peer.d}, '
-                               f'mode {peer.mode}')
+                               f'mode {peer.mode}, device lag {peer.lag}')
         self._guard_submit(self.guard.set_peer, peer)
 
     def _guard_submit(self, fn, *args):

@@ -38,7 +38,7 @@ from std_srvs.srv import SetBool
 from pd_teleop.experiment import ExperimentConfig, print_table
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.defaults import ROLES
+from pd_teleop.defaults import DRIVER_STATUS_PREFIX, ROLES
 from pd_teleop.ros.startup import handle_signals
 
 SITES = ROLES
@@ -122,7 +122,7 @@ class Demo(Node):
 
     def _on_diag(self, msg):
         for st in msg.status:
-            if st.name.endswith('/controller'):          # not a driver node's status
+            if not st.name.startswith(DRIVER_STATUS_PREFIX):   # not a driver node's
                 self.diagnostics[st.hardware_id] = {kv.key: kv.value for kv in st.values}
 
     def call(self, client, request, timeout=5.0):

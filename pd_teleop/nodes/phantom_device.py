@@ -30,6 +30,7 @@ from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import dds_priority_row, driver_topic_rows, phantom_rows, role_rows
 from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
+from pd_teleop.ros.conversions import stamp_ns
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.driver_status import driver_diagnostics
 from pd_teleop.servo import LoopLag
@@ -86,8 +87,7 @@ class PhantomDriver(Node):
             self.rejected += 1
             self.get_logger().warn(f'effort command dropped: {exc}', throttle_duration_sec=1.0)
             return
-        stamp = msg.header.stamp
-        self._command = (tau, time.monotonic(), stamp.sec * 1_000_000_000 + stamp.nanosec)
+        self._command = (tau, time.monotonic(), stamp_ns(msg.header.stamp))
 
     def _tick(self, n, t_ns):
         try:
@@ -105,7 +105,7 @@ class PhantomDriver(Node):
         self._msg.header.stamp = now.to_msg()
         self._msg.position = q.tolist()
         self.pub.publish(self._msg)
-        self.lag.published(n, now.nanoseconds)
+        self.lag.published(n, now.nanoseconds)         # read at the start of this frame
 
     def _on_error(self, exc):
         if self.context.ok():

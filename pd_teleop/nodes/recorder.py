@@ -302,17 +302,12 @@ class Recorder(Node):
     def _set_priority(self):
         """SCHED_FIFO at ``priority`` for every thread of the process (the transport's receive
         threads, the executor, this one) if permitted (root or CAP_SYS_NICE)."""
+        from pd_teleop.servo import raise_threads
         self.scheduling = 'SCHED_OTHER'
         if self.priority > 0:
-            try:
-                for tid in sorted(int(t) for t in os.listdir('/proc/self/task')):
-                    try:
-                        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self.priority))
-                    except ProcessLookupError:          # a thread that has just ended
-                        continue
-                self.scheduling = f'SCHED_FIFO {self.priority}'
-            except (PermissionError, OSError) as exc:
-                self.scheduling = f'SCHED_OTHER (SCHED_FIFO {self.priority} refused: {exc})'
+            _, refused = raise_threads(lambda name: True, self.priority)
+            self.scheduling = (f'SCHED_FIFO {self.priority}' if refused is None else
+                               f'SCHED_OTHER (SCHED_FIFO {self.priority} refused: {refused})')
         self.get_logger().info(f'threads: {self.scheduling}')
 
     def _close_file(self):

@@ -34,6 +34,7 @@ from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import (dds_priority_row, driver_topic_rows, priority_row, rate_row,
                                 role_rows, sim_rows)
 from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
+from pd_teleop.ros.conversions import stamp_ns
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.driver_status import driver_diagnostics
 from pd_teleop.ros.startup import (StartupError, raise_dds_threads, refuse_unknown, spin,
@@ -96,9 +97,8 @@ class SimDevice(Node):
             tau = pinned_efforts(self.pin, msg, info, JOINT_NAMES)
         except ValueError as exc:
             return self._reject(str(exc))
-        stamp = msg.header.stamp
         self._command = (np.clip(tau, -self.device.torque_limit, self.device.torque_limit),
-                         time.monotonic(), stamp.sec * 1_000_000_000 + stamp.nanosec)
+                         time.monotonic(), stamp_ns(msg.header.stamp))
 
     def _reject(self, why):
         self.rejected += 1
@@ -117,7 +117,7 @@ class SimDevice(Node):
         self._msg.header.stamp = now.to_msg()
         self._msg.position = self.device.read_positions().tolist()
         self.pub.publish(self._msg)
-        self.lag.published(n, now.nanoseconds)
+        self.lag.published(n + 1, now.nanoseconds)     # the reading sample n + 1 starts from
 
     def _on_error(self, exc):
         if self.context.ok():

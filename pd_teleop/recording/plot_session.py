@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from pd_teleop.experiment import print_table, summarize
-from pd_teleop.defaults import ROLES
+from pd_teleop.defaults import DRIVER_STATUS_PREFIX, ROLES
 from pd_teleop.recording.session_arrays import experiment_record
 
 SITES = ROLES
@@ -193,7 +193,7 @@ def diagnostics_series(msgs, t0):
     for _, _, arr in msgs:
         t = stamp_seconds(arr.header) - t0
         for st in arr.status:
-            if not st.name.endswith('/controller'):     # a driver node's status (sim_device)
+            if st.name.startswith(DRIVER_STATUS_PREFIX):   # a driver node's (sim_device)
                 continue
             site = out.setdefault(st.hardware_id, {})
             for kv in st.values:

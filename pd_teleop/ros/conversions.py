@@ -50,6 +50,11 @@ def msg_to_wrench(msg):
     return w
 
 
+def stamp_ns(stamp):
+    """A ``builtin_interfaces/Time`` as integer nanoseconds."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
 def joint_values(msg, field, names):
     """A JointState field ('position' or 'effort') as an array in the order ``names``.
 

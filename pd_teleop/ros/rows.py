@@ -33,8 +33,9 @@ def priority_row():
 
 def dds_priority_row():
     return Param('dds_priority', 60, "SCHED_FIFO priority of Fast DDS's reception threads (as "
-                 'servo_priority); above it, a message is delivered when it arrives, not when the '
-                 'servo thread next sleeps (docs/performance.md); 0: leave them as they are',
+                 'servo_priority); above servo_priority (50), a message is delivered when it '
+                 'arrives, not when the servo thread next sleeps (docs/performance.md); 0: leave '
+                 'them as they are',
                  read_only=True, lo=0, hi=99)
 
 

@@ -36,8 +36,9 @@ def raise_dds_threads(node, priority):
     raised, refused = raise_threads(fastdds_reception, priority)
     if refused is not None:
         node.get_logger().warn(f'DDS reception threads: SCHED_FIFO {priority} refused '
-                               f'({refused}); message delivery waits for the servo thread')
-        return f'SCHED_OTHER (SCHED_FIFO {priority} refused: {refused})'
+                               f'({refused}) after {len(raised)} of them; message delivery '
+                               'waits for the servo thread')
+        return f'SCHED_OTHER (SCHED_FIFO {priority} refused: {refused}; {len(raised)} raised)'
     if not raised:
         node.get_logger().warn('DDS reception threads: none found (not Fast DDS?); '
                                'dds_priority has no effect')
