@@ -269,6 +269,7 @@ def predicted_margin(local, remote, rtt, dt):
 
 
 def _nice(increment):
+    """Normal scheduling and ``increment`` of niceness for the calling process."""
     try:
         if os.sched_getscheduler(0) != os.SCHED_OTHER:     # not a real-time parent's policy
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -277,60 +278,126 @@ def _nice(increment):
         pass
 
 
+def _serve(conn, analysis, nice):
+    """The worker: answer each (local, remote, rtt, dt) on ``conn`` with (True, Margin) or
+    (False, the exception), until the pipe closes or the parent dies."""
+    try:
+        import ctypes
+        import signal
+        ctypes.CDLL(None).prctl(1, int(signal.SIGKILL), 0, 0, 0)   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    _nice(nice)
+    while True:
+        try:
+            args = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            out = (True, analysis(*args))
+        except Exception as exc:  # noqa: BLE001 - handed to the caller, which decides
+            out = (False, exc)
+        conn.send(out)
+
+
 class AnalysisProcess:
     """``analysis`` (default ``predicted_margin``) in a worker process (module docstring).
 
     Called as ``Guard``'s ``analysis``: ``(local, remote, rtt, dt) -> Margin``, from any
-    thread; the caller waits, without the interpreter lock, for the worker. The worker is
-    started (``spawn``: no copy of this process's threads) by the first call, at ``nice``.
-    ValueError and LinAlgError of the analysis reach the caller as they are (``Guard``
-    reports them); a worker that fails, or takes longer than ``timeout`` [s], gives a Margin
-    that predicts nothing, with the reason. ``close`` ends the worker at once.
+    thread, one call at a time; the caller waits, without the interpreter lock, for the
+    worker. The worker (``spawn``: no copy of this process's threads) is started by the
+    first call, at ``nice``, and ends with this process (even a killed one). ValueError and
+    LinAlgError of the analysis reach the caller as they are (``Guard`` reports them); a
+    worker that dies, or takes longer than ``timeout`` [s], gives a Margin that predicts
+    nothing, with the reason, and the next call starts a new one. ``close`` ends the worker
+    at once (SIGKILL) and a waiting call with it.
+
+    One process and one pipe, no ``multiprocessing.Pool``: a pool's ``terminate`` waits for
+    a lock its idle worker holds, so under load a node's shutdown waited on a starved nice-19
+    worker (once more than 10 s), and a node killed meanwhile left the worker blocked forever.
     """
 
     def __init__(self, analysis=None, nice=19, timeout=120.0):
         self.analysis = analysis or predicted_margin
         self.nice, self.timeout = int(nice), float(timeout)
-        self._pool = None
-        self._lock = threading.Lock()
+        self._proc = self._conn = None
+        self._call = threading.Lock()       # one call at a time
         self._closed = False
 
-    def _worker(self):
-        with self._lock:
+    def _start(self):
+        if self._proc is None:
+            import multiprocessing
+            ctx = multiprocessing.get_context('spawn')
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_serve, args=(child, self.analysis, self.nice),
+                               name='pd_teleop-guard-analysis', daemon=True)
+            proc.start()
+            child.close()
+            self._proc, self._conn = proc, parent
+        return self._conn
+
+    def _stop_worker(self):
+        proc, conn, self._proc, self._conn = self._proc, self._conn, None, None
+        if proc is not None:
+            proc.kill()
+            proc.join(1.0)
+        if conn is not None:
+            conn.close()
+
+    def _wait_turn(self):
+        while not self._call.acquire(timeout=0.1):
             if self._closed:
                 raise RuntimeError('closed')
-            if self._pool is None:
-                import multiprocessing
-                self._pool = multiprocessing.get_context('spawn').Pool(
-                    1, initializer=_nice, initargs=(self.nice,))
-            return self._pool
 
     def __call__(self, local, remote, rtt, dt):
-        import multiprocessing
         import time
         try:
-            result = self._worker().apply_async(self.analysis, (local, remote, rtt, dt))
-            end = time.monotonic() + self.timeout
-            while True:                   # in steps, so that close() ends the wait at once
-                try:
-                    return result.get(0.1)
-                except multiprocessing.TimeoutError:
+            self._wait_turn()
+            try:
+                if self._closed:
+                    raise RuntimeError('closed')
+                conn = self._start()
+                conn.send((local, remote, rtt, dt))
+                end = time.monotonic() + self.timeout
+                while not conn.poll(0.1):       # in steps, so that close() ends the wait
                     if self._closed:
-                        raise RuntimeError('closed') from None
+                        raise RuntimeError('closed')
                     if time.monotonic() > end:
+                        self._stop_worker()     # a late answer must not answer the next call
                         return Margin(float('nan'), None, rtt, f'stability analysis took more '
                                       f'than {self.timeout:g} s: not predicted')
+                try:
+                    ok, value = conn.recv()
+                except EOFError:                # the worker died
+                    if self._closed:
+                        raise RuntimeError('closed') from None
+                    self._proc.join(1.0)
+                    code = self._proc.exitcode
+                    self._stop_worker()
+                    return Margin(float('nan'), None, rtt, f'stability analysis worker ended '
+                                  f'(exit code {code}): not predicted')
+            finally:
+                self._call.release()
         except (ValueError, np.linalg.LinAlgError):
             raise
         except Exception as exc:  # noqa: BLE001 - a failed worker predicts nothing, says why
             return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {exc!r}')
+        if ok:
+            return value
+        if isinstance(value, (ValueError, np.linalg.LinAlgError)):
+            raise value
+        return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {value!r}')
 
     def close(self):
-        with self._lock:
-            self._closed = True
-            pool, self._pool = self._pool, None
-        if pool is not None:
-            pool.terminate()
+        self._closed = True
+        proc = self._proc
+        if proc is not None:
+            proc.kill()                       # a waiting call sees _closed, then the pipe
+        if self._call.acquire(timeout=2.0):
+            try:
+                self._stop_worker()
+            finally:
+                self._call.release()
 
 
 class Guard:

@@ -1,6 +1,7 @@
 """The live guard: round trips on the own clock, site models, the predicted margin, refusals."""
 import json
 import time
+from pathlib import Path
 
 import pytest
 
@@ -243,7 +244,7 @@ def test_the_analysis_process_gives_the_same_margin_in_another_process():
     try:
         m = proc(local, remote, 0.002, DT)
         assert m == predicted_margin(local, remote, 0.002, DT)
-        pids = [p.pid for p in proc._pool._pool]
+        pids = [proc._proc.pid]
         assert pids and os.getpid() not in pids
         g = Guard(local, DT, analysis=proc)
         g.set_peer(remote)
@@ -289,3 +290,42 @@ def test_closing_the_analysis_process_ends_a_wait_at_once():
     t.join(5.0)
     assert not t.is_alive() and time.monotonic() - t0 < 2.0
     assert out[0].stable is None and 'unavailable' in out[0].text
+
+
+def test_the_analysis_worker_ends_with_a_killed_parent(tmp_path):
+    """A node killed with SIGKILL (no clean-up runs) while its worker computes (30 s) leaves
+    no analysis worker behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    script = tmp_path / 'parent.py'
+    script.write_text(
+        'import sys, time\n'
+        'from pd_teleop.guard import AnalysisProcess\n'
+        'from test_guard import model, _slow_analysis\n'
+        'import threading\n'
+        'if __name__ == "__main__":          # spawn imports this file in the worker\n'
+        '    p = AnalysisProcess(analysis=_slow_analysis)\n'
+        '    threading.Thread(target=p, args=(model("local"), model("remote"), 0.002, 1e-3),\n'
+        '                     daemon=True).start()\n'
+        '    while p._proc is None:\n'
+        '        time.sleep(0.01)\n'
+        '    time.sleep(1.0)\n'
+        '    print(p._proc.pid, flush=True)\n'
+        '    time.sleep(60)\n')
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), *sys.path]))
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                              env=env)
+    try:
+        pids = [int(x) for x in parent.stdout.readline().split(',')]
+        assert pids and all(Path(f'/proc/{pid}').exists() for pid in pids)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        while any(Path(f'/proc/{pid}').exists() and 'Z' not in
+                  Path(f'/proc/{pid}/stat').read_text().split()[2] for pid in pids):
+            assert time.monotonic() < deadline, f'worker {pids} still alive after its parent'
+            time.sleep(0.05)
+    finally:
+        parent.kill()

@@ -2,6 +2,7 @@
 import math
 import os
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -41,9 +42,9 @@ def energy(client, site='local'):
     return list(m.data) if m is not None else [math.nan] * len(ENERGY_LABELS)
 
 
-def converged(client, topic):
+def converged(client, topic, within=1e-3):
     m = client.latest.get(topic)
-    return m is not None and position_error(m) < 1e-3 and orientation_error(m) < math.radians(1.0)
+    return m is not None and position_error(m) < within and orientation_error(m) < math.radians(1.0)
 
 
 def test_two_controller_processes_converge_over_dds_and_decouple_when_the_peer_is_lost(
@@ -175,7 +176,7 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
              controller(domain, tmp_path, 'local', 'device:=topic'),
              controller(domain, tmp_path, 'remote')]
     try:
-        client.subscribe(PoseStamped, '/local/controller/pose_error')
+        client.subscribe(PoseStamped, '/local/controller/pose_error', keep=True, arrival=True)
         client.subscribe(JointState, '/local/effort_command', QOS_LATEST)
         client.subscribe(DiagnosticArray, '/diagnostics', keep=True)
 
@@ -183,12 +184,27 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
             found = [d for d in (diagnostics_of(m, node) for m in client.history.get('/diagnostics', []))
                      if d is not None]
             return found[-1] if found else None
+        def settled(window=2.0):
+            """Every pose error of the last ``window`` s within 4 mm and 1 deg: the Coulomb
+            friction's dead band of the shipped gains (0.04 N / 10 N/m, docs/stability.md;
+            on an overloaded machine the last millimetres below it took over 90 s in 2 of
+            about 25 runs, the driver at 800 Hz), and no gimbal chatter."""
+            h = client.history.get('/local/controller/pose_error', [])
+            now = time.monotonic()
+            recent = [m for t, m in h if t > now - window]
+            return (len(recent) >= 20 * window and h[0][0] < now - window
+                    and all(position_error(m) < 4e-3 and orientation_error(m) < math.radians(1.0)
+                            for m in recent))
         try:
-            # up to a minute on an overloaded machine (docs/stability.md): 90 s
-            client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 90,
-                            'the arms to agree within 1 mm and 1 deg', procs)
+            client.wait_for(settled, 60, 'the arms to agree within 4 mm and 1 deg for 2 s', procs)
         except AssertionError as exc:
-            m = client.latest.get('/local/controller/pose_error')
+            h = client.history.get('/local/controller/pose_error')
+            m = h[-1][1] if h else None
+            recent = [m for t, m in h or () if t > time.monotonic() - 2.0]
+            exc = f'{exc}\n{len(recent)} pose errors in the last 2 s, worst ' + (
+                f'{max(position_error(m) for m in recent) * 1e3:.3f} mm, '
+                f'{math.degrees(max(orientation_error(m) for m in recent)):.3f} deg'
+                if recent else 'none')
             last = 'none' if m is None else (f'{position_error(m) * 1e3:.3f} mm, '
                                              f'{math.degrees(orientation_error(m)):.3f} deg')
             raise AssertionError(f'{exc}\nlast pose error: {last}\nsim_device: '
