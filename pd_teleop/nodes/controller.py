@@ -200,7 +200,7 @@ class Controller(Node):
         self.role, self.dt, self.frame_id = role, 1.0 / s['rate_hz'], s['frame_id']
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         self.peer_latency = LatencyStats()    # peer pose stamp -> taken for this sample [ns]
-        self._peer_age, self.phase_lock, self._lock_to = None, None, None
+        self._peer_age, self.phase_lock = None, None
         try:
             peer_urdf = s['peer_urdf'] if s['peer_urdf'].startswith('/') else data_path(
                 'urdf', s['peer_urdf'])
@@ -260,8 +260,7 @@ class Controller(Node):
             raise StartupError(f"device {s['device']}: the servo loop did not start: {exc}") from exc
         self.dds_scheduling = raise_dds_threads(self, s['dds_priority'])
         if role == 'remote' and callable(getattr(self.servo, 'shift', None)):  # not the HD scheduler
-            self._lock_to = 'peer'                 # samples T/2 after the local's
-            self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))
+            self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))   # samples T/2 after the local's
         if 'refused' in self.servo.scheduling:
             self.get_logger().warn(f'servo thread: {self.servo.scheduling}; running with normal '
                                    'scheduling (more period jitter)')
@@ -269,7 +268,7 @@ class Controller(Node):
             f"{role} site: device {s['device']}, {s['rate_hz']:.0f} Hz, k={v['k']}, d={v['d']}, "
             f"Lambda={v['Lambda']}, peer {s['peer_pose_topic']}, "
             f"{'enabled' if v['enabled'] else 'disabled'}"
-            f"{f', phase-locked to the {self._lock_to}' if self.phase_lock else ''}")
+            f"{', phase-locked to the peer' if self.phase_lock else ''}")
 
     # --- executor side ---------------------------------------------------------------------
     def _log(self, level, text):
@@ -513,7 +512,7 @@ class Controller(Node):
                        'peer_latency_p50_ms': f"{lat['p50_s'] * 1e3:.3f}",
                        'peer_latency_p99_ms': f"{lat['p99_s'] * 1e3:.3f}",
                        'peer_latency_max_ms': f"{lat['max_s'] * 1e3:.3f}",
-                       'phase_lock': self._lock_to or 'off',
+                       'phase_lock': 'peer' if self.phase_lock else 'off',
                        'phase_lock_error_ms': ('off' if not self.phase_lock else
                                                'none yet' if not self.phase_lock.updates else
                                                f'{self.phase_lock.error_ns * 1e-6:.3f}')})
