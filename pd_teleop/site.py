@@ -337,9 +337,21 @@ class SiteCore:
         self.caught_up += n - 1
 
     def act(self, t):
-        """Compute and write this sample's torque; the ``StepResult`` (None without one)."""
+        """Compute and write this sample's torque; the ``StepResult`` (None without one).
+
+        t: the time now [s], on the clock of ``sense``. A loop stopped between ``sense`` and
+        ``act`` for more than ``stall_threshold`` (a SIGSTOP, a starved thread) acts on a
+        reading that is stale and may hold a peer pose that arrived since: that is a stall
+        too (decouple, gravity only, restart), or the coupling would come back at once,
+        without the ramp.
+        """
         if self.device_error is not None:
             return None
+        if (self._sensed and self.stall_threshold is not None and self._t_sense is not None
+                and t - self._t_sense > self.stall_threshold):
+            self._stalled(t - self._t_sense)
+            self._t_sense = t                      # counted once, not again by the next sense
+            self._sensed = False
         if not self._sensed:                       # q read but not measured: gravity only
             self.coupled = False
             self.device.write_torques(self.ctrl.gravity_only(self.q))

@@ -160,6 +160,39 @@ def test_an_own_stall_decouples_and_recouples_through_the_ramp_without_a_step():
     assert np.abs(unguarded[0] - before).max() > 0.5 * peak
 
 
+def test_a_stall_between_sense_and_act_decouples_too():
+    """Stopped after ``sense`` (SIGSTOP mid-sample) for 2 s while the peer moved 96 mm: the
+    pose taken on resume is not coupled at once (the step of the issue, in full) but through
+    the ramp, and the stall is counted once."""
+    core = core_on(stall_threshold=0.05)
+    p0 = sample(core, 0.0)[0][0]
+    t = 0.0
+    for i in range(1, 800):
+        t = i * DT
+        sample(core, t, p0)
+    assert core.coupled and not core.ramping
+    g = core.ctrl.gravity
+    last = core.last.tau_raw - g(core.q)
+    core.sense(t + DT)                               # the sample starts ...
+    t += 2.0 + DT                                    # ... and the loop stops for 2 s
+    moved = p0 + [0.0, 0.096, 0.0]
+    core.offer_peer(moved, XI, int(t * 1e9), t, sender='peer')   # arrived meanwhile
+    res = core.act(t)
+    core.sync()
+    assert res is None and not core.coupled and core.stalls == 1
+    assert any('stalled 2.000 s' in text for _, text in core.logs), core.logs
+    coupling = [last]
+    for _i in range(600):
+        t += DT
+        _, res = sample(core, t, moved)
+        coupling.append(res.tau_raw - g(core.q))
+    coupling = np.array(coupling)
+    assert core.stalls == 1 and core.coupled
+    peak = np.abs(coupling).max()
+    assert peak > 0.1 and np.abs(coupling[1]).max() < 1e-9      # back from zero coupling
+    assert np.abs(np.diff(coupling[1:], axis=0)).max() < 0.02 * peak
+
+
 class HeldDevice:
     """A device whose joint positions the test sets (no dynamics)."""
 

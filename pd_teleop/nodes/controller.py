@@ -414,7 +414,7 @@ class Controller(Node):
         if self.phase_lock is not None and self._peer_age is not None:
             self.servo.shift(self.phase_lock.update(self._peer_age))
             self._peer_age = None
-        res = core.act(now)
+        res = core.act(time.monotonic())      # now: a stop since sense() is a stall too
         k, dec = n % self._decimation, self._decimation
         if res is not None and (k < 4 if dec >= 4 else k == 0):   # one state message per sample
             self._publish_state(res, k if dec >= 4 else None)
