@@ -136,10 +136,11 @@ class TopicDevice(Device):
         self._pub.publish(self._cmd)
 
     def stop(self):
-        """Publish a zero effort command (three times: the topic is best effort)."""
-        for _ in range(3):
+        """Publish a zero effort command (five times over 20 ms: the topic is best effort, and
+        a reader starved for a moment still finds one after the last torque)."""
+        for _ in range(5):
             try:
                 self.write_torques(np.zeros(self.nq))
             except Exception:  # noqa: BLE001 - the context may already be shut down
                 return
-            time.sleep(0.002)
+            time.sleep(0.004)
