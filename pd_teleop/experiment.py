@@ -24,6 +24,7 @@ import heapq
 import json
 import sys
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -143,7 +144,6 @@ class TorqueLag:
     """
 
     def __init__(self, device, lag):
-        from collections import deque
         if int(lag) != lag or lag < 0:
             raise ValueError(f'device lag must be a whole number of samples >= 0, got {lag}')
         self._device = device

@@ -359,6 +359,21 @@ def test_controller_and_driver_on_the_libhd_test_double(domain, client, tmp_path
                         and '/remote/joint_states' in client.latest, 40,
                         'the remote pose from phantom_device joint states', (driver, remote))
         assert len(client.latest['/remote/joint_states'].position) == 6
+        # the driver reads at the start of each HD frame and publishes that reading, so an
+        # answer drives the arm one frame later at the earliest: no sample at lag 0
+        client.subscribe(DiagnosticArray, '/diagnostics', keep=True)
+
+        def lags():
+            for m in reversed(client.history.get('/diagnostics', [])):
+                d = diagnostics_of(m, '/remote/phantom_device')
+                if d is not None:
+                    return d
+            return None
+        bins = ('loop_lag_0', 'loop_lag_1', 'loop_lag_2', 'loop_lag_3_or_more')
+        client.wait_for(lambda: lags() is not None and sum(int(lags()[k]) for k in bins) > 500,
+                        20, 'the driver to count 500 driven samples', (driver, remote))
+        d = lags()
+        assert d['loop_lag_0'] == '0' and int(d['loop_lag_1']) > 0, d
     finally:
         assert remote.stop() == 0, remote.output()
         assert driver.stop() == 0, driver.output()
