@@ -101,28 +101,28 @@ def limit_torques(tau_c, g_bar, tau_max):
     g_bar = np.asarray(g_bar, dtype=float)
     tau_max = np.asarray(tau_max, dtype=float)
     total = tau_c + g_bar
-    return _limited(tau_c, g_bar, tau_max, total, np.empty_like(total))
+    over = (np.abs(total) > tau_max) & (tau_c != 0.0)          # joints over their limit
+    # the scale that brings each of them to its limit, at least 0 (gravity alone over it)
+    a = (np.copysign(tau_max[over], tau_c[over]) - g_bar[over]) / tau_c[over]
+    alpha = float(min(1.0, np.maximum(a, 0.0).min())) if a.size else 1.0
+    return np.clip(alpha * tau_c + g_bar, -tau_max, tau_max), alpha
 
 
-def _limited(tau_c, g_bar, tau_max, total, work):
-    """``limit_torques`` given total = tau_c + g_bar and a scratch array ``work`` like it.
-
-    The scale is found on scalars (n is 6: a loop of Python floats costs less than the
-    boolean indexing it replaces); the result is clipped with two ufuncs.
-    """
-    np.abs(total, out=work)
-    if (work <= tau_max).all():                      # the usual case (and all finite)
-        return total.copy(), 1.0
+def _limited(tau_c, g_bar, tau_max, total):
+    """``limit_torques`` on lists of n floats, given total = tau_c + g_bar: (tau (n floats),
+    alpha). The servo path's version (n is 6: Python floats cost less than the ufuncs and
+    boolean indexing of the reference); a NaN stays a NaN, as there."""
     alpha = 1.0
-    for c, g, m, w in zip(tau_c.tolist(), g_bar.tolist(), tau_max.tolist(), work.tolist()):
-        if w > m and c != 0.0:                       # this joint over its limit
+    for c, g, m, t in zip(tau_c, g_bar, tau_max, total):
+        if abs(t) > m and c != 0.0:                  # this joint over its limit
             a = (math.copysign(m, c) - g) / c        # the scale that brings it to the limit
-            alpha = min(alpha, max(a, 0.0))
-    out = alpha * tau_c
-    out += g_bar
-    np.minimum(out, tau_max, out=out)
-    np.maximum(out, -tau_max, out=out)
-    return out, alpha
+            if a < alpha:
+                alpha = a if a > 0.0 else 0.0
+    tau = []
+    for c, g, m in zip(tau_c, g_bar, tau_max):
+        v = alpha * c + g
+        tau.append(m if v > m else -m if v < -m else v)
+    return tau, alpha
 
 
 def check_gain(name, value):
@@ -185,7 +185,6 @@ class SiteController:
                             ('check_q', 'pose_jacobian_checked', 'gravity_checked'))
         own_gravity = self._checked and self.gravity == arm.gravity
         self._gravity_checked = arm.gravity_checked if own_gravity else self.gravity
-        self._work = np.empty(self.arm.nq)       # scratch of the torque limits
         self._zeros = np.zeros(self.arm.nq)      # coupling torque when decoupled (read only)
         self._xi_prev = None
         self._xi_peer_prev = None
@@ -196,6 +195,7 @@ class SiteController:
         if tau_max.shape != (self.arm.nq,) or not np.all(np.isfinite(tau_max)) or np.any(tau_max <= 0):
             raise ValueError(f'tau_max must be {self.arm.nq} finite values > 0 [N m], got {tau_max}')
         self.tau_max = tau_max.copy()
+        self._tau_max_list = tau_max.tolist()   # the per-sample check on scalars
 
     def set_gains(self, k=None, d=None, Lambda=None):
         """Change k, d and/or Lambda; validated together, applied at the next step, no jump."""
@@ -206,13 +206,24 @@ class SiteController:
         self.k, self.d = new_k, new_d
 
     def _continuous_peer(self, xi_peer, xi):
-        xi_peer = quat.check_unit(xi_peer, 'peer orientation')
-        # First peer sample after (re)coupling: take the sign closest to our own orientation,
-        # so the error starts on the short way round (eta~ >= 0); afterwards keep continuity.
-        ref = xi if self._xi_peer_prev is None else self._xi_peer_prev
-        if float(xi_peer @ ref) < 0.0:
-            xi_peer = -xi_peer
-        self._xi_peer_prev = xi_peer
+        """The peer orientation (4 floats), checked as unit, sign-continuous.
+
+        First peer sample after (re)coupling: the sign closest to our own orientation xi
+        (4 floats), so the error starts on the short way round (eta~ >= 0); afterwards the
+        sign closest to the previous peer sample's (continuity).
+        """
+        xi_peer = np.asarray(xi_peer, dtype=float)
+        if xi_peer.shape != (4,):
+            quat.check_unit(xi_peer, 'peer orientation')     # raises, naming the shape
+        ej, bjx, bjy, bjz = xi_peer.tolist()
+        # | |xi|^2 - 1 | <= tol is check_unit's fast acceptance (false for a NaN or an
+        # infinity); anything else gets its exact test and message
+        if not abs(ej * ej + bjx * bjx + bjy * bjy + bjz * bjz - 1.0) <= quat.UNIT_TOLERANCE:
+            quat.check_unit(xi_peer, 'peer orientation')
+        re, rx, ry, rz = xi if self._xi_peer_prev is None else self._xi_peer_prev
+        if ej * re + bjx * rx + bjy * ry + bjz * rz < 0.0:
+            ej, bjx, bjy, bjz = -ej, -bjx, -bjy, -bjz
+        self._xi_peer_prev = xi_peer = (ej, bjx, bjy, bjz)
         return xi_peer
 
     def sense(self, q):
@@ -230,13 +241,16 @@ class SiteController:
             p, xi, J = self.arm.pose_jacobian(q)
             x = np.concatenate((p, xi))
             g_bar = self.gravity(q)
-        xi = x[3:]
-        if self._xi_prev is not None and float(xi @ self._xi_prev) < 0.0:
+        xi, xl = x[3:], x.tolist()                # the arithmetic of act is on floats
+        prev = self._xi_prev
+        if prev is not None and xl[3] * prev[0] + xl[4] * prev[1] + xl[5] * prev[2] \
+                + xl[6] * prev[3] < 0.0:
             xi *= -1.0                                          # sign continuity (x is ours)
-        self._xi_prev = xi
+            xl[3:] = [-c for c in xl[3:]]
+        self._xi_prev = xl[3:]
         y_dot = self.filter.advance(x) if self._checked else self.filter.update(x)
         p = x[:3]
-        self._sensed = (p, xi, J, y_dot, g_bar)
+        self._sensed = (p, xi, J, y_dot, g_bar, xl)
         return p, xi
 
     def act(self, p_peer=None, xi_peer=None, scale=1.0):
@@ -249,45 +263,50 @@ class SiteController:
         """
         if self._sensed is None:
             raise ValueError('act() needs a sense() of the same sample first')
-        p, xi, J, y_dot, g_bar = self._sensed
+        p, xi, J, y_dot, g_bar, xl = self._sensed
         self._sensed = None
         if not 0.0 <= scale <= 1.0:
             raise ValueError(f'coupling scale must be in [0, 1], got {scale}')
         coupled = p_peer is not None
         if coupled:
             p_peer = np.asarray(p_peer, dtype=float)
-            if p_peer.shape != (3,) or not math.isfinite(_sum(p_peer)):
-                if p_peer.shape != (3,) or not np.all(np.isfinite(p_peer)):
-                    raise ValueError(f'peer position must be 3 finite values [m], got {p_peer!r}')
-            xi_peer = self._continuous_peer(xi_peer, xi)
-            e, tau_c = self._coupling(p, xi, p_peer, xi_peer, J, y_dot, scale)
+            qx, qy, qz = p_peer.tolist() if p_peer.shape == (3,) else (math.nan,) * 3
+            if not math.isfinite(qx + qy + qz) and not (
+                    math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)):
+                raise ValueError(f'peer position must be 3 finite values [m], got {p_peer!r}')
+            xi_l = xl[3:]
+            xi_peer = self._continuous_peer(xi_peer, xi_l)
+            e, u = self._coupling(xl[:3], xi_l, (qx, qy, qz), xi_peer, y_dot.tolist(), scale)
+            tau_c = np.array(u).dot(J)                  # J^T u (n,)
+            e, xi_peer = np.array(e), np.array(xi_peer)
         else:
             self._xi_peer_prev = None
             xi_peer = _NAN4.copy()
             e = np.zeros(6)
             tau_c = self._zeros
         total = tau_c + g_bar
-        work = self._work
-        np.abs(total, out=work)
-        if (work <= self.tau_max).all():              # within the limits, hence finite
-            tau, alpha = total.copy(), 1.0
-        else:
-            if not math.isfinite(_sum(tau_c) + _sum(g_bar)) and not (
-                    np.all(np.isfinite(tau_c)) and np.all(np.isfinite(g_bar))):
-                raise FloatingPointError(f'non-finite torque computed: coupling {tau_c}, '
-                                         f'gravity {g_bar}')
-            tau, alpha = _limited(tau_c, g_bar, self.tau_max, total, work)
-        return StepResult(tau=tau, tau_raw=total, alpha=alpha, p=p, xi=xi,
-                          xi_peer=xi_peer, e=e, y_dot=y_dot, coupled=coupled)
+        total_l, tau_max = total.tolist(), self._tau_max_list
+        for t, m in zip(total_l, tau_max):
+            if not -m <= t <= m:                        # over a limit, or not finite
+                break
+        else:                                           # within the limits, hence finite
+            return StepResult(total.copy(), total, 1.0, p, xi, xi_peer, e, y_dot, coupled)
+        if not math.isfinite(sum(total_l)) and not all(map(math.isfinite, total_l)):
+            raise FloatingPointError(f'non-finite torque computed: coupling {tau_c}, '
+                                     f'gravity {g_bar}')
+        tau, alpha = _limited(tau_c.tolist(), g_bar.tolist(), tau_max, total_l)
+        return StepResult(np.array(tau), total, alpha, p, xi, xi_peer, e, y_dot, coupled)
 
-    def _coupling(self, p, xi, p_peer, xi_peer, J, y_dot, scale):
-        """(e_ij (6,), scale J^T(-k e_ij - d Psi(xi) y_dot) (n,)): ``coupling_torques`` and
-        ``quat.pose_error`` evaluated on scalars (no Psi, U or S matrices built)."""
-        px, py, pz = p.tolist()
-        qx, qy, qz = p_peer.tolist()
-        ei, bix, biy, biz = xi.tolist()
-        ej, bjx, bjy, bjz = xi_peer.tolist()
-        vx, vy, vz, w0, wx, wy, wz = y_dot.tolist()
+    def _coupling(self, p, xi, p_peer, xi_peer, y_dot, scale):
+        """(e_ij (6 floats), u = scale (-k e_ij - d Psi(xi) y_dot) (6 floats)), the wrench whose
+        J^T u is ``coupling_torques``: ``quat.pose_error`` and Psi y_dot evaluated on scalars
+        (no Psi, U or S matrices built). p, p_peer: 3 floats [m]; xi, xi_peer: 4 floats;
+        y_dot: 7 floats."""
+        px, py, pz = p
+        qx, qy, qz = p_peer
+        ei, bix, biy, biz = xi
+        ej, bjx, bjy, bjz = xi_peer
+        vx, vy, vz, w0, wx, wy, wz = y_dot
         # e_ij (10): [p_i - p_j; eta_j beta_i - eta_i beta_j - beta_i x beta_j]
         e = (px - qx, py - qy, pz - qz,
              ej * bix - ei * bjx - (biy * bjz - biz * bjy),
@@ -298,9 +317,8 @@ class SiteController:
         oy = 0.5 * (-biy * w0 + ei * wy + (biz * wx - bix * wz))
         oz = 0.5 * (-biz * w0 + ei * wz + (bix * wy - biy * wx))
         k, d = -scale * self.k, -scale * self.d
-        u = np.array((k * e[0] + d * vx, k * e[1] + d * vy, k * e[2] + d * vz,
-                      k * e[3] + d * ox, k * e[4] + d * oy, k * e[5] + d * oz))
-        return np.array(e), u @ J
+        return e, (k * e[0] + d * vx, k * e[1] + d * vy, k * e[2] + d * vz,
+                   k * e[3] + d * ox, k * e[4] + d * oy, k * e[5] + d * oz)
 
     def step(self, q, p_peer=None, xi_peer=None, scale=1.0):
         """One whole servo sample, ``sense(q)`` then ``act(p_peer, xi_peer, scale)``."""
@@ -346,6 +364,7 @@ def check_torques(tau, n):
     The one check of a torque command, used by every device back-end before it applies one.
     """
     tau = np.asarray(tau, dtype=float)
-    if tau.shape != (n,) or not np.all(np.isfinite(tau)):
+    # a NaN or an infinity makes the sum non-finite; a finite sum needs no other test
+    if tau.shape != (n,) or not math.isfinite(_sum(tau)) and not np.all(np.isfinite(tau)):
         raise ValueError(f'expected {n} finite joint torques [N m], got {tau!r}')
     return tau

@@ -154,11 +154,13 @@ class PoseCheck:
         try:
             if len(p) != 3 or len(xi) != 4:
                 raise TypeError
-            px, py, pz = (float(v) for v in p)
-            w, x, y, z = (float(v) for v in xi)
+            px, py, pz = map(float, p)
+            w, x, y, z = map(float, xi)
         except (TypeError, ValueError):
             return self._refuse('non_finite', f'p {p!r}, xi {xi!r} (expected 3 and 4 numbers)')
-        if not all(map(math.isfinite, (px, py, pz, w, x, y, z))):
+        # a NaN or an infinity makes the sum non-finite; a finite sum needs no other test
+        if not math.isfinite(px + py + pz + w + x + y + z) and not all(
+                map(math.isfinite, (px, py, pz, w, x, y, z))):
             return self._refuse('non_finite', f'p {[px, py, pz]}, xi {[w, x, y, z]}')
         norm = math.sqrt(w * w + x * x + y * y + z * z)
         if abs(norm - 1.0) > self.unit_tolerance:

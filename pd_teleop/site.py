@@ -171,7 +171,7 @@ class SiteCore:
         #: since the owner last set it to 0 (diagnostics)
         self.torque_step_max = 0.0
         self._tau_prev = None
-        self._u_prev = None           # the filter input [p; xi] (7,) of the last sample
+        self._u_prev = None           # the last sample's pose (p (3,), xi (4,)): the filter input
         self.caught_up = 0            #: filter samples stepped for missed deadlines
         self._was_coupled = False     # coupled at some time before (for 'coupled again')
         self._why_decoupled = ''
@@ -318,7 +318,7 @@ class SiteCore:
             self.log('error', f'measurement failed, gravity only: {exc}')
             self._u_prev = None
             return None
-        self._u_prev = np.concatenate(pose)
+        self._u_prev = pose                        # concatenated only for a catch-up
         self._sensed = True
         self._pose = pose                          # for the set-position modulation
         return pose
@@ -330,7 +330,7 @@ class SiteCore:
         if n < 2:
             return
         p, xi = self.kin.pose(q)
-        u0 = self._u_prev
+        u0 = np.concatenate(self._u_prev)
         u1 = np.concatenate((p, quat.continuous(xi, u0[3:])))
         for k in range(1, n):
             self.ctrl.filter.update(u0 + (u1 - u0) * (k / n))
@@ -398,10 +398,13 @@ class SiteCore:
             return None
         self.device.write_torques(res.tau)
         if self._tau_prev is not None and couple:
-            step = float(np.max(np.abs(res.tau - self._tau_prev)))
+            tau = res.tau.tolist()                 # the largest joint's change, on floats
+            step = max(abs(a - b) for a, b in zip(tau, self._tau_prev))
             if step > self.torque_step_max:
                 self.torque_step_max = step
-        self._tau_prev = res.tau
+            self._tau_prev = tau
+        else:
+            self._tau_prev = res.tau.tolist()
         self.last = res
         if self._reference is None:
             ref = self.device.reference_position()
