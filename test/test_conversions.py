@@ -80,3 +80,87 @@ def test_pose_from_cdr_refuses_what_is_no_pose(mangle, match):
     good = PoseCdr('world').pack([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], 0)
     with pytest.raises(ValueError, match=match):
         pose_from_cdr(mangle(good))
+
+
+# --- the other messages of a servo loop as CDR bytes (CdrTemplate), against rclpy --------------
+def _same_bytes(ours, theirs, padding):
+    """ours == rclpy's bytes except at our padding (rclpy leaves it uninitialised, ours is 0).
+
+    rclpy's ``serialize_message`` may end with a few bytes past the message (its buffer is
+    sized by an estimate that counts an alignment for each empty sequence): the message is
+    the first len(ours) bytes, which a strict reader (``deserialize_message``) then reads.
+    """
+    assert len(theirs) - len(ours) in range(0, 17), (len(ours), len(theirs))
+    bad = [i for i in range(len(ours)) if i not in padding and ours[i] != theirs[i]]
+    assert not bad, f'bytes differ at {bad}: ours {ours.hex()}, rclpy {theirs.hex()}'
+    assert all(ours[i] == 0 for i in padding)
+
+
+@pytest.mark.parametrize('frame_id', FRAMES)
+def test_twist_cdr_is_the_bytes_rclpy_serialises(frame_id):
+    from geometry_msgs.msg import TwistStamped
+    from rclpy.serialization import deserialize_message, serialize_message
+    from pd_teleop.ros.conversions import twist_cdr
+    values = [0.1, -2.0, 3e-5, 4.0, -5.5, 6.25]
+    template = twist_cdr(frame_id)
+    ours = template.pack(values, 1_700_000_123_456_789_012)
+    msg = TwistStamped()
+    msg.header.stamp, msg.header.frame_id = Time(sec=1_700_000_123, nanosec=456_789_012), frame_id
+    t = msg.twist
+    t.linear.x, t.linear.y, t.linear.z, t.angular.x, t.angular.y, t.angular.z = values
+    _same_bytes(ours, serialize_message(msg), template.padding)
+    back = deserialize_message(ours, TwistStamped)
+    assert back.header.frame_id == frame_id and back.twist.angular.z == 6.25
+
+
+NAMES = [['waist'], ['j1', 'joint_two', 'x', 'abc', 'abcd', 'wrist_3'],
+         ['a' * 7, 'b' * 8, 'c' * 9, 'ö', 'e', 'f']]
+
+
+@pytest.mark.parametrize('names', NAMES)
+@pytest.mark.parametrize('fields', [('position',), ('effort',), ('position', 'effort'),
+                                    ('position', 'velocity', 'effort')])
+def test_joint_state_cdr_is_the_bytes_rclpy_serialises(names, fields):
+    import numpy as np
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+    from pd_teleop.ros.conversions import joint_state_cdr
+    n = len(names)
+    values = {f: [0.5 * i - k for i in range(n)] for k, f in enumerate(fields)}
+    template = joint_state_cdr(names, fields, 'base')
+    ours = template.pack(np.concatenate([values[f] for f in fields]), 5_000_000_007)
+    msg = JointState(name=names)
+    msg.header.stamp, msg.header.frame_id = Time(sec=5, nanosec=7), 'base'
+    for f in fields:
+        setattr(msg, f, values[f])
+    _same_bytes(ours, serialize_message(msg), template.padding)
+    back = deserialize_message(ours, JointState)
+    assert list(back.name) == names and (back.header.stamp.sec, back.header.stamp.nanosec) == (5, 7)
+    for f in ('position', 'velocity', 'effort'):
+        assert list(getattr(back, f)) == values.get(f, [])
+
+
+@pytest.mark.parametrize('label, size', [('', 1), ('a', 5), ('local:kinetic,filter,W', 6),
+                                         ('remote:' + 'x' * 40, 3)])
+def test_float64_array_cdr_is_the_bytes_rclpy_serialises(label, size):
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+    from pd_teleop.ros.conversions import float64_array_cdr
+    values = [float(i) - 0.5 for i in range(size)]
+    template = float64_array_cdr(label, size)
+    ours = template.pack(values)
+    msg = Float64MultiArray(data=values)
+    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=size)]
+    _same_bytes(ours, serialize_message(msg), template.padding)
+    back = deserialize_message(ours, Float64MultiArray)
+    assert list(back.data) == values and back.layout.dim[0].label == label
+
+
+def test_cdr_templates_refuse_a_wrong_count_or_field():
+    from pd_teleop.ros.conversions import joint_state_cdr, twist_cdr
+    with pytest.raises(ValueError, match='5 values for a message of 6'):
+        twist_cdr('w').pack([0.0] * 5, 0)
+    with pytest.raises(ValueError, match='fields must be'):
+        joint_state_cdr(['a'], ('positions',))
+    with pytest.raises(ValueError, match='fields must be'):
+        joint_state_cdr(['a'], ())

@@ -31,7 +31,7 @@ import time
 import numpy as np
 from sensor_msgs.msg import JointState
 
-from pd_teleop.ros.conversions import joint_values
+from pd_teleop.ros.conversions import joint_state_cdr, joint_values, stamp_ns
 from pd_teleop.devices.base import Device, DeviceError
 from pd_teleop.ros.pinning import SenderPin
 from pd_teleop.ros.qos import QOS_LATEST
@@ -54,7 +54,7 @@ class TopicDevice(Device):
         self.gaps = {'max_s': 0.0, **{b: 0 for b in self.GAP_BINS}}
         self.losses = 0              #: times the device was declared lost after reading
         self._latest = None          # (q, monotonic receive time)
-        self._stamp = None           # header stamp of the newest state (echoed in commands)
+        self._stamp = 0              # header stamp of the newest state [ns] (echoed in commands)
         self._lost = False           # lost and not yet back (hysteresis)
         self._run_start = None       # reception time of the first state of the current run
         self._intruder = None        # GID of the newest refused sender
@@ -64,7 +64,7 @@ class TopicDevice(Device):
         self._sub = servo_subscription(node, JointState, joint_states_topic, self._on_state,
                                        QOS_LATEST)
         self.pin = SenderPin(node, self._sub.topic_name)
-        self._cmd = JointState(name=list(self.joint_names))
+        self._cmd = joint_state_cdr(self.joint_names, ('effort',))   # CDR bytes
 
     def _reject(self, cause, why):
         self.rejected[cause] += 1
@@ -94,7 +94,7 @@ class TopicDevice(Device):
         if self._run_start is None:
             self._run_start = now
         self._latest = (q, now)
-        self._stamp = msg.header.stamp
+        self._stamp = stamp_ns(msg.header.stamp)
 
     def release(self):
         """Explicit engage: pin the publisher the graph shows alone (None: the next sender)."""
@@ -130,10 +130,8 @@ class TopicDevice(Device):
 
     def write_torques(self, tau):
         tau = self.check_torques(tau)
-        if self._stamp is not None:          # the joint state this torque answers
-            self._cmd.header.stamp = self._stamp
-        self._cmd.effort = tau.tolist()
-        self._pub.publish(self._cmd)
+        # stamped as the joint state this torque answers (0 before the first one)
+        self._pub.publish(self._cmd.pack(tau, self._stamp))
 
     def stop(self):
         """Publish a zero effort command (five times over 20 ms: the topic is best effort, and

@@ -52,14 +52,13 @@ import queue
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool
 
 from pd_teleop import quaternion as quat
@@ -70,7 +69,8 @@ from pd_teleop.resources import data_path
 from pd_teleop.devices.from_parameters import DEVICES, open_device
 from pd_teleop.plausibility import (FUTURE_TOLERANCE, JUMP_SLACK, MAX_RATE, MAX_SPEED,
                                     REACH_MARGIN, PoseCheck, reach_of)
-from pd_teleop.ros.conversions import PoseCdr, pose_from_cdr, twist_to_msg
+from pd_teleop.ros.conversions import (PoseCdr, float64_array_cdr, joint_state_cdr, pose_from_cdr,
+                                       twist_cdr)
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import (dds_priority_row, phantom_rows, priority_row, rate_row, role_rows,
@@ -239,10 +239,11 @@ class Controller(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_service(SetBool, '~/engage', self._on_engage)
         self.create_timer(1.0, self._publish_diagnostics)
-        self._joint_msg = JointState(name=list(kin.joint_names))
-        self._energy_msg = Float64MultiArray()
-        self._energy_msg.layout.dim = [MultiArrayDimension(
-            label=','.join(ENERGY_COLUMNS), size=len(ENERGY_COLUMNS), stride=len(ENERGY_COLUMNS))]
+        # the state messages as CDR bytes too (each packed in a few µs, against 20-60 µs for
+        # building and converting the message objects in the servo thread)
+        self._twist_cdr = twist_cdr(self.frame_id)
+        self._joint_cdr = joint_state_cdr(kin.joint_names, ('position', 'effort'))
+        self._energy_cdr = float64_array_cdr(','.join(ENERGY_COLUMNS), len(ENERGY_COLUMNS))
 
         try:
             refuse_unknown(self)              # a misspelt parameter before the device moves
@@ -407,8 +408,7 @@ class Controller(Node):
         if pose is not None:              # stamped with the sample time (the system clock)
             self.pub_pose.publish(self._pose_cdr.pack(pose[0], pose[1], time.time_ns()))
         if pose is not None and n % self._link_decimation == 0:
-            self._link_msg.data = core.link_packet(now).as_list()
-            self.pub_link.publish(self._link_msg)
+            self.pub_link.publish(self._link_cdr.pack(core.link_packet(now).as_list()))
         take_latest(self.sub_peer, self._on_peer, with_info=True)
         take_latest(self.sub_link)
         if self.phase_lock is not None and self._peer_age is not None:
@@ -429,21 +429,17 @@ class Controller(Node):
         3 energy), so a decimated sample is not one long servo tick."""
         core = self.core
         now_ns = time.time_ns()
-        stamp = Time(sec=now_ns // 1_000_000_000, nanosec=now_ns % 1_000_000_000)
-        peer, xi_peer = core.peer, core.peer_orientation(res)
-        if part in (None, 0) and xi_peer is not None:
-            self.pub_error.publish(self._pose_cdr.pack(res.p - peer.p,
-                                                       quat.disparity(res.xi, xi_peer), now_ns))
+        if part in (None, 0):
+            peer, xi_peer = core.peer, core.peer_orientation(res)
+            if xi_peer is not None:
+                self.pub_error.publish(self._pose_cdr.pack(res.p - peer.p,
+                                                           quat.disparity(res.xi, xi_peer), now_ns))
         if part in (None, 1):
-            self.pub_twist.publish(twist_to_msg(core.velocity_estimate(res), stamp, self.frame_id))
+            self.pub_twist.publish(self._twist_cdr.pack(core.velocity_estimate(res), now_ns))
         if part in (None, 2):
-            self._joint_msg.header.stamp = stamp
-            self._joint_msg.position = core.q.tolist()
-            self._joint_msg.effort = res.tau.tolist()
-            self.pub_joint.publish(self._joint_msg)
+            self.pub_joint.publish(self._joint_cdr.pack(core.q.tolist() + res.tau.tolist(), now_ns))
         if part in (None, 3):
-            self._energy_msg.data = core.energy_row(res)
-            self.pub_energy.publish(self._energy_msg)
+            self.pub_energy.publish(self._energy_cdr.pack(core.energy_row(res)))
 
     def _on_servo_error(self, exc):
         """The servo loop failed (its thread, or the HD callback): zero torque, then exit.
@@ -540,10 +536,8 @@ class Controller(Node):
     # --- the guard, the link and the site models ----------------------------------------------
     def _setup_guard(self, s, v, g, urdf):
         self._link_decimation = max(1, int(round(s['rate_hz'] / g['link_rate_hz'])))
-        self._link_msg = Float64MultiArray()
-        self._link_msg.layout.dim = [MultiArrayDimension(
-            label=f'{self.role}:' + ','.join(passivity.LinkPacket.FIELDS),
-            size=len(passivity.LinkPacket.FIELDS), stride=len(passivity.LinkPacket.FIELDS))]
+        self._link_cdr = float64_array_cdr(f'{self.role}:' + ','.join(passivity.LinkPacket.FIELDS),
+                                           len(passivity.LinkPacket.FIELDS))
         self._peer_link_label = f'{peer_of(self.role)}:' + ','.join(passivity.LinkPacket.FIELDS)
         self.pub_link = self.create_publisher(Float64MultiArray, g['link_topic'], QOS_LATEST)
         self.sub_link = servo_subscription(self, Float64MultiArray, g['peer_link_topic'],

@@ -30,7 +30,7 @@ from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import dds_priority_row, driver_topic_rows, phantom_rows, role_rows
 from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
-from pd_teleop.ros.conversions import stamp_ns
+from pd_teleop.ros.conversions import joint_state_cdr, stamp_ns
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.driver_status import driver_diagnostics
 from pd_teleop.servo import LoopLag
@@ -71,7 +71,7 @@ class PhantomDriver(Node):
         self.pin = SenderPin(self, self.sub.topic_name)
         self.rejected = 0
         follow_graph_timer(self, self.pin)
-        self._msg = JointState(name=list(JOINT_NAMES))
+        self._state_cdr = joint_state_cdr(JOINT_NAMES, ('position',))   # CDR bytes, as the controller
         watch_failure(self)
         self.loop = self.device.servo_loop(1e-3, self._tick, on_error=self._on_error)
         self.loop.start()
@@ -101,11 +101,9 @@ class PhantomDriver(Node):
         if cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout:
             self.device.write_torques(cmd[0])        # not writing = zero torque (stale)
             self.lag.applied(n, cmd[2])
-        now = self.get_clock().now()
-        self._msg.header.stamp = now.to_msg()
-        self._msg.position = q.tolist()
-        self.pub.publish(self._msg)
-        self.lag.published(n, now.nanoseconds)         # read at the start of this frame
+        now_ns = self.get_clock().now().nanoseconds
+        self.pub.publish(self._state_cdr.pack(q, now_ns))
+        self.lag.published(n, now_ns)                  # read at the start of this frame
 
     def _on_error(self, exc):
         if self.context.ok():

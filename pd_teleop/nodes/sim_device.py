@@ -34,7 +34,7 @@ from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import (dds_priority_row, driver_topic_rows, priority_row, rate_row,
                                 role_rows, sim_rows)
 from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
-from pd_teleop.ros.conversions import stamp_ns
+from pd_teleop.ros.conversions import joint_state_cdr, stamp_ns
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.driver_status import driver_diagnostics
 from pd_teleop.ros.startup import (StartupError, raise_dds_threads, refuse_unknown, spin,
@@ -76,7 +76,7 @@ class SimDevice(Node):
                                       self._on_command, QOS_LATEST)
         self.pin = SenderPin(self, self.sub.topic_name)
         follow_graph_timer(self, self.pin)
-        self._msg = JointState(name=list(JOINT_NAMES))
+        self._state_cdr = joint_state_cdr(JOINT_NAMES, ('position',))   # CDR bytes, as the controller
         watch_failure(self)
         refuse_unknown(self)
         self.device.start()
@@ -113,11 +113,9 @@ class SimDevice(Node):
         if fresh:
             self.lag.applied(n, cmd[2])
         self.device.sync(self.dt)
-        now = self.get_clock().now()
-        self._msg.header.stamp = now.to_msg()
-        self._msg.position = self.device.read_positions().tolist()
-        self.pub.publish(self._msg)
-        self.lag.published(n + 1, now.nanoseconds)     # the reading sample n + 1 starts from
+        now_ns = self.get_clock().now().nanoseconds
+        self.pub.publish(self._state_cdr.pack(self.device.read_positions(), now_ns))
+        self.lag.published(n + 1, now_ns)              # the reading sample n + 1 starts from
 
     def _on_error(self, exc):
         if self.context.ok():

@@ -10,13 +10,15 @@ judged by the site (``pd_teleop.plausibility``: finite, unit, frame, reach, spee
 The servo thread's own PoseStamped traffic (its pose out, the peer's in) skips the message
 objects: ``PoseCdr`` packs one in CDR (the serialised form ``Publisher.publish`` also takes)
 and ``pose_from_cdr`` reads one, each in well under a microsecond against about 20 and 30 µs
-for building or deserialising the Python message. Tests check both byte for byte against
-``rclpy.serialization``.
+for building or deserialising the Python message. The other messages a servo loop publishes
+(the state topics, link packets, joint states, effort commands) are packed by a
+``CdrTemplate`` in 2-3 µs, against 20-60 µs for the message objects. Tests check them
+byte for byte against ``rclpy.serialization``.
 """
 import struct
 
 import numpy as np
-from geometry_msgs.msg import PoseStamped, TwistStamped
+from geometry_msgs.msg import PoseStamped
 
 
 
@@ -28,16 +30,6 @@ def pose_to_msg(p, xi, stamp, frame_id):
     pos, ori = msg.pose.position, msg.pose.orientation
     pos.x, pos.y, pos.z = (float(v) for v in p)
     ori.w, ori.x, ori.y, ori.z = (float(v) for v in xi)
-    return msg
-
-
-def twist_to_msg(twist, stamp, frame_id):
-    """TwistStamped from [v; omega] (6,) [m/s, rad/s]."""
-    msg = TwistStamped()
-    msg.header.stamp = stamp
-    msg.header.frame_id = frame_id
-    lin, ang = msg.twist.linear, msg.twist.angular
-    lin.x, lin.y, lin.z, ang.x, ang.y, ang.z = (float(v) for v in twist)
     return msg
 
 
@@ -80,6 +72,100 @@ def joint_values(msg, field, names):
 CDR_LE = b'\x00\x01\x00\x00'
 _CDR_HEAD = {0: '>', 1: '<'}       # representation identifier (second byte): CDR_BE, CDR_LE
 _POSE_TAIL = struct.Struct('<7d')   # position x, y, z; orientation x, y, z, w
+_STAMP = object()                   # a CdrTemplate slot: the stamp's sec and nanosec
+
+
+class CdrTemplate:
+    """CDR bytes (XCDR1, little endian) of a message type whose strings and sequence lengths
+    are fixed per publisher: the fixed bytes are laid out once, ``pack`` fills in the stamp
+    and the float64 values.
+
+    Built field by field in the message's order: ``stamp()`` (a ``builtin_interfaces/Time``:
+    int32 sec, uint32 nanosec), ``u32(v)``, ``string(s)`` (uint32 length with the NUL, the
+    UTF-8 bytes, the NUL), ``f64(n)`` (n float64 filled per message; a sequence is
+    ``u32(n)`` then ``f64(n)``). Alignment is counted from the end of the 4-byte
+    encapsulation header, as CDR does; an empty ``f64(0)`` adds no padding (Fast CDR aligns
+    a sequence's elements only when there are some). Padding is written as zeros;
+    ``padding`` has its byte offsets (rclpy leaves them uninitialised). ``finish()`` after
+    the last field; then ``pack(values, stamp_ns)`` with ``values`` the float64 fields' values
+    in order, as one flat sequence of floats.
+    """
+
+    def __init__(self):
+        self._fmt, self._slots, self._fixed = ['<'], [], bytearray(CDR_LE)
+        self._off = 0                  # offset after the encapsulation header
+        self.padding = set()           # byte offsets (in the whole buffer) of the padding
+        self.stamped = False
+        self.n_values = 0
+        self._struct = None
+
+    def _align(self, n):
+        pad = -self._off % n
+        self.padding.update(range(4 + self._off, 4 + self._off + pad))
+        self._fixed += bytes(pad)
+        self._off += pad
+
+    def _flush(self):
+        if self._fixed:
+            self._fmt.append(f'{len(self._fixed)}s')
+            self._slots.append(bytes(self._fixed))
+            self._fixed = bytearray()
+
+    def stamp(self):
+        self._align(4)
+        self._flush()
+        self._fmt.append('iI')
+        self._slots.append(_STAMP)
+        self._off += 8
+        self.stamped = True
+        return self
+
+    def u32(self, value):
+        self._align(4)
+        self._fixed += struct.pack('<I', value)
+        self._off += 4
+        return self
+
+    def string(self, text):
+        data = text.encode() + b'\0'
+        self.u32(len(data))
+        self._fixed += data
+        self._off += len(data)
+        return self
+
+    def f64(self, n):
+        if n:
+            self._align(8)
+            self._flush()
+            self._fmt.append(f'{n}d')
+            self._slots.append(int(n))          # a run of n values
+            self._off += 8 * n
+            self.n_values += n
+        return self
+
+    def finish(self):
+        self._flush()
+        self._struct = struct.Struct(''.join(self._fmt))
+        self.size = self._struct.size
+        return self
+
+    def pack(self, values, stamp_ns=None):
+        """CDR bytes with ``values`` (``n_values`` floats, a sequence or an array) in order,
+        stamped ``stamp_ns`` [ns] (required with a stamp, ignored without)."""
+        if isinstance(values, np.ndarray):
+            values = values.tolist()                 # Python floats pack fastest
+        if len(values) != self.n_values:
+            raise ValueError(f'{len(values)} values for a message of {self.n_values}')
+        args, i = [], 0
+        for slot in self._slots:
+            if slot is _STAMP:
+                args += divmod(int(stamp_ns), 1_000_000_000)
+            elif slot.__class__ is int:
+                args += values[i:i + slot]
+                i += slot
+            else:
+                args.append(slot)
+        return self._struct.pack(*args)
 
 
 class PoseCdr:
@@ -104,6 +190,34 @@ class PoseCdr:
         w, x, y, z = xi.tolist() if isinstance(xi, np.ndarray) else xi
         return self._struct.pack(CDR_LE, sec, nanosec, len(self._fid), self._fid,
                                  px, py, pz, x, y, z, w)
+
+
+def twist_cdr(frame_id):
+    """``CdrTemplate`` of ``geometry_msgs/TwistStamped``: values [v; omega] (6) [m/s, rad/s]."""
+    return CdrTemplate().stamp().string(frame_id).f64(6).finish()
+
+
+def joint_state_cdr(names, fields, frame_id=''):
+    """``CdrTemplate`` of ``sensor_msgs/JointState`` with ``names`` and the ``fields`` filled
+    (of 'position', 'velocity', 'effort'; the others empty): values, one per joint in the
+    order names, field after field in that order."""
+    unknown = set(fields) - {'position', 'velocity', 'effort'}
+    if unknown or not fields:
+        raise ValueError(f"fields must be some of 'position', 'velocity', 'effort', got {fields!r}")
+    t = CdrTemplate().stamp().string(frame_id).u32(len(names))
+    for name in names:
+        t.string(name)
+    for field in ('position', 'velocity', 'effort'):
+        count = len(names) if field in fields else 0
+        t.u32(count).f64(count)
+    return t.finish()
+
+
+def float64_array_cdr(label, size):
+    """``CdrTemplate`` of ``std_msgs/Float64MultiArray`` with one dimension (``label``,
+    ``size``, stride ``size``, data_offset 0) and ``size`` values; no header, no stamp."""
+    return (CdrTemplate().u32(1).string(label).u32(size).u32(size).u32(0).u32(size)
+            .f64(size).finish())
 
 
 def pose_from_cdr(data):
