@@ -49,6 +49,19 @@ def count_over(hist, threshold_ns):
     return int(hist[min(int(threshold_ns) // BIN_NS, N_BINS):].sum())
 
 
+def sorted_percentile(values, q):
+    """q-th percentile (0..100) of sorted ``values`` (NaN when empty), interpolated linearly
+    as ``np.percentile``'s default, which it replaces in the 1 Hz diagnostics: its first call
+    imports ``numpy.ma`` (8-17 ms holding the interpreter lock, beside a running servo loop)."""
+    m = len(values)
+    if m == 0:
+        return float('nan')
+    h = (m - 1) * q / 100.0
+    i = int(h)
+    lo = float(values[i])
+    return lo if i + 1 >= m else lo + (float(values[i + 1]) - lo) * (h - i)
+
+
 class LatencyStats:
     """Histogram of latencies [ns] (``BIN_NS`` bins, one overflow bin) with p50/p99/max.
 
@@ -122,7 +135,7 @@ class PeriodStats(LatencyStats):
             'periods': self.n,
             'rate_hz': rate,
             'p50_s': self.percentile(50), 'p99_s': self.percentile(99), 'max_s': self.max_ns * 1e-9,
-            'recent_p99_s': float(np.percentile(recent, 99)) if recent.size else float('nan'),
+            'recent_p99_s': sorted_percentile(recent, 99),
             'recent_max_s': float(recent[-1]) if recent.size else float('nan'),
             'overruns': self.overruns, 'missed': self.missed,
             'over_1_5ms': count_over(self.hist, 1_500_000),   # periods > 1.5 ms (bin width)

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from pd_teleop.servo import BIN_NS, PeriodStats, ServoLoop
+from pd_teleop.servo import BIN_NS, PeriodStats, ServoLoop, sorted_percentile
 
 
 def wait_until(predicate, timeout, what):
@@ -199,3 +199,19 @@ def test_raise_threads_sets_fifo_on_the_named_threads_only():
     finally:
         done.set()
         t.join()
+
+
+@pytest.mark.parametrize('values', [[3.0], [1.0, 2.0], list(range(1000)), [0.5, 0.5, 7.0, 9.25, 11.0]])
+@pytest.mark.parametrize('q', [0, 50, 99, 100])
+def test_sorted_percentile_is_numpys_default(values, q):
+    assert sorted_percentile(np.array(values), q) == pytest.approx(np.percentile(values, q), abs=1e-12)
+
+
+def test_sorted_percentile_of_nothing_is_nan_and_imports_nothing():
+    import subprocess
+    import sys
+    assert math.isnan(sorted_percentile(np.zeros(0), 99))
+    code = ('import sys, numpy as np; from pd_teleop.servo import PeriodStats; s = PeriodStats(10**6); '
+            '[s.add(10**6 + i) for i in range(50)]; s.summary(); print("numpy.ma" in sys.modules)')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == 'False'        # np.percentile's first call imports numpy.ma
