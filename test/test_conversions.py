@@ -160,6 +160,8 @@ def test_cdr_templates_refuse_a_wrong_count_or_field():
     from pd_teleop.ros.conversions import joint_state_cdr, twist_cdr
     with pytest.raises(ValueError, match='5 values for a message of 6'):
         twist_cdr('w').pack([0.0] * 5, 0)
+    with pytest.raises(ValueError, match='needs its stamp_ns'):
+        twist_cdr('w').pack([0.0] * 6)
     with pytest.raises(ValueError, match='fields must be'):
         joint_state_cdr(['a'], ('positions',))
     with pytest.raises(ValueError, match='fields must be'):

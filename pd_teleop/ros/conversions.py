@@ -159,6 +159,8 @@ class CdrTemplate:
         args, i = [], 0
         for slot in self._slots:
             if slot is _STAMP:
+                if stamp_ns is None:
+                    raise ValueError('this message has a header: pack needs its stamp_ns')
                 args += divmod(int(stamp_ns), 1_000_000_000)
             elif slot.__class__ is int:
                 args += values[i:i + slot]
