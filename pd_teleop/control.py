@@ -188,7 +188,7 @@ class SiteController:
         self._zeros = np.zeros(self.arm.nq)      # coupling torque when decoupled (read only)
         self._xi_prev = None
         self._xi_peer_prev = None
-        self._sensed = None        # (p, xi, J, y_dot, g_bar) of the sample being computed
+        self._sensed = None        # (p, xi, J, y_dot, g_bar, [p; xi] as floats) of the sample
 
     def set_tau_max(self, tau_max):
         tau_max = np.asarray(tau_max, dtype=float)

@@ -50,7 +50,9 @@ Rules, in the order ``act`` applies them:
   as an energy tank pays (``pd_teleop.passivity``): passive for any delay, jitter and loss.
 * **Link.** Besides the pose, each sample the site sends a ``passivity.LinkPacket``
   (``link_packet``: echo for the round-trip timing of ``pd_teleop.guard.DelayEstimator``
-  and, in 'pspm', the tank's energy) and takes the peer's with ``offer_link``.
+  and, in 'pspm', the tank's energy) and takes the peer's with ``offer_link``. Its sender
+  is pinned as the poses' is (``link_pinned``): a packet from another sender is dropped
+  and holds the coupling off until ``release``.
 
 State read by other threads (diagnostics) is replaced whole, never mutated in place.
 """
@@ -161,6 +163,8 @@ class SiteCore:
         self.refused = dict.fromkeys(REFUSAL_CAUSES, 0)
         self.last_refusal = None      #: (cause, detail) of the newest refusal
         self.pinned = None            #: sender whose poses are accepted (None: the next one)
+        self.link_pinned = None       #: sender whose link packets are accepted (None: the next)
+        self.refused_link_sender = 0  #: link packets refused as from another sender
         self.held = None              #: why the coupling is held off until ``release`` (or None)
         self.stall_threshold = stall_threshold
         self.stalls = 0               #: own-loop stalls that decoupled
@@ -237,11 +241,13 @@ class SiteCore:
         if self.held is None:
             self.held = str(reason)
 
-    def release(self, pin=None):
-        """Lift a hold (an explicit engage): pin ``pin`` (None: the next accepted sender),
-        forget the pose reference (the next pose is checked on its own)."""
+    def release(self, pin=None, link_pin=None):
+        """Lift a hold (an explicit engage): pin ``pin`` for the poses and ``link_pin`` for the
+        link packets (None: the next accepted sender), forget the pose reference (the next
+        pose is checked on its own)."""
         self.held = None
         self.pinned = pin
+        self.link_pinned = link_pin
         self.peer = None
         self.check.forget()
 
@@ -471,11 +477,22 @@ class SiteCore:
         energy = 0.0 if tank is None else (tank.send(n) if self.coupled else tank.sent)
         return self.delay.outgoing(t, energy)
 
-    def offer_link(self, values, t):
+    def offer_link(self, values, t, sender=None):
         """A peer link packet (a ``LinkPacket`` or its 5 values) received at own time t [s].
 
+        sender: the publisher's GID (None: not known, no pinning). The first sender is pinned
+        (or the one ``release(link_pin=...)`` names), as for the poses: a packet from another
+        sender is dropped and holds the coupling off until ``release`` (its echo would fake
+        the round trip the guard predicts with, its energy would fill the tank of 'pspm').
         Returns None if used, else the reason it was dropped.
         """
+        if sender is not None and self.link_pinned is not None and sender != self.link_pinned:
+            self.rejected_link += 1
+            self.refused_link_sender += 1
+            reason = (f'link packet from {_sender_text(sender)}, pinned '
+                      f'{_sender_text(self.link_pinned)}')
+            self.hold(f'a second publisher on the peer link topic ({reason})')
+            return reason
         try:
             packet = values if isinstance(values, LinkPacket) else LinkPacket.from_list(values)
             self.delay.incoming(packet, t)
@@ -484,6 +501,8 @@ class SiteCore:
         except (ValueError, TypeError) as exc:
             self.rejected_link += 1
             return str(exc)
+        if sender is not None and self.link_pinned is None and self.held is None:
+            self.link_pinned = sender                  # the first sender of a valid packet
         return None
 
     def _approach_gains(self):

@@ -255,8 +255,9 @@ def test_servo_path_equals_the_reference_law_on_a_real_arm(rng):
 
 
 def test_a_sample_never_changes_the_arrays_of_an_earlier_one():
-    """The servo path reuses scratch arrays; what a StepResult holds must stay as returned
-    (other threads read the last result while the next sample runs)."""
+    """The servo path keeps per-sample state (the last orientations, the filter state);
+    what a StepResult holds must stay as returned (other threads read the last result while
+    the next sample runs)."""
     from pd_teleop.kinematics import ArmKinematics
     from pd_teleop.resources import data_path
     arm = ArmKinematics(data_path('urdf', 'phantom_premium_1_5.urdf'))

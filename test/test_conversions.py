@@ -166,3 +166,5 @@ def test_cdr_templates_refuse_a_wrong_count_or_field():
         joint_state_cdr(['a'], ('positions',))
     with pytest.raises(ValueError, match='fields must be'):
         joint_state_cdr(['a'], ())
+    with pytest.raises(ValueError, match='in that order'):
+        joint_state_cdr(['a'], ('effort', 'position'))        # values would be swapped

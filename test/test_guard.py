@@ -228,6 +228,41 @@ def test_a_forged_link_packet_is_counted_not_used():
     assert core.offer_link([1.0, 2.0, float('nan'), 0.0, 0.0], 0.0) is None
 
 
+def test_link_packets_from_a_second_sender_are_dropped_and_hold_the_coupling():
+    from pd_teleop.experiment import ExperimentConfig, _site
+    _, core = _site('local', ExperimentConfig())
+    peer, other = b'\x01' * 16, b'\x02' * 16
+    echo = [1.0, 2.0, float('nan'), 0.0, 0.0]
+    assert core.offer_link(echo, 0.0, sender=peer) is None      # the first sender: pinned
+    assert core.link_pinned == peer and core.held is None
+    assert core.offer_link([1.0, 3.0, float('nan'), 0.0, 0.0], 0.001, sender=peer) is None
+    reason = core.offer_link([9.0, 1.0, float('nan'), 0.0, 0.0], 0.002, sender=other)
+    assert reason is not None and other.hex() in reason and peer.hex() in reason
+    assert core.refused_link_sender == 1 and core.rejected_link == 1
+    assert core.held is not None and 'link' in core.held                # decoupled until engage
+    assert core.offer_link(echo, 0.003, sender=peer) is None   # the pinned peer still counts
+    core.release(pin=None, link_pin=other)                      # ~/engage names the sole one
+    assert core.held is None and core.link_pinned == other
+    assert core.offer_link(echo, 0.004, sender=peer) is not None
+    core.release()                                              # none named: the next sender
+    assert core.offer_link(echo, 0.005, sender=peer) is None and core.link_pinned == peer
+    assert core.offer_link(echo, 0.006) is None                 # no sender known: no pinning
+
+
+def test_the_link_sender_is_pinned_only_by_a_valid_packet_and_not_during_a_hold():
+    from pd_teleop.experiment import ExperimentConfig, _site
+    _, core = _site('local', ExperimentConfig())
+    junk, peer = b'\x02' * 16, b'\x01' * 16
+    echo = [1.0, 2.0, float('nan'), 0.0, 0.0]
+    assert 'finite' in core.offer_link([1.0, float('inf'), 0.0, 0.0, 0.0], 0.0, sender=junk)
+    assert core.link_pinned is None                            # junk pins nobody
+    core.hold('a second publisher on the peer topic')          # e.g. the graph check
+    assert core.offer_link(echo, 0.001, sender=peer) is None   # used, but not pinned while held
+    assert core.link_pinned is None and core.refused_link_sender == 0
+    core.release()
+    assert core.offer_link(echo, 0.002, sender=peer) is None and core.link_pinned == peer
+
+
 def _refuse_analysis(local, remote, rtt, dt):
     raise ValueError('no analysis of this pair')
 

@@ -129,6 +129,62 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
         assert remote.stop() == 0, remote.output()
 
 
+def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_recouples(
+        domain, client, tmp_path):
+    """Link packets carry the echo of the round trip the guard predicts with and, in 'pspm',
+    the tank's energy: their sender is pinned as the poses' is."""
+    from std_msgs.msg import MultiArrayDimension
+    from pd_teleop.passivity import LinkPacket
+    local = controller(domain, tmp_path, 'local')
+    remote = controller(domain, tmp_path, 'remote')
+    procs = (local, remote)
+    intruder = Node('intruder', context=client.context)
+    client.executor.add_node(intruder)
+    try:
+        for site in ('local', 'remote'):
+            client.subscribe(Float64MultiArray, f'/{site}/controller/energy')
+        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote'), 60,
+                        'both sites coupled', procs)
+        # a third node sends well-formed link packets with the remote's label: a fake echo
+        # (a round trip of 0) and 1 J of tank energy a packet
+        pub = intruder.create_publisher(Float64MultiArray, '/remote/link', QOS_LATEST)
+        fake = Float64MultiArray()
+        fake.layout.dim = [MultiArrayDimension(label='remote:' + ','.join(LinkPacket.FIELDS),
+                                               size=5, stride=5)]
+        sent = [0]
+
+        def publish_fake():
+            sent[0] += 1
+            fake.data = LinkPacket(7.0, time.monotonic(), float('nan'), 0.0, float(sent[0])).as_list()
+            pub.publish(fake)
+        timer = intruder.create_timer(0.005, publish_fake)
+        client.wait_for(lambda: not coupled(client, 'local'), 10, 'the local site to decouple', procs)
+        client.wait_for(lambda: 'local/controller' in client.diag
+                        and '/intruder' in client.diag['local/controller']['intruder'], 5,
+                        'the link intruder named on /diagnostics', procs)
+        diag = client.diag['local/controller']
+        print(f'\nlink intruder: {diag["refused_link_publisher"]} packets refused; held: {diag["held"]}')
+        assert diag['held'] != 'no' and '/remote/link' in diag['intruder']
+        assert int(diag['refused_link_publisher']) > 0        # the core's pin drops them too
+        assert '/intruder' in diag['link_publishers']
+        assert diag['pinned_link_publisher'].startswith('/remote/controller')
+        res = engage(client, 'local')                  # refused while the intruder is there
+        assert not res.success and '/remote/link' in res.message and '/intruder' in res.message
+        intruder.destroy_timer(timer)
+        intruder.destroy_publisher(pub)
+        client.wait_for(lambda: len(client.node.get_publishers_info_by_topic('/remote/link')) == 1,
+                        10, 'the intruder to leave the graph')
+        client.spin_for(0.5)
+        assert not coupled(client, 'local')            # still held: no engage yet
+        res = engage(client, 'local')
+        assert res.success, res.message
+        client.wait_for(lambda: coupled(client, 'local'), 10, 'coupling again after ~/engage', procs)
+    finally:
+        intruder.destroy_node()
+        assert local.stop() == 0, local.output()
+        assert remote.stop() == 0, remote.output()
+
+
 def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poison_it(
         domain, client, tmp_path):
     """x = 1e6 m, a wrong frame, a non-unit quaternion, stamps 10 s ahead (50 Hz each), mixed

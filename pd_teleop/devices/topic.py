@@ -82,6 +82,9 @@ class TopicDevice(Device):
             q = joint_values(msg, 'position', self.joint_names)
         except ValueError as exc:
             return self._reject('malformed', str(exc))
+        if msg.header.stamp.nanosec >= 1_000_000_000:     # echoed in the effort command
+            return self._reject('malformed', f'stamp nanosec {msg.header.stamp.nanosec} is not '
+                                'below 1e9')
         now = time.monotonic()
         if self._latest is not None:
             gap = now - self._latest[1]

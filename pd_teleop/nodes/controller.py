@@ -41,7 +41,10 @@ first accepted sender; a pose from another GID is refused and holds the coupling
 executor checks the graph (``peer_graph_rate_hz``): a second publisher on the peer topic,
 or a pinned publisher that left while another took its place, holds the coupling off too
 and is named (node and GID) in the log and on ``/diagnostics``. Only ``~/engage`` true
-lifts a hold, and only while a single publisher is left (it is pinned then). Every peer
+lifts a hold, and only while a single publisher is left (it is pinned then). The peer's
+link packets are pinned the same way, by the core (another sender's packet is dropped and
+holds the coupling) and by the graph check of the peer's link topic (``link_publishers``,
+``pinned_link_publisher``, ``refused_link_publisher`` on ``/diagnostics``). Every peer
 pose is checked by ``pd_teleop.plausibility`` (refusals by cause on ``/diagnostics``).
 
 Shutdown: SIGINT/SIGTERM stop the coupling at the next servo sample (zero torque is
@@ -222,6 +225,7 @@ class Controller(Node):
                              check=check, stall_threshold=v['stall_threshold'])
         self.peer_topic = None
         self._graph = {}                      # publishers on the peer topic: {gid: node name}
+        self._link_graph = {}                 # publishers on the peer's link topic
         self._graph_held = None               # the hold the graph check asked for (or None)
         self.table.on_change(self._on_change)
         self._setup_guard(s, v, g, urdf)
@@ -317,29 +321,39 @@ class Controller(Node):
             self.get_logger().warn(f'peer pose refused ({cause}): {detail}',
                                    throttle_duration_sec=1.0)
 
-    def _publisher_name(self, gid):
-        """'node (gid 01..)' of a publisher GID on the peer topic, from the last graph check."""
+    def _publisher_name(self, gid, graph=None):
+        """'node (gid 01..)' of a publisher GID on the peer topic (or of ``graph``, the link
+        topic's), from the last graph check."""
         if gid is None:
             return 'none'
-        return f"{self._graph.get(gid, 'a node not in the graph')} (gid {gid.hex()})"
+        graph = self._graph if graph is None else graph
+        return f"{graph.get(gid, 'a node not in the graph')} (gid {gid.hex()})"
 
-    def _check_graph(self):
-        """Publishers on the peer topic: a second one, or a new one in place of the pinned
-        one, holds the coupling off (until ~/engage) and is named."""
-        infos = self.get_publishers_info_by_topic(self.peer_topic)
-        graph = {bytes(i.endpoint_gid): (i.node_namespace.rstrip('/') + '/' + i.node_name)
-                 for i in infos}
-        self._graph = graph
-        pinned = self.core.pinned
-        reason = None
+    def _publishers_on(self, topic):
+        """{gid: node name} of the publishers on ``topic`` now."""
+        return {bytes(i.endpoint_gid): (i.node_namespace.rstrip('/') + '/' + i.node_name)
+                for i in self.get_publishers_info_by_topic(topic)}
+
+    def _intrusion(self, topic, graph, pinned):
+        """Why the publishers ``graph`` on ``topic`` hold the coupling off (None: they do not):
+        a second one, or a new one in place of the pinned one."""
         if len(graph) > 1:
             others = [f'{n} (gid {g.hex()})' for g, n in graph.items() if g != pinned]
-            reason = (f'{len(graph)} publishers on {self.peer_topic}: pinned '
-                      f'{self._publisher_name(pinned)}, other: {", ".join(others)}')
-        elif pinned is not None and graph and pinned not in graph:
+            return (f'{len(graph)} publishers on {topic}: pinned '
+                    f'{self._publisher_name(pinned, graph)}, other: {", ".join(others)}')
+        if pinned is not None and graph and pinned not in graph:
             (gid, name), = graph.items()
-            reason = (f'the publisher on {self.peer_topic} changed: {name} (gid {gid.hex()}) '
-                      f'in place of the pinned gid {pinned.hex()}')
+            return (f'the publisher on {topic} changed: {name} (gid {gid.hex()}) in place of '
+                    f'the pinned gid {pinned.hex()}')
+        return None
+
+    def _check_graph(self):
+        """Publishers on the peer topic and on the peer's link topic: a second one, or a new
+        one in place of the pinned one, holds the coupling off (until ~/engage) and is named."""
+        self._graph = self._publishers_on(self.peer_topic)
+        self._link_graph = self._publishers_on(self.link_topic)
+        reason = (self._intrusion(self.peer_topic, self._graph, self.core.pinned)
+                  or self._intrusion(self.link_topic, self._link_graph, self.core.link_pinned))
         if reason is not None and self._graph_held is None:     # newly seen: hold and name it
             self._pending.put(lambda: self.core.hold(reason))
             self.get_logger().error(f'decoupling: {reason}; call ~/engage to re-engage once '
@@ -377,14 +391,16 @@ class Controller(Node):
     def _on_engage(self, request, response):
         if request.data:                  # an explicit engage lifts a hold, pinning the peer
             self._check_graph()
-            if len(self._graph) > 1:
-                response.success = False
-                response.message = (f'not engaged: {len(self._graph)} publishers on '
-                                    f'{self.peer_topic}: ' + ', '.join(
-                                        f'{n} (gid {g.hex()})' for g, n in self._graph.items()))
-                return response
-            pin = next(iter(self._graph), None)
-            self._pending.put(lambda: self.core.release(pin=pin))
+            for topic, graph in ((self.peer_topic, self._graph),
+                                 (self.link_topic, self._link_graph)):
+                if len(graph) > 1:
+                    response.success = False
+                    response.message = (f'not engaged: {len(graph)} publishers on {topic}: '
+                                        + ', '.join(f'{n} (gid {g.hex()})'
+                                                    for g, n in graph.items()))
+                    return response
+            pin, link_pin = next(iter(self._graph), None), next(iter(self._link_graph), None)
+            self._pending.put(lambda: self.core.release(pin=pin, link_pin=link_pin))
             release = getattr(self.device, 'release', None)
             if release is not None:
                 self._pending.put(release)
@@ -410,7 +426,7 @@ class Controller(Node):
         if pose is not None and n % self._link_decimation == 0:
             self.pub_link.publish(self._link_cdr.pack(core.link_packet(now).as_list()))
         take_latest(self.sub_peer, self._on_peer, with_info=True)
-        take_latest(self.sub_link)
+        take_latest(self.sub_link, self._on_link, with_info=True)
         if self.phase_lock is not None and self._peer_age is not None:
             self.servo.shift(self.phase_lock.update(self._peer_age))
             self._peer_age = None
@@ -496,6 +512,9 @@ class Controller(Node):
             'pinned_peer': self._publisher_name(pinned),
             'intruder': self._graph_held or 'none',
             'peer_publishers': ', '.join(self._graph.values()) or 'none',
+            'pinned_link_publisher': self._publisher_name(core.link_pinned, self._link_graph),
+            'link_publishers': ', '.join(self._link_graph.values()) or 'none',
+            'refused_link_publisher': str(core.refused_link_sender),
             'stalls': str(core.stalls),
             'torque_step_max_last_s': f'{step_max:.4f}',
             'longest_period_ms': f'{core.longest_gap * 1e3:.1f}',
@@ -542,6 +561,7 @@ class Controller(Node):
         self.pub_link = self.create_publisher(Float64MultiArray, g['link_topic'], QOS_LATEST)
         self.sub_link = servo_subscription(self, Float64MultiArray, g['peer_link_topic'],
                                            self._on_link, QOS_LATEST)
+        self.link_topic = self.sub_link.topic_name
         model = SiteModel(self.role, s['urdf'], urdf_digest(urdf), v['k'], v['d'], v['Lambda'],
                           s['rate_hz'], g['mode'], lag=self.device.loop_lag)
         # the analysis (seconds for a long delay on a busy machine) runs in a process of its
@@ -557,12 +577,14 @@ class Controller(Node):
         self.create_subscription(String, g['peer_model_topic'], self._on_peer_model, QOS_MODEL)
         self.add_on_set_parameters_callback(self._guard_check)
 
-    def _on_link(self, msg):
-        """A peer link packet (servo thread): the sender's label, then the core's checks."""
+    def _on_link(self, msg, info=None):
+        """A peer link packet (servo thread) with its message info: the sender's label, then
+        the core's checks (its sender pinned as the poses')."""
         label = msg.layout.dim[0].label if msg.layout.dim else ''
+        sender = None if info is None else info['publisher_gid']
         reason = (f'label {label!r}, expected {self._peer_link_label!r}'
                   if label != self._peer_link_label else
-                  self.core.offer_link(list(msg.data), time.monotonic()))
+                  self.core.offer_link(list(msg.data), time.monotonic(), sender=sender))
         if reason is not None:
             self.get_logger().warn(f'peer link packet ignored: {reason}', throttle_duration_sec=1.0)
 

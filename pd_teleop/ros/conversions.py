@@ -203,9 +203,10 @@ def joint_state_cdr(names, fields, frame_id=''):
     """``CdrTemplate`` of ``sensor_msgs/JointState`` with ``names`` and the ``fields`` filled
     (of 'position', 'velocity', 'effort'; the others empty): values, one per joint in the
     order names, field after field in that order."""
-    unknown = set(fields) - {'position', 'velocity', 'effort'}
-    if unknown or not fields:
-        raise ValueError(f"fields must be some of 'position', 'velocity', 'effort', got {fields!r}")
+    order = ('position', 'velocity', 'effort')
+    if not fields or tuple(fields) != tuple(f for f in order if f in fields):
+        raise ValueError(f"fields must be some of 'position', 'velocity', 'effort', in that "
+                         f"order, got {fields!r}")
     t = CdrTemplate().stamp().string(frame_id).u32(len(names))
     for name in names:
         t.string(name)
