@@ -714,9 +714,13 @@ NOTES = """## How far each target is, and why
 - **Step** (target median <= 20 µs, p99 <= 50 µs, measured back to back). The step is
   Pinocchio's in-place calls (about 1 µs each: joint Jacobians with the forward
   kinematics, the `ee` placement, the frame Jacobian, the gravity), one pose conversion,
-  the filter advanced in place, the pose error and Psi y_dot on scalars and one product
-  with J. What remains is CPython's cost of a few dozen small numpy calls (0.3-0.8 µs
-  each) and attribute look-ups. "Before" is the step of the code base before this work,
+  the filter advanced in place, then Python floats for the rest: the peer pose's checks
+  (finite, unit) and sign continuity, the pose error, Psi y_dot, the torque limits; numpy
+  only for the product with J (a numpy call on a 6-vector costs 0.3-0.8 µs, the same
+  arithmetic on floats a tenth of that). What remains is CPython's cost of the dozen
+  numpy and Pinocchio calls and the attribute look-ups. Compare a run's step with its
+  "before" row: the machine's speed varies by up to 2× over hours (the same "before"
+  took 91 µs in one run and 142 µs in another). "Before" is the step of the code base before this work,
   loaded from git and run on the same samples in the same run; the reference law is
   today's readable functions (which build U, S and Psi per sample), the arithmetic the
   servo path is tested against. "Paced" is the same step once per 1 ms sleep, as the servo
@@ -727,7 +731,9 @@ NOTES = """## How far each target is, and why
 - **The tick** is the node's own `Controller._tick`, called in this process with the
   servo thread stopped: drain, sense and act of `SiteCore`, the pose published as CDR
   bytes, the peer's taken with its sender's GID, decoded and checked, the link packet, one
-  of the four state messages, and `device.sync`, the simulated arm's physics (20 MuJoCo
+  of the four state messages (these and the link packets packed as CDR bytes too,
+  `conversions.CdrTemplate`: 2-3 µs against 20-70 µs for building and converting the
+  message objects), and `device.sync`, the simulated arm's physics (20 MuJoCo
   steps of 0.05 ms, the continuous plant of [stability.md](stability.md)), timed apart.
   Together they take most of the 1 ms period when paced.
 - **One site alone / both sites** (p99 <= 1.05 / 1.1 ms, max < 2 ms, <= 1 / 10 missed
@@ -762,7 +768,11 @@ NOTES = """## How far each target is, and why
   simulated arm's physics in a thread of its own beside the servo thread (`mj_step` releases
   the GIL; the same numbers, sample by sample). One site alone missed fewer deadlines (9.8 ->
   2.9 per minute, runs an hour apart), but in `make demo` the executors' answers to ~/engage
-  slowed, up to 240 ms, so the two sites coupled that far apart.
+  slowed, up to 240 ms, so the two sites coupled that far apart. No measurable difference
+  either (one site alone, three alternated runs of 30 s each): the executor's callbacks run
+  only between two servo ticks (a gate on the servo's idle time), and the interpreter's
+  switch interval at 20 µs instead of 100 µs; the runs' spread (7-184 missed deadlines per
+  minute) was larger than any effect.
 - **Kept: Fast DDS's reception threads above the servo thread** (`dds_priority`, SCHED_FIFO
   60 against the servo's 50). At normal scheduling they wait while the real-time servo
   threads fill both cores, and a message is delivered when a servo thread next sleeps.

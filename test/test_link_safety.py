@@ -63,6 +63,23 @@ def stamp_now(node):
     return node.get_clock().now().to_msg()
 
 
+def engage_only_once_the_intruder_left(client, intruder, timer, pub, topic, procs):
+    """~/engage of the local site: refused (naming the intruder and the topic) while the
+    intruder publishes on ``topic``; once it left the graph the site stays held until an
+    engage, which then re-couples."""
+    res = engage(client, 'local')
+    assert not res.success and '/intruder' in res.message and topic in res.message
+    intruder.destroy_timer(timer)
+    intruder.destroy_publisher(pub)
+    client.wait_for(lambda: len(client.node.get_publishers_info_by_topic(topic)) == 1,
+                    10, 'the intruder to leave the graph')
+    client.spin_for(0.5)
+    assert not coupled(client, 'local')            # still held: no engage yet
+    res = engage(client, 'local')
+    assert res.success, res.message
+    client.wait_for(lambda: coupled(client, 'local'), 10, 'coupling again after ~/engage', procs)
+
+
 def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recouples(
         domain, client, tmp_path):
     local = controller(domain, tmp_path, 'local')
@@ -111,17 +128,7 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
         assert int(diag['refused_publisher']) > 0 or '2 publishers' in diag['held']
         assert max(moved) < 0.005                      # not dragged the 30 mm
         assert '/intruder' in local.output() and 'decoupling' in local.output()
-        res = engage(client, 'local')                  # refused while the intruder is there
-        assert not res.success and '/intruder' in res.message
-        intruder.destroy_timer(timer)
-        intruder.destroy_publisher(pub)
-        client.wait_for(lambda: len(client.node.get_publishers_info_by_topic('/remote/pose')) == 1,
-                        10, 'the intruder to leave the graph')
-        client.spin_for(0.5)
-        assert not coupled(client, 'local')            # still held: no engage yet
-        res = engage(client, 'local')
-        assert res.success, res.message
-        client.wait_for(lambda: coupled(client, 'local'), 10, 'coupling again after ~/engage', procs)
+        engage_only_once_the_intruder_left(client, intruder, timer, pub, '/remote/pose', procs)
         client.wait_for(lambda: 'coupled again' in local.output(), 5, 'the INFO line', procs)
     finally:
         intruder.destroy_node()
@@ -168,17 +175,7 @@ def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_r
         assert int(diag['refused_link_publisher']) > 0        # the core's pin drops them too
         assert '/intruder' in diag['link_publishers']
         assert diag['pinned_link_publisher'].startswith('/remote/controller')
-        res = engage(client, 'local')                  # refused while the intruder is there
-        assert not res.success and '/remote/link' in res.message and '/intruder' in res.message
-        intruder.destroy_timer(timer)
-        intruder.destroy_publisher(pub)
-        client.wait_for(lambda: len(client.node.get_publishers_info_by_topic('/remote/link')) == 1,
-                        10, 'the intruder to leave the graph')
-        client.spin_for(0.5)
-        assert not coupled(client, 'local')            # still held: no engage yet
-        res = engage(client, 'local')
-        assert res.success, res.message
-        client.wait_for(lambda: coupled(client, 'local'), 10, 'coupling again after ~/engage', procs)
+        engage_only_once_the_intruder_left(client, intruder, timer, pub, '/remote/link', procs)
     finally:
         intruder.destroy_node()
         assert local.stop() == 0, local.output()

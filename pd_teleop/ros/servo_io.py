@@ -33,6 +33,7 @@ decoupled).
 import ctypes
 
 from rclpy.callback_groups import CallbackGroup
+from rclpy.qos import HistoryPolicy
 from rclpy.serialization import deserialize_message
 
 
@@ -65,29 +66,40 @@ def take_latest(sub, handle=None, with_info=False):
     """Take every message waiting on ``sub`` now (non-blocking), each to handle(msg) (default:
     the subscription's callback), in arrival order. Returns how many were taken.
 
+    A subscription that keeps the last sample only (``KEEP_LAST``, depth 1: ``QOS_LATEST``)
+    holds at most one: one take gives the newest, and the empty take that would confirm it
+    (about 5 µs) is skipped; a sample arriving after the take is taken next time.
+
     with_info: handle(msg, info) with info a dict: ``publisher_gid`` (bytes),
     ``source_timestamp`` and ``received_timestamp`` [ns, the rmw's clock],
     ``publication_sequence_number`` (``GidTaker``).
     """
     handle = handle or sub.callback
+    limit = getattr(sub, '_take_limit', None)
+    if limit is None:
+        qos = sub.qos_profile
+        limit = sub._take_limit = (1 if qos.history == HistoryPolicy.KEEP_LAST and qos.depth == 1
+                                   else float('inf'))
     n = 0
     if with_info:
         taker = getattr(sub, '_gid_taker', None)
         if taker is None:
             taker = sub._gid_taker = GidTaker(sub)
-        while True:
+        while n < limit:
             taken = taker.take()
             if taken is None:
                 return n
             handle(*taken)
             n += 1
-    while True:
+        return n
+    while n < limit:
         with sub.handle:
             taken = sub.handle.take_message(sub.msg_type, sub.raw)
         if taken is None:
             return n
         handle(taken[0])
         n += 1
+    return n
 
 
 #: RMW_GID_STORAGE_SIZE of rmw 7 (Jazzy); checked against the graph's endpoint GIDs in tests
