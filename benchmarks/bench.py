@@ -474,14 +474,14 @@ def measure_sites(watcher, procs, roles, seconds, startup=90.0):
     return {r: window(watcher, r, t0 - 1.5, time.monotonic()) for r in roles}
 
 
-def bench_alone(domain, seconds, log_dir, device_topic=False):
+def bench_alone(domain, seconds, log_dir, device_topic=False, params=()):
     procs = Processes(domain, log_dir)
     watcher = Watcher(domain)
     try:
         if device_topic:
             procs.start('sim_device', ['-m', 'pd_teleop.nodes.sim_device', '--ros-args',
                                        '-r', '__ns:=/local', '-p', 'role:=local'], cpu=1)
-        procs.controller('local', *(['device:=topic'] if device_topic else []), cpu=0)
+        procs.controller('local', *(['device:=topic'] if device_topic else []), *params, cpu=0)
         procs.start('peer', [str(ROOT / 'benchmarks' / 'peer_replay.py'), '--role', 'remote'], cpu=1)
         return measure_sites(watcher, procs, ('local',), seconds)['local']
     finally:
@@ -618,6 +618,11 @@ ROWS = (  # (section, label, key, unit)
     ('alone', 'periods > 2 ms', 'alone_over_2ms_per_min', '/min'),
     ('alone', 'missed deadlines', 'alone_missed_per_min', '/min'),
     ('alone', "servo thread's CPU time per wall time", 'alone_servo_cpu_share', '%'),
+    ('spin', 'period p99', 'alone_spin_period_ms_p99', 'ms'),
+    ('spin', 'period max', 'alone_spin_period_ms_max', 'ms'),
+    ('spin', 'periods > 2 ms', 'alone_spin_over_2ms_per_min', '/min'),
+    ('spin', 'missed deadlines', 'alone_spin_missed_per_min', '/min'),
+    ('spin', "servo thread's CPU time per wall time", 'alone_spin_servo_cpu_share', '%'),
     ('isolated', 'rate', 'isolated_rate_hz', 'Hz'),
     ('isolated', 'period p50', 'isolated_period_ms_p50', 'ms'),
     ('isolated', 'period p99', 'isolated_period_ms_p99', 'ms'),
@@ -652,6 +657,7 @@ ROWS = (  # (section, label, key, unit)
 SECTIONS = {'step': 'Step cost (in-process)',
             'tick': "The controller's servo tick (in-process, the node's own Controller._tick)",
             'alone': 'One site alone (peer replayed on the other core)',
+            'spin': 'One site alone, the last 150 µs before each deadline waited busy (servo_spin_us:=150)',
             'isolated': 'One site alone, the servo loop in a process of its own (pd_teleop.servo_process)',
             'pair': 'Both sites and the recorder (as the demo), baselines in the same run',
             'latency': 'Cross-site latency (same clock, loopback)', 'topic': 'device:=topic',
@@ -773,6 +779,23 @@ NOTES = """## How far each target is, and why
   only between two servo ticks (a gate on the servo's idle time), and the interpreter's
   switch interval at 20 µs instead of 100 µs; the runs' spread (7-184 missed deadlines per
   minute) was larger than any effect.
+- **Optional: a busy wait before each deadline** (`servo_spin_us`, off by default). A thread
+  woken from a sleep starts up to 0.1-0.2 ms late on these virtual cores (p99 of the wake-up
+  of a bare SCHED_FIFO loop: 95-233 µs), and the tick after a sleep runs two to three times
+  slower than back to back. Sleeping to 150 µs before the deadline and waiting the rest busy
+  starts each tick on time for 15 % of a core. Alternated A/B runs of 30 s (every servo loop
+  of the run with it, then without): one site alone, missed deadlines 19.4 and 16.9 per
+  minute without against 3.8 and 0.0 with, period max 11.0 and 2.2 ms against 2.0 and 1.9 ms;
+  both sites and the recorder, missed deadlines 1,288 and 813 against 289 and 580 per
+  minute, cross-site latency p99 1.08 and 1.07 ms against 0.89 and 0.93 ms. At 300 µs the
+  pair overloaded (3,766 missed deadlines a minute, the plain timer's p99 578 ms): the busy
+  wait is CPU the other processes lack, and the node's own executor too: with 150 µs on
+  every loop, `make demo`'s two sites (engaged together by two service calls) coupled far
+  enough apart that the energy V at coupling fell from about 2.8 J to 0.2 J in a suite run,
+  and, with a variant that leaves the interpreter lock to others while it waits
+  (`time.sleep(0)` in the wait), in one of three runs; in none of three without. That is
+  why it is off by default. The "150 µs waited busy" rows
+  are the controller with `servo_spin_us:=150` in the same run.
 - **Kept: Fast DDS's reception threads above the servo thread** (`dds_priority`, SCHED_FIFO
   60 against the servo's 50). At normal scheduling they wait while the real-time servo
   threads fill both cores, and a message is delivered when a servo thread next sleeps.
@@ -829,7 +852,9 @@ def readme_section(res):
         tick=fmt('tick_us_median', res.get('tick_us_median')),
         physics=fmt('tick_physics_us_median', res.get('tick_physics_us_median')),
         hot=fmt('tick_hot_us_median', res.get('tick_hot_us_median')),
-        share=fmt('pair_servo_cpu_share', res.get('pair_servo_cpu_share'))), README_END]
+        share=fmt('pair_servo_cpu_share', res.get('pair_servo_cpu_share')),
+        spin_missed=fmt('alone_spin_missed_per_min', res.get('alone_spin_missed_per_min')),
+        missed=fmt('alone_missed_per_min', res.get('alone_missed_per_min'))), README_END]
     return '\n'.join(out)
 
 
@@ -840,7 +865,9 @@ continuous plant). Each site's servo thread then uses {share} % of a core, so tw
 recorder and the baselines overload these 2 cores. On the hardware each site has its own
 computer and no physics to integrate. A peer pose reaches the other site's servo about half
 a period after it was sensed (the phase lock), plus what the transport adds; Fast DDS's
-reception threads run above the servo threads (`dds_priority`), so that it adds little."""
+reception threads run above the servo threads (`dds_priority`), so that it adds little.
+With `servo_spin_us:=150` (the last 150 µs before each deadline waited busy; off by default)
+one site alone missed {spin_missed} deadlines a minute in this run, against {missed}."""
 
 
 def write_readme(res, path=ROOT / 'README.md'):
@@ -871,6 +898,8 @@ def main(argv=None):
     ap.add_argument('--alone', type=float, default=60.0, help='seconds of the one-site run')
     ap.add_argument('--pair', type=float, default=60.0, help='seconds of the two-site run')
     ap.add_argument('--topic', type=float, default=20.0, help='seconds of the device:=topic run')
+    ap.add_argument('--spin', type=float, default=30.0,
+                    help='seconds of the one-site run with servo_spin_us:=150 (a busy wait)')
     ap.add_argument('--isolated', type=float, default=30.0,
                     help='seconds of the servo-process run (beside the one-site run)')
     ap.add_argument('--page-from', type=Path, default=None,
@@ -886,7 +915,8 @@ def main(argv=None):
     smoke = args.smoke
     seconds = {'alone': 2.0 if smoke else args.alone, 'pair': 2.0 if smoke else args.pair,
                'topic': 2.0 if smoke else args.topic, 'hd': 1.0 if smoke else 10.0,
-               'lockstep': 0.5 if smoke else 5.0, 'isolated': 2.0 if smoke else args.isolated}
+               'lockstep': 0.5 if smoke else 5.0, 'isolated': 2.0 if smoke else args.isolated,
+               'spin': 2.0 if smoke else args.spin}
     res = {'machine': machine(), 'smoke': smoke, 'seconds': seconds}
     domain = 150 + os.getpid() % 80
     t_start = time.monotonic()
@@ -906,7 +936,13 @@ def main(argv=None):
                     'topic_device_period_ms_p99': r['period_ms_p99'],
                     'topic_device_period_ms_max': r['period_ms_max'],
                     'topic_device_missed_per_min': r['missed_per_min']}
+        def spin():
+            r = bench_alone(domain, seconds['spin'], tmp, params=['servo_spin_us:=150.0'])
+            return {f'alone_spin_{k}': r[k] for k in ('period_ms_p99', 'period_ms_max',
+                                                     'over_2ms_per_min', 'missed_per_min',
+                                                     'servo_cpu_share')}
         run_part(res, 'alone', alone)
+        run_part(res, 'spin', spin)
         run_part(res, 'isolated', bench_isolated, domain, seconds['isolated'], tmp)
         run_part(res, 'pair', bench_pair, domain, seconds['pair'], tmp)
         run_part(res, 'topic', topic)

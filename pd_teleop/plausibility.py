@@ -58,9 +58,6 @@ class Reach:
     def __post_init__(self):
         object.__setattr__(self, 'centre_tuple', tuple(float(c) for c in self.centre))
 
-    def contains(self, p):
-        return math.dist([float(v) for v in p], self.centre_tuple) <= self.radius
-
 
 def reach_of(kin, margin=REACH_MARGIN):
     """The ``Reach`` of an ``ArmKinematics`` arm (its URDF) plus ``margin`` [m].

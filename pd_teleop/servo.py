@@ -263,12 +263,20 @@ class ServoLoop:
     ``tick`` gets the tick count n and its start time (monotonic ns). An exception in
     ``tick`` stops the loop and is kept in ``error`` (then ``on_error(exc)`` is called,
     if given). ``stop()`` ends the loop after the current tick and joins the thread.
+
+    spin [s]: the thread sleeps until ``spin`` before each deadline, then waits for it busy
+    (0: it sleeps to the deadline). A thread woken from a sleep starts late by up to 0.1-0.2 ms
+    on these virtual cores, and the tick after a sleep runs slower; a busy wait starts the
+    tick on time, for ``spin / period`` of a core (docs/performance.md, "Kept").
     """
 
     def __init__(self, period, tick, name='servo', on_error=None, switch_interval=SWITCH_INTERVAL,
-                 priority=0):
+                 priority=0, spin=0.0):
         if not (np.isfinite(period) and period > 0):
             raise ValueError(f'servo period must be > 0 [s], got {period}')
+        if not (np.isfinite(spin) and 0.0 <= spin < period):
+            raise ValueError(f'servo spin must be in [0, period {period:g} s), got {spin}')
+        self.spin_ns = int(round(spin * 1e9))
         self.period_ns = int(round(period * 1e9))
         self.tick = tick
         self.on_error = on_error
@@ -314,15 +322,17 @@ class ServoLoop:
     def _run(self):
         self._set_priority()
         self._started.set()
-        T = self.period_ns
+        T, spin = self.period_ns, self.spin_ns
         deadline = time.monotonic_ns()
         last = None
         n = 0
         try:
             while not self._stop.is_set():
                 now = time.monotonic_ns()
-                if deadline - now > 0:
-                    time.sleep((deadline - now) * 1e-9)
+                if deadline - spin - now > 0:
+                    time.sleep((deadline - spin - now) * 1e-9)
+                    now = time.monotonic_ns()
+                while now < deadline:                  # the busy wait of ``spin`` (if any)
                     now = time.monotonic_ns()
                 if last is not None:
                     self.stats.add(now - last)

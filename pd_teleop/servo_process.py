@@ -52,7 +52,7 @@ from pd_teleop.site import SiteCore
 class ServoProcess:
     """One site's servo loop and its pose exchange; no executor, no parameters."""
 
-    def __init__(self, role, rate_hz=1000.0, priority=50, context=None):
+    def __init__(self, role, rate_hz=1000.0, priority=50, context=None, spin=0.0):
         self.role, self.dt = role, 1.0 / rate_hz
         self.node = rclpy.create_node('servo', namespace=f'/{role}', context=context,
                                       start_parameter_services=False, enable_rosout=False)
@@ -68,7 +68,8 @@ class ServoProcess:
         self.peer_latency = LatencyStats()
         self.rejected = 0
         self.device.start()
-        self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-servo-process', priority=priority)
+        self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-servo-process', priority=priority,
+                              spin=spin)
 
     def _on_peer(self, data):
         try:
@@ -123,13 +124,15 @@ def main(argv=None):
                     'until coupled to the peer, at most 60 s more)')
     ap.add_argument('--wait-coupled', action='store_true')
     ap.add_argument('--priority', type=int, default=50, help='SCHED_FIFO priority if permitted')
+    ap.add_argument('--spin-us', type=float, default=0.0,
+                    help="busy wait before each deadline [µs] (the controller's servo_spin_us)")
     ap.add_argument('--stats', default=None, help='write the statistics (JSON) to this file')
     args, ros_args = ap.parse_known_args(argv)
     rclpy.init(args=['servo_process', *ros_args])
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    sp = ServoProcess(args.role, priority=args.priority)
+    sp = ServoProcess(args.role, priority=args.priority, spin=args.spin_us * 1e-6)
     try:
         sp.loop.start()
         print(f'servo_process: {args.role} servo loop running ({sp.loop.scheduling})', flush=True)

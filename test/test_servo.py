@@ -215,3 +215,19 @@ def test_sorted_percentile_of_nothing_is_nan_and_imports_nothing():
             '[s.add(10**6 + i) for i in range(50)]; s.summary(); print("numpy.ma" in sys.modules)')
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == 'False'        # np.percentile's first call imports numpy.ma
+
+
+def test_a_spinning_loop_starts_no_tick_before_its_deadline_and_refuses_a_spin_of_a_period():
+    starts = []
+    loop = ServoLoop(0.002, lambda n, t_ns: starts.append(t_ns), spin=0.0015)
+    loop.start()
+    time.sleep(0.2)
+    loop.stop()
+    assert len(starts) > 20
+    t0 = starts[0]                      # at most a few µs after the first deadline
+    late = [t - (t0 + i * 2_000_000) for i, t in enumerate(starts)]
+    assert min(late) > -100_000         # never the 1.5 ms early a wait ending at its start gives
+    with pytest.raises(ValueError, match='spin must be in'):
+        ServoLoop(0.001, lambda n, t: None, spin=0.001)
+    with pytest.raises(ValueError, match='spin must be in'):
+        ServoLoop(0.001, lambda n, t: None, spin=-1e-6)

@@ -55,10 +55,11 @@ class Device:
     def stop(self):
         pass
 
-    def servo_loop(self, period, tick, name='servo', on_error=None, priority=0):
-        """The loop that calls ``tick(n, t_ns)`` every ``period`` seconds (not started)."""
+    def servo_loop(self, period, tick, name='servo', on_error=None, priority=0, spin=0.0):
+        """The loop that calls ``tick(n, t_ns)`` every ``period`` seconds (not started);
+        ``spin`` [s]: ``ServoLoop``'s busy wait before each deadline."""
         from pd_teleop.servo import ServoLoop
-        return ServoLoop(period, tick, name=name, on_error=on_error, priority=priority)
+        return ServoLoop(period, tick, name=name, on_error=on_error, priority=priority, spin=spin)
 
     def kinetic_energy(self):
         """1/2 q_dot^T M q_dot [J] where the back-end knows it (a simulator), else NaN."""

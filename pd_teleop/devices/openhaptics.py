@@ -119,8 +119,9 @@ class PhantomDevice(Device):
         """The wrist point from HD_CURRENT_TRANSFORM (3,) [m], world axes (None before a frame)."""
         return self.position_hd
 
-    def servo_loop(self, period, tick, name='servo', on_error=None, priority=0):
-        """The HD scheduler as the servo loop (``ServoLoop``'s interface); period must be 1 kHz."""
+    def servo_loop(self, period, tick, name='servo', on_error=None, priority=0, spin=0.0):
+        """The HD scheduler as the servo loop (``ServoLoop``'s interface); period must be 1 kHz.
+        The scheduler times its frames itself: ``priority`` and ``spin`` do not apply."""
         if abs(period - 1e-3) > 1e-9:
             raise ValueError(f'the HD scheduler runs at 1 kHz; rate_hz must be 1000, got {1 / period}')
         return HDServoLoop(self, tick, on_error)

@@ -77,7 +77,7 @@ from pd_teleop.ros.conversions import (PoseCdr, float64_array_cdr, joint_state_c
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import (dds_priority_row, phantom_rows, priority_row, rate_row, role_rows,
-                                topic_device_rows)
+                                spin_row, topic_device_rows)
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, raise_dds_threads, refuse_unknown, spin
 from pd_teleop.servo import LatencyStats, PhaseLock, drain
@@ -126,6 +126,7 @@ def structural_rows(role):
               read_only=True, choices=GRAVITY_MODELS),
         rate_row(),
         priority_row(),
+        spin_row(),
         dds_priority_row(),
         Param('frame_id', 'world', 'frame of the published poses (the site\'s world)',
               read_only=True),
@@ -258,11 +259,14 @@ class Controller(Node):
         try:
             self.servo = self.device.servo_loop(self.dt, self._tick, name=f'{role}-servo',
                                                 on_error=self._on_servo_error,
-                                                priority=s['servo_priority'])
+                                                priority=s['servo_priority'],
+                                                spin=s['servo_spin_us'] * 1e-6)
             self.servo.start()
         except (ValueError, RuntimeError) as exc:      # e.g. an HDError starting the scheduler
             self.device.stop()
             raise StartupError(f"device {s['device']}: the servo loop did not start: {exc}") from exc
+        if s['device'] == 'phantom' and s['servo_spin_us'] > 0:
+            self.get_logger().info('servo_spin_us not used: the HD scheduler times the servo loop')
         self.dds_scheduling = raise_dds_threads(self, s['dds_priority'])
         if role == 'remote' and callable(getattr(self.servo, 'shift', None)):  # not the HD scheduler
             self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))   # samples T/2 after the local's

@@ -31,6 +31,15 @@ def priority_row():
                  read_only=True, lo=0, hi=99)
 
 
+def spin_row():
+    return Param('servo_spin_us', 0.0, 'the servo thread sleeps until this long before each '
+                 'deadline, then waits for it busy: it starts each tick on time (a thread woken '
+                 'from a sleep starts up to 0.2 ms late on a virtual machine, and runs slower), '
+                 'for this share of a core, which the node\'s executor and other processes then '
+                 'lack (docs/performance.md); 0: it sleeps to the deadline; not used by the HD '
+                 'scheduler (device phantom)', 'µs', read_only=True, lo=0.0, hi=900.0)
+
+
 def dds_priority_row():
     return Param('dds_priority', 60, "SCHED_FIFO priority of Fast DDS's reception threads (as "
                  'servo_priority); above servo_priority (50), a message is delivered when it '
