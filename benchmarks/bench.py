@@ -657,7 +657,7 @@ ROWS = (  # (section, label, key, unit)
 SECTIONS = {'step': 'Step cost (in-process)',
             'tick': "The controller's servo tick (in-process, the node's own Controller._tick)",
             'alone': 'One site alone (peer replayed on the other core)',
-            'spin': 'One site alone, the last 150 µs before each deadline waited busy (servo_spin_us:=150)',
+            'spin': 'One site alone, the last 150 µs before each deadline waited busy (servo_spin_us:=150.0)',
             'isolated': 'One site alone, the servo loop in a process of its own (pd_teleop.servo_process)',
             'pair': 'Both sites and the recorder (as the demo), baselines in the same run',
             'latency': 'Cross-site latency (same clock, loopback)', 'topic': 'device:=topic',
@@ -783,7 +783,7 @@ NOTES = """## How far each target is, and why
   woken from a sleep starts up to 0.1-0.2 ms late on these virtual cores (p99 of the wake-up
   of a bare SCHED_FIFO loop: 95-233 µs), and the tick after a sleep runs two to three times
   slower than back to back. Sleeping to 150 µs before the deadline and waiting the rest busy
-  starts each tick on time for 15 % of a core. Alternated A/B runs of 30 s (every servo loop
+  starts each tick on time for up to 15 % of a core. Alternated A/B runs of 30 s (every servo loop
   of the run with it, then without): one site alone, missed deadlines 19.4 and 16.9 per
   minute without against 3.8 and 0.0 with, period max 11.0 and 2.2 ms against 2.0 and 1.9 ms;
   both sites and the recorder, missed deadlines 1,288 and 813 against 289 and 580 per
@@ -795,7 +795,7 @@ NOTES = """## How far each target is, and why
   and, with a variant that leaves the interpreter lock to others while it waits
   (`time.sleep(0)` in the wait), in one of three runs; in none of three without. That is
   why it is off by default. The "150 µs waited busy" rows
-  are the controller with `servo_spin_us:=150` in the same run.
+  are the controller with `servo_spin_us:=150.0` in the same run.
 - **Kept: Fast DDS's reception threads above the servo thread** (`dds_priority`, SCHED_FIFO
   60 against the servo's 50). At normal scheduling they wait while the real-time servo
   threads fill both cores, and a message is delivered when a servo thread next sleeps.
@@ -866,7 +866,7 @@ recorder and the baselines overload these 2 cores. On the hardware each site has
 computer and no physics to integrate. A peer pose reaches the other site's servo about half
 a period after it was sensed (the phase lock), plus what the transport adds; Fast DDS's
 reception threads run above the servo threads (`dds_priority`), so that it adds little.
-With `servo_spin_us:=150` (the last 150 µs before each deadline waited busy; off by default)
+With `servo_spin_us:=150.0` (the last 150 µs before each deadline waited busy; off by default)
 one site alone missed {spin_missed} deadlines a minute in this run, against {missed}."""
 
 
@@ -899,7 +899,7 @@ def main(argv=None):
     ap.add_argument('--pair', type=float, default=60.0, help='seconds of the two-site run')
     ap.add_argument('--topic', type=float, default=20.0, help='seconds of the device:=topic run')
     ap.add_argument('--spin', type=float, default=30.0,
-                    help='seconds of the one-site run with servo_spin_us:=150 (a busy wait)')
+                    help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait)')
     ap.add_argument('--isolated', type=float, default=30.0,
                     help='seconds of the servo-process run (beside the one-site run)')
     ap.add_argument('--page-from', type=Path, default=None,

@@ -267,7 +267,8 @@ class ServoLoop:
     spin [s]: the thread sleeps until ``spin`` before each deadline, then waits for it busy
     (0: it sleeps to the deadline). A thread woken from a sleep starts late by up to 0.1-0.2 ms
     on these virtual cores, and the tick after a sleep runs slower; a busy wait starts the
-    tick on time, for ``spin / period`` of a core (docs/performance.md, "Kept").
+    tick on time, for up to ``spin / period`` of a core (docs/performance.md, "Optional: a
+    busy wait before each deadline").
     """
 
     def __init__(self, period, tick, name='servo', on_error=None, switch_interval=SWITCH_INTERVAL,

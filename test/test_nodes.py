@@ -237,6 +237,8 @@ def test_bad_start_up_parameters_are_refused_with_a_reason(domain, tmp_path):
                           (('Lambda:=[1.0, 2.0]',), '7 values'), (('urdf:=nope.urdf',), 'nope.urdf'),
                           (('k:=20',), 'k'), (('rate_hz:=300.0',), 'not a multiple of physics_dt'),
                           (('model:=nope.xml',), 'nope.xml'),
+                          (('rate_hz:=2000.0', 'servo_spin_us:=600.0'),
+                           'servo_spin_us 600 µs must be below the servo period'),
                           (('Lambda:=[true, true, true, true, true, true, true]',), 'Lambda')):
         p = controller(domain, tmp_path, 'local', *params, name='bad')
         p.proc.wait(60)

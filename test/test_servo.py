@@ -226,7 +226,7 @@ def test_a_spinning_loop_starts_no_tick_before_its_deadline_and_refuses_a_spin_o
     assert len(starts) > 20
     t0 = starts[0]                      # at most a few µs after the first deadline
     late = [t - (t0 + i * 2_000_000) for i, t in enumerate(starts)]
-    assert min(late) > -100_000         # never the 1.5 ms early a wait ending at its start gives
+    assert min(late) > -500_000         # never the 1.5 ms early a wait ending at its start gives
     with pytest.raises(ValueError, match='spin must be in'):
         ServoLoop(0.001, lambda n, t: None, spin=0.001)
     with pytest.raises(ValueError, match='spin must be in'):

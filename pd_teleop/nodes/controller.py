@@ -77,7 +77,7 @@ from pd_teleop.ros.conversions import (PoseCdr, float64_array_cdr, joint_state_c
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rows import (dds_priority_row, phantom_rows, priority_row, rate_row, role_rows,
-                                spin_row, topic_device_rows)
+                                spin_row, spin_seconds, topic_device_rows)
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.startup import StartupError, raise_dds_threads, refuse_unknown, spin
 from pd_teleop.servo import LatencyStats, PhaseLock, drain
@@ -195,6 +195,10 @@ class Controller(Node):
         s = self.table.declare(structural_rows(role))
         s['role'] = role
         try:
+            spin = spin_seconds(s)
+        except ValueError as exc:
+            raise StartupError(str(exc)) from exc
+        try:
             urdf = s['urdf'] if s['urdf'].startswith('/') else data_path('urdf', s['urdf'])
             kin = ArmKinematics(urdf)
         except (FileNotFoundError, ValueError) as exc:
@@ -260,7 +264,7 @@ class Controller(Node):
             self.servo = self.device.servo_loop(self.dt, self._tick, name=f'{role}-servo',
                                                 on_error=self._on_servo_error,
                                                 priority=s['servo_priority'],
-                                                spin=s['servo_spin_us'] * 1e-6)
+                                                spin=spin)
             self.servo.start()
         except (ValueError, RuntimeError) as exc:      # e.g. an HDError starting the scheduler
             self.device.stop()

@@ -31,8 +31,8 @@ from pd_teleop.ros.parameters import ParameterTable
 from pd_teleop.phantom_model import JOINT_NAMES
 from pd_teleop.servo import LoopLag, ServoLoop, drain
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.ros.rows import (dds_priority_row, driver_topic_rows, priority_row, rate_row, spin_row,
-                                role_rows, sim_rows)
+from pd_teleop.ros.rows import (dds_priority_row, driver_topic_rows, priority_row, rate_row,
+                                role_rows, sim_rows, spin_row, spin_seconds)
 from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
 from pd_teleop.ros.conversions import joint_state_cdr, stamp_ns
 from pd_teleop.ros.servo_io import servo_subscription, take_latest
@@ -61,6 +61,10 @@ class SimDevice(Node):
         v = self.table.declare(driver_rows())
         sv = self.table.declare(sim_rows(role))
         self.dt = 1.0 / v['rate_hz']
+        try:
+            self.spin = spin_seconds(v)
+        except ValueError as exc:
+            raise StartupError(str(exc)) from exc
         self._pending = queue.SimpleQueue()
         try:
             self.surroundings = SimulatedSurroundings(self, sv, self.dt, self._pending)
@@ -81,12 +85,8 @@ class SimDevice(Node):
         watch_failure(self)
         refuse_unknown(self)
         self.device.start()
-        try:
-            self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-sim', on_error=self._on_error,
-                                  priority=v['servo_priority'], spin=v['servo_spin_us'] * 1e-6)
-        except ValueError as exc:                 # a spin not below the period
-            self.device.stop()
-            raise StartupError(f'sim_device: {exc}') from exc
+        self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-sim', on_error=self._on_error,
+                              priority=v['servo_priority'], spin=self.spin)
         self.loop.start()
         raise_dds_threads(self, v['dds_priority'])
         driver_diagnostics(self, self.lag, lambda: self.rejected, self.loop, role)

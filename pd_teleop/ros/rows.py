@@ -40,6 +40,16 @@ def spin_row():
                  'scheduler (device phantom)', 'µs', read_only=True, lo=0.0, hi=900.0)
 
 
+def spin_seconds(values):
+    """``servo_spin_us`` of the declared ``values`` in seconds; ValueError naming both
+    parameters unless it is below the servo period 1/``rate_hz``."""
+    spin_us, period_us = values['servo_spin_us'], 1e6 / values['rate_hz']
+    if not spin_us < period_us:
+        raise ValueError(f'servo_spin_us {spin_us:g} µs must be below the servo period, '
+                         f"1/rate_hz = {period_us:g} µs (rate_hz {values['rate_hz']:g})")
+    return spin_us * 1e-6
+
+
 def dds_priority_row():
     return Param('dds_priority', 60, "SCHED_FIFO priority of Fast DDS's reception threads (as "
                  'servo_priority); above servo_priority (50), a message is delivered when it '
