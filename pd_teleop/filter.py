@@ -11,7 +11,8 @@ is sampled every ``dt`` seconds and held (zero-order hold), so the exact discret
 which is stable for every ``Lambda dt > 0`` (each pole exp(-lambda dt) lies in (0, 1)).
 With b = (1 - exp(-Lambda dt)) Lambda^-1 (so b Lambda = 1 - exp(-Lambda dt)) the same update
 reads y[k+1] = y[k] + b y_dot[k]: the output of the sample advances the state, which is how
-``update`` computes it (one output array per sample, the state updated in place).
+``update`` computes it, on z = Lambda y (one output array per sample, the state updated in
+place; ``y`` is z / Lambda).
 """
 import math
 
@@ -52,12 +53,16 @@ class VelocityFilter:
         self.dt = float(dt)
         self._lam = as_lambda(Lambda)
         self._coefficients()
-        self.y = None  #: filter state (7,), None until the first sample
+        self._z = None  # Lambda y (7,), the state as the update keeps it; None until a sample
 
     def _coefficients(self):
-        self._a = np.exp(-self._lam * self.dt)      # exp(-Lambda dt)
-        self._b = -np.expm1(-self._lam * self.dt) / self._lam  # (1 - exp(-Lambda dt)) / Lambda
+        self._c = -np.expm1(-self._lam * self.dt)      # b Lambda = 1 - exp(-Lambda dt)
         self._work = np.empty(N_FILTER)                # scratch of update (no allocation)
+
+    @property
+    def y(self):
+        """Filter state y (7,) (a new array), None until the first sample."""
+        return None if self._z is None else self._z / self._lam
 
     @property
     def Lambda(self):
@@ -68,17 +73,15 @@ class VelocityFilter:
         """Change Lambda live without a jump in the output.
 
         The state is rescaled, y <- (Lambda_old / Lambda_new) y, so the pending output
-        -Lambda y + u (for an unchanged input) is the same before and after the change.
+        -Lambda y + u (for an unchanged input) is the same before and after the change:
+        z = Lambda y, which the update keeps, is unchanged.
         """
-        lam = as_lambda(Lambda)
-        if self.y is not None:
-            self.y = self.y * (self._lam / lam)
-        self._lam = lam
+        self._lam = as_lambda(Lambda)
         self._coefficients()
 
     def reset(self):
         """Forget the state; the next update re-initialises it with zero output."""
-        self.y = None
+        self._z = None
 
     def update(self, u):
         """Output y_dot[k] = -Lambda y[k] + u[k] (7,), then advance the state to y[k+1].
@@ -95,12 +98,11 @@ class VelocityFilter:
         """``update`` for an input the caller has already checked: u (7,) float, finite.
 
         The servo path (``SiteController.sense``) builds u from a pose it computed itself.
+        On z = Lambda y: y_dot[k] = u[k] - z[k], z[k+1] = z[k] + (b Lambda) y_dot[k].
         """
-        if self.y is None:
-            self.y = u / self._lam
-        work = self._work
-        np.multiply(self._lam, self.y, out=work)
-        y_dot = u - work                               # -Lambda y[k] + u[k]
-        np.multiply(self._b, y_dot, out=work)
-        self.y += work                                 # y[k+1] = y[k] + b y_dot[k]
+        if self._z is None:
+            self._z = np.array(u, dtype=float)         # y = Lambda^-1 u: zero output
+        y_dot = u - self._z                            # -Lambda y[k] + u[k]
+        np.multiply(self._c, y_dot, out=self._work)
+        self._z += self._work                          # Lambda y[k+1] = Lambda (y[k] + b y_dot[k])
         return y_dot
