@@ -459,7 +459,10 @@ def window(watcher, role, t0, t1):
             'overruns_per_min': (b['overruns'] - a['overruns']) / minutes,
             'peer_latency_ms_p50': b['peer_latency_p50_ms'],
             'peer_latency_ms_p99': b['peer_latency_p99_ms'],
-            'peer_latency_ms_max': b['peer_latency_max_ms'],
+            # the max over the window, as the period's (the whole run's includes start-up)
+            'peer_latency_ms_max': max((r['peer_latency_max_last_s_ms'] for r in rows[1:]
+                                        if 'peer_latency_max_last_s_ms' in r), default=float('nan')),
+            'peer_latency_ms_max_run': b['peer_latency_max_ms'],
             'servo_cpu_share': float(np.nanmean([r.get('servo_cpu_share', np.nan) for r in rows[1:]]))}
 
 
@@ -565,6 +568,7 @@ def bench_pair(domain, seconds, log_dir):
            'cross_site_latency_ms_p50': worst('peer_latency_ms_p50'),
            'cross_site_latency_ms_p99': worst('peer_latency_ms_p99'),
            'cross_site_latency_ms_max': worst('peer_latency_ms_max'),
+           'cross_site_latency_ms_max_run': worst('peer_latency_ms_max_run'),
            'pose_reception_latency_ms_p50': pct(proxy, 50),
            'pose_reception_latency_ms_p99': pct(proxy, 99),
            'pose_reception_latency_ms_max': float(proxy.max()) if proxy.size else float('nan')}
@@ -643,6 +647,8 @@ ROWS = (  # (section, label, key, unit)
     ('latency', 'peer pose stamp -> used by the servo, p50', 'cross_site_latency_ms_p50', 'ms'),
     ('latency', 'peer pose stamp -> used by the servo, p99', 'cross_site_latency_ms_p99', 'ms'),
     ('latency', 'peer pose stamp -> used by the servo, max', 'cross_site_latency_ms_max', 'ms'),
+    ('latency', 'the same, max since the controllers started (start-up included)',
+     'cross_site_latency_ms_max_run', 'ms'),
     ('latency', 'pose stamp -> received by a third process, p99', 'pose_reception_latency_ms_p99', 'ms'),
     ('topic', 'device:=topic: controller period p99', 'topic_device_period_ms_p99', 'ms'),
     ('topic', 'device:=topic: missed deadlines', 'topic_device_missed_per_min', '/min'),
@@ -808,7 +814,11 @@ NOTES = """## How far each target is, and why
   or more in 90 % of the driver's samples before, and in about a third after. What a
   flooding node can then do is in [safety.md](safety.md#a-flooding-node).
 - **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
-  at sensing) to the servo sample that takes the pose, for poses taken while coupled. Two
+  at sensing) to the servo sample that takes the pose, for poses taken while coupled. The
+  p50 and p99 are over the whole run; the max is over the measurement window, as the
+  periods' (the controller's `peer_latency_max_last_s_ms`), and the next row is the whole
+  run's, start-up included: three runs had a max of 334-338 ms there while the periods'
+  window max stayed at 6-11 ms. Two
   free-running loops drift in phase, so a pose would wait anything up to one period for
   the receiver's next sample (transport plus 0-1 ms). The remote site therefore locks its
   phase half a period after the local's stamps (`pd_teleop.servo.PhaseLock`, at most 20 µs

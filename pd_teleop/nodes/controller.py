@@ -208,6 +208,7 @@ class Controller(Node):
         self.role, self.dt, self.frame_id = role, 1.0 / s['rate_hz'], s['frame_id']
         self._decimation = self._decimation_for(v['diagnostics_rate_hz'])
         self.peer_latency = LatencyStats()    # peer pose stamp -> taken for this sample [ns]
+        self._peer_age_max = None             # the largest of those since the last diagnostics
         self._peer_age, self.phase_lock = None, None
         try:
             peer_urdf = s['peer_urdf'] if s['peer_urdf'].startswith('/') else data_path(
@@ -321,6 +322,8 @@ class Controller(Node):
             self._peer_age = now_ns - stamp          # same clock as get_clock() (no sim time)
             if self.core.coupled:                    # used by the law: its age
                 self.peer_latency.add(self._peer_age)
+                if self._peer_age_max is None or self._peer_age > self._peer_age_max:
+                    self._peer_age_max = self._peer_age
         else:
             detail = self.core.last_refusal[1]
             if cause == 'publisher':
@@ -530,11 +533,14 @@ class Controller(Node):
         }
         # --- loop steadiness and peer latency (benchmarks/bench.py reads these) ---
         lat = self.peer_latency.summary()
+        age_max, self._peer_age_max = self._peer_age_max, None       # over the last second
         values.update({'periods_over_1_5ms': str(st['over_1_5ms']),
                        'periods_over_2ms': str(st['over_2ms']),
                        'peer_latency_p50_ms': f"{lat['p50_s'] * 1e3:.3f}",
                        'peer_latency_p99_ms': f"{lat['p99_s'] * 1e3:.3f}",
                        'peer_latency_max_ms': f"{lat['max_s'] * 1e3:.3f}",
+                       'peer_latency_max_last_s_ms': (f'{age_max * 1e-6:.3f}' if age_max is not None
+                                                      else 'none'),
                        'phase_lock': 'peer' if self.phase_lock else 'off',
                        'phase_lock_error_ms': ('off' if not self.phase_lock else
                                                'none yet' if not self.phase_lock.updates else
