@@ -403,14 +403,12 @@ class SiteCore:
             self.device.write_torques(self.ctrl.gravity_only(self.q))
             return None
         self.device.write_torques(res.tau)
+        tau = res.tau.tolist()                     # the largest joint's change, on floats
         if self._tau_prev is not None and couple:
-            tau = res.tau.tolist()                 # the largest joint's change, on floats
             step = max(abs(a - b) for a, b in zip(tau, self._tau_prev))
             if step > self.torque_step_max:
                 self.torque_step_max = step
-            self._tau_prev = tau
-        else:
-            self._tau_prev = res.tau.tolist()
+        self._tau_prev = tau
         self.last = res
         if self._reference is None:
             ref = self.device.reference_position()

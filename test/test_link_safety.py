@@ -1,6 +1,7 @@
 """The link's faults with real nodes over DDS: an intruder on the peer topic, implausible peer
 poses, a stalled site, a flapping device, and the shutdown. Each test prints the figure that
 docs/safety.md quotes (measured on a loaded 2-core machine: timings vary with the load)."""
+import contextlib
 import copy
 import os
 import signal
@@ -80,8 +81,11 @@ def engage_only_once_the_intruder_left(client, intruder, timer, pub, topic, proc
     client.wait_for(lambda: coupled(client, 'local'), 10, 'coupling again after ~/engage', procs)
 
 
-def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recouples(
-        domain, client, tmp_path):
+@contextlib.contextmanager
+def coupled_pair_and_intruder(domain, client, tmp_path):
+    """Both controllers coupled, and a third node (``intruder``) in the client's executor:
+    (local, remote, procs, intruder); on exit the intruder is destroyed and both controllers
+    must stop cleanly."""
     local = controller(domain, tmp_path, 'local')
     remote = controller(domain, tmp_path, 'remote')
     procs = (local, remote)
@@ -90,6 +94,19 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
     try:
         for site in ('local', 'remote'):
             client.subscribe(Float64MultiArray, f'/{site}/controller/energy')
+        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote'), 60,
+                        'both sites coupled', procs)
+        yield local, remote, procs, intruder
+    finally:
+        intruder.destroy_node()
+        assert local.stop() == 0, local.output()
+        assert remote.stop() == 0, remote.output()
+
+
+def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recouples(
+        domain, client, tmp_path):
+    with coupled_pair_and_intruder(domain, client, tmp_path) as (local, remote, procs, intruder):
+        for site in ('local', 'remote'):
             client.subscribe(PoseStamped, f'/{site}/pose', QOS_LATEST)
         client.subscribe(PoseStamped, '/local/controller/pose_error')
         client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote')
@@ -130,10 +147,6 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
         assert '/intruder' in local.output() and 'decoupling' in local.output()
         engage_only_once_the_intruder_left(client, intruder, timer, pub, '/remote/pose', procs)
         client.wait_for(lambda: 'coupled again' in local.output(), 5, 'the INFO line', procs)
-    finally:
-        intruder.destroy_node()
-        assert local.stop() == 0, local.output()
-        assert remote.stop() == 0, remote.output()
 
 
 def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_recouples(
@@ -142,16 +155,7 @@ def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_r
     the tank's energy: their sender is pinned as the poses' is."""
     from std_msgs.msg import MultiArrayDimension
     from pd_teleop.passivity import LinkPacket
-    local = controller(domain, tmp_path, 'local')
-    remote = controller(domain, tmp_path, 'remote')
-    procs = (local, remote)
-    intruder = Node('intruder', context=client.context)
-    client.executor.add_node(intruder)
-    try:
-        for site in ('local', 'remote'):
-            client.subscribe(Float64MultiArray, f'/{site}/controller/energy')
-        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote'), 60,
-                        'both sites coupled', procs)
+    with coupled_pair_and_intruder(domain, client, tmp_path) as (local, remote, procs, intruder):
         # a third node sends well-formed link packets with the remote's label: a fake echo
         # (a round trip of 0) and 1 J of tank energy a packet
         pub = intruder.create_publisher(Float64MultiArray, '/remote/link', QOS_LATEST)
@@ -176,10 +180,6 @@ def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_r
         assert '/intruder' in diag['link_publishers']
         assert diag['pinned_link_publisher'].startswith('/remote/controller')
         engage_only_once_the_intruder_left(client, intruder, timer, pub, '/remote/link', procs)
-    finally:
-        intruder.destroy_node()
-        assert local.stop() == 0, local.output()
-        assert remote.stop() == 0, remote.output()
 
 
 def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poison_it(
