@@ -202,13 +202,13 @@ def bench_tick(n, domain):
     node = Controller(namespace='/local', context=ctx,
                       parameter_overrides=[Parameter('servo_priority', value=0)])
     try:
-        node.servo.stop()
+        node.site.servo.stop()
         peer = rclpy.create_node('peer_replay', namespace='/remote', context=ctx)
         pub = peer.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
         cdr = PoseCdr('world')
         p_peer, xi_peer = ArmKinematics(data_path('urdf', URDF['remote'])).pose(Q0['remote'])
         clock = time.perf_counter_ns
-        dev, physics = node.device, [0]
+        dev, physics = node.site.device, [0]
         real_step = dev.sim.step
 
         def timed_step(dt):
@@ -230,12 +230,12 @@ def bench_tick(n, domain):
                     if wait > 0:
                         time.sleep(wait * 1e-9)
                 t0 = clock()
-                node._tick(i, time.monotonic_ns())
+                node.site._tick(i, time.monotonic_ns())
                 tick[i], phys[i] = clock() - t0, physics[0]
             skip = min(200, count // 10)
             return tick[skip:] * 1e-3, phys[skip:] * 1e-3
         run(min(n, 1000), False)                              # couple (engage ramp) and warm up
-        coupled = bool(node.core.coupled)
+        coupled = bool(node.site.core.coupled)
         hot, hot_phys = run(n, False)
         paced, paced_phys = run(n, True)
         return {'tick_us_median': pct(paced - paced_phys, 50),
@@ -492,29 +492,6 @@ def bench_alone(domain, seconds, log_dir, device_topic=False, params=()):
         watcher.close()
 
 
-def bench_isolated(domain, seconds, log_dir):
-    """The same site and peer as ``bench_alone``, the servo loop in a process of its own
-    (``pd_teleop.servo_process``: no executor in its interpreter)."""
-    procs = Processes(domain, log_dir)
-    stats = Path(log_dir) / 'isolated.json'
-    try:
-        procs.start('peer', [str(ROOT / 'benchmarks' / 'peer_replay.py'), '--role', 'remote'], cpu=1)
-        proc = procs.start('isolated', ['-m', 'pd_teleop.servo_process', '--role', 'local',
-                                        '--warmup', '3', '--wait-coupled', '--seconds', str(seconds),
-                                        '--stats', str(stats)], cpu=0)
-        proc.wait(seconds + 60)
-    finally:
-        procs.stop_all()
-    st = json.loads(stats.read_text())
-    minutes = st['periods'] * PERIOD_MS / 60e3
-    return {'isolated_rate_hz': st['rate_hz'], 'isolated_period_ms_p50': st['p50_s'] * 1e3,
-            'isolated_period_ms_p99': st['p99_s'] * 1e3, 'isolated_period_ms_max': st['max_s'] * 1e3,
-            'isolated_over_1_5ms_per_min': st['over_1_5ms'] / minutes,
-            'isolated_over_2ms_per_min': st['over_2ms'] / minutes,
-            'isolated_missed_per_min': st['missed'] / minutes,
-            'isolated_coupled': bool(st['coupled'])}
-
-
 def recorder_counts(path):
     from mcap.reader import make_reader
     with open(path, 'rb') as f:
@@ -532,7 +509,7 @@ def recorder_counts(path):
             'recorder_messages': int(stats.message_count), 'recorder_dropped': int(lost)}
 
 
-def bench_pair(domain, seconds, log_dir):
+def bench_pair(domain, seconds, log_dir, params=()):
     procs = Processes(domain, log_dir)
     watcher = Watcher(domain, baselines=True)
     session = Path(log_dir) / 'session.mcap'
@@ -540,7 +517,7 @@ def bench_pair(domain, seconds, log_dir):
         recorder = procs.start('recorder', ['-m', 'pd_teleop.nodes.recorder', '-o', str(session)])
         procs.start('echo', [str(ROOT / 'benchmarks' / 'echo.py')])
         for role in ('local', 'remote'):
-            procs.controller(role)
+            procs.controller(role, *params)
         watcher.spin_until(lambda: coupled(watcher, ('local', 'remote')), 90.0, 'both sites', procs)
         watcher.start_baselines()
         sites = measure_sites(watcher, procs, ('local', 'remote'), seconds)
@@ -627,13 +604,12 @@ ROWS = (  # (section, label, key, unit)
     ('spin', 'periods > 2 ms', 'alone_spin_over_2ms_per_min', '/min'),
     ('spin', 'missed deadlines', 'alone_spin_missed_per_min', '/min'),
     ('spin', "servo thread's CPU time per wall time", 'alone_spin_servo_cpu_share', '%'),
-    ('isolated', 'rate', 'isolated_rate_hz', 'Hz'),
-    ('isolated', 'period p50', 'isolated_period_ms_p50', 'ms'),
-    ('isolated', 'period p99', 'isolated_period_ms_p99', 'ms'),
-    ('isolated', 'period max', 'isolated_period_ms_max', 'ms'),
-    ('isolated', 'periods > 1.5 ms', 'isolated_over_1_5ms_per_min', '/min'),
-    ('isolated', 'periods > 2 ms', 'isolated_over_2ms_per_min', '/min'),
-    ('isolated', 'missed deadlines', 'isolated_missed_per_min', '/min'),
+    ('process', 'period p99', 'alone_process_period_ms_p99', 'ms'),
+    ('process', 'period max', 'alone_process_period_ms_max', 'ms'),
+    ('process', 'periods > 2 ms', 'alone_process_over_2ms_per_min', '/min'),
+    ('process', 'missed deadlines', 'alone_process_missed_per_min', '/min'),
+    ('process', "servo thread's CPU time per wall time", 'alone_process_servo_cpu_share', '%'),
+    ('process', 'peer pose stamp -> used by the servo, p99', 'alone_process_peer_latency_ms_p99', 'ms'),
     ('pair', 'servo period p50 (worse site)', 'pair_period_ms_p50', 'ms'),
     ('pair', 'servo period p99 (worse site)', 'pair_period_ms_p99', 'ms'),
     ('pair', 'servo period max (worse site, window)', 'pair_period_ms_max', 'ms'),
@@ -644,6 +620,17 @@ ROWS = (  # (section, label, key, unit)
     ('pair', 'plain rclpy 1 kHz timer: rate', 'baseline_timer_rate_hz', 'Hz'),
     ('pair', 'plain rclpy PoseStamped round trip p50', 'baseline_roundtrip_ms_p50', 'ms'),
     ('pair', 'plain rclpy PoseStamped round trip p99', 'baseline_roundtrip_ms_p99', 'ms'),
+    ('pair_process', 'servo period p99 (worse site)', 'pair_process_period_ms_p99', 'ms'),
+    ('pair_process', 'servo period max (worse site, window)', 'pair_process_period_ms_max', 'ms'),
+    ('pair_process', 'periods > 2 ms (worse site)', 'pair_process_over_2ms_per_min', '/min'),
+    ('pair_process', 'missed deadlines (worse site)', 'pair_process_missed_per_min', '/min'),
+    ('pair_process', "servo thread's CPU time per wall time (busier site)",
+     'pair_process_servo_cpu_share', '%'),
+    ('pair_process', 'cross-site latency p99', 'pair_process_cross_site_latency_ms_p99', 'ms'),
+    ('pair_process', 'cross-site latency max (window)', 'pair_process_cross_site_latency_ms_max', 'ms'),
+    ('pair_process', 'plain rclpy 1 kHz timer: period p99', 'pair_process_baseline_timer_period_ms_p99',
+     'ms'),
+    ('pair_process', 'recorder: messages lost', 'pair_process_recorder_dropped', ''),
     ('latency', 'peer pose stamp -> used by the servo, p50', 'cross_site_latency_ms_p50', 'ms'),
     ('latency', 'peer pose stamp -> used by the servo, p99', 'cross_site_latency_ms_p99', 'ms'),
     ('latency', 'peer pose stamp -> used by the servo, max', 'cross_site_latency_ms_max', 'ms'),
@@ -664,8 +651,10 @@ SECTIONS = {'step': 'Step cost (in-process)',
             'tick': "The controller's servo tick (in-process, the node's own Controller._tick)",
             'alone': 'One site alone (peer replayed on the other core)',
             'spin': 'One site alone, the last 150 µs before each deadline waited busy (servo_spin_us:=150.0)',
-            'isolated': 'One site alone, the servo loop in a process of its own (pd_teleop.servo_process)',
+            'process': 'One site alone, its servo side in a process of its own (servo_process:=true)',
             'pair': 'Both sites and the recorder (as the demo), baselines in the same run',
+            'pair_process': 'Both sites and the recorder, each servo side in a process of its own '
+                            '(servo_process:=true), in the same run',
             'latency': 'Cross-site latency (same clock, loopback)', 'topic': 'device:=topic',
             'hd': 'HD servo callback', 'lockstep': 'Lock-step experiment', 'recorder': 'Recorder'}
 
@@ -675,7 +664,7 @@ def fmt(key, value):
         return 'n/a'
     if key.endswith('share'):
         return f'{value * 100:.1f}'
-    if isinstance(value, int) or key == 'recorder_dropped':
+    if isinstance(value, int) or key.endswith('recorder_dropped'):
         return f'{int(value)}'
     return f'{value:.3f}' if abs(value) < 10 else f'{value:.1f}'
 
@@ -907,11 +896,13 @@ def main(argv=None):
     ap.add_argument('--history', type=Path, default=ROOT / 'benchmarks' / 'history.jsonl')
     ap.add_argument('--alone', type=float, default=60.0, help='seconds of the one-site run')
     ap.add_argument('--pair', type=float, default=60.0, help='seconds of the two-site run')
-    ap.add_argument('--topic', type=float, default=20.0, help='seconds of the device:=topic run')
-    ap.add_argument('--spin', type=float, default=30.0,
+    ap.add_argument('--topic', type=float, default=15.0, help='seconds of the device:=topic run')
+    ap.add_argument('--spin', type=float, default=20.0,
                     help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait)')
-    ap.add_argument('--isolated', type=float, default=30.0,
-                    help='seconds of the servo-process run (beside the one-site run)')
+    ap.add_argument('--process', type=float, default=30.0,
+                    help='seconds of the one-site run with servo_process:=true')
+    ap.add_argument('--pair-process', type=float, default=40.0,
+                    help='seconds of the two-site run with servo_process:=true')
     ap.add_argument('--page-from', type=Path, default=None,
                     help='only write the page (--doc) from an existing bench.json')
     args = ap.parse_args(argv)
@@ -925,8 +916,9 @@ def main(argv=None):
     smoke = args.smoke
     seconds = {'alone': 2.0 if smoke else args.alone, 'pair': 2.0 if smoke else args.pair,
                'topic': 2.0 if smoke else args.topic, 'hd': 1.0 if smoke else 10.0,
-               'lockstep': 0.5 if smoke else 5.0, 'isolated': 2.0 if smoke else args.isolated,
-               'spin': 2.0 if smoke else args.spin}
+               'lockstep': 0.5 if smoke else 5.0, 'spin': 2.0 if smoke else args.spin,
+               'process': 2.0 if smoke else args.process,
+               'pair_process': 2.0 if smoke else args.pair_process}
     res = {'machine': machine(), 'smoke': smoke, 'seconds': seconds}
     domain = 150 + os.getpid() % 80
     t_start = time.monotonic()
@@ -951,10 +943,25 @@ def main(argv=None):
             return {f'alone_spin_{k}': r[k] for k in ('period_ms_p99', 'period_ms_max',
                                                      'over_2ms_per_min', 'missed_per_min',
                                                      'servo_cpu_share')}
+        def process():
+            r = bench_alone(domain, seconds['process'], tmp, params=['servo_process:=true'])
+            return {f'alone_process_{k}': r[k] for k in ('period_ms_p99', 'period_ms_max',
+                                                        'over_2ms_per_min', 'missed_per_min',
+                                                        'servo_cpu_share', 'peer_latency_ms_p99')}
+
+        def pair_process():
+            r = bench_pair(domain, seconds['pair_process'], tmp, params=['servo_process:=true'])
+            keys = ('pair_period_ms_p99', 'pair_period_ms_max', 'pair_over_2ms_per_min',
+                    'pair_missed_per_min', 'pair_servo_cpu_share', 'cross_site_latency_ms_p99',
+                    'cross_site_latency_ms_max', 'baseline_timer_period_ms_p99', 'recorder_dropped')
+            out = {'pair_process_' + k.removeprefix('pair_'): r[k] for k in keys}
+            out['pair_process_sites'] = r['pair_sites']
+            return out
         run_part(res, 'alone', alone)
         run_part(res, 'spin', spin)
-        run_part(res, 'isolated', bench_isolated, domain, seconds['isolated'], tmp)
+        run_part(res, 'process', process)
         run_part(res, 'pair', bench_pair, domain, seconds['pair'], tmp)
+        run_part(res, 'pair_process', pair_process)
         run_part(res, 'topic', topic)
     res['wall_seconds'] = round(time.monotonic() - t_start, 1)
     print(table(res))

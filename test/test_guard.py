@@ -183,21 +183,21 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
         Parameter('servo_priority', value=0), Parameter('k', value=k), Parameter('d', value=d),
         Parameter('Lambda', value=[SHIPPED_LAMBDA] * 7)])
     try:
-        node.servo.stop()
+        node.site.servo.stop()
         node._on_peer_model(String(data=model('remote').to_json()))
         # the peer echoes our sends after a transport of 1 ms (the rest of the time it says it
         # held them): the node's own link path measures the round trip
         for _ in range(20):
-            sent = node.core.link_packet(time.monotonic())
+            sent = node.site.core.link_packet(time.monotonic())
             msg = Float64MultiArray()
             msg.layout.dim = [MultiArrayDimension(label='remote:' + ','.join(LinkPacket.FIELDS))]
             while time.monotonic() - sent.t_send < 0.0015:
                 time.sleep(0.0002)
             hold = time.monotonic() - sent.t_send - 0.001
             msg.data = LinkPacket(42.0, 1.0, sent.t_send, hold, 0.0).as_list()
-            node._on_link(msg)
-        assert 0.001 <= node.core.delay.median() < 0.004
-        node._guard_submit(node.guard.set_delay, node.core.delay.round_trip())
+            node.site._on_link(msg)
+        assert 0.001 <= node.site.core.delay.median() < 0.004
+        node._guard_submit(node.guard.set_delay, node.site.core.delay.round_trip())
         deadline = time.monotonic() + 60
         while node.guard.margin.stable is None and time.monotonic() < deadline:
             time.sleep(0.05)

@@ -330,13 +330,18 @@ def test_diagnostics_survive_a_flapping_device_and_the_logs_are_throttled(domain
 
 
 
-@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
-def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tmp_path, sig):
+@pytest.mark.parametrize('sig, process', [(signal.SIGINT, False), (signal.SIGTERM, False),
+                                          (signal.SIGINT, True)])
+def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tmp_path, sig,
+                                                              process):
     """device:=topic: the test is the driver (joint states) and the peer (a pose 10 mm off);
     the figure is the arrival of the first zero effort command after the signal (a command's
-    stamp is that of the joint state it answers, so arrival times are compared)."""
+    stamp is that of the joint state it answers, so arrival times are compared). process:
+    the servo side in a process of its own (servo_process:=true), which the signal does not
+    reach: the controller tells it."""
     local = controller(domain, tmp_path, 'local', 'device:=topic', 'engage_ramp:=0.0',
-                       name=f'shutdown_{sig.name}')
+                       f'servo_process:={str(process).lower()}',
+                       name=f'shutdown_{sig.name}_{"process" if process else "thread"}')
     try:
         client.subscribe(JointState, '/local/effort_command', QOS_LATEST, keep=True, arrival=True)
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)

@@ -1,0 +1,220 @@
+"""The servo side in a process of its own (``servo_process:=true``), and the handle on it.
+
+The controller node runs its servo loop in a thread beside its executor by default: both
+share one interpreter lock, so every executor wake-up (parameter services, diagnostics,
+the graph check, discovery) can delay a servo sample. With ``servo_process:=true`` the node
+starts ``serve`` in a process of its own instead (``multiprocessing``, spawned: a fork of a
+process with DDS threads is not safe). That process builds the ``SiteServo`` (device,
+``SiteCore``, pose and link exchange, state topics) on a node of its own,
+``<controller>_servo`` in the same namespace, with no parameter services and no executor:
+its main thread only waits on the pipe from the controller. The controller keeps its
+parameters, services, the guard and ``/diagnostics``, and talks to it through
+``ServoChild``, which has ``SiteServo``'s calls:
+
+    command(name, *args)   sent, not answered (applied at the start of the next sample)
+    snapshot(), graph_view()   answered within ``ANSWER_TIMEOUT`` or ServoProcessError
+
+with the events the servo side logged since the last answer (at most ``LOG_BACKLOG``;
+the controller logs them as its own).
+
+Failure and shutdown. The child leaves zero torque on the device and exits when:
+the controller says ``close``; the pipe breaks (the controller died, even by SIGKILL);
+SIGTERM (``multiprocessing`` terminating it). SIGINT is ignored: a Ctrl-C reaches the
+whole process group, and the controller, which also gets it, stops the coupling first
+(``stop``) and then closes the child. A failed servo loop (zero torque at once) is reported
+in the next snapshot; a child that died or does not answer is a failed servo loop for the
+controller, which then exits.
+"""
+import collections
+import multiprocessing
+import signal
+import threading
+
+ANSWER_TIMEOUT = 2.0    #: a query unanswered this long is a failed servo process [s]
+START_TIMEOUT = 60.0    #: the child's start-up (imports, model, device) at most [s]
+CLOSE_TIMEOUT = 5.0     #: the child's zero torque and exit at most, then it is killed [s]
+LOG_BACKLOG = 200       #: events kept between two answers (older ones dropped, counted)
+
+
+class ServoProcessError(RuntimeError):
+    """The servo process died, did not answer in time, or failed to start."""
+
+
+def _terminate(signum, frame):
+    raise SystemExit(0)
+
+
+def serve(conn, cfg):
+    """The child's main: the servo side on a node of its own until told to close (module
+    docstring). cfg: ``SiteServo``'s, plus node_name, namespace, domain_id."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _terminate)
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    from pd_teleop.ros.site_servo import SiteServo
+    from pd_teleop.ros.startup import StartupError
+
+    events, dropped = collections.deque(maxlen=LOG_BACKLOG), [0]
+
+    def log(level, text):
+        if len(events) == events.maxlen:
+            dropped[0] += 1
+        events.append((level, text))
+
+    def answer(kind, result=None):
+        out = list(events)
+        for _ in out:
+            events.popleft()
+        if dropped[0]:
+            out.append(('warn', f'servo process: {dropped[0]} older events dropped'))
+            dropped[0] = 0
+        conn.send((kind, result, out))
+
+    rclpy.init(args=[], domain_id=cfg['domain_id'],
+               signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node(cfg['node_name'], namespace=cfg['namespace'],
+                             start_parameter_services=False)
+    side = None
+    try:
+        try:
+            side = SiteServo(node, cfg, log,
+                             on_error=lambda exc: log('fatal', f'servo loop failed: {exc}; '
+                                                      'zero torque, stopping'))
+            side.start()
+        except StartupError as exc:
+            conn.send(('error', str(exc), []))
+            return
+        except Exception as exc:  # noqa: BLE001 - any start-up failure, as one line
+            conn.send(('error', f'servo process: {type(exc).__name__}: {exc}', []))
+            return
+        answer('ready', side.info())
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):          # the controller is gone
+                break
+            if msg[0] == 'command':
+                try:
+                    side.command(msg[1], *msg[2], **msg[3])
+                except ValueError as exc:
+                    log('error', f'servo process: {exc}')
+            elif msg[0] == 'query':
+                answer('ok', getattr(side, msg[1])())
+            elif msg[0] == 'close':
+                break
+    finally:
+        if side is not None:
+            side.close()                         # zero torque, device stopped
+        node.destroy_node()
+        rclpy.try_shutdown()
+        try:
+            conn.send(('closed', None, []))
+        except (OSError, ValueError):
+            pass
+
+
+class ServoChild:
+    """The controller's handle on its servo side in a process of its own (module docstring).
+
+    cfg: as ``serve``'s; log(level, text): where the child's events go. StartupError (its
+    one line) if the child does not start.
+    """
+
+    def __init__(self, cfg, log):
+        from pd_teleop.ros.startup import StartupError
+        self.log = log
+        ctx = multiprocessing.get_context('spawn')
+        self._conn, child = ctx.Pipe()
+        self._lock = threading.Lock()          # the executor and the signal thread send
+        self.proc = ctx.Process(target=serve, args=(child, cfg), daemon=True,
+                                name=f"{cfg['role']}-servo-process")
+        self.proc.start()
+        child.close()
+        try:
+            kind, result = self._answer(START_TIMEOUT)
+        except ServoProcessError as exc:
+            self.close()
+            raise StartupError(f'servo process: {exc}') from exc
+        if kind != 'ready':
+            self.close()
+            raise StartupError(result)
+        self._info = result
+
+    @property
+    def pid(self):
+        return self.proc.pid
+
+    def alive(self):
+        return self.proc.is_alive()
+
+    def info(self):
+        return dict(self._info, pid=self.proc.pid)
+
+    def _answer(self, timeout):
+        if not self._conn.poll(timeout):
+            raise ServoProcessError(f'no answer from the servo process (pid {self.proc.pid}) '
+                                    f'in {timeout:g} s'
+                                    + ('' if self.proc.is_alive() else
+                                       f'; it exited with {self.proc.exitcode}'))
+        try:
+            kind, result, events = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            raise ServoProcessError(f'the servo process (pid {self.proc.pid}) closed its pipe '
+                                    f'(exit code {self.proc.exitcode})') from exc
+        for level, text in events:
+            self.log(level, text)
+        return kind, result
+
+    def _send(self, msg):
+        try:
+            self._conn.send(msg)
+        except (OSError, ValueError) as exc:
+            raise ServoProcessError(f'the servo process (pid {self.proc.pid}) is gone '
+                                    f'(exit code {self.proc.exitcode})') from exc
+
+    def command(self, name, *args, **kwargs):
+        with self._lock:
+            self._send(('command', name, args, kwargs))
+
+    def _query(self, name):
+        with self._lock:
+            self._send(('query', name))
+            kind, result = self._answer(ANSWER_TIMEOUT)
+        if kind != 'ok':
+            raise ServoProcessError(f'the servo process answered {kind!r} to {name}')
+        return result
+
+    def snapshot(self):
+        return self._query('snapshot')
+
+    def graph_view(self):
+        return self._query('graph_view')
+
+    def stop_coupling(self):
+        """Shutdown signalled (signal thread): zero torque from the next sample on."""
+        try:
+            self.command('stop')
+        except ServoProcessError:
+            pass
+
+    def close(self):
+        """Zero torque and the child's exit (at most ``CLOSE_TIMEOUT``), else it is killed."""
+        if self.proc.is_alive():
+            try:
+                with self._lock:
+                    self._send(('close',))
+                    while self._conn.poll(CLOSE_TIMEOUT):
+                        if self._conn.recv()[0] == 'closed':
+                            break
+            except (ServoProcessError, EOFError, OSError):
+                pass
+            self.proc.join(CLOSE_TIMEOUT)
+        if self.proc.is_alive():
+            self.log('error', f'servo process (pid {self.proc.pid}) did not exit in '
+                     f'{CLOSE_TIMEOUT:g} s; terminated')
+            self.proc.terminate()
+            self.proc.join(2.0)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join(2.0)
+        self._conn.close()

@@ -1,0 +1,140 @@
+"""``servo_process:=true``: the servo side in a process of its own, with real rclpy over DDS.
+
+The controller keeps its parameters, services and diagnostics; the child process has the
+device, the core, the pose and link exchange and the state topics
+(``pd_teleop.ros.servo_child``). What must hold as in the thread design: the sites couple
+and converge, a parameter change and ~/engage reach the servo side, the pinned peer is the
+other site's servo node, and whichever of the two processes dies, the site decouples and
+no servo side is left running.
+"""
+import math
+import os
+import signal
+import time
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import SetBool
+
+from pd_teleop.site import ENERGY_COLUMNS
+from ros_helpers import Client, controller, orientation_error, position_error
+
+COUPLED = ENERGY_COLUMNS.index('coupled')
+
+
+@pytest.fixture(scope='module')
+def domain():
+    return 103 + 2 * (os.getpid() % 20)      # odd ids in [103, 141], apart from the others
+
+
+@pytest.fixture
+def client(domain):
+    c = Client(domain)
+    c.diag = {}
+
+    def on_diag(msg):
+        for st in msg.status:
+            c.diag[st.name.split(': ', 1)[-1]] = {kv.key: kv.value for kv in st.values}
+    c.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    yield c
+    c.close()
+
+
+def coupled(client, site):
+    m = client.latest.get(f'/{site}/controller/energy')
+    return m is not None and m.data[COUPLED] == 1.0
+
+
+def alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f'/proc/{pid}/stat') as f:               # a zombie is not running
+        return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+
+
+def servo_pid(client, site, procs):
+    client.wait_for(lambda: f'/{site}/controller' in client.diag, 20, f'{site} diagnostics', procs)
+    text = client.diag[f'/{site}/controller']['servo_process']
+    assert text.startswith('pid '), text
+    return int(text.split()[1])
+
+
+def engage(client, site, on=True):
+    srv = client.node.create_client(SetBool, f'/{site}/controller/engage')
+    assert srv.wait_for_service(timeout_sec=10)
+    result = client.call(lambda: srv.call_async(SetBool.Request(data=on)))
+    assert result.success, result.message
+
+
+def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_process_dies(
+        domain, client, tmp_path):
+    local = controller(domain, tmp_path, 'local', 'servo_process:=true', 'enabled:=false')
+    remote = controller(domain, tmp_path, 'remote', 'servo_process:=true', 'enabled:=false')
+    procs = (local, remote)
+    try:
+        client.subscribe(PoseStamped, '/local/controller/pose_error')
+        for site in ('local', 'remote'):
+            client.subscribe(Float64MultiArray, f'/{site}/controller/energy')
+        client.wait_for(lambda: '/local/controller/pose_error' in client.latest, 60,
+                        'the first pose error (published by the servo process)', procs)
+        assert position_error(client.latest['/local/controller/pose_error']) > 0.05
+        pids = {site: servo_pid(client, site, procs) for site in ('local', 'remote')}
+        assert pids['local'] not in (local.proc.pid, remote.proc.pid)
+        for site in ('local', 'remote'):
+            engage(client, site)
+        client.wait_for(lambda: (lambda m: m is not None and position_error(m) < 1e-3
+                                 and orientation_error(m) < math.radians(1.0))(
+                            client.latest.get('/local/controller/pose_error')),
+                        30, 'the arms to agree within 1 mm and 1 deg', procs)
+        client.wait_for(lambda: client.diag['/local/controller'].get('coupled') == 'True', 5,
+                        'coupled on /diagnostics', procs)
+        assert '/remote/controller_servo' in client.diag['/local/controller']['pinned_peer']
+
+        # a parameter change reaches the servo process (the coupling off, then on by engage)
+        pc = client.params('/local/controller')
+        result = client.call(lambda: pc.set_parameters([Parameter('enabled', value=False)]))
+        assert result.results[0].successful
+        client.wait_for(lambda: not coupled(client, 'local'), 5, 'the local site to decouple', procs)
+        engage(client, 'local')
+        client.wait_for(lambda: coupled(client, 'local'), 5, 'the local site to couple', procs)
+
+        # the remote controller dies without a word: its servo process follows, the local
+        # site decouples
+        remote.stop(signal.SIGKILL)
+        end = time.monotonic() + 10
+        while alive(pids['remote']) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert not alive(pids['remote']), 'the servo process outlived its controller'
+        client.wait_for(lambda: not coupled(client, 'local'), 5, 'the local site to decouple',
+                        (local,))
+        # the servo side's events reach the controller's log with its next query (the graph
+        # check, 10 Hz)
+        client.wait_for(lambda: 'decoupled: peer pose' in local.output(), 2,
+                        "the servo process's event in the controller's log", (local,))
+
+        # the local servo process dies: its controller exits with a failure, naming it
+        os.kill(pids['local'], signal.SIGKILL)
+        local.proc.wait(10)
+        out = local.output()
+        assert local.proc.returncode == 1, out
+        assert 'servo loop failed' in out and 'Traceback' not in out, out
+    finally:
+        for p in procs:
+            p.stop()
+        for pid in locals().get('pids', {}).values():
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_a_start_up_error_in_the_servo_process_is_one_line(domain, tmp_path):
+    p = controller(domain, tmp_path, 'local', 'servo_process:=true', 'device:=phantom',
+                   'hd_library:=/nonexistent/libHD.so', name='nolib_process')
+    p.proc.wait(60)
+    out = p.output()
+    assert p.proc.returncode == 2 and 'HD library not loaded' in out and 'Traceback' not in out, out
+    p.stop()
