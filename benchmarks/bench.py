@@ -10,9 +10,11 @@ step      ``SiteController.sense`` + ``act`` (kinematics, filter, law, limits) o
           step as it was before it was made fast (``BASELINE_COMMIT``, from git). tick: the
           controller's servo tick with the MuJoCo device (``SiteCore`` read + step +
           PoseStamped publish), without and with the simulator's physics (``sync``).
-alone     one controller (``config/local.yaml``, MuJoCo in-process) pinned to core 0, its
-          peer replayed at 1 kHz by ``peer_replay.py`` pinned to core 1; period figures
-          from its ``/diagnostics``.
+alone     one controller (``config/local.yaml``, MuJoCo, its servo side in a process of its
+          own: ``servo_process``, the default) pinned to core 0, its peer replayed at 1 kHz
+          by ``peer_replay.py`` pinned to core 1; period figures from its ``/diagnostics``.
+thread    the same, the servo loop in a thread beside the executor (``servo_process:=false``,
+          the design before); spin: that with ``servo_spin_us:=150.0``.
 pair      both controllers and the recorder, as in the demo; in this process, in the same
           run, a plain rclpy 1 kHz timer (SingleThreadedExecutor) that also sends a
           PoseStamped to ``echo.py`` and back (the round-trip baseline) and receives both
@@ -20,7 +22,8 @@ pair      both controllers and the recorder, as in the demo; in this process, in
           Cross-site latency: each controller's peer pose stamp (the publisher's clock at
           sensing) to the servo sample that takes it (``peer_latency_*`` in /diagnostics).
           Recorder: messages written per second and messages lost (transport gaps plus
-          received-but-not-written), from the MCAP's counts.
+          received-but-not-written), from the MCAP's counts. pair_thread: the same with
+          ``servo_process:=false``.
 topic     ``device:=topic``: a ``sim_device`` node and the controller in two processes.
 hd        the HD servo callback on the libHD.so test double (``hd_callback_jitter.py``).
 lockstep  ``pd_teleop.experiment`` (two sites, lock step): simulated seconds per wall second.
@@ -177,7 +180,7 @@ def bench_step(n):
 
 
 def bench_tick(n, domain):
-    """The controller's own servo tick, ``Controller._tick`` [µs], hot and paced.
+    """The controller's own servo tick, ``SiteServo._tick`` [µs], hot and paced.
 
     The node is built in this process with its servo thread stopped, and its tick is called
     here (as ``test/test_controller_node.py`` does): drain, sense, the pose published, the
@@ -200,7 +203,8 @@ def bench_tick(n, domain):
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain)
     node = Controller(namespace='/local', context=ctx,
-                      parameter_overrides=[Parameter('servo_priority', value=0)])
+                      parameter_overrides=[Parameter('servo_priority', value=0),
+                                           Parameter('servo_process', value=False)])
     try:
         node.site.servo.stop()
         peer = rclpy.create_node('peer_replay', namespace='/remote', context=ctx)
@@ -582,12 +586,12 @@ ROWS = (  # (section, label, key, unit)
     ('step', 'reference law (readable functions), median', 'reference_step_us_median', 'µs'),
     ('step', 'reference law (readable functions), p99', 'reference_step_us_p99', 'µs'),
     ('step', 'servo step, paced at 1 kHz (sleeping between samples), median', 'step_paced_us_median', 'µs'),
-    ('tick', 'Controller._tick without the physics, paced at 1 kHz, median', 'tick_us_median', 'µs'),
-    ('tick', 'Controller._tick without the physics, paced, p99', 'tick_us_p99', 'µs'),
+    ('tick', 'SiteServo._tick without the physics, paced at 1 kHz, median', 'tick_us_median', 'µs'),
+    ('tick', 'SiteServo._tick without the physics, paced, p99', 'tick_us_p99', 'µs'),
     ('tick', "the sample's MuJoCo physics (device.sync, 20 steps), paced, median", 'tick_physics_us_median',
      'µs'),
-    ('tick', 'Controller._tick with the physics, paced, median', 'tick_with_physics_us_median', 'µs'),
-    ('tick', 'Controller._tick with the physics, paced, p99', 'tick_with_physics_us_p99', 'µs'),
+    ('tick', 'SiteServo._tick with the physics, paced, median', 'tick_with_physics_us_median', 'µs'),
+    ('tick', 'SiteServo._tick with the physics, paced, p99', 'tick_with_physics_us_p99', 'µs'),
     ('tick', 'hot (back to back): the tick without the physics, median', 'tick_hot_us_median', 'µs'),
     ('tick', 'hot: the physics, median', 'tick_hot_physics_us_median', 'µs'),
     ('tick', 'hot: the tick with the physics, median', 'tick_hot_with_physics_us_median', 'µs'),
@@ -604,12 +608,12 @@ ROWS = (  # (section, label, key, unit)
     ('spin', 'periods > 2 ms', 'alone_spin_over_2ms_per_min', '/min'),
     ('spin', 'missed deadlines', 'alone_spin_missed_per_min', '/min'),
     ('spin', "servo thread's CPU time per wall time", 'alone_spin_servo_cpu_share', '%'),
-    ('process', 'period p99', 'alone_process_period_ms_p99', 'ms'),
-    ('process', 'period max', 'alone_process_period_ms_max', 'ms'),
-    ('process', 'periods > 2 ms', 'alone_process_over_2ms_per_min', '/min'),
-    ('process', 'missed deadlines', 'alone_process_missed_per_min', '/min'),
-    ('process', "servo thread's CPU time per wall time", 'alone_process_servo_cpu_share', '%'),
-    ('process', 'peer pose stamp -> used by the servo, p99', 'alone_process_peer_latency_ms_p99', 'ms'),
+    ('thread', 'period p99', 'alone_thread_period_ms_p99', 'ms'),
+    ('thread', 'period max', 'alone_thread_period_ms_max', 'ms'),
+    ('thread', 'periods > 2 ms', 'alone_thread_over_2ms_per_min', '/min'),
+    ('thread', 'missed deadlines', 'alone_thread_missed_per_min', '/min'),
+    ('thread', "servo thread's CPU time per wall time", 'alone_thread_servo_cpu_share', '%'),
+    ('thread', 'peer pose stamp -> used by the servo, p99', 'alone_thread_peer_latency_ms_p99', 'ms'),
     ('pair', 'servo period p50 (worse site)', 'pair_period_ms_p50', 'ms'),
     ('pair', 'servo period p99 (worse site)', 'pair_period_ms_p99', 'ms'),
     ('pair', 'servo period max (worse site, window)', 'pair_period_ms_max', 'ms'),
@@ -620,17 +624,17 @@ ROWS = (  # (section, label, key, unit)
     ('pair', 'plain rclpy 1 kHz timer: rate', 'baseline_timer_rate_hz', 'Hz'),
     ('pair', 'plain rclpy PoseStamped round trip p50', 'baseline_roundtrip_ms_p50', 'ms'),
     ('pair', 'plain rclpy PoseStamped round trip p99', 'baseline_roundtrip_ms_p99', 'ms'),
-    ('pair_process', 'servo period p99 (worse site)', 'pair_process_period_ms_p99', 'ms'),
-    ('pair_process', 'servo period max (worse site, window)', 'pair_process_period_ms_max', 'ms'),
-    ('pair_process', 'periods > 2 ms (worse site)', 'pair_process_over_2ms_per_min', '/min'),
-    ('pair_process', 'missed deadlines (worse site)', 'pair_process_missed_per_min', '/min'),
-    ('pair_process', "servo thread's CPU time per wall time (busier site)",
-     'pair_process_servo_cpu_share', '%'),
-    ('pair_process', 'cross-site latency p99', 'pair_process_cross_site_latency_ms_p99', 'ms'),
-    ('pair_process', 'cross-site latency max (window)', 'pair_process_cross_site_latency_ms_max', 'ms'),
-    ('pair_process', 'plain rclpy 1 kHz timer: period p99', 'pair_process_baseline_timer_period_ms_p99',
+    ('pair_thread', 'servo period p99 (worse site)', 'pair_thread_period_ms_p99', 'ms'),
+    ('pair_thread', 'servo period max (worse site, window)', 'pair_thread_period_ms_max', 'ms'),
+    ('pair_thread', 'periods > 2 ms (worse site)', 'pair_thread_over_2ms_per_min', '/min'),
+    ('pair_thread', 'missed deadlines (worse site)', 'pair_thread_missed_per_min', '/min'),
+    ('pair_thread', "servo thread's CPU time per wall time (busier site)",
+     'pair_thread_servo_cpu_share', '%'),
+    ('pair_thread', 'cross-site latency p99', 'pair_thread_cross_site_latency_ms_p99', 'ms'),
+    ('pair_thread', 'cross-site latency max (window)', 'pair_thread_cross_site_latency_ms_max', 'ms'),
+    ('pair_thread', 'plain rclpy 1 kHz timer: period p99', 'pair_thread_baseline_timer_period_ms_p99',
      'ms'),
-    ('pair_process', 'recorder: messages lost', 'pair_process_recorder_dropped', ''),
+    ('pair_thread', 'recorder: messages lost', 'pair_thread_recorder_dropped', ''),
     ('latency', 'peer pose stamp -> used by the servo, p50', 'cross_site_latency_ms_p50', 'ms'),
     ('latency', 'peer pose stamp -> used by the servo, p99', 'cross_site_latency_ms_p99', 'ms'),
     ('latency', 'peer pose stamp -> used by the servo, max', 'cross_site_latency_ms_max', 'ms'),
@@ -648,13 +652,15 @@ ROWS = (  # (section, label, key, unit)
     ('recorder', 'recorder: messages lost', 'recorder_dropped', ''),
 )
 SECTIONS = {'step': 'Step cost (in-process)',
-            'tick': "The controller's servo tick (in-process, the node's own Controller._tick)",
-            'alone': 'One site alone (peer replayed on the other core)',
-            'spin': 'One site alone, the last 150 µs before each deadline waited busy (servo_spin_us:=150.0)',
-            'process': 'One site alone, its servo side in a process of its own (servo_process:=true)',
-            'pair': 'Both sites and the recorder (as the demo), baselines in the same run',
-            'pair_process': 'Both sites and the recorder, each servo side in a process of its own '
-                            '(servo_process:=true), in the same run',
+            'tick': "The controller's servo tick (in-process, the node's own SiteServo._tick)",
+            'alone': 'One site alone (peer replayed on the other core; the servo side in a process '
+                     'of its own, the default)',
+            'spin': 'One site alone, thread design, the last 150 µs before each deadline waited busy '
+                    '(servo_process:=false servo_spin_us:=150.0)',
+            'thread': 'One site alone, its servo loop in a thread beside the executor (servo_process:=false)',
+            'pair': 'Both sites and the recorder (as the demo, the default design), baselines in the same run',
+            'pair_thread': 'Both sites and the recorder, each servo loop in a thread beside its '
+                           'executor (servo_process:=false), in the same run',
             'latency': 'Cross-site latency (same clock, loopback)', 'topic': 'device:=topic',
             'hd': 'HD servo callback', 'lockstep': 'Lock-step experiment', 'recorder': 'Recorder'}
 
@@ -729,7 +735,7 @@ NOTES = """## How far each target is, and why
   three times slower (measured: ten `struct.pack` calls take 5 µs back to back and 17 µs
   right after a 1 ms sleep, and only a core kept busy through the whole period stays
   fast), so the paced figures are the ones the loop's period budget has to hold.
-- **The tick** is the node's own `Controller._tick`, called in this process with the
+- **The tick** is the node's own `SiteServo._tick`, called in this process with the
   servo thread stopped: drain, sense and act of `SiteCore`, the pose published as CDR
   bytes, the peer's taken with its sender's GID, decoded and checked, the link packet, one
   of the four state messages (these and the link packets packed as CDR bytes too,
@@ -899,10 +905,10 @@ def main(argv=None):
     ap.add_argument('--topic', type=float, default=15.0, help='seconds of the device:=topic run')
     ap.add_argument('--spin', type=float, default=20.0,
                     help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait)')
-    ap.add_argument('--process', type=float, default=30.0,
-                    help='seconds of the one-site run with servo_process:=true')
-    ap.add_argument('--pair-process', type=float, default=40.0,
-                    help='seconds of the two-site run with servo_process:=true')
+    ap.add_argument('--thread', type=float, default=30.0,
+                    help='seconds of the one-site run with servo_process:=false')
+    ap.add_argument('--pair-thread', type=float, default=40.0,
+                    help='seconds of the two-site run with servo_process:=false')
     ap.add_argument('--page-from', type=Path, default=None,
                     help='only write the page (--doc) from an existing bench.json')
     args = ap.parse_args(argv)
@@ -917,8 +923,8 @@ def main(argv=None):
     seconds = {'alone': 2.0 if smoke else args.alone, 'pair': 2.0 if smoke else args.pair,
                'topic': 2.0 if smoke else args.topic, 'hd': 1.0 if smoke else 10.0,
                'lockstep': 0.5 if smoke else 5.0, 'spin': 2.0 if smoke else args.spin,
-               'process': 2.0 if smoke else args.process,
-               'pair_process': 2.0 if smoke else args.pair_process}
+               'thread': 2.0 if smoke else args.thread,
+               'pair_thread': 2.0 if smoke else args.pair_thread}
     res = {'machine': machine(), 'smoke': smoke, 'seconds': seconds}
     domain = 150 + os.getpid() % 80
     t_start = time.monotonic()
@@ -939,29 +945,30 @@ def main(argv=None):
                     'topic_device_period_ms_max': r['period_ms_max'],
                     'topic_device_missed_per_min': r['missed_per_min']}
         def spin():
-            r = bench_alone(domain, seconds['spin'], tmp, params=['servo_spin_us:=150.0'])
+            r = bench_alone(domain, seconds['spin'], tmp, params=['servo_spin_us:=150.0',
+                                                                'servo_process:=false'])
             return {f'alone_spin_{k}': r[k] for k in ('period_ms_p99', 'period_ms_max',
                                                      'over_2ms_per_min', 'missed_per_min',
                                                      'servo_cpu_share')}
-        def process():
-            r = bench_alone(domain, seconds['process'], tmp, params=['servo_process:=true'])
-            return {f'alone_process_{k}': r[k] for k in ('period_ms_p99', 'period_ms_max',
-                                                        'over_2ms_per_min', 'missed_per_min',
-                                                        'servo_cpu_share', 'peer_latency_ms_p99')}
+        def thread():
+            r = bench_alone(domain, seconds['thread'], tmp, params=['servo_process:=false'])
+            return {f'alone_thread_{k}': r[k] for k in ('period_ms_p99', 'period_ms_max',
+                                                       'over_2ms_per_min', 'missed_per_min',
+                                                       'servo_cpu_share', 'peer_latency_ms_p99')}
 
-        def pair_process():
-            r = bench_pair(domain, seconds['pair_process'], tmp, params=['servo_process:=true'])
+        def pair_thread():
+            r = bench_pair(domain, seconds['pair_thread'], tmp, params=['servo_process:=false'])
             keys = ('pair_period_ms_p99', 'pair_period_ms_max', 'pair_over_2ms_per_min',
                     'pair_missed_per_min', 'pair_servo_cpu_share', 'cross_site_latency_ms_p99',
                     'cross_site_latency_ms_max', 'baseline_timer_period_ms_p99', 'recorder_dropped')
-            out = {'pair_process_' + k.removeprefix('pair_'): r[k] for k in keys}
-            out['pair_process_sites'] = r['pair_sites']
+            out = {'pair_thread_' + k.removeprefix('pair_'): r[k] for k in keys}
+            out['pair_thread_sites'] = r['pair_sites']
             return out
         run_part(res, 'alone', alone)
+        run_part(res, 'thread', thread)
         run_part(res, 'spin', spin)
-        run_part(res, 'process', process)
         run_part(res, 'pair', bench_pair, domain, seconds['pair'], tmp)
-        run_part(res, 'pair_process', pair_process)
+        run_part(res, 'pair_thread', pair_thread)
         run_part(res, 'topic', topic)
     res['wall_seconds'] = round(time.monotonic() - t_start, 1)
     print(table(res))

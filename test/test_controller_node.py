@@ -22,7 +22,8 @@ def node():
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=100)            # a domain of its own: no peer
     n = Controller(namespace='/local', context=ctx,
-                   parameter_overrides=[Parameter('servo_priority', value=0)])
+                   parameter_overrides=[Parameter('servo_priority', value=0),
+                                        Parameter('servo_process', value=False)])
     n.site.servo.stop()
     n.site.device.sync = lambda dt: None                   # the arm held still: only the law changes tau
     yield n

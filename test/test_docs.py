@@ -90,7 +90,8 @@ def undocumented(node, name):
 def test_every_controller_topic_and_service_is_in_its_table(context, device):
     from pd_teleop.nodes.controller import Controller
     node = Controller(namespace='/local', context=context, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('device', value=device)])
+        Parameter('servo_priority', value=0), Parameter('device', value=device),
+        Parameter('servo_process', value=False)])
     topics, services, missing = undocumented(node, 'controller')
     assert {'pose', '/remote/pose', '~/energy', '~/engage'} <= topics | services
     assert missing == [], f'controller ({device}): {missing} not in docs/nodes.md'

@@ -180,7 +180,8 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
     rclpy.init(context=ctx, domain_id=99)
     k, d = SHIPPED_GAINS['local']
     node = Controller(namespace='/local', context=ctx, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('k', value=k), Parameter('d', value=d),
+        Parameter('servo_priority', value=0), Parameter('servo_process', value=False),
+        Parameter('k', value=k), Parameter('d', value=d),
         Parameter('Lambda', value=[SHIPPED_LAMBDA] * 7)])
     try:
         node.site.servo.stop()

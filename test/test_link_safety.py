@@ -250,12 +250,13 @@ def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client,
     local = controller(domain, tmp_path, 'local', 'human:=true', 'human_duration:=60.0')
     remote = controller(domain, tmp_path, 'remote')
     procs = (local, remote)
-    steps = []
+    steps, last_diag, stalled = [], {}, []
 
     def remote_diag():
         d = client.diag.pop('remote/controller', None)
         if d is not None:
             steps.append(float(d['torque_step_max_last_s']))
+            last_diag.update(d)
         return d
     try:
         for site in ('local', 'remote'):
@@ -267,11 +268,16 @@ def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client,
                         'two remote diagnostics while coupled', procs)
         before = max(steps)
         p0 = pose_of(client.latest['/local/pose'])
-        remote.proc.send_signal(signal.SIGSTOP)
+        # the whole site stalls: the controller and its servo process (servo_process, the
+        # default: stopping the controller alone leaves the servo side running, coupled)
+        stalled = [remote.proc.pid, int(last_diag['servo_process'].split()[1])]
+        for pid in stalled:
+            os.kill(pid, signal.SIGSTOP)
         client.spin_for(2.0)
         moved = np.linalg.norm(pose_of(client.latest['/local/pose']) - p0)
         steps.clear()
-        remote.proc.send_signal(signal.SIGCONT)
+        for pid in reversed(stalled):
+            os.kill(pid, signal.SIGCONT)
         client.wait_for(lambda: remote_diag() is not None and len(steps) >= 3, 10,
                         'three remote diagnostics after SIGCONT', procs)
         after = max(steps)
@@ -285,7 +291,8 @@ def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client,
         assert moved > 0.01                      # the error did grow during the stall
         assert after < 0.2, (before, after)      # the re-coupling step: 0.42 N m
     finally:
-        remote.proc.send_signal(signal.SIGCONT)
+        for pid in reversed(stalled):
+            os.kill(pid, signal.SIGCONT)
         assert local.stop() == 0, local.output()
         assert remote.stop() == 0, remote.output()
 

@@ -125,10 +125,11 @@ def structural_rows(role):
         priority_row(),
         spin_row(),
         dds_priority_row(),
-        Param('servo_process', False, 'run the servo side (device, control law, pose and link '
+        Param('servo_process', True, 'run the servo side (device, control law, pose and link '
               'exchange, state topics) in a process of its own, which no executor shares, on a '
               'node <name>_servo; this node keeps its parameters, services, the guard and '
-              '/diagnostics (docs/performance.md)', read_only=True),
+              '/diagnostics; false: in a thread of this process, beside the executor '
+              '(docs/performance.md)', read_only=True),
         Param('frame_id', 'world', 'frame of the published poses (the site\'s world)',
               read_only=True),
         Param('pose_topic', 'pose', 'own end-effector pose (PoseStamped, out)', read_only=True),

@@ -32,6 +32,7 @@ import threading
 
 ANSWER_TIMEOUT = 2.0    #: a query unanswered this long is a failed servo process [s]
 START_TIMEOUT = 60.0    #: the child's start-up (imports, model, device) at most [s]
+STALL_GRACE = 0.5      #: the wait after that timeout, for an answer delayed by a stall [s]
 CLOSE_TIMEOUT = 5.0     #: the child's zero torque and exit at most, then it is killed [s]
 LOG_BACKLOG = 200       #: events kept between two answers (older ones dropped, counted)
 
@@ -151,7 +152,9 @@ class ServoChild:
         return dict(self._info, pid=self.proc.pid)
 
     def _answer(self, timeout):
-        if not self._conn.poll(timeout):
+        # a second, short wait: after a stall of the whole machine (both processes stopped
+        # while this one waited) the timeout has run out before the child could answer
+        if not self._conn.poll(timeout) and not self._conn.poll(STALL_GRACE):
             raise ServoProcessError(f'no answer from the servo process (pid {self.proc.pid}) '
                                     f'in {timeout:g} s'
                                     + ('' if self.proc.is_alive() else
