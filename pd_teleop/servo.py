@@ -106,6 +106,8 @@ class PeriodStats(LatencyStats):
         self.window = np.zeros(int(window), dtype=np.int64)
         self.overruns = 0     #: ticks that started more than one period late
         self.missed = 0       #: deadlines skipped because of overruns
+        #: waits longer than two periods found and cut short (the clock stepped; ServoLoop)
+        self.deadline_resets = 0
         #: CPU time of the loop's thread per wall time over the last window (NaN until known)
         self.cpu_share = float('nan')
         self._cpu_ref = None
@@ -138,6 +140,7 @@ class PeriodStats(LatencyStats):
             'recent_p99_s': sorted_percentile(recent, 99),
             'recent_max_s': float(recent[-1]) if recent.size else float('nan'),
             'overruns': self.overruns, 'missed': self.missed,
+            'deadline_resets': self.deadline_resets,
             'over_1_5ms': count_over(self.hist, 1_500_000),   # periods > 1.5 ms (bin width)
             'over_2ms': count_over(self.hist, 2_000_000),     # periods > 2 ms
             'cpu_share': self.cpu_share,
@@ -269,10 +272,18 @@ class ServoLoop:
     on these virtual cores, and the tick after a sleep runs slower; a busy wait starts the
     tick on time, for up to ``spin / period`` of a core (docs/performance.md, "Optional: a
     busy wait before each deadline").
+
+    The wait to a deadline is never longer than two periods: the next deadline is one period
+    after the last (the phase lock moves it by microseconds), so a longer wait means the
+    clock stepped (one reading ahead of the others makes the overrun catch-up jump the
+    deadline that far ahead, and the loop would then sleep through it: a 1.05 s sleep was
+    seen once on a loaded virtual machine). Such a wait is cut short, the deadline set to
+    now, and counted (``stats.deadline_resets``). clock: the monotonic clock [ns] (a test
+    may step it).
     """
 
     def __init__(self, period, tick, name='servo', on_error=None, switch_interval=SWITCH_INTERVAL,
-                 priority=0, spin=0.0):
+                 priority=0, spin=0.0, clock=time.monotonic_ns):
         if not (np.isfinite(period) and period > 0):
             raise ValueError(f'servo period must be > 0 [s], got {period}')
         if not (np.isfinite(spin) and 0.0 <= spin < period):
@@ -280,6 +291,7 @@ class ServoLoop:
         self.spin_ns = int(round(spin * 1e9))
         self.period_ns = int(round(period * 1e9))
         self.tick = tick
+        self.clock = clock
         self.on_error = on_error
         self.switch_interval = switch_interval
         self.stats = PeriodStats(self.period_ns)
@@ -323,18 +335,21 @@ class ServoLoop:
     def _run(self):
         self._set_priority()
         self._started.set()
-        T, spin = self.period_ns, self.spin_ns
-        deadline = time.monotonic_ns()
+        T, spin, clock = self.period_ns, self.spin_ns, self.clock
+        deadline = clock()
         last = None
         n = 0
         try:
             while not self._stop.is_set():
-                now = time.monotonic_ns()
+                now = clock()
+                if deadline - now > 2 * T:             # the clock stepped (class docstring)
+                    self.stats.deadline_resets += 1
+                    deadline = now
                 if deadline - spin - now > 0:
                     time.sleep((deadline - spin - now) * 1e-9)
-                    now = time.monotonic_ns()
+                    now = clock()
                 while now < deadline:                  # the busy wait of ``spin`` (if any)
-                    now = time.monotonic_ns()
+                    now = clock()
                 if last is not None:
                     self.stats.add(now - last)
                 last = now
@@ -346,7 +361,7 @@ class ServoLoop:
                 if self._shift_ns:                 # a phase shift asked for by the tick
                     deadline += self._shift_ns
                     self._shift_ns = 0
-                late = time.monotonic_ns() - deadline
+                late = clock() - deadline
                 if late > 0:                       # this tick overran the next deadline
                     skipped = late // T            # deadlines wholly passed are dropped
                     self.stats.overruns += 1

@@ -60,6 +60,32 @@ def test_loop_ticks_at_its_rate_and_counts_overruns():
     assert np.sum(periods < 0.2 * 0.002) <= 2, np.sort(periods)[:8]
 
 
+def test_a_clock_reading_ahead_does_not_make_the_loop_sleep_through_it():
+    """One reading of the clock 1 s ahead (after tick 20): the overrun catch-up moves the
+    deadline 1 s on; the loop cuts that wait short and counts it, ticking on within
+    milliseconds instead of after a second (seen once on a loaded virtual machine)."""
+    ticks, glitch = [], [False]
+
+    def clock():
+        if glitch[0]:
+            glitch[0] = False
+            return time.monotonic_ns() + 1_000_000_000
+        return time.monotonic_ns()
+
+    def tick(n, t_ns):
+        ticks.append(time.monotonic_ns())
+        if n == 20:
+            glitch[0] = True            # the loop's next reading, its overrun check
+    loop = ServoLoop(0.002, tick, clock=clock)
+    loop.start()
+    wait_until(lambda: len(ticks) >= 40, 5.0, '40 ticks')
+    loop.stop()
+    gaps = np.diff(ticks[:40]) * 1e-9
+    assert loop.stats.deadline_resets == 1 and loop.stats.summary()['deadline_resets'] == 1
+    assert gaps[20] < 0.1, gaps[18:23]             # without the cut: about 1 s
+    assert loop.stats.missed >= 400                # the reading's "overrun" is still counted
+
+
 def test_an_exception_in_the_tick_stops_the_loop_and_is_reported():
     seen = []
 

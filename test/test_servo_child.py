@@ -9,6 +9,7 @@ no servo side is left running.
 """
 import math
 import os
+import re
 import signal
 import time
 
@@ -73,7 +74,8 @@ def engage(client, site, on=True):
 
 def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_process_dies(
         domain, client, tmp_path):
-    local = controller(domain, tmp_path, 'local', 'servo_process:=true', 'enabled:=false')
+    local = controller(domain, tmp_path, 'local', 'servo_process:=true', 'enabled:=false',
+                       'servo_transports:=DEFAULT')
     remote = controller(domain, tmp_path, 'remote', 'servo_process:=true', 'enabled:=false')
     procs = (local, remote)
     try:
@@ -94,6 +96,13 @@ def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_p
         client.wait_for(lambda: client.diag['/local/controller'].get('coupled') == 'True', 5,
                         'coupled on /diagnostics', procs)
         assert '/remote/controller_servo' in client.diag['/local/controller']['pinned_peer']
+        # servo_transports: the remote's servo process has no shared-memory reception thread
+        # (UDPv4, the default), the local's (DEFAULT) has
+        threads = {site: re.search(rf'\[{site}\.controller_servo\]: DDS reception threads at '
+                                   r'SCHED_FIFO \d+: (.*)', p.output()).group(1)
+                   for site, p in (('local', local), ('remote', remote))}
+        assert 'dds.udp.' in threads['remote'] and 'dds.shm.' not in threads['remote'], threads
+        assert re.search(r'dds\.shm\.\d+', threads['local']), threads
 
         # a parameter change reaches the servo process (the coupling off, then on by engage)
         pc = client.params('/local/controller')

@@ -130,6 +130,11 @@ def structural_rows(role):
               'node <name>_servo; this node keeps its parameters, services, the guard and '
               '/diagnostics; false: in a thread of this process, beside the executor '
               '(docs/performance.md)', read_only=True),
+        Param('servo_transports', 'UDPv4', "Fast DDS's transports in the servo process "
+              '(FASTDDS_BUILTIN_TRANSPORTS): UDPv4 (loopback on one computer), or DEFAULT (shared '
+              "memory too; a reader's shared-memory port, locked by a thread that waits for a "
+              'core, can block the servo thread that writes to it: docs/performance.md)',
+              read_only=True, choices=('UDPv4', 'DEFAULT')),
         Param('frame_id', 'world', 'frame of the published poses (the site\'s world)',
               read_only=True),
         Param('pose_topic', 'pose', 'own end-effector pose (PoseStamped, out)', read_only=True),
@@ -223,7 +228,8 @@ class Controller(Node):
         cfg = dict(role=role, s=s, v=v, g=g, sim=sv, urdf=urdf, peer_urdf=peer_urdf, names=names)
         if s['servo_process']:
             cfg.update(node_name=f'{self.get_name()}_servo', namespace=self.get_namespace(),
-                       domain_id=self.context.get_domain_id())
+                       domain_id=self.context.get_domain_id(),
+                       transports=s['servo_transports'])
             self.site = ServoChild(cfg, self._log)
         else:
             self.site = SiteServo(self, cfg, self._log, on_error=self._on_servo_error)
@@ -411,6 +417,7 @@ class Controller(Node):
             'period_p99_last_1000_ms': f"{st['recent_p99_s'] * 1e3:.3f}",
             'period_max_last_1000_ms': f"{st['recent_max_s'] * 1e3:.3f}",
             'overruns': str(st['overruns']), 'missed_deadlines': str(st['missed']),
+            'deadline_resets': str(st['deadline_resets']),
             'servo_cpu_share': f"{st['cpu_share']:.3f}",
             'periods': str(st['periods']), 'scheduling': snap['scheduling'],
             'dds_scheduling': snap['dds_scheduling'],

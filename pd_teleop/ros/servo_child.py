@@ -47,9 +47,12 @@ def _terminate(signum, frame):
 
 def serve(conn, cfg):
     """The child's main: the servo side on a node of its own until told to close (module
-    docstring). cfg: ``SiteServo``'s, plus node_name, namespace, domain_id."""
+    docstring). cfg: ``SiteServo``'s, plus node_name, namespace, domain_id and transports
+    (Fast DDS's ``FASTDDS_BUILTIN_TRANSPORTS`` for this process: ``servo_transports``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _terminate)
+    import os
+    os.environ['FASTDDS_BUILTIN_TRANSPORTS'] = cfg['transports']   # read by the participant
     import rclpy
     from rclpy.signals import SignalHandlerOptions
     from pd_teleop.ros.site_servo import SiteServo
