@@ -757,13 +757,40 @@ NOTES = """## How far each target is, and why
   site runs on its own computer and has no physics to integrate (the PHANTOM's HD callback
   reads encoders and writes currents). Runs vary with the machine: the same step took
   24 µs in one run and 50 µs in another an hour apart, so compare figures within a run.
-- **Thread or process.** The "process of its own" rows run `pd_teleop.servo_process`: the
-  same `SiteCore` and MuJoCo device at the same physics step and gains, the pose published
-  and the peer's taken, in a process with no executor. It leaves out what the controller
-  adds per sample (the link packets, the state topics, pinning by GID, diagnostics,
-  parameter changes), so the gap between the two rows is the executor's share of the
-  interpreter lock plus that work. Wiring it into the controller would need a second ROS
-  node (or an IPC relay) per site; it is described in that module's docstring and not done.
+- **Thread or process** (`servo_process`, true by default). In a thread, the servo loop
+  shares the interpreter lock with the node's executor: every executor wake-up (parameter
+  services, diagnostics, the graph check, discovery, the guard's callbacks) can hold it
+  when a sample is due. In a process of its own (`pd_teleop/ros/servo_child.py`) the servo
+  thread shares its interpreter only with a main thread that waits on the controller's
+  pipe and answers a query ten times a second (the graph check) and once a second
+  (diagnostics); the controller keeps its parameters, services, the guard and
+  `/diagnostics`, and hands every change over the pipe, applied at the start of the next
+  sample as in the thread design. Both designs run the same code (`SiteServo`). The
+  "thread" rows are the same site with `servo_process:=false`, in the same run. Alternated
+  A/B runs of the pair (30 s each, thread, process, process, thread): missed deadlines
+  1,344 and 1,613 per minute in threads against 143 and 997 in processes, period p99 2.35
+  and 2.29 ms against 1.21 and 1.86 ms. For one site alone the machine's swings were larger
+  than the difference (alternated 20 s runs: 340 and 8.6 missed deadlines per minute in a
+  thread, 57 and 43 in a process). What it costs: one more process per site (its start-up
+  about 2 s), a second node in the graph (`controller_servo` in the site's namespace, which
+  publishes the pose, link and state topics and is the peer's pinned publisher), and the
+  servo side's log lines reach the controller's log with its next query (up to 0.1 s).
+- **Stalls of a third of a second, found and removed** (`servo_transports`). The whole-run
+  latency maxima of 334-338 ms of earlier runs came back inside the measurement window with
+  servo processes: in 8 of 13 loaded pair runs a servo thread had a period of 334-675 ms,
+  often both sites' in the same second. A probe reading each servo thread's
+  `/proc/<pid>/task/<tid>/{schedstat,syscall,stat}` every 2 ms during those runs found the
+  thread not runnable for 330-900 ms, asleep in a futex of a Fast DDS mutex (its stack in
+  `librmw_fastrtps`, `libfastrtps`, from rclpy's publish) or of a shared-memory port
+  (`/dev/shm/fastrtps_port*`), not waiting for a core: with shared memory a writer locks the
+  reader's port, and a reader's thread at normal scheduling, waiting for a core behind the
+  real-time threads that fill both, keeps every writer to that port waiting. With the servo
+  processes' Fast DDS on UDPv4 only (`servo_transports`, the default; loopback on one
+  computer, a full socket buffer drops instead of blocking) none of 5 loaded pair runs had
+  one (longest periods 14-60 ms); the cross-site latency p99 stayed at 1.0-2.3 ms under that
+  load. The same probe once found a servo thread asleep 1.05 s to a deadline that one clock
+  reading had moved ahead (through the overrun catch-up); the loop now cuts a wait of more
+  than two periods short (`deadline_resets` on /diagnostics).
 - **Tried, measured, not kept** (A/B pair runs of 25 s, alternated): the controller's
   executor thread at SCHED_FIFO 1 (so that a GIL it holds is never starved behind normal
   threads): the cross-site latency p99 went from 3.7-5.5 ms to 540-710 ms, because the DDS
@@ -796,7 +823,8 @@ NOTES = """## How far each target is, and why
   and, with a variant that leaves the interpreter lock to others while it waits
   (`time.sleep(0)` in the wait), in one of three runs; in none of three without. That is
   why it is off by default. The "150 µs waited busy" rows
-  are the controller with `servo_spin_us:=150.0` in the same run.
+  are the controller with `servo_process:=false servo_spin_us:=150.0` in the same run (the
+  figures above were all measured in the thread design).
 - **Kept: Fast DDS's reception threads above the servo thread** (`dds_priority`, SCHED_FIFO
   60 against the servo's 50). At normal scheduling they wait while the real-time servo
   threads fill both cores, and a message is delivered when a servo thread next sleeps.
@@ -858,7 +886,9 @@ def readme_section(res):
         physics=fmt('tick_physics_us_median', res.get('tick_physics_us_median')),
         hot=fmt('tick_hot_us_median', res.get('tick_hot_us_median')),
         share=fmt('pair_servo_cpu_share', res.get('pair_servo_cpu_share')),
-        spin_missed=fmt('alone_spin_missed_per_min', res.get('alone_spin_missed_per_min')),
+        pair_missed=fmt('pair_missed_per_min', res.get('pair_missed_per_min')),
+        pair_thread_missed=fmt('pair_thread_missed_per_min', res.get('pair_thread_missed_per_min')),
+        thread_missed=fmt('alone_thread_missed_per_min', res.get('alone_thread_missed_per_min')),
         missed=fmt('alone_missed_per_min', res.get('alone_missed_per_min'))), README_END]
     return '\n'.join(out)
 
@@ -871,8 +901,10 @@ recorder and the baselines overload these 2 cores. On the hardware each site has
 computer and no physics to integrate. A peer pose reaches the other site's servo about half
 a period after it was sensed (the phase lock), plus what the transport adds; Fast DDS's
 reception threads run above the servo threads (`dds_priority`), so that it adds little.
-With `servo_spin_us:=150.0` (the last 150 µs before each deadline waited busy; off by default)
-one site alone missed {spin_missed} deadlines a minute in this run, against {missed}."""
+Each site's servo side runs in a process of its own (`servo_process`, the default), which no
+executor shares: in this run the pair missed {pair_missed} deadlines a minute, against
+{pair_thread_missed} with each servo loop in a thread beside its executor
+(`servo_process:=false`); one site alone {missed} against {thread_missed}."""
 
 
 def write_readme(res, path=ROOT / 'README.md'):

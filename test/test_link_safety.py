@@ -287,7 +287,8 @@ def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client,
               f'{after:.4f} N m in the 3 s after SIGCONT')
         assert 'own servo loop stalled' in out, out[-3000:]
         client.wait_for(lambda: coupled(client, 'remote'), 10, 'the remote coupled again', procs)
-        assert 'coupled again' in remote.output()
+        client.wait_for(lambda: 'coupled again' in remote.output(), 2,   # the next query's events
+                        "'coupled again' in the log", procs)
         assert moved > 0.01                      # the error did grow during the stall
         assert after < 0.2, (before, after)      # the re-coupling step: 0.42 N m
     finally:

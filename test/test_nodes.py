@@ -69,7 +69,9 @@ def test_two_controller_processes_converge_over_dds_and_decouple_when_the_peer_i
         remote.stop(signal.SIGKILL)              # the peer disappears without a word
         client.wait_for(lambda: energy(client)[COUPLED] == 0.0,
                         5, 'the local site to decouple', (local,))
-        assert 'decoupled: peer pose' in local.output()
+        # the servo process's events reach the controller's log with its next query (10 Hz)
+        client.wait_for(lambda: 'decoupled: peer pose' in local.output(), 2,
+                        'the decoupling in the log', (local,))
         client.latest.pop('/local/pose', None)
         client.wait_for(lambda: '/local/pose' in client.latest, 5, 'the local pose', (local,))
     finally:

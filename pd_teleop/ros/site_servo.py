@@ -49,6 +49,10 @@ CORE_COMMANDS = ('set_lambda', 'set_gain_targets', 'set_tau_max', 'set_enabled',
 #: every command ``SiteServo.command`` takes
 COMMANDS = CORE_COMMANDS + ('release', 'surroundings', 'wrench', 'decimation', 'stop')
 THROTTLE = 1.0   #: a repeated warning of one kind at most once in this long [s]
+#: history depth of the state topics (reliable, 100 Hz): 10 s, longer than Fast DDS's 3 s
+#: heartbeat period, so a sample a reader lost (over UDP, its socket buffer full while its
+#: threads wait for a core) can still be sent again when the reader asks for it
+STATE_DEPTH = 1000
 
 
 def decimation_for(rate_hz, dt):
@@ -109,10 +113,10 @@ class SiteServo:
         self._pose_cdr = PoseCdr(frame_id)    # the servo thread publishes CDR bytes
         self.sub_peer = servo_subscription(node, PoseStamped, names['peer_pose'], self._on_peer,
                                            QOS_LATEST, raw=True)
-        self.pub_error = node.create_publisher(PoseStamped, names['error'], 100)
-        self.pub_twist = node.create_publisher(TwistStamped, names['twist'], 100)
-        self.pub_joint = node.create_publisher(JointState, names['joint'], 100)
-        self.pub_energy = node.create_publisher(Float64MultiArray, names['energy'], 100)
+        self.pub_error = node.create_publisher(PoseStamped, names['error'], STATE_DEPTH)
+        self.pub_twist = node.create_publisher(TwistStamped, names['twist'], STATE_DEPTH)
+        self.pub_joint = node.create_publisher(JointState, names['joint'], STATE_DEPTH)
+        self.pub_energy = node.create_publisher(Float64MultiArray, names['energy'], STATE_DEPTH)
         # the state messages as CDR bytes too (each packed in a few µs, against 20-60 µs for
         # building and converting the message objects in the servo thread)
         self._twist_cdr = twist_cdr(frame_id)
