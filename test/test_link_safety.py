@@ -144,7 +144,8 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
         assert '/intruder' in diag['peer_publishers']
         assert int(diag['refused_publisher']) > 0 or '2 publishers' in diag['held']
         assert max(moved) < 0.005                      # not dragged the 30 mm
-        assert '/intruder' in local.output() and 'decoupling' in local.output()
+        client.wait_for(lambda: '/intruder' in local.output() and 'decoupling' in local.output(),
+                        2, 'the decoupling, naming the intruder, in the log', procs)
         engage_only_once_the_intruder_left(client, intruder, timer, pub, '/remote/pose', procs)
         client.wait_for(lambda: 'coupled again' in local.output(), 5, 'the INFO line', procs)
 
@@ -236,7 +237,8 @@ def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poi
         effort = np.array([m.effort for m in client.history['/local/controller/joint_state']])
         print(f'largest |effort| over 3 s: {np.abs(effort).max():.3f} N m')
         assert np.abs(effort).max() < 0.5                      # gravity and a 10 mm pull only
-        assert 'peer pose refused' in local.output()
+        client.wait_for(lambda: 'peer pose refused' in local.output(), 2,
+                        'the refusals in the log', (local,))
     finally:
         assert local.stop() == 0, local.output()
 
@@ -416,7 +418,9 @@ def test_joint_states_from_another_node_after_the_driver_died_are_refused_until_
         d = client.diag['local/controller']
         print(f"\nfake joint states: {d['rejected_joint_states_publisher']} refused; device "
               f"{d['_message']}")
-        assert 'from /fake_driver' in local.output() and 'unpinned' in d['_message']
+        assert 'unpinned' in d['_message']
+        client.wait_for(lambda: 'from /fake_driver' in local.output(), 2,
+                        'the refused driver named in the log', (local,))
         assert engage(client, 'local').success        # the operator accepts the new driver
         client.wait_for(lambda: '/local/pose' in client.latest, 10, 'the pose again', (local,))
     finally:

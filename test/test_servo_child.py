@@ -104,6 +104,10 @@ def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_p
         assert 'dds.udp.' in threads['remote'] and 'dds.shm.' not in threads['remote'], threads
         assert re.search(r'dds\.shm\.\d+', threads['local']), threads
 
+        # the servo node answers its parameter services (ros2 param list asks every node)
+        names = client.call(lambda: client.params('/local/controller_servo').list_parameters())
+        assert list(names.result.names) == ['use_sim_time'], names
+
         # a parameter change reaches the servo process (the coupling off, then on by engage)
         pc = client.params('/local/controller')
         result = client.call(lambda: pc.set_parameters([Parameter('enabled', value=False)]))

@@ -1,13 +1,14 @@
 """The servo side in a process of its own (``servo_process:=true``), and the handle on it.
 
-The controller node runs its servo loop in a thread beside its executor by default: both
-share one interpreter lock, so every executor wake-up (parameter services, diagnostics,
-the graph check, discovery) can delay a servo sample. With ``servo_process:=true`` the node
-starts ``serve`` in a process of its own instead (``multiprocessing``, spawned: a fork of a
+A servo loop in a thread beside the controller's executor (``servo_process:=false``) shares
+one interpreter lock with it, so every executor wake-up (parameter services, diagnostics,
+the graph check, discovery) can delay a servo sample. With ``servo_process:=true`` (the
+default) the node starts ``serve`` in a process of its own instead (``multiprocessing``, spawned: a fork of a
 process with DDS threads is not safe). That process builds the ``SiteServo`` (device,
 ``SiteCore``, pose and link exchange, state topics) on a node of its own,
-``<controller>_servo`` in the same namespace, with no parameter services and no executor:
-its main thread only waits on the pipe from the controller. The controller keeps its
+``<controller>_servo`` in the same namespace, whose executor serves only its parameter
+services (no parameters of its own but ``use_sim_time``; ``ros2 param list`` asks every
+node): its main thread waits on the pipe from the controller. The controller keeps its
 parameters, services, the guard and ``/diagnostics``, and talks to it through
 ``ServoChild``, which has ``SiteServo``'s calls:
 
@@ -76,8 +77,14 @@ def serve(conn, cfg):
 
     rclpy.init(args=[], domain_id=cfg['domain_id'],
                signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node(cfg['node_name'], namespace=cfg['namespace'],
-                             start_parameter_services=False)
+    node = rclpy.create_node(cfg['node_name'], namespace=cfg['namespace'])
+    # an executor for the node's parameter services only (``ros2 param list`` asks every node;
+    # the servo-thread subscriptions are in a group no executor runs): it sleeps in its wait
+    # set, the interpreter lock released, unless a tool calls them
+    from rclpy.executors import SingleThreadedExecutor
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, name='parameter-services', daemon=True).start()
     side = None
     try:
         try:
@@ -109,6 +116,7 @@ def serve(conn, cfg):
     finally:
         if side is not None:
             side.close()                         # zero torque, device stopped
+        executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown()
         try:
