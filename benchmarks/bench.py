@@ -775,22 +775,26 @@ NOTES = """## How far each target is, and why
   about 2 s), a second node in the graph (`controller_servo` in the site's namespace, which
   publishes the pose, link and state topics and is the peer's pinned publisher), and the
   servo side's log lines reach the controller's log with its next query (up to 0.1 s).
-- **Stalls of a third of a second, found and removed** (`servo_transports`). The whole-run
-  latency maxima of 334-338 ms of earlier runs came back inside the measurement window with
-  servo processes: in 8 of 13 loaded pair runs a servo thread had a period of 334-675 ms,
-  often both sites' in the same second. A probe reading each servo thread's
+- **Stalls of a third of a second: where they come from** (`servo_transports`). The
+  whole-run latency maxima of 334-338 ms of earlier runs came back inside the measurement
+  window with servo processes: in 8 of 13 loaded pair runs a servo thread had a period of
+  334-675 ms, often both sites' in the same second. A probe reading each servo thread's
   `/proc/<pid>/task/<tid>/{schedstat,syscall,stat}` every 2 ms during those runs found the
   thread not runnable for 330-900 ms, asleep in a futex of a Fast DDS mutex (its stack in
   `librmw_fastrtps`, `libfastrtps`, from rclpy's publish) or of a shared-memory port
   (`/dev/shm/fastrtps_port*`), not waiting for a core: with shared memory a writer locks the
   reader's port, and a reader's thread at normal scheduling, waiting for a core behind the
-  real-time threads that fill both, keeps every writer to that port waiting. With the servo
-  processes' Fast DDS on UDPv4 only (`servo_transports`, the default; loopback on one
+  real-time threads that fill both, keeps every writer to that port waiting. With the
+  servo processes' Fast DDS on UDPv4 only (`servo_transports:=UDPv4`; loopback on one
   computer, a full socket buffer drops instead of blocking) none of 5 loaded pair runs had
-  one (longest periods 14-60 ms); the cross-site latency p99 stayed at 1.0-2.3 ms under that
-  load. The same probe once found a servo thread asleep 1.05 s to a deadline that one clock
-  reading had moved ahead (through the overrun catch-up); the loop now cuts a wait of more
-  than two periods short (`deadline_resets` on /diagnostics).
+  one (longest periods 14-60 ms). It is not the default: in the suite runs with it, a
+  reliable state sample was once missing from a recording (a slow reader loses samples over
+  UDP; the state topics now keep 10 s of history, beyond Fast DDS's 3 s heartbeat, so it can
+  be sent again), a controller's graph once missed the peer's servo publisher while it
+  listed an intruder, and the demo once coupled its sites far apart; none of the three was
+  seen with shared memory. The same probe once found a servo thread asleep 1.05 s to a
+  deadline that one clock reading had moved ahead (through the overrun catch-up); the loop
+  now cuts a wait of more than two periods short (`deadline_resets` on /diagnostics).
 - **Tried, measured, not kept** (A/B pair runs of 25 s, alternated): the controller's
   executor thread at SCHED_FIFO 1 (so that a GIL it holds is never starved behind normal
   threads): the cross-site latency p99 went from 3.7-5.5 ms to 540-710 ms, because the DDS

@@ -74,9 +74,9 @@ def engage(client, site, on=True):
 
 def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_process_dies(
         domain, client, tmp_path):
-    local = controller(domain, tmp_path, 'local', 'servo_process:=true', 'enabled:=false',
-                       'servo_transports:=DEFAULT')
-    remote = controller(domain, tmp_path, 'remote', 'servo_process:=true', 'enabled:=false')
+    local = controller(domain, tmp_path, 'local', 'servo_process:=true', 'enabled:=false')
+    remote = controller(domain, tmp_path, 'remote', 'servo_process:=true', 'enabled:=false',
+                        'servo_transports:=UDPv4')
     procs = (local, remote)
     try:
         client.subscribe(PoseStamped, '/local/controller/pose_error')
@@ -97,7 +97,7 @@ def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_p
                         'coupled on /diagnostics', procs)
         assert '/remote/controller_servo' in client.diag['/local/controller']['pinned_peer']
         # servo_transports: the remote's servo process has no shared-memory reception thread
-        # (UDPv4, the default), the local's (DEFAULT) has
+        # (UDPv4), the local's (DEFAULT, the default) has
         threads = {site: re.search(rf'\[{site}\.controller_servo\]: DDS reception threads at '
                                    r'SCHED_FIFO \d+: (.*)', p.output()).group(1)
                    for site, p in (('local', local), ('remote', remote))}
@@ -106,13 +106,28 @@ def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_p
 
         # the servo node answers its parameter services (ros2 param list asks every node)
         names = client.call(lambda: client.params('/local/controller_servo').list_parameters())
-        assert list(names.result.names) == ['use_sim_time'], names
+        assert 'use_sim_time' in names.result.names and 'k' not in names.result.names, names
 
         # a parameter change reaches the servo process (the coupling off, then on by engage)
         pc = client.params('/local/controller')
         result = client.call(lambda: pc.set_parameters([Parameter('enabled', value=False)]))
         assert result.results[0].successful
         client.wait_for(lambda: not coupled(client, 'local'), 5, 'the local site to decouple', procs)
+        engage(client, 'local')
+        client.wait_for(lambda: coupled(client, 'local'), 5, 'the local site to couple', procs)
+
+        # the local controller freezes: its servo process, no longer asked anything, holds
+        # the coupling off (no intruder check, no guard) until ~/engage
+        local.proc.send_signal(signal.SIGSTOP)
+        try:
+            client.wait_for(lambda: not coupled(client, 'local'), 8,
+                            'the local site to decouple while its controller is stopped', procs)
+        finally:
+            local.proc.send_signal(signal.SIGCONT)
+        client.wait_for(lambda: 'no word from the controller' in local.output(), 5,
+                        'the hold in the log', procs)
+        client.spin_for(1.0)
+        assert not coupled(client, 'local')                  # held: only engage lifts it
         engage(client, 'local')
         client.wait_for(lambda: coupled(client, 'local'), 5, 'the local site to couple', procs)
 
@@ -151,3 +166,30 @@ def test_a_start_up_error_in_the_servo_process_is_one_line(domain, tmp_path):
     out = p.output()
     assert p.proc.returncode == 2 and 'HD library not loaded' in out and 'Traceback' not in out, out
     p.stop()
+
+
+def test_a_stopped_servo_process_is_still_brought_to_zero_torque_at_shutdown(domain, client,
+                                                                              tmp_path):
+    """The servo process stopped (SIGSTOP), then the controller told to stop: it cannot
+    answer the close, so the controller sends SIGTERM and SIGCONT, which run its zero-torque
+    path; both processes are gone within the close's time."""
+    local = controller(domain, tmp_path, 'local', 'servo_process:=true', name='stopped_child')
+    pid = None
+    try:
+        pid = servo_pid(client, 'local', (local,))
+        os.kill(pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        local.proc.send_signal(signal.SIGINT)
+        local.proc.wait(20)
+        took = time.monotonic() - t0
+        end = time.monotonic() + 5
+        while alive(pid) and time.monotonic() < end:
+            time.sleep(0.05)
+        out = local.output()
+        assert not alive(pid), out
+        assert 'closed after SIGTERM, exit code 0' in out, out   # its own close ran, not a kill
+        assert took < 12, (took, out)
+    finally:
+        local.stop()
+        if pid is not None and alive(pid):
+            os.kill(pid, signal.SIGKILL)

@@ -130,11 +130,12 @@ def structural_rows(role):
               'node <name>_servo; this node keeps its parameters, services, the guard and '
               '/diagnostics; false: in a thread of this process, beside the executor '
               '(docs/performance.md)', read_only=True),
-        Param('servo_transports', 'UDPv4', "Fast DDS's transports in the servo process "
-              '(FASTDDS_BUILTIN_TRANSPORTS): UDPv4 (loopback on one computer), or DEFAULT (shared '
-              "memory too; a reader's shared-memory port, locked by a thread that waits for a "
-              'core, can block the servo thread that writes to it: docs/performance.md)',
-              read_only=True, choices=('UDPv4', 'DEFAULT')),
+        Param('servo_transports', 'DEFAULT', "Fast DDS's transports in the servo process "
+              "(FASTDDS_BUILTIN_TRANSPORTS): DEFAULT (shared memory and UDPv4), or UDPv4 only "
+              "(a reader's shared-memory port, locked by a thread that waits for a core, can "
+              'block the servo thread that writes to it for a third of a second on a loaded '
+              'machine; over UDP a slow reader loses samples instead: docs/performance.md)',
+              read_only=True, choices=('DEFAULT', 'UDPv4')),
         Param('frame_id', 'world', 'frame of the published poses (the site\'s world)',
               read_only=True),
         Param('pose_topic', 'pose', 'own end-effector pose (PoseStamped, out)', read_only=True),
@@ -225,7 +226,11 @@ class Controller(Node):
         self._link_graph = {}                 # publishers on the peer's link topic
         self._graph_held = None               # the hold the graph check asked for (or None)
         refuse_unknown(self)                  # a misspelt parameter before the device moves
-        cfg = dict(role=role, s=s, v=v, g=g, sim=sv, urdf=urdf, peer_urdf=peer_urdf, names=names)
+        servo_s = dict(s)                     # the topic device's topics, resolved here too
+        for topic in ('joint_states_topic', 'effort_command_topic'):
+            servo_s[topic] = self.resolve_topic_name(s[topic])
+        cfg = dict(role=role, s=servo_s, v=v, g=g, sim=sv, urdf=urdf, peer_urdf=peer_urdf,
+                   names=names)
         if s['servo_process']:
             cfg.update(node_name=f'{self.get_name()}_servo', namespace=self.get_namespace(),
                        domain_id=self.context.get_domain_id(),
@@ -247,7 +252,7 @@ class Controller(Node):
         self._setup_guard(s, v, g, urdf, info['loop_lag'])
         if sv is not None:                    # the pushing wrench, validated here
             self.wrench_input = WrenchInput(self, sv['human_wrench_topic'],
-                                            lambda w: self.site.command('wrench', w))
+                                            lambda w: self._command('wrench', w))
         self.create_timer(1.0 / s['peer_graph_rate_hz'], self._check_graph)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_service(SetBool, '~/engage', self._on_engage)
@@ -318,12 +323,22 @@ class Controller(Node):
         reason = (self._intrusion(self.peer_topic, self._graph, pinned)
                   or self._intrusion(self.link_topic, self._link_graph, link_pinned))
         if reason is not None and self._graph_held is None:     # newly seen: hold and name it
-            self.site.command('hold', reason)
+            self._command('hold', reason)
             self.get_logger().error(f'decoupling: {reason}; call ~/engage to re-engage once '
                                     'only the peer publishes')
         self._graph_held = reason
         if warning is not None:                          # device:=topic: names for the log
             self.get_logger().warn(warning, throttle_duration_sec=5.0)
+
+    def _command(self, name, *args, **kwargs):
+        """A change for the servo side; a servo process that is gone is a failed servo loop
+        (logged once; the 1 Hz watchdog then ends the node)."""
+        try:
+            self.site.command(name, *args, **kwargs)
+        except ServoProcessError as exc:
+            if not self.failed:
+                self.get_logger().fatal(f'servo loop failed: {exc}; stopping')
+            self.failed = True
 
     def _servo_call(self, query):
         """A query of the servo side; a servo process that died or does not answer is a
@@ -336,7 +351,7 @@ class Controller(Node):
             raise SystemExit(1) from exc
 
     def _on_change(self, ch):
-        command = self.site.command
+        command = self._command
         if 'Lambda' in ch:                  # bumpless by construction (filter state rescaled)
             command('set_lambda', ch['Lambda'])
         if 'k' in ch or 'd' in ch:          # approached over GAIN_TAU: no torque step
@@ -367,7 +382,7 @@ class Controller(Node):
                                                     for g, n in graph.items()))
                     return response
             pin, link_pin = next(iter(self._graph), None), next(iter(self._link_graph), None)
-            self.site.command('release', pin, link_pin)   # and the topic device's pin
+            self._command('release', pin, link_pin)       # and the topic device's pin
             self._graph_held = None
         result = self.set_parameters([Parameter('enabled', value=bool(request.data))])[0]
         response.success = result.successful

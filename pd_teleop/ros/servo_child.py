@@ -20,7 +20,10 @@ the controller logs them as its own).
 
 Failure and shutdown. The child leaves zero torque on the device and exits when:
 the controller says ``close``; the pipe breaks (the controller died, even by SIGKILL);
-SIGTERM (``multiprocessing`` terminating it). SIGINT is ignored: a Ctrl-C reaches the
+SIGTERM (``multiprocessing`` terminating it). A controller that says nothing for
+``SILENCE_HOLD`` (frozen: no intruder check, no guard) holds the coupling off until
+``~/engage``. A shutdown signal stops the coupling through a flag in shared memory, read
+each sample. SIGINT is ignored: a Ctrl-C reaches the
 whole process group, and the controller, which also gets it, stops the coupling first
 (``stop``) and then closes the child. A failed servo loop (zero torque at once) is reported
 in the next snapshot; a child that died or does not answer is a failed servo loop for the
@@ -28,6 +31,7 @@ controller, which then exits.
 """
 import collections
 import multiprocessing
+import os
 import signal
 import threading
 
@@ -36,6 +40,9 @@ START_TIMEOUT = 60.0    #: the child's start-up (imports, model, device) at most
 STALL_GRACE = 0.5      #: the wait after that timeout, for an answer delayed by a stall [s]
 CLOSE_TIMEOUT = 5.0     #: the child's zero torque and exit at most, then it is killed [s]
 LOG_BACKLOG = 200       #: events kept between two answers (older ones dropped, counted)
+#: no message from the controller for this long holds the coupling off (its diagnostics ask
+#: once a second; a frozen controller checks no intruder and no guard) [s]
+SILENCE_HOLD = 3.0
 
 
 class ServoProcessError(RuntimeError):
@@ -46,34 +53,47 @@ def _terminate(signum, frame):
     raise SystemExit(0)
 
 
-def serve(conn, cfg):
+def serve(conn, cfg, stop_flag=None):
     """The child's main: the servo side on a node of its own until told to close (module
     docstring). cfg: ``SiteServo``'s, plus node_name, namespace, domain_id and transports
     (Fast DDS's ``FASTDDS_BUILTIN_TRANSPORTS`` for this process: ``servo_transports``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _terminate)
-    import os
     os.environ['FASTDDS_BUILTIN_TRANSPORTS'] = cfg['transports']   # read by the participant
     import rclpy
     from rclpy.signals import SignalHandlerOptions
     from pd_teleop.ros.site_servo import SiteServo
     from pd_teleop.ros.startup import StartupError
 
-    events, dropped = collections.deque(maxlen=LOG_BACKLOG), [0]
+    events = collections.deque()        # appended by the servo thread, drained by this one
+    dropped = collections.deque()       # one entry per event refused for a full backlog
 
     def log(level, text):
-        if len(events) == events.maxlen:
-            dropped[0] += 1
-        events.append((level, text))
+        if len(events) >= LOG_BACKLOG:
+            dropped.append(1)
+        else:
+            events.append((level, text))
+
+    def drain():
+        out = []
+        while True:
+            try:
+                out.append(events.popleft())
+            except IndexError:
+                break
+        n = 0
+        while True:
+            try:
+                n += dropped.popleft()
+            except IndexError:
+                break
+        if n:
+            out.append(('warn', f'servo process: {n} events dropped (more than {LOG_BACKLOG} '
+                        'between two queries)'))
+        return out
 
     def answer(kind, result=None):
-        out = list(events)
-        for _ in out:
-            events.popleft()
-        if dropped[0]:
-            out.append(('warn', f'servo process: {dropped[0]} older events dropped'))
-            dropped[0] = 0
-        conn.send((kind, result, out))
+        conn.send((kind, result, drain()))
 
     rclpy.init(args=[], domain_id=cfg['domain_id'],
                signal_handler_options=SignalHandlerOptions.NO)
@@ -90,7 +110,8 @@ def serve(conn, cfg):
         try:
             side = SiteServo(node, cfg, log,
                              on_error=lambda exc: log('fatal', f'servo loop failed: {exc}; '
-                                                      'zero torque, stopping'))
+                                                      'zero torque, stopping'),
+                             stop_flag=stop_flag)
             side.start()
         except StartupError as exc:
             conn.send(('error', str(exc), []))
@@ -99,8 +120,18 @@ def serve(conn, cfg):
             conn.send(('error', f'servo process: {type(exc).__name__}: {exc}', []))
             return
         answer('ready', side.info())
+        silent, heard = False, False             # the watch starts with the first query
         while True:
             try:
+                if heard and not conn.poll(SILENCE_HOLD):  # the controller froze: no checks run
+                    if not silent:
+                        side.command('hold', f'no word from the controller for '
+                                             f'{SILENCE_HOLD:g} s (frozen?)')
+                        log('error', 'servo process: no word from the controller for '
+                            f'{SILENCE_HOLD:g} s: coupling held (~/engage re-engages)')
+                        silent = True
+                    continue
+                silent, heard = False, True
                 msg = conn.recv()
             except (EOFError, OSError):          # the controller is gone
                 break
@@ -114,13 +145,14 @@ def serve(conn, cfg):
             elif msg[0] == 'close':
                 break
     finally:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)   # a second SIGTERM: the close goes on
         if side is not None:
             side.close()                         # zero torque, device stopped
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown()
         try:
-            conn.send(('closed', None, []))
+            conn.send(('closed', None, drain()))
         except (OSError, ValueError):
             pass
 
@@ -137,8 +169,10 @@ class ServoChild:
         self.log = log
         ctx = multiprocessing.get_context('spawn')
         self._conn, child = ctx.Pipe()
-        self._lock = threading.Lock()          # the executor and the signal thread send
-        self.proc = ctx.Process(target=serve, args=(child, cfg), daemon=True,
+        self._lock = threading.Lock()          # the executor's queries and commands
+        #: set by a shutdown signal, read by the servo thread each sample (no pipe, no lock)
+        self._stop = ctx.RawValue('b', 0)
+        self.proc = ctx.Process(target=serve, args=(child, cfg, self._stop), daemon=True,
                                 name=f"{cfg['role']}-servo-process")
         self.proc.start()
         child.close()
@@ -147,6 +181,9 @@ class ServoChild:
         except ServoProcessError as exc:
             self.close()
             raise StartupError(f'servo process: {exc}') from exc
+        except BaseException:                  # Ctrl-C while it starts
+            self.close()
+            raise
         if kind != 'ready':
             self.close()
             raise StartupError(result)
@@ -205,30 +242,42 @@ class ServoChild:
         return self._query('graph_view')
 
     def stop_coupling(self):
-        """Shutdown signalled (signal thread): zero torque from the next sample on."""
-        try:
-            self.command('stop')
-        except ServoProcessError:
-            pass
+        """Shutdown signalled (signal thread): zero torque from the next sample on (a flag in
+        shared memory: never waits behind a query)."""
+        self._stop.value = 1
 
     def close(self):
-        """Zero torque and the child's exit (at most ``CLOSE_TIMEOUT``), else it is killed."""
+        """Zero torque and the child's exit (at most ``CLOSE_TIMEOUT``); a child that does not
+        answer (stopped, stuck) gets SIGTERM and SIGCONT, which run its zero-torque path,
+        and is killed if even that does not end it."""
+        self._stop.value = 1
         if self.proc.is_alive():
             try:
                 with self._lock:
                     self._send(('close',))
                     while self._conn.poll(CLOSE_TIMEOUT):
-                        if self._conn.recv()[0] == 'closed':
+                        kind, _, events = self._conn.recv()
+                        for level, text in events:
+                            self.log(level, text)
+                        if kind == 'closed':
                             break
-            except (ServoProcessError, EOFError, OSError):
+            except (ServoProcessError, EOFError, OSError, ValueError):
+                pass
+            self.proc.join(1.0)
+        if self.proc.is_alive():
+            self.log('error', f'servo process (pid {self.proc.pid}) did not close in '
+                     f'{CLOSE_TIMEOUT:g} s; SIGTERM')
+            self.proc.terminate()
+            try:
+                os.kill(self.proc.pid, signal.SIGCONT)   # a stopped child runs its SIGTERM
+            except ProcessLookupError:
                 pass
             self.proc.join(CLOSE_TIMEOUT)
-        if self.proc.is_alive():
-            self.log('error', f'servo process (pid {self.proc.pid}) did not exit in '
-                     f'{CLOSE_TIMEOUT:g} s; terminated')
-            self.proc.terminate()
-            self.proc.join(2.0)
             if self.proc.is_alive():
+                self.log('error', f'servo process (pid {self.proc.pid}) killed')
                 self.proc.kill()
                 self.proc.join(2.0)
+            else:
+                self.log('warn', f'servo process (pid {self.proc.pid}) closed after SIGTERM, '
+                         f'exit code {self.proc.exitcode}')
         self._conn.close()

@@ -77,16 +77,19 @@ class SiteServo:
     node: the node its endpoints are on; cfg: the controller's validated parameters,
     {role, s (structural), v (live), g (mode, link, guard), sim (the MuJoCo rows or None),
     urdf, peer_urdf (paths), names (``topic_names``)}; log(level, text): its events;
-    on_error(exc): the servo loop failed (called in the failing thread after zero torque).
+    on_error(exc): the servo loop failed (called in the failing thread after zero torque);
+    stop_flag: a shared value whose ``value`` set stops the coupling (a shutdown signal
+    taken by another process).
     StartupError (one line) if the device or the loop cannot start.
     """
 
-    def __init__(self, node, cfg, log, on_error=None):
+    def __init__(self, node, cfg, log, on_error=None, stop_flag=None):
         s, v, g = cfg['s'], cfg['v'], cfg['g']
         self.node, self.log, self.on_error = node, log, on_error
         self.role, self.dt, self.s = cfg['role'], 1.0 / s['rate_hz'], s
         self.failed = None                    # the servo loop's error (text), once it failed
         self._stopping = False                # shutdown signalled: zero torque from now on
+        self._stop_flag = stop_flag           # the same, set by another process (.value)
         self._pending = queue.SimpleQueue()   # work for the servo thread (commands)
         self._warned = {}                     # kind -> last time [s] (throttle)
         kin = self.kin = ArmKinematics(cfg['urdf'])
@@ -290,8 +293,8 @@ class SiteServo:
 
     def _tick(self, n, t_ns):
         core = self.core
-        if self._stopping:                 # shutdown signalled: no coupling, zero torque
-            core.zero_torque()
+        if self._stopping or (self._stop_flag is not None and self._stop_flag.value):
+            core.zero_torque()             # shutdown signalled: no coupling, zero torque
             return
         if self._pending.qsize():
             drain(self._pending)
