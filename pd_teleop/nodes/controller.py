@@ -76,7 +76,7 @@ from pd_teleop.ros.rows import (dds_priority_row, phantom_rows, priority_row, ra
                                 sim_rows, spin_row, spin_seconds, topic_device_rows)
 from pd_teleop.ros.servo_child import ServoChild, ServoProcessError
 from pd_teleop.ros.site_servo import SiteServo, topic_names
-from pd_teleop.ros.startup import StartupError, refuse_unknown, spin
+from pd_teleop.ros.startup import StartupError, raise_dds_threads, refuse_unknown, spin
 from pd_teleop.site import GRAVITY_MODELS, REFUSAL_CAUSES, STALL_THRESHOLD
 from pd_teleop import passivity                                   # guard and mode
 from pd_teleop.guard import AnalysisProcess, Guard, SiteModel, urdf_digest
@@ -248,6 +248,11 @@ class Controller(Node):
     def _start(self, s, v, g, sv, urdf):
         """The executor side, once the servo side runs."""
         info = self.site.info()
+        # with the servo side in a process of its own, this process's DDS reception threads
+        # too: they keep the graph the intruder check reads (discovery, node names) up to date
+        # while the real-time servo threads fill the cores
+        self.dds_scheduling = (raise_dds_threads(self, s['dds_priority']) if s['servo_process']
+                               else None)
         self.table.on_change(self._on_change)
         self._setup_guard(s, v, g, urdf, info['loop_lag'])
         if sv is not None:                    # the pushing wrench, validated here
@@ -436,6 +441,7 @@ class Controller(Node):
             'servo_cpu_share': f"{st['cpu_share']:.3f}",
             'periods': str(st['periods']), 'scheduling': snap['scheduling'],
             'dds_scheduling': snap['dds_scheduling'],
+            **({'controller_dds_scheduling': self.dds_scheduling} if self.dds_scheduling else {}),
             'servo_process': f"pid {info['pid']}" if 'pid' in info else 'no (a thread)',
             'coupled': str(coupled), 'enabled': str(snap['enabled']),
             'peer_age_s': f'{age:.4f}' if age is not None else 'none',
