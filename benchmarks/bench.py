@@ -790,11 +790,13 @@ NOTES = """## How far each target is, and why
   one (longest periods 14-60 ms). It is not the default: in the suite runs with it, a
   reliable state sample was once missing from a recording (a slow reader loses samples over
   UDP; the state topics now keep 10 s of history, beyond Fast DDS's 3 s heartbeat, so it can
-  be sent again), a controller's graph once missed the peer's servo publisher while it
-  listed an intruder, and the demo once coupled its sites far apart; none of the three was
-  seen with shared memory. The same probe once found a servo thread asleep 1.05 s to a
-  deadline that one clock reading had moved ahead (through the overrun catch-up); the loop
-  now cuts a wait of more than two periods short (`deadline_resets` on /diagnostics).
+  be sent again), and the demo once coupled its sites far apart; neither was seen with
+  shared memory. (A controller's graph that missed the peer's servo publisher, first seen
+  with UDPv4, came back with shared memory: the controller's own DDS threads, at normal
+  scheduling, fell behind with discovery; they are raised now.) The same probe once found
+  a servo thread asleep 1.05 s to a deadline that one clock reading had moved ahead
+  (through the overrun catch-up); the loop now cuts a wait of more than two periods short
+  (`deadline_resets` on /diagnostics).
 - **Tried, measured, not kept** (A/B pair runs of 25 s, alternated): the controller's
   executor thread at SCHED_FIFO 1 (so that a GIL it holds is never starved behind normal
   threads): the cross-site latency p99 went from 3.7-5.5 ms to 540-710 ms, because the DDS
