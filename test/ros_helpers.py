@@ -172,3 +172,32 @@ def orientation_error(msg):
     """Angle [rad] of the disparity in a ~/pose_error message."""
     o = msg.pose.orientation
     return 2.0 * float(np.arctan2(np.linalg.norm([o.x, o.y, o.z]), abs(o.w)))
+
+
+def watch_diagnostics(client, depth=50):
+    """``client.diag[node]``: the newest /diagnostics values of each node (its name without
+    the leading slash, e.g. ``local/controller``), with its ``_message`` and ``_level``."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    client.diag = {}
+
+    def on_diag(msg):
+        for st in msg.status:
+            client.diag[st.name.split(': ', 1)[-1].lstrip('/')] = (
+                {kv.key: kv.value for kv in st.values} | {'_message': st.message, '_level': st.level})
+    client.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, depth)
+    return client
+
+
+def site_coupled(client, site):
+    """The newest ~/energy row of ``site`` says coupled (False before the first one)."""
+    from pd_teleop.site import ENERGY_COLUMNS
+    m = client.latest.get(f'/{site}/controller/energy')
+    return m is not None and m.data[ENERGY_COLUMNS.index('coupled')] == 1.0
+
+
+def engage(client, site, on=True):
+    """The response of ``site``'s ~/engage (SetBool ``on``)."""
+    from std_srvs.srv import SetBool
+    cl = client.node.create_client(SetBool, f'/{site}/controller/engage')
+    assert cl.wait_for_service(timeout_sec=10)
+    return client.call(lambda: cl.call_async(SetBool.Request(data=on)))

@@ -9,18 +9,15 @@ import time
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
-from std_srvs.srv import SetBool
 
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.site import ENERGY_COLUMNS
-from ros_helpers import Client, controller, position_error
+from ros_helpers import Client, controller, engage, position_error, site_coupled, watch_diagnostics
 
-COUPLED = ENERGY_COLUMNS.index('coupled')
 W = ENERGY_COLUMNS.index('W')
 NAMES = ['waist', 'shoulder', 'elbow', 'gimbal_yaw', 'gimbal_pitch', 'gimbal_roll']
 
@@ -32,27 +29,12 @@ def domain():
 
 @pytest.fixture
 def client(domain):
-    c = Client(domain)
-    c.diag = {}
-
-    def on_diag(msg):
-        for st in msg.status:
-            c.diag[st.name.split(': ', 1)[-1].lstrip('/')] = (
-                {kv.key: kv.value for kv in st.values} | {'_message': st.message, '_level': st.level})
-    c.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
+    c = watch_diagnostics(Client(domain))
     yield c
     c.close()
 
 
-def coupled(client, site):
-    m = client.latest.get(f'/{site}/controller/energy')
-    return m is not None and m.data[COUPLED] == 1.0
-
-
-def engage(client, site, on=True):
-    cl = client.node.create_client(SetBool, f'/{site}/controller/engage')
-    assert cl.wait_for_service(timeout_sec=10)
-    return client.call(lambda: cl.call_async(SetBool.Request(data=on)))
+coupled = site_coupled
 
 
 def pose_of(msg):

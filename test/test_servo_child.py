@@ -14,16 +14,13 @@ import signal
 import time
 
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
-from std_srvs.srv import SetBool
 
-from pd_teleop.site import ENERGY_COLUMNS
-from ros_helpers import Client, controller, orientation_error, position_error
+from ros_helpers import (Client, controller, engage, orientation_error, position_error,
+                         site_coupled, watch_diagnostics)
 
-COUPLED = ENERGY_COLUMNS.index('coupled')
 
 
 @pytest.fixture(scope='module')
@@ -33,20 +30,12 @@ def domain():
 
 @pytest.fixture
 def client(domain):
-    c = Client(domain)
-    c.diag = {}
-
-    def on_diag(msg):
-        for st in msg.status:
-            c.diag[st.name.split(': ', 1)[-1]] = {kv.key: kv.value for kv in st.values}
-    c.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    c = watch_diagnostics(Client(domain))
     yield c
     c.close()
 
 
-def coupled(client, site):
-    m = client.latest.get(f'/{site}/controller/energy')
-    return m is not None and m.data[COUPLED] == 1.0
+coupled = site_coupled
 
 
 def alive(pid):
@@ -59,16 +48,14 @@ def alive(pid):
 
 
 def servo_pid(client, site, procs):
-    client.wait_for(lambda: f'/{site}/controller' in client.diag, 20, f'{site} diagnostics', procs)
-    text = client.diag[f'/{site}/controller']['servo_process']
+    client.wait_for(lambda: f'{site}/controller' in client.diag, 20, f'{site} diagnostics', procs)
+    text = client.diag[f'{site}/controller']['servo_process']
     assert text.startswith('pid '), text
     return int(text.split()[1])
 
 
-def engage(client, site, on=True):
-    srv = client.node.create_client(SetBool, f'/{site}/controller/engage')
-    assert srv.wait_for_service(timeout_sec=10)
-    result = client.call(lambda: srv.call_async(SetBool.Request(data=on)))
+def engaged(client, site, on=True):
+    result = engage(client, site, on)
     assert result.success, result.message
 
 
@@ -88,14 +75,14 @@ def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_p
         pids = {site: servo_pid(client, site, procs) for site in ('local', 'remote')}
         assert pids['local'] not in (local.proc.pid, remote.proc.pid)
         for site in ('local', 'remote'):
-            engage(client, site)
+            engaged(client, site)
         client.wait_for(lambda: (lambda m: m is not None and position_error(m) < 1e-3
                                  and orientation_error(m) < math.radians(1.0))(
                             client.latest.get('/local/controller/pose_error')),
                         30, 'the arms to agree within 1 mm and 1 deg', procs)
-        client.wait_for(lambda: client.diag['/local/controller'].get('coupled') == 'True', 5,
+        client.wait_for(lambda: client.diag['local/controller'].get('coupled') == 'True', 5,
                         'coupled on /diagnostics', procs)
-        assert '/remote/controller_servo' in client.diag['/local/controller']['pinned_peer']
+        assert '/remote/controller_servo' in client.diag['local/controller']['pinned_peer']
         # servo_transports: the remote's servo process has no shared-memory reception thread
         # (UDPv4), the local's (DEFAULT, the default) has
         threads = {site: re.search(rf'\[{site}\.controller_servo\]: DDS reception threads at '
@@ -113,7 +100,7 @@ def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_p
         result = client.call(lambda: pc.set_parameters([Parameter('enabled', value=False)]))
         assert result.results[0].successful
         client.wait_for(lambda: not coupled(client, 'local'), 5, 'the local site to decouple', procs)
-        engage(client, 'local')
+        engaged(client, 'local')
         client.wait_for(lambda: coupled(client, 'local'), 5, 'the local site to couple', procs)
 
         # the local controller freezes: its servo process, no longer asked anything, holds
@@ -128,7 +115,7 @@ def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_p
                         'the hold in the log', procs)
         client.spin_for(1.0)
         assert not coupled(client, 'local')                  # held: only engage lifts it
-        engage(client, 'local')
+        engaged(client, 'local')
         client.wait_for(lambda: coupled(client, 'local'), 5, 'the local site to couple', procs)
 
         # the remote controller dies without a word: its servo process follows, the local
