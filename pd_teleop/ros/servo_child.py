@@ -189,13 +189,6 @@ class ServoChild:
             raise StartupError(result)
         self._info = result
 
-    @property
-    def pid(self):
-        return self.proc.pid
-
-    def alive(self):
-        return self.proc.is_alive()
-
     def info(self):
         return dict(self._info, pid=self.proc.pid)
 

@@ -47,7 +47,7 @@ from pd_teleop.site import ENERGY_COLUMNS, SiteCore
 CORE_COMMANDS = ('set_lambda', 'set_gain_targets', 'set_tau_max', 'set_enabled',
                  'set_engage_ramp', 'set_peer_timeout', 'set_stall_threshold', 'hold')
 #: every command ``SiteServo.command`` takes
-COMMANDS = CORE_COMMANDS + ('release', 'surroundings', 'wrench', 'decimation', 'stop')
+COMMANDS = CORE_COMMANDS + ('release', 'surroundings', 'wrench', 'decimation')
 THROTTLE = 1.0   #: a repeated warning of one kind at most once in this long [s]
 #: history depth of the state topics (reliable, 100 Hz): 10 s, longer than Fast DDS's 3 s
 #: heartbeat period, so a sample a reader lost (over UDP, its socket buffer full while its
@@ -92,7 +92,7 @@ class SiteServo:
         self._stop_flag = stop_flag           # the same, set by another process (.value)
         self._pending = queue.SimpleQueue()   # work for the servo thread (commands)
         self._warned = {}                     # kind -> last time [s] (throttle)
-        kin = self.kin = ArmKinematics(cfg['urdf'])
+        kin = ArmKinematics(cfg['urdf'])
         reach = reach_of(ArmKinematics(cfg['peer_urdf']), s['reach_margin'])
         check = PoseCheck(frame_id=s['peer_frame_id'], reach=reach, max_speed=s['peer_max_speed'],
                           max_rate=s['peer_max_rate'], slack=JUMP_SLACK,
@@ -172,9 +172,6 @@ class SiteServo:
     def command(self, name, *args, **kwargs):
         """Queue a change for the servo thread (``COMMANDS``); ValueError for another name."""
         core = self.core
-        if name == 'stop':
-            self.stop_coupling()
-            return
         if name == 'decimation':                # the state topics' rate [Hz]
             self.decimation = decimation_for(args[0], self.dt)
             return
