@@ -278,12 +278,12 @@ class ServoLoop:
     clock stepped (one reading ahead of the others makes the overrun catch-up jump the
     deadline that far ahead, and the loop would then sleep through it: a 1.05 s sleep was
     seen once on a loaded virtual machine). Such a wait is cut short, the deadline set to
-    now, and counted (``stats.deadline_resets``). clock: the monotonic clock [ns] (a test
-    may step it).
+    now, and counted (``stats.deadline_resets``). clock: the monotonic clock [ns]; sleep: the
+    sleep [s] (a test may step the one and make the other advance a virtual clock).
     """
 
     def __init__(self, period, tick, name='servo', on_error=None, switch_interval=SWITCH_INTERVAL,
-                 priority=0, spin=0.0, clock=time.monotonic_ns):
+                 priority=0, spin=0.0, clock=time.monotonic_ns, sleep=time.sleep):
         if not (np.isfinite(period) and period > 0):
             raise ValueError(f'servo period must be > 0 [s], got {period}')
         if not (np.isfinite(spin) and 0.0 <= spin < period):
@@ -292,6 +292,7 @@ class ServoLoop:
         self.period_ns = int(round(period * 1e9))
         self.tick = tick
         self.clock = clock
+        self.sleep = sleep
         self.on_error = on_error
         self.switch_interval = switch_interval
         self.stats = PeriodStats(self.period_ns)
@@ -335,7 +336,7 @@ class ServoLoop:
     def _run(self):
         self._set_priority()
         self._started.set()
-        T, spin, clock = self.period_ns, self.spin_ns, self.clock
+        T, spin, clock, sleep = self.period_ns, self.spin_ns, self.clock, self.sleep
         deadline = clock()
         last = None
         n = 0
@@ -346,7 +347,7 @@ class ServoLoop:
                     self.stats.deadline_resets += 1
                     deadline = now
                 if deadline - spin - now > 0:
-                    time.sleep((deadline - spin - now) * 1e-9)
+                    sleep((deadline - spin - now) * 1e-9)
                     now = clock()
                 while now < deadline:                  # the busy wait of ``spin`` (if any)
                     now = clock()

@@ -34,6 +34,8 @@ def test_overflow_bin_reports_the_maximum():
 
 
 def test_loop_ticks_at_its_rate_and_counts_overruns():
+    """On the real clock: the rate, and a tick that overruns ten deadlines counted (the exact
+    grid after an overrun is checked on a virtual clock below, which load cannot move)."""
     ticks = []
 
     def tick(n, t_ns):
@@ -45,19 +47,44 @@ def test_loop_ticks_at_its_rate_and_counts_overruns():
     wait_until(lambda: len(ticks) >= 200, 10.0, '200 ticks')
     loop.stop()
     assert loop.error is None and not loop.running
-    ticks = ticks[:200]
-    periods = np.diff(ticks) * 1e-9
-    # tick i starts at (or just after) t0 + (i + deadlines skipped before it) T: the span of
-    # 200 ticks is 199 periods plus the skipped ones, plus the last tick's wake-up latency
-    span = (ticks[-1] - ticks[0]) * 1e-9
-    grid = (199 + loop.stats.missed) * 0.002
-    assert grid - 1e-4 <= span <= grid + 0.005
+    periods = np.diff(ticks[:200]) * 1e-9
     assert np.median(periods) == pytest.approx(0.002, abs=3e-4)
     assert loop.stats.overruns >= 1 and loop.stats.missed >= 4
-    # no catch-up burst after the overrun: the skipped deadlines are not ticked back to back
-    # (a burst would give at least four periods near 0; a late wake-up under load gives one
-    # short period, the next tick being on the grid again)
-    assert np.sum(periods < 0.2 * 0.002) <= 2, np.sort(periods)[:8]
+
+
+def test_after_an_overrun_the_loop_drops_the_passed_deadlines_and_keeps_its_grid():
+    """A virtual clock: each sleep wakes 0-300 us late (seeded), each tick costs 100 us, and
+    tick 50 costs 10.5 ms. Tick 50 starts at 100 ms (+ its wake-up) and ends past 110.5 ms: the
+    deadlines 102-108 ms are wholly passed (4 missed, 1 overrun), tick 51 starts at once (the
+    110 ms deadline is passed too) and tick k >= 52 on the grid 2 (k + 4) ms. A catch-up burst
+    (the passed deadlines ticked back to back) would give periods near 0."""
+    T = 2_000_000
+    rng = np.random.default_rng(7)
+    vt = [0]
+
+    def sleep(s):
+        vt[0] += int(round(s * 1e9)) + int(rng.integers(0, 300_000))
+
+    ticks = []
+
+    def tick(n, t_ns):
+        ticks.append(t_ns)
+        vt[0] += 10_500_000 if n == 50 else 100_000
+        if n == 199:
+            loop.stop()
+    loop = ServoLoop(T * 1e-9, tick, clock=lambda: vt[0], sleep=sleep)
+    loop._run()                                  # on this thread: the clock is virtual
+    assert loop.error is None and len(ticks) == 200
+    assert (loop.stats.overruns, loop.stats.missed) == (1, 4)
+    k = np.arange(200)
+    grid = T * (k + 4 * (k >= 52))
+    late = np.array(ticks) - grid
+    on_grid = (k != 0) & (k != 51)
+    assert np.all((late[on_grid] >= 0) & (late[on_grid] < 300_000)), late[on_grid].max()
+    assert ticks[51] - ticks[50] >= 10_500_000 and ticks[51] < 112 * 1_000_000
+    periods = np.diff(ticks)
+    assert np.all(periods > 0.5 * T), np.sort(periods)[:4]
+    assert loop.stats.summary()['missed'] == 4
 
 
 def test_a_clock_reading_ahead_does_not_make_the_loop_sleep_through_it():
