@@ -86,6 +86,19 @@ def test_params_files_missing_or_not_yaml_are_one_line(tmp_path):
         check_params_files(['--params-file', 'nowhere/local.yaml'])
 
 
+def test_the_process_wide_ros_args_are_picked_out_of_the_command_line():
+    from pd_teleop.ros.startup import process_ros_args
+    argv = ['prog', '--log-level', 'debug',                      # outside --ros-args: not rcl's
+            '--ros-args', '-r', '__ns:=/local', '-p', 'k:=--enclave', '--log-level', 'warn',
+            '--params-file', '-e', '--disable-rosout-logs', '--log-file-name', 'f',
+            '--', 'x', '--enclave', '/outside',
+            '--ros-args', '-e', '/site', '--log-level', 'rcl:=error', '--log-config-file', 'c']
+    # '-e' after --params-file is that file's name; '--enclave' after the -p is its value
+    assert process_ros_args(argv) == ['--log-level', 'warn', '--disable-rosout-logs', '-e', '/site',
+                                      '--log-level', 'rcl:=error', '--log-config-file', 'c']
+    assert process_ros_args(['prog', '--ros-args', '-r', '__ns:=/a']) == []
+
+
 def test_structural_rows_are_read_only_and_gains_are_live():
     r = rows()
     for name in ('device', 'urdf', 'rate_hz', 'gravity', 'model', 'pose_topic'):

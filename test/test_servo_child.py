@@ -18,8 +18,8 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
-from ros_helpers import (Client, controller, engage, orientation_error, position_error,
-                         site_coupled, watch_diagnostics)
+from ros_helpers import (Client, NodeProcess, controller, engage, orientation_error,
+                         position_error, site_coupled, watch_diagnostics)
 
 
 
@@ -144,6 +144,23 @@ def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_p
         for pid in locals().get('pids', {}).values():
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_the_process_wide_ros_args_reach_the_servo_process(domain, client, tmp_path):
+    """--enclave (and the log options) apply to both processes of a site: with SROS2 a servo
+    node outside the controller's enclave would not get its permissions. The enclave is in
+    the graph, next to each node's name."""
+    p = NodeProcess('pd_teleop.nodes.controller', domain, tmp_path, 'enclave_controller',
+                    ['-r', '__ns:=/local', '-p', 'servo_process:=true', '--enclave', '/pd_teleop/local',
+                     '--log-level', 'info', '--disable-rosout-logs'])
+    try:
+        def nodes():
+            return set(client.node.get_node_names_and_namespaces_with_enclaves())
+        client.wait_for(lambda: ('controller_servo', '/local', '/pd_teleop/local') in nodes(), 60,
+                        'the servo node in the enclave', (p,))
+        assert ('controller', '/local', '/pd_teleop/local') in nodes(), nodes()
+    finally:
+        assert p.stop() == 0, p.output()
 
 
 def test_a_start_up_error_in_the_servo_process_is_one_line(domain, tmp_path):

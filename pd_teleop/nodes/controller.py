@@ -76,7 +76,8 @@ from pd_teleop.ros.rows import (dds_priority_row, phantom_rows, priority_row, ra
                                 sim_rows, spin_row, spin_seconds, topic_device_rows)
 from pd_teleop.ros.servo_child import ServoChild, ServoProcessError
 from pd_teleop.ros.site_servo import SiteServo, topic_names
-from pd_teleop.ros.startup import StartupError, raise_dds_threads, refuse_unknown, spin
+from pd_teleop.ros.startup import (StartupError, command_line, process_ros_args, raise_dds_threads, refuse_unknown,
+                                   spin)
 from pd_teleop.site import GRAVITY_MODELS, REFUSAL_CAUSES, STALL_THRESHOLD
 from pd_teleop import passivity                                   # guard and mode
 from pd_teleop.guard import AnalysisProcess, Guard, SiteModel, urdf_digest
@@ -234,7 +235,8 @@ class Controller(Node):
         if s['servo_process']:
             cfg.update(node_name=f'{self.get_name()}_servo', namespace=self.get_namespace(),
                        domain_id=self.context.get_domain_id(),
-                       transports=s['servo_transports'])
+                       transports=s['servo_transports'],
+                       ros_args=process_ros_args(command_line()))
             self.site = ServoChild(cfg, self._log)
         else:
             self.site = SiteServo(self, cfg, self._log, on_error=self._on_servo_error)

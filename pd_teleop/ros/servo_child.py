@@ -95,7 +95,9 @@ def serve(conn, cfg, stop_flag=None):
     def answer(kind, result=None):
         conn.send((kind, result, drain()))
 
-    rclpy.init(args=[], domain_id=cfg['domain_id'],
+    # the controller's process-wide --ros-args (log level, enclave: ``process_ros_args``)
+    rclpy.init(args=['controller_servo', '--ros-args', *cfg['ros_args']] if cfg['ros_args'] else [],
+               domain_id=cfg['domain_id'],
                signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(cfg['node_name'], namespace=cfg['namespace'])
     # an executor for the node's parameter services only (``ros2 param list`` asks every node;

@@ -129,6 +129,52 @@ class SignalThread:
             raise KeyboardInterrupt
 
 
+#: rcl's options that apply to a whole process, not to one node: {flag: takes a value}
+PROCESS_ROS_ARGS = {
+    '--log-level': True, '--log-config-file': True, '--enclave': True, '-e': True,
+    '--enable-rosout-logs': False, '--disable-rosout-logs': False,
+    '--enable-stdout-logs': False, '--disable-stdout-logs': False,
+    '--enable-external-lib-logs': False, '--disable-external-lib-logs': False,
+}
+#: rcl's node options that take a value (skipped with it: a value is never read as a flag)
+NODE_ROS_ARGS_WITH_VALUE = ('-r', '--remap', '-p', '--param', '--params-file')
+
+#: the command line ``spin`` started the process with (``command_line``)
+_argv = None
+
+
+def command_line():
+    """The arguments ``spin`` gave ``rclpy.init`` (``sys.argv`` before, or without, ``spin``)."""
+    return list(sys.argv if _argv is None else _argv)
+
+
+def process_ros_args(argv):
+    """The options of argv's ``--ros-args`` sections that apply to a whole process: log
+    levels, the log configuration and outputs, the security enclave (``PROCESS_ROS_ARGS``), as
+    a list for another process's ``--ros-args``, in their order. Remappings and parameters
+    are left out: they are the node's (the controller resolves its names itself). A
+    ``--log-file-name`` is left out too: two processes would write one file."""
+    out, inside, i = [], False, 0
+    argv = list(argv)
+    while i < len(argv):
+        a = argv[i]
+        if a == '--ros-args':
+            inside = True
+        elif a == '--':
+            inside = False
+        elif inside and a in PROCESS_ROS_ARGS:
+            if PROCESS_ROS_ARGS[a]:
+                if i + 1 < len(argv):
+                    out += [a, argv[i + 1]]
+                i += 1
+            else:
+                out.append(a)
+        elif inside and a in NODE_ROS_ARGS_WITH_VALUE + ('--log-file-name',):
+            i += 1
+        i += 1
+    return out
+
+
 def check_params_files(args):
     """Each ``--params-file`` of the command line exists and is YAML; StartupError (one
     line, with the installed file of the same name if there is one) otherwise."""
@@ -181,6 +227,8 @@ def spin(node_factory, args=None):
     ``--ros-args`` is not a traceback. SIGINT and SIGTERM end the spin with the context
     still valid, so ``close`` can still publish (a zero effort command) before the shutdown.
     """
+    global _argv
+    _argv = list(sys.argv if args is None else args)
     handle_signals()
     signals = SignalThread()
     node = None
