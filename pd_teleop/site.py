@@ -113,9 +113,13 @@ class PeerPose:
     stamp_ns: int
 
 
-def _sender_text(sender):
-    """A sender id for a message: a GID as hex."""
-    return f'gid {sender.hex()}' if isinstance(sender, (bytes, bytearray)) else str(sender)
+def _sender_text(sender, names):
+    """A sender id for a message: 'node (gid hex)' by ``names`` {gid: node name}, or the
+    GID alone if the node is not named there (yet)."""
+    if not isinstance(sender, (bytes, bytearray)):
+        return str(sender)
+    name = names.get(bytes(sender))
+    return f'gid {sender.hex()}' if name is None else f'{name} (gid {sender.hex()})'
 
 
 def _quiet(level, text):
@@ -164,6 +168,9 @@ class SiteCore:
         self.last_refusal = None      #: (cause, detail) of the newest refusal
         self.pinned = None            #: sender whose poses are accepted (None: the next one)
         self.link_pinned = None       #: sender whose link packets are accepted (None: the next)
+        #: {gid: node name} of the senders the owner's graph check saw: names them in refusals
+        #: (replaced whole, never changed in place)
+        self.sender_names = {}
         self.refused_link_sender = 0  #: link packets refused as from another sender
         self.held = None              #: why the coupling is held off until ``release`` (or None)
         self.stall_threshold = stall_threshold
@@ -265,8 +272,9 @@ class SiteCore:
         the cause of the refusal (``REFUSAL_CAUSES``); ``last_refusal`` has the details.
         """
         if sender is not None and self.pinned is not None and sender != self.pinned:
-            return self._refuse('publisher', f'from {_sender_text(sender)}, pinned '
-                                f'{_sender_text(self.pinned)}', hold=True)
+            names = self.sender_names
+            return self._refuse('publisher', f'from {_sender_text(sender, names)}, pinned '
+                                f'{_sender_text(self.pinned, names)}', hold=True)
         cause = self.check.check(p, xi, stamp_ns, t, frame_id=frame_id, now_ns=now_ns)
         if cause is not None:
             return self._refuse(cause, self.check.detail)
@@ -487,8 +495,9 @@ class SiteCore:
         if sender is not None and self.link_pinned is not None and sender != self.link_pinned:
             self.rejected_link += 1
             self.refused_link_sender += 1
-            reason = (f'link packet from {_sender_text(sender)}, pinned '
-                      f'{_sender_text(self.link_pinned)}')
+            names = self.sender_names
+            reason = (f'link packet from {_sender_text(sender, names)}, pinned '
+                      f'{_sender_text(self.link_pinned, names)}')
             self.hold(f'a second publisher on the peer link topic ({reason})')
             return reason
         try:

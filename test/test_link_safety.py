@@ -128,6 +128,10 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
         assert max(moved) < 0.005                      # not dragged the 30 mm
         client.wait_for(lambda: '/intruder' in local.output() and 'decoupling' in local.output(),
                         2, 'the decoupling, naming the intruder, in the log', procs)
+        # the servo side's refusal line names the sender by the graph check's view
+        client.wait_for(lambda: 'peer pose refused (publisher): from /intruder (gid ' in local.output()
+                        and ', pinned /remote/controller_servo (gid ' in local.output(),
+                        5, 'a refusal line naming the intruder and the pinned peer', procs)
         engage_only_once_the_intruder_left(client, intruder, timer, pub, '/remote/pose', procs)
         client.wait_for(lambda: 'coupled again' in local.output(), 5, 'the INFO line', procs)
 
@@ -296,6 +300,12 @@ def test_diagnostics_survive_a_flapping_device_and_the_logs_are_throttled(domain
         levels, n_diag = set(), 0
         client.wait_for(lambda: 'waiting for the device' in local.output(), 40, 'the controller',
                         (local,))
+
+        def reading():                # the servo side's subscription matched (discovery)
+            pub.publish(joint_state(q))
+            d = client.diag.get('local/controller')
+            return d is not None and not d['_message'].startswith('device')
+        client.wait_for(reading, 20, 'the device reading', (local,))
         end = time.monotonic() + 6.0
         while time.monotonic() < end:
             phase = (time.monotonic() % 0.6) < 0.3

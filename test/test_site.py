@@ -123,6 +123,24 @@ def test_pinning_a_second_sender_holds_the_coupling_until_release():
     assert set(core.refused) == set(REFUSAL_CAUSES)
 
 
+def test_a_refused_sender_is_named_by_the_graph_view_it_was_given():
+    """GIDs (bytes) as the servo side's message info gives them: hex, plus the node name when
+    the owner's graph check named it (``sender_names``)."""
+    core = core_on()
+    genuine, intruder = bytes(range(16)), bytes(range(16, 32))
+    p0, _ = sample(core, 0.0)
+    sample(core, DT, p0[0], sender=genuine)
+    assert core.pinned == genuine
+    t = 2 * DT
+    core.sense(t)
+    assert core.offer_peer(p0[0], XI, int(t * 1e9), t, sender=intruder) == 'publisher'
+    assert core.last_refusal[1] == f'from gid {intruder.hex()}, pinned gid {genuine.hex()}'
+    core.sender_names = {genuine: '/remote/controller_servo', intruder: '/intruder'}
+    assert core.offer_peer(p0[0], XI, int(t * 1e9), t, sender=intruder) == 'publisher'
+    assert core.last_refusal[1] == (f'from /intruder (gid {intruder.hex()}), pinned '
+                                    f'/remote/controller_servo (gid {genuine.hex()})')
+
+
 def stalled_coupling(stall_threshold):
     """Coupling torques (600, 6) [N m] of the 0.6 s after a 2 s stall, and the core."""
     core = core_on(stall_threshold=stall_threshold)

@@ -326,7 +326,8 @@ class Controller(Node):
         one in place of the pinned one, holds the coupling off (until ~/engage) and is named."""
         self._graph = self._publishers_on(self.peer_topic)
         self._link_graph = self._publishers_on(self.link_topic)
-        pinned, link_pinned, warning = self._servo_call(self.site.graph_view)
+        pinned, link_pinned, warning = self._servo_call(
+            lambda: self.site.graph_view(self._graph | self._link_graph))
         reason = (self._intrusion(self.peer_topic, self._graph, pinned)
                   or self._intrusion(self.link_topic, self._link_graph, link_pinned))
         if reason is not None and self._graph_held is None:     # newly seen: hold and name it

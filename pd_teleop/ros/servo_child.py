@@ -13,7 +13,7 @@ parameters, services, the guard and ``/diagnostics``, and talks to it through
 ``ServoChild``, which has ``SiteServo``'s calls:
 
     command(name, *args)   sent, not answered (applied at the start of the next sample)
-    snapshot(), graph_view()   answered within ``ANSWER_TIMEOUT`` or ServoProcessError
+    snapshot(), graph_view(names)   answered within ``ANSWER_TIMEOUT`` or ServoProcessError
 
 with the events the servo side logged since the last answer (at most ``LOG_BACKLOG``;
 the controller logs them as its own).
@@ -143,7 +143,7 @@ def serve(conn, cfg, stop_flag=None):
                 except ValueError as exc:
                     log('error', f'servo process: {exc}')
             elif msg[0] == 'query':
-                answer('ok', getattr(side, msg[1])())
+                answer('ok', getattr(side, msg[1])(*msg[2]))
             elif msg[0] == 'close':
                 break
     finally:
@@ -222,9 +222,9 @@ class ServoChild:
         with self._lock:
             self._send(('command', name, args, kwargs))
 
-    def _query(self, name):
+    def _query(self, name, *args):
         with self._lock:
-            self._send(('query', name))
+            self._send(('query', name, args))
             kind, result = self._answer(ANSWER_TIMEOUT)
         if kind != 'ok':
             raise ServoProcessError(f'the servo process answered {kind!r} to {name}')
@@ -233,8 +233,8 @@ class ServoChild:
     def snapshot(self):
         return self._query('snapshot')
 
-    def graph_view(self):
-        return self._query('graph_view')
+    def graph_view(self, names=None):
+        return self._query('graph_view', names)
 
     def stop_coupling(self):
         """Shutdown signalled (signal thread): zero torque from the next sample on (a flag in

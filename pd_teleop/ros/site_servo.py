@@ -194,9 +194,12 @@ class SiteServo:
             raise ValueError(f'unknown servo command {name!r} (one of {", ".join(COMMANDS)})')
         self._pending.put(fn)
 
-    def graph_view(self):
+    def graph_view(self, names=None):
         """(pinned peer GID, pinned link GID, a warning about the joint states' publishers
-        with ``device:=topic`` or None)."""
+        with ``device:=topic`` or None). names: {gid: node name} of the publishers the
+        controller's graph check saw, kept to name a refused sender in the log."""
+        if names is not None:
+            self.core.sender_names = dict(names)    # replaced whole: the servo thread reads it
         core, warning = self.core, None
         pin = getattr(self.device, 'pin', None)
         if pin is not None and len(pin.look()) > 1:
@@ -270,12 +273,7 @@ class SiteServo:
                 if self._peer_age_max is None or self._peer_age > self._peer_age_max:
                     self._peer_age_max = self._peer_age
         else:
-            detail = self.core.last_refusal[1]
-            if cause == 'publisher':
-                pinned = self.core.pinned
-                detail = (f'from gid {sender.hex() if sender else "unknown"}, pinned gid '
-                          f'{pinned.hex() if pinned else "none"}')
-            self._warn(cause, f'peer pose refused ({cause}): {detail}')
+            self._warn(cause, f'peer pose refused ({cause}): {self.core.last_refusal[1]}')
 
     def _on_link(self, msg, info=None):
         """A peer link packet (servo thread) with its message info: the sender's label, then
