@@ -219,6 +219,62 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
         rclpy.try_shutdown(context=ctx)
 
 
+def test_the_peer_model_is_pinned_to_its_first_sender_and_engage_repins_the_sole_one():
+    """Real rclpy: /remote/controller publishes the remote model, then a third node another;
+    the guard keeps the first (the other is refused, counted, named); once the first left,
+    ~/engage pins the sole publisher and applies the model it had sent."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+    from std_srvs.srv import SetBool
+
+    from pd_teleop.nodes.controller import QOS_MODEL, Controller
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=98)
+    node = Controller(namespace='/local', context=ctx, parameter_overrides=[
+        Parameter('servo_priority', value=0), Parameter('servo_process', value=False),
+        Parameter('dds_priority', value=0)])
+    genuine = Node('controller', namespace='/remote', context=ctx)
+    intruder = Node('intruder', context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    for n in (node, genuine, intruder):
+        executor.add_node(n)
+
+    def spin_until(predicate, timeout, what):
+        end = time.monotonic() + timeout
+        while not predicate():
+            assert time.monotonic() < end, f'timed out waiting for {what}'
+            executor.spin_once(timeout_sec=0.02)
+    try:
+        topic = '/remote/controller/model'
+        first = genuine.create_publisher(String, topic, QOS_MODEL)
+        first.publish(String(data=model('remote').with_settings(k=11.0).to_json()))
+        spin_until(lambda: node.guard.peer is not None, 20, 'the first peer model')
+        assert node.guard.peer.k == 11.0
+        other = intruder.create_publisher(String, topic, QOS_MODEL)
+        for _ in range(3):
+            other.publish(String(data=model('remote').with_settings(k=33.0).to_json()))
+        spin_until(lambda: node.rejected_models >= 3, 10, 'the other models refused')
+        executor.spin_once(timeout_sec=0.5)
+        assert node.guard.peer.k == 11.0
+        assert node._model_publisher().startswith('/remote/controller (gid ')
+        genuine.destroy_publisher(first)
+        spin_until(lambda: len(node.get_publishers_info_by_topic(topic)) == 1, 10,
+                   'the first publisher to leave the graph')
+        assert node.guard.peer.k == 11.0                  # no engage yet: still the first one
+        res = node._on_engage(SetBool.Request(data=True), SetBool.Response())
+        assert res.success, res.message
+        spin_until(lambda: node.guard.peer.k == 33.0, 10, 'the kept model applied after engage')
+        assert node._model_publisher().startswith('/intruder (gid ')
+    finally:
+        node.close()
+        for n in (node, genuine, intruder):
+            n.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
 def test_a_forged_link_packet_is_counted_not_used():
     from pd_teleop.experiment import ExperimentConfig, _site
     _, core = _site('local', ExperimentConfig())

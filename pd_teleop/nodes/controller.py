@@ -74,7 +74,9 @@ from pd_teleop.plausibility import FUTURE_TOLERANCE, MAX_RATE, MAX_SPEED, REACH_
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.rows import (dds_priority_row, phantom_rows, priority_row, rate_row, role_rows,
                                 sim_rows, spin_row, spin_seconds, topic_device_rows)
+from pd_teleop.ros.pinning import SenderPin
 from pd_teleop.ros.servo_child import ServoChild, ServoProcessError
+from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.site_servo import SiteServo, topic_names
 from pd_teleop.ros.startup import (StartupError, command_line, process_ros_args, raise_dds_threads, refuse_unknown,
                                    spin)
@@ -88,6 +90,12 @@ TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m
 #: the site model: reliable, the last one kept for late subscribers (latched)
 QOS_MODEL = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: the peer model's subscription: ten kept between two takes, so that another publisher's
+#: models do not push the pinned one's out
+QOS_PEER_MODEL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: how often the peer model is taken [s], and how many refused senders' models are kept
+MODEL_PERIOD, MODEL_SENDERS_KEPT = 0.2, 4
 
 
 def link_rows(role):
@@ -392,6 +400,7 @@ class Controller(Node):
             pin, link_pin = next(iter(self._graph), None), next(iter(self._link_graph), None)
             self._command('release', pin, link_pin)       # and the topic device's pin
             self._graph_held = None
+            self._repin_model()
         result = self.set_parameters([Parameter('enabled', value=bool(request.data))])[0]
         response.success = result.successful
         response.message = ('coupling ' + ('engaged' if request.data else 'disengaged')
@@ -511,10 +520,32 @@ class Controller(Node):
         self.rejected_models = 0
         self.pub_model = self.create_publisher(String, '~/model', QOS_MODEL)
         self.pub_model.publish(String(data=model.to_json()))
-        self.create_subscription(String, g['peer_model_topic'], self._on_peer_model, QOS_MODEL)
+        # the peer's model is pinned to its first sender like the peer's poses (another
+        # node's is refused, counted and kept: an explicit ~/engage pins the sole publisher
+        # then, and applies what it sent); taken with the sender's GID every MODEL_PERIOD
+        self.model_pin = SenderPin(self, g['peer_model_topic'])
+        self._refused_models = {}                 # gid -> its newest refused model (String)
+        self._model_sub = servo_subscription(self, String, g['peer_model_topic'], self._on_peer_model,
+                                             QOS_PEER_MODEL)
+        self.create_timer(MODEL_PERIOD, lambda: take_latest(self._model_sub, with_info=True))
         self.add_on_set_parameters_callback(self._guard_check)
 
-    def _on_peer_model(self, msg):
+    def _on_peer_model(self, msg, info=None):
+        """A peer model with its message info (``take_latest``): from the pinned sender, to
+        the guard; from another, refused (counted, named in the log, kept for ~/engage)."""
+        gid = None if info is None else info['publisher_gid']
+        if not self.model_pin.accept(gid):
+            self.rejected_models += 1
+            self._refused_models.pop(gid, None)
+            self._refused_models[gid] = msg
+            while len(self._refused_models) > MODEL_SENDERS_KEPT:       # the oldest sender out
+                self._refused_models.pop(next(iter(self._refused_models)))
+            pin = self.model_pin
+            pin.look()
+            self.get_logger().warn(f'peer model refused: from {pin.name(gid)}, pinned '
+                                   f'{pin.name(pin.pinned)} (~/engage pins the sole publisher)',
+                                   throttle_duration_sec=1.0)
+            return
         try:
             peer = SiteModel.from_json(msg.data)
             if peer.role == self.role:
@@ -526,6 +557,26 @@ class Controller(Node):
         self.get_logger().info(f'peer model: {peer.role} {peer.urdf}, k={peer.k}, d={peer.d}, '
                                f'mode {peer.mode}, device lag {peer.lag}')
         self._guard_submit(self.guard.set_peer, peer)
+
+    def _model_publisher(self):
+        """The pinned peer model sender, named from the graph now ('none' before the first)."""
+        pin = self.model_pin
+        if pin.pinned is None:
+            return 'none'
+        pin.look()
+        return pin.name(pin.pinned)
+
+    def _repin_model(self):
+        """~/engage: the peer model pinned to the sole publisher of its topic now (several, or
+        none: the pin stays), and the model it sent, if it was refused, applied."""
+        sole = self.model_pin.sole_publisher()
+        if sole is None or sole == self.model_pin.pinned:
+            return
+        self.model_pin.release(sole)
+        self.get_logger().info(f'peer model: now pinned {self.model_pin.name(sole)}')
+        kept = self._refused_models.pop(sole, None)
+        if kept is not None:
+            self._on_peer_model(kept, {'publisher_gid': sole})
 
     def _guard_submit(self, fn, *args):
         """Run a guard update in the worker; warn when its new margin predicts instability."""
@@ -583,6 +634,8 @@ class Controller(Node):
                                         if rtt is not None else 'none'),
                'round_trip_samples': str(snap['round_trip_samples']),
                'rejected_link_packets': str(snap['rejected_link_packets']),
+               'rejected_peer_models': str(self.rejected_models),
+               'peer_model_publisher': self._model_publisher(),
                'predicted_rho': f'{m.rho:.5f}', 'predicted_margin': f'{m.margin:.5f}',
                'prediction': m.text, 'guard_enabled': str(guard.enabled)}
         tank = snap['tank']
