@@ -165,7 +165,10 @@ def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_r
         assert diag['held'] != 'no' and '/remote/link' in diag['intruder']
         assert int(diag['refused_link_publisher']) > 0        # the core's pin drops them too
         assert '/intruder' in diag['link_publishers']
-        assert diag['pinned_link_publisher'].startswith('/remote/controller')
+        # the pinned sender named once the controller's own graph has it (the servo process
+        # discovered it first: a loaded machine delays the controller's endpoint discovery)
+        client.wait_for(lambda: client.diag['local/controller']['pinned_link_publisher'].startswith(
+            '/remote/controller_servo'), 15, 'the pinned link publisher named', procs)
         engage_only_once_the_intruder_left(client, intruder, timer, pub, '/remote/link', procs)
 
 
