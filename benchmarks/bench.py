@@ -940,12 +940,12 @@ def main(argv=None):
     ap.add_argument('--history', type=Path, default=ROOT / 'benchmarks' / 'history.jsonl')
     ap.add_argument('--alone', type=float, default=60.0, help='seconds of the one-site run')
     ap.add_argument('--pair', type=float, default=60.0, help='seconds of the two-site run')
-    ap.add_argument('--topic', type=float, default=15.0, help='seconds of the device:=topic run')
-    ap.add_argument('--spin', type=float, default=15.0,
+    ap.add_argument('--topic', type=float, default=10.0, help='seconds of the device:=topic run')
+    ap.add_argument('--spin', type=float, default=10.0,
                     help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait)')
-    ap.add_argument('--thread', type=float, default=20.0,
+    ap.add_argument('--thread', type=float, default=15.0,
                     help='seconds of the one-site run with servo_process:=false')
-    ap.add_argument('--pair-thread', type=float, default=30.0,
+    ap.add_argument('--pair-thread', type=float, default=20.0,
                     help='seconds of the two-site run with servo_process:=false')
     ap.add_argument('--page-from', type=Path, default=None,
                     help='only write the page (--doc) from an existing bench.json')
@@ -959,7 +959,7 @@ def main(argv=None):
         return 0
     smoke = args.smoke
     seconds = {'alone': 2.0 if smoke else args.alone, 'pair': 2.0 if smoke else args.pair,
-               'topic': 2.0 if smoke else args.topic, 'hd': 1.0 if smoke else 10.0,
+               'topic': 2.0 if smoke else args.topic, 'hd': 1.0 if smoke else 5.0,
                'lockstep': 0.5 if smoke else 5.0, 'spin': 2.0 if smoke else args.spin,
                'thread': 2.0 if smoke else args.thread,
                'pair_thread': 2.0 if smoke else args.pair_thread}
