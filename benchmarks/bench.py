@@ -685,9 +685,15 @@ def verdict(key, value):
     return ''
 
 
+def sections_run(res):
+    """The sections with at least one figure in ``res`` (a part not run, e.g. ``--spin 0``,
+    has none: its section is left out)."""
+    return [sec for sec in SECTIONS if any(s == sec and key in res for s, _, key, _ in ROWS)]
+
+
 def table(res):
     lines = []
-    for sec in SECTIONS:
+    for sec in sections_run(res):
         lines.append(f'\n{SECTIONS[sec]}')
         for s, label, key, unit in ROWS:
             if s == sec:
@@ -706,7 +712,7 @@ def markdown(res):
            'Every figure below comes from that one run; `benchmarks/history.jsonl` keeps every '
            'run. Timing figures depend on what else the machine runs: compare runs by their '
            'load average.', '']
-    for sec in SECTIONS:
+    for sec in sections_run(res):
         out += [f'## {SECTIONS[sec]}', '', '| figure | value | unit | target |', '|---|---:|---|---|']
         for s, label, key, unit in ROWS:
             if s == sec:
@@ -828,9 +834,10 @@ NOTES = """## How far each target is, and why
   enough apart that the energy V at coupling fell from about 2.8 J to 0.2 J in a suite run,
   and, with a variant that leaves the interpreter lock to others while it waits
   (`time.sleep(0)` in the wait), in one of three runs; in none of three without. That is
-  why it is off by default. The "150 µs waited busy" rows
-  are the controller with `servo_process:=false servo_spin_us:=150.0` in the same run (the
-  figures above were all measured in the thread design).
+  why it is off by default. `make bench` measures it only when asked (`benchmarks/bench.py
+  --spin 15`): the "150 µs waited busy" rows are then the controller with
+  `servo_process:=false servo_spin_us:=150.0` in the same run (the figures above were all
+  measured in the thread design).
 - **Kept: Fast DDS's reception threads above the servo thread** (`dds_priority`, SCHED_FIFO
   60 against the servo's 50). At normal scheduling they wait while the real-time servo
   threads fill both cores, and a message is delivered when a servo thread next sleeps.
@@ -941,8 +948,9 @@ def main(argv=None):
     ap.add_argument('--alone', type=float, default=60.0, help='seconds of the one-site run')
     ap.add_argument('--pair', type=float, default=60.0, help='seconds of the two-site run')
     ap.add_argument('--topic', type=float, default=10.0, help='seconds of the device:=topic run')
-    ap.add_argument('--spin', type=float, default=10.0,
-                    help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait)')
+    ap.add_argument('--spin', type=float, default=0.0,
+                    help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait; '
+                    'default 0: not run)')
     ap.add_argument('--thread', type=float, default=15.0,
                     help='seconds of the one-site run with servo_process:=false')
     ap.add_argument('--pair-thread', type=float, default=20.0,
@@ -1004,7 +1012,8 @@ def main(argv=None):
             return out
         run_part(res, 'alone', alone)
         run_part(res, 'thread', thread)
-        run_part(res, 'spin', spin)
+        if seconds['spin'] > 0:
+            run_part(res, 'spin', spin)
         run_part(res, 'pair', bench_pair, domain, seconds['pair'], tmp)
         run_part(res, 'pair_thread', pair_thread)
         run_part(res, 'topic', topic)

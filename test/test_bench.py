@@ -62,3 +62,8 @@ def test_a_full_run_writes_the_page_and_appends_the_history(tmp_path):
     for _key, target, op, unit, _ in bench.TARGETS:
         assert f'target {op} {target:g} {unit}' in page
     assert 'load average before the run 0.10, 0.20, 0.30' in page
+    # a part not run (the busy-wait run, --spin 0 by default) has no section, the others do
+    assert '150 µs before each deadline' in page
+    without = {k: v for k, v in res.items() if not k.startswith('alone_spin_')}
+    page = bench.markdown(without)
+    assert '150 µs before each deadline' not in page and '## One site alone' in page
