@@ -3,7 +3,7 @@
 #   make demo [OUT=dir]       the two sites as two processes over DDS, MuJoCo arms, real time
 #   make experiment OUT=dir   replicate the paper's Section IV (no DDS, deterministic)
 #   make docs                 regenerate the parameter tables of docs/nodes.md
-#   make bench                servo loop cost and steadiness against baselines (~4 min):
+#   make bench                servo loop cost and steadiness against baselines (< 5 min):
 #                             prints a table, writes bench.json and docs/performance.md,
 #                             appends benchmarks/history.jsonl
 #   make bench-smoke [OUT=dir]  every bench part briefly (CI): bench.json only

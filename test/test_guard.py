@@ -185,7 +185,7 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
         Parameter('Lambda', value=[SHIPPED_LAMBDA] * 7)])
     try:
         node.site.servo.stop()
-        node._on_peer_model(String(data=model('remote').to_json()))
+        node.peer_model.offer(String(data=model('remote').to_json()))
         # the peer echoes our sends after a transport of 1 ms (the rest of the time it says it
         # held them): the node's own link path measures the round trip
         for _ in range(20):
@@ -219,10 +219,12 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
         rclpy.try_shutdown(context=ctx)
 
 
-def test_the_peer_model_is_pinned_to_its_first_sender_and_engage_repins_the_sole_one():
-    """Real rclpy: /remote/controller publishes the remote model, then a third node another;
-    the guard keeps the first (the other is refused, counted, named); once the first left,
-    ~/engage pins the sole publisher and applies the model it had sent."""
+def test_the_peer_model_is_pinned_to_its_first_valid_sender_and_engage_repins_the_sole_one():
+    """Real rclpy, the controller's own executor: a third node sends a malformed model first
+    (refused, pins nobody), then /remote/controller the remote model (pinned), then the third
+    node another (refused, counted, named); ~/engage is refused while both publish; once the
+    first left, ~/engage pins the sole publisher and applies the model it had sent; with no
+    publisher left, it unpins, and the next valid sender is pinned."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
@@ -241,33 +243,55 @@ def test_the_peer_model_is_pinned_to_its_first_sender_and_engage_repins_the_sole
     executor = SingleThreadedExecutor(context=ctx)
     for n in (node, genuine, intruder):
         executor.add_node(n)
+    topic, peer_model = '/remote/controller/model', node.peer_model
 
     def spin_until(predicate, timeout, what):
         end = time.monotonic() + timeout
         while not predicate():
             assert time.monotonic() < end, f'timed out waiting for {what}'
             executor.spin_once(timeout_sec=0.02)
+
+    def publishers(n):
+        spin_until(lambda: len(node.get_publishers_info_by_topic(topic)) == n, 10,
+                   f'{n} publishers of the model')
+
+    def engage():
+        return node._on_engage(SetBool.Request(data=True), SetBool.Response())
+
+    def remote_model(k):
+        return String(data=model('remote').with_settings(k=k).to_json())
     try:
-        topic = '/remote/controller/model'
-        first = genuine.create_publisher(String, topic, QOS_MODEL)
-        first.publish(String(data=model('remote').with_settings(k=11.0).to_json()))
-        spin_until(lambda: node.guard.peer is not None, 20, 'the first peer model')
-        assert node.guard.peer.k == 11.0
         other = intruder.create_publisher(String, topic, QOS_MODEL)
-        for _ in range(3):
-            other.publish(String(data=model('remote').with_settings(k=33.0).to_json()))
-        spin_until(lambda: node.rejected_models >= 3, 10, 'the other models refused')
-        executor.spin_once(timeout_sec=0.5)
+        other.publish(String(data='{"role": "remote", "k": '))             # malformed
+        spin_until(lambda: peer_model.rejected >= 1, 20, 'the malformed model refused')
+        assert peer_model.pin.pinned is None and node.guard.peer is None
+        first = genuine.create_publisher(String, topic, QOS_MODEL)
+        first.publish(remote_model(11.0))
+        spin_until(lambda: node.guard.peer is not None, 20, 'the first valid peer model')
         assert node.guard.peer.k == 11.0
-        assert node._model_publisher().startswith('/remote/controller (gid ')
+        rejected = peer_model.rejected
+        for _ in range(3):
+            other.publish(remote_model(33.0))
+        spin_until(lambda: peer_model.rejected >= rejected + 3, 10, 'the other models refused')
+        executor.spin_once(timeout_sec=0.5)
+        d = peer_model.diagnostics()
+        assert node.guard.peer.k == 11.0 and d['peer_model_publisher'].startswith('/remote/controller (gid ')
+        assert '/intruder' in d['peer_model_publishers'], d
+        res = engage()
+        assert not res.success and topic in res.message and '/intruder' in res.message
         genuine.destroy_publisher(first)
-        spin_until(lambda: len(node.get_publishers_info_by_topic(topic)) == 1, 10,
-                   'the first publisher to leave the graph')
+        publishers(1)
         assert node.guard.peer.k == 11.0                  # no engage yet: still the first one
-        res = node._on_engage(SetBool.Request(data=True), SetBool.Response())
+        res = engage()
         assert res.success, res.message
         spin_until(lambda: node.guard.peer.k == 33.0, 10, 'the kept model applied after engage')
-        assert node._model_publisher().startswith('/intruder (gid ')
+        assert peer_model.diagnostics()['peer_model_publisher'].startswith('/intruder (gid ')
+        intruder.destroy_publisher(other)
+        publishers(0)
+        assert engage().success and peer_model.pin.pinned is None
+        again = genuine.create_publisher(String, topic, QOS_MODEL)
+        again.publish(remote_model(22.0))
+        spin_until(lambda: node.guard.peer.k == 22.0, 10, 'the next valid sender pinned')
     finally:
         node.close()
         for n in (node, genuine, intruder):

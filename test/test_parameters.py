@@ -89,7 +89,7 @@ def test_params_files_missing_or_not_yaml_are_one_line(tmp_path):
 def test_the_process_wide_ros_args_are_picked_out_of_the_command_line():
     from pd_teleop.ros.startup import process_ros_args
     argv = ['prog', '--log-level', 'debug',                      # outside --ros-args: not rcl's
-            '--ros-args', '-r', '__ns:=/local', '-p', 'k:=--enclave', '--log-level', 'warn',
+            '--ros-args', '-r', '__ns:=/local', '-p', '--enclave', '--log-level', 'warn',
             '--params-file', '-e', '--disable-rosout-logs', '--log-file-name', 'f',
             '--', 'x', '--enclave', '/outside',
             '--ros-args', '-e', '/site', '--log-level', 'rcl:=error', '--log-config-file', 'c']

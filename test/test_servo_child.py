@@ -159,6 +159,11 @@ def test_the_process_wide_ros_args_reach_the_servo_process(domain, client, tmp_p
         client.wait_for(lambda: ('controller_servo', '/local', '/pd_teleop/local') in nodes(), 60,
                         'the servo node in the enclave', (p,))
         assert ('controller', '/local', '/pd_teleop/local') in nodes(), nodes()
+        # --disable-rosout-logs: neither node has a /rosout publisher (the client's has one)
+        rosout = {(i.node_namespace, i.node_name) for i in
+                  client.node.get_publishers_info_by_topic('/rosout')}
+        assert ('/local', 'controller_servo') not in rosout and ('/local', 'controller') not in rosout
+        assert rosout, 'no /rosout publisher at all: the check could not fail'
     finally:
         assert p.stop() == 0, p.output()
 

@@ -74,9 +74,9 @@ from pd_teleop.plausibility import FUTURE_TOLERANCE, MAX_RATE, MAX_SPEED, REACH_
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
 from pd_teleop.ros.rows import (dds_priority_row, phantom_rows, priority_row, rate_row, role_rows,
                                 sim_rows, spin_row, spin_seconds, topic_device_rows)
-from pd_teleop.ros.pinning import SenderPin
+from pd_teleop.ros.peer_model import PeerModelInput
+from pd_teleop.ros.pinning import gid_label, publishers_by_gid
 from pd_teleop.ros.servo_child import ServoChild, ServoProcessError
-from pd_teleop.ros.servo_io import servo_subscription, take_latest
 from pd_teleop.ros.site_servo import SiteServo, topic_names
 from pd_teleop.ros.startup import (StartupError, command_line, process_ros_args, raise_dds_threads, refuse_unknown,
                                    spin)
@@ -90,12 +90,11 @@ TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m
 #: the site model: reliable, the last one kept for late subscribers (latched)
 QOS_MODEL = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: the peer model's subscription: ten kept between two takes, so that another publisher's
-#: models do not push the pinned one's out
+#: the peer model's subscription: ten kept between two takes (0.2 s; the history is one for
+#: all publishers of the topic, so a publisher sending more than that in 0.2 s still pushes
+#: others' out: it is then refused at ~/engage and named on /diagnostics)
 QOS_PEER_MODEL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: how often the peer model is taken [s], and how many refused senders' models are kept
-MODEL_PERIOD, MODEL_SENDERS_KEPT = 0.2, 4
 
 
 def link_rows(role):
@@ -306,15 +305,7 @@ class Controller(Node):
     def _publisher_name(self, gid, graph=None):
         """'node (gid 01..)' of a publisher GID on the peer topic (or of ``graph``, the link
         topic's), from the last graph check."""
-        if gid is None:
-            return 'none'
-        graph = self._graph if graph is None else graph
-        return f"{graph.get(gid, 'a node not in the graph')} (gid {gid.hex()})"
-
-    def _publishers_on(self, topic):
-        """{gid: node name} of the publishers on ``topic`` now."""
-        return {bytes(i.endpoint_gid): (i.node_namespace.rstrip('/') + '/' + i.node_name)
-                for i in self.get_publishers_info_by_topic(topic)}
+        return gid_label(gid, self._graph if graph is None else graph)
 
     def _intrusion(self, topic, graph, pinned):
         """Why the publishers ``graph`` on ``topic`` hold the coupling off (None: they do not):
@@ -332,8 +323,8 @@ class Controller(Node):
     def _check_graph(self):
         """Publishers on the peer topic and on the peer's link topic: a second one, or a new
         one in place of the pinned one, holds the coupling off (until ~/engage) and is named."""
-        self._graph = self._publishers_on(self.peer_topic)
-        self._link_graph = self._publishers_on(self.link_topic)
+        self._graph = publishers_by_gid(self, self.peer_topic)
+        self._link_graph = publishers_by_gid(self, self.link_topic)
         pinned, link_pinned, warning = self._servo_call(
             lambda: self.site.graph_view(self._graph | self._link_graph))
         reason = (self._intrusion(self.peer_topic, self._graph, pinned)
@@ -390,7 +381,8 @@ class Controller(Node):
         if request.data:                  # an explicit engage lifts a hold, pinning the peer
             self._check_graph()
             for topic, graph in ((self.peer_topic, self._graph),
-                                 (self.link_topic, self._link_graph)):
+                                 (self.link_topic, self._link_graph),
+                                 (self.peer_model.topic, self.peer_model.publishers())):
                 if len(graph) > 1:
                     response.success = False
                     response.message = (f'not engaged: {len(graph)} publishers on {topic}: '
@@ -400,7 +392,7 @@ class Controller(Node):
             pin, link_pin = next(iter(self._graph), None), next(iter(self._link_graph), None)
             self._command('release', pin, link_pin)       # and the topic device's pin
             self._graph_held = None
-            self._repin_model()
+            self.peer_model.engage()
         result = self.set_parameters([Parameter('enabled', value=bool(request.data))])[0]
         response.success = result.successful
         response.message = ('coupling ' + ('engaged' if request.data else 'disengaged')
@@ -517,66 +509,13 @@ class Controller(Node):
         # the memo of earlier evaluations where it can
         self.guard = Guard(model, self.dt, enabled=g['guard_enabled'], analysis=AnalysisProcess())
         self._guard_pool = ThreadPoolExecutor(1, thread_name_prefix=f'{self.role}-guard')
-        self.rejected_models = 0
         self.pub_model = self.create_publisher(String, '~/model', QOS_MODEL)
         self.pub_model.publish(String(data=model.to_json()))
-        # the peer's model is pinned to its first sender like the peer's poses (another
-        # node's is refused, counted and kept: an explicit ~/engage pins the sole publisher
-        # then, and applies what it sent); taken with the sender's GID every MODEL_PERIOD
-        self.model_pin = SenderPin(self, g['peer_model_topic'])
-        self._refused_models = {}                 # gid -> its newest refused model (String)
-        self._model_sub = servo_subscription(self, String, g['peer_model_topic'], self._on_peer_model,
-                                             QOS_PEER_MODEL)
-        self.create_timer(MODEL_PERIOD, lambda: take_latest(self._model_sub, with_info=True))
+        # the peer's model, pinned to one sender as the peer's poses are (``PeerModelInput``)
+        self.peer_model = PeerModelInput(self, g['peer_model_topic'], self.role,
+                                         lambda peer: self._guard_submit(self.guard.set_peer, peer),
+                                         QOS_PEER_MODEL)
         self.add_on_set_parameters_callback(self._guard_check)
-
-    def _on_peer_model(self, msg, info=None):
-        """A peer model with its message info (``take_latest``): from the pinned sender, to
-        the guard; from another, refused (counted, named in the log, kept for ~/engage)."""
-        gid = None if info is None else info['publisher_gid']
-        if not self.model_pin.accept(gid):
-            self.rejected_models += 1
-            self._refused_models.pop(gid, None)
-            self._refused_models[gid] = msg
-            while len(self._refused_models) > MODEL_SENDERS_KEPT:       # the oldest sender out
-                self._refused_models.pop(next(iter(self._refused_models)))
-            pin = self.model_pin
-            pin.look()
-            self.get_logger().warn(f'peer model refused: from {pin.name(gid)}, pinned '
-                                   f'{pin.name(pin.pinned)} (~/engage pins the sole publisher)',
-                                   throttle_duration_sec=1.0)
-            return
-        try:
-            peer = SiteModel.from_json(msg.data)
-            if peer.role == self.role:
-                raise ValueError(f'peer model has our own role {peer.role!r}')
-        except (ValueError, TypeError) as exc:
-            self.rejected_models += 1
-            self.get_logger().warn(f'peer model ignored: {exc}')
-            return
-        self.get_logger().info(f'peer model: {peer.role} {peer.urdf}, k={peer.k}, d={peer.d}, '
-                               f'mode {peer.mode}, device lag {peer.lag}')
-        self._guard_submit(self.guard.set_peer, peer)
-
-    def _model_publisher(self):
-        """The pinned peer model sender, named from the graph now ('none' before the first)."""
-        pin = self.model_pin
-        if pin.pinned is None:
-            return 'none'
-        pin.look()
-        return pin.name(pin.pinned)
-
-    def _repin_model(self):
-        """~/engage: the peer model pinned to the sole publisher of its topic now (several, or
-        none: the pin stays), and the model it sent, if it was refused, applied."""
-        sole = self.model_pin.sole_publisher()
-        if sole is None or sole == self.model_pin.pinned:
-            return
-        self.model_pin.release(sole)
-        self.get_logger().info(f'peer model: now pinned {self.model_pin.name(sole)}')
-        kept = self._refused_models.pop(sole, None)
-        if kept is not None:
-            self._on_peer_model(kept, {'publisher_gid': sole})
 
     def _guard_submit(self, fn, *args):
         """Run a guard update in the worker; warn when its new margin predicts instability."""
@@ -634,8 +573,7 @@ class Controller(Node):
                                         if rtt is not None else 'none'),
                'round_trip_samples': str(snap['round_trip_samples']),
                'rejected_link_packets': str(snap['rejected_link_packets']),
-               'rejected_peer_models': str(self.rejected_models),
-               'peer_model_publisher': self._model_publisher(),
+               **self.peer_model.diagnostics(),
                'predicted_rho': f'{m.rho:.5f}', 'predicted_margin': f'{m.margin:.5f}',
                'prediction': m.text, 'guard_enabled': str(guard.enabled)}
         tank = snap['tank']

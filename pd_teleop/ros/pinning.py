@@ -20,6 +20,19 @@ executor side (``follow_graph``), never in the servo thread.
 NOBODY = b'-'     #: a pin no GID matches (refuse all until the graph has one publisher)
 
 
+def publishers_by_gid(node, topic):
+    """{gid (bytes): node name} of the publishers on ``topic`` in ``node``'s graph now."""
+    return {bytes(i.endpoint_gid): i.node_namespace.rstrip('/') + '/' + i.node_name
+            for i in node.get_publishers_info_by_topic(topic)}
+
+
+def gid_label(gid, graph):
+    """'node (gid 01..)' of a publisher GID by ``graph`` ({gid: node name}); 'none' for None."""
+    if gid is None:
+        return 'none'
+    return f"{graph.get(gid, 'a node not in the graph')} (gid {gid.hex()})"
+
+
 class SenderPin:
     """The pinned sender of one topic of ``node``; ``accept(gid)`` in the servo thread."""
 
@@ -50,15 +63,11 @@ class SenderPin:
 
     def name(self, gid):
         """'node (gid ..)' from the last graph look."""
-        if gid is None:
-            return 'none'
-        return f"{self.graph.get(gid, 'a node not in the graph')} (gid {gid.hex()})"
+        return gid_label(gid, self.graph)
 
     def look(self):
         """Refresh ``graph`` (executor side); returns it."""
-        infos = self.node.get_publishers_info_by_topic(self.topic)
-        self.graph = {bytes(i.endpoint_gid): i.node_namespace.rstrip('/') + '/' + i.node_name
-                      for i in infos}
+        self.graph = publishers_by_gid(self.node, self.topic)
         return self.graph
 
     def follow_graph(self):

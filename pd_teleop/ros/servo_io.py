@@ -51,7 +51,9 @@ class ServoThreadGroup(CallbackGroup):
 
 
 def servo_subscription(node, msg_type, topic, callback, qos, raw=False):
-    """A subscription of ``node`` that only ``take_latest`` (the servo thread) takes from."""
+    """A subscription of ``node`` that no executor runs: only ``take_latest`` takes from it
+    (the servo thread, or a timer of the node that needs each message's sender: the peer
+    model, ``pd_teleop.ros.peer_model``)."""
     group = getattr(node, '_servo_thread_group', None)
     if group is None:
         group = node._servo_thread_group = ServoThreadGroup()
