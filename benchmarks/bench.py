@@ -838,6 +838,18 @@ NOTES = """## How far each target is, and why
   --spin 15`): the "150 µs waited busy" rows are then the controller with
   `servo_process:=false servo_spin_us:=150.0` in the same run (the figures above were all
   measured in the thread design).
+- **The controller's executor above normal threads** (`executor_priority`, SCHED_FIFO 10,
+  with `servo_process`; also the servo process's main thread, which answers the executor's
+  queries). At normal scheduling the executor waits for a core behind the real-time threads,
+  and two sites engaged together by two `~/engage` calls (as `make demo` does) coupled up to
+  0.2 s (a loaded suite run: 0.7 s) apart; the site that coupled first pulled its arm toward
+  the other meanwhile (`make demo` reports the engagement). A/B, 40 engage pairs each, both
+  sites and the recorder beside two busy loops, alternated: the difference between the two
+  sites' answers was p90 37 and 25 ms, max 55 and 97 ms with it, against p90 102 and 46 ms,
+  max 165 and 170 ms without. It narrows the gap, it does not close it: the two calls are
+  still served by two processes. Processes it starts begin at normal scheduling
+  (`SCHED_RESET_ON_FORK`; the guard's analysis stays at nice 19), and the guard's worker
+  thread is lowered again.
 - **Kept: Fast DDS's reception threads above the servo thread** (`dds_priority`, SCHED_FIFO
   60 against the servo's 50). At normal scheduling they wait while the real-time servo
   threads fill both cores, and a message is delivered when a servo thread next sleeps.

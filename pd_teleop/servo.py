@@ -260,6 +260,30 @@ def raise_threads(match, priority):
     return raised, None
 
 
+def raise_this_thread(priority):
+    """SCHED_FIFO ``priority`` for the calling thread, with ``SCHED_RESET_ON_FORK``: a process
+    it starts (``multiprocessing`` spawn) begins at normal scheduling. Threads it starts
+    inherit it (``lower_this_thread`` in a worker undoes that). Returns the scheduling it got,
+    as text; 0 leaves it. A refusal (root or CAP_SYS_NICE needed) is that text, not an error.
+    """
+    if priority <= 0:
+        return 'unchanged (priority 0)'
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                              os.sched_param(int(priority)))
+    except (PermissionError, OSError, AttributeError) as exc:
+        return f'SCHED_OTHER (SCHED_FIFO {priority} refused: {exc})'
+    return f'SCHED_FIFO {priority}'
+
+
+def lower_this_thread():
+    """Normal scheduling for the calling thread (a worker started by a raised thread)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (PermissionError, OSError, AttributeError):
+        pass
+
+
 class ServoLoop:
     """Call ``tick(n, t_ns)`` every ``period`` seconds from a dedicated thread.
 

@@ -258,7 +258,13 @@ def test_the_demo_runs_both_sites_records_and_summarises(domain, tmp_path):
                  'servo loop', 'recorder:', 'wrote'):
         assert text in out.stdout, (text, out.stdout)
     summary = json.loads((tmp_path / 'summary.json').read_text())
-    assert summary['recording_complete'] and summary['V_at_coupling'] > 1.0
+    # the recording holds the engagement (uncoupled samples of both sites before it), and the
+    # sites were apart when it began (V at coupling, once both coupled, is smaller by what the
+    # site that coupled first pulled in before the other's ~/engage landed: engage_skew_s)
+    assert summary['recording_complete']
+    assert summary['first_coupled_local_s'] > 0.5 and summary['first_coupled_remote_s'] > 0.5
+    assert summary['position_error_at_engage_m'] > 0.05 and summary['orientation_error_at_engage_rad'] > 0.5
+    assert summary['V_at_coupling'] > 0.0 and summary['engage_skew_s'] >= 0.0
     assert {c['name'] for c in summary['parameter_changes']} >= {'enabled', 'human'}
     assert (tmp_path / 'session.mcap').stat().st_size > 100_000
     assert (tmp_path / 'fig7_pose_errors.png').is_file()

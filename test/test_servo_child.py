@@ -47,6 +47,28 @@ def alive(pid):
         return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
 
 
+def scheduling(pid, tid):
+    """(policy, real-time priority) of thread ``tid`` of ``pid`` (0: SCHED_OTHER, 1: FIFO)."""
+    with open(f'/proc/{pid}/task/{tid}/stat') as f:
+        fields = f.read().rsplit(')', 1)[1].split()
+    return int(fields[38]), int(fields[37])             # fields 41 and 40 of proc(5)
+
+
+def children(pid):
+    """The pids of the live processes whose parent is ``pid``."""
+    out = []
+    for entry in os.listdir('/proc'):
+        if entry.isdigit():
+            try:
+                with open(f'/proc/{entry}/stat') as f:
+                    fields = f.read().rsplit(')', 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != 'Z':
+                out.append(int(entry))
+    return out
+
+
 def servo_pid(client, site, procs):
     client.wait_for(lambda: f'{site}/controller' in client.diag, 20, f'{site} diagnostics', procs)
     text = client.diag[f'{site}/controller']['servo_process']
@@ -90,6 +112,19 @@ def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_p
                    for site, p in (('local', local), ('remote', remote))}
         assert 'dds.udp.' in threads['remote'] and 'dds.shm.' not in threads['remote'], threads
         assert re.search(r'dds\.shm\.\d+', threads['local']), threads
+
+        # executor_priority: the controller's executor (its main thread) and the servo
+        # process's main thread at SCHED_FIFO 10; a process the controller starts (the guard's
+        # analysis, once the peer model came) at normal scheduling (SCHED_RESET_ON_FORK)
+        d = client.diag['local/controller']
+        assert d['executor_scheduling'] == 'SCHED_FIFO 10' == d['servo_main_scheduling'], d
+        assert scheduling(local.proc.pid, local.proc.pid) == (1, 10)         # SCHED_FIFO 10
+        assert scheduling(pids['local'], pids['local']) == (1, 10)
+        client.wait_for(lambda: len(children(local.proc.pid)) >= 2, 20, "the guard's analysis",
+                        procs)
+        others = [c for c in children(local.proc.pid) if c != pids['local']]
+        assert others and all(scheduling(c, c) == (0, 0) for c in others), [
+            (c, scheduling(c, c)) for c in others]
 
         # the servo node answers its parameter services (ros2 param list asks every node)
         names = client.call(lambda: client.params('/local/controller_servo').list_parameters())

@@ -64,6 +64,32 @@ def test_record_builds_the_experiments_arrays():
     assert np.isnan(rec['V'][~rec['coupled']]).all()
 
 
+def test_the_engagement_is_timed_per_site_with_the_offset_it_started_from():
+    """The local site couples at 1.0 s, the remote at 1.2 s; the arms 10 mm and a 0.4 rad yaw
+    apart until 1.1 s, then together: the skew 0.2 s, the offset at the first coupling."""
+    from pd_teleop.recording.plot_session import engagement
+    t = np.arange(0, 2.0, 1e-3)
+    p_l = np.where((t < 1.1)[:, None], [0.01, 0.0, 0.0], 0.0)
+    xi_l = np.where((t < 1.1)[:, None], quat.from_axis_angle(np.array([0.0, 0, 1]), 0.4),
+                    [1.0, 0, 0, 0])
+    xi_r = np.tile([1.0, 0, 0, 0], (t.size, 1))
+    te = np.arange(0, 2.0, 1e-2)
+
+    def rows(t_on):
+        return np.column_stack([np.zeros(te.size), np.zeros(te.size), np.zeros(te.size),
+                                te >= t_on - 1e-9, np.zeros(te.size)])
+    cfg = dict(k_l=10.0, k_r=10.0, t_on=1.0, human=False, human_t_on=4.0, human_t_off=22.0)
+    rec = experiment_record((t, p_l, xi_l), (t, np.zeros((t.size, 3)), xi_r), (te, rows(1.0)),
+                            (te, rows(1.2)), cfg, 1e-3)
+    e = engagement(rec)
+    assert e['first_coupled_local_s'] == pytest.approx(1.0) and e['first_coupled_remote_s'] == pytest.approx(1.2)
+    assert e['engage_skew_s'] == pytest.approx(0.2)
+    assert e['position_error_at_engage_m'] == pytest.approx(0.01)
+    assert e['orientation_error_at_engage_rad'] == pytest.approx(0.4)
+    rec['coupled_r'][:] = False                                  # the remote never coupled
+    assert engagement(rec)['engage_skew_s'] is None and engagement(rec)['first_coupled_remote_s'] is None
+
+
 def test_record_refuses_recordings_that_do_not_overlap():
     t = np.arange(0, 1.0, 1e-3)
     xi = np.tile([1.0, 0, 0, 0], (t.size, 1))

@@ -72,9 +72,10 @@ from pd_teleop.resources import data_path
 from pd_teleop.devices.from_parameters import DEVICES, WrenchInput
 from pd_teleop.plausibility import FUTURE_TOLERANCE, MAX_RATE, MAX_SPEED, REACH_MARGIN
 from pd_teleop.ros.parameters import Param, ParameterTable, check_lambda, vector
-from pd_teleop.ros.rows import (dds_priority_row, phantom_rows, priority_row, rate_row, role_rows,
-                                sim_rows, spin_row, spin_seconds, topic_device_rows)
+from pd_teleop.ros.rows import (dds_priority_row, executor_priority_row, phantom_rows, priority_row, rate_row,
+                                role_rows, sim_rows, spin_row, spin_seconds, topic_device_rows)
 from pd_teleop.ros.peer_model import PeerModelInput
+from pd_teleop.servo import lower_this_thread, raise_this_thread
 from pd_teleop.ros.pinning import gid_label, publishers_by_gid
 from pd_teleop.ros.servo_child import ServoChild, ServoProcessError
 from pd_teleop.ros.site_servo import SiteServo, topic_names
@@ -133,6 +134,7 @@ def structural_rows(role):
         priority_row(),
         spin_row(),
         dds_priority_row(),
+        executor_priority_row(),
         Param('servo_process', True, 'run the servo side (device, control law, pose and link '
               'exchange, state topics) in a process of its own, which no executor shares, on a '
               'node <name>_servo; this node keeps its parameters, services, the guard and '
@@ -242,7 +244,7 @@ class Controller(Node):
         if s['servo_process']:
             cfg.update(node_name=f'{self.get_name()}_servo', namespace=self.get_namespace(),
                        domain_id=self.context.get_domain_id(),
-                       transports=s['servo_transports'],
+                       transports=s['servo_transports'], executor_priority=s['executor_priority'],
                        ros_args=process_ros_args(command_line()))
             self.site = ServoChild(cfg, self._log)
         else:
@@ -262,6 +264,10 @@ class Controller(Node):
         # while the real-time servo threads fill the cores
         self.dds_scheduling = (raise_dds_threads(self, s['dds_priority']) if s['servo_process']
                                else None)
+        # and its executor (this thread), which ~/engage, the parameters and the diagnostics
+        # wait on (its worker threads are lowered again: ``_guard_pool``)
+        self.executor_scheduling = (raise_this_thread(s['executor_priority']) if s['servo_process']
+                                    else None)
         self.table.on_change(self._on_change)
         self._setup_guard(s, v, g, urdf, info['loop_lag'])
         if sv is not None:                    # the pushing wrench, validated here
@@ -446,6 +452,8 @@ class Controller(Node):
             'periods': str(st['periods']), 'scheduling': snap['scheduling'],
             'dds_scheduling': snap['dds_scheduling'],
             **({'controller_dds_scheduling': self.dds_scheduling} if self.dds_scheduling else {}),
+            **({'executor_scheduling': self.executor_scheduling} if self.executor_scheduling else {}),
+            **({'servo_main_scheduling': info['main_scheduling']} if 'main_scheduling' in info else {}),
             'servo_process': f"pid {info['pid']}" if 'pid' in info else 'no (a thread)',
             'coupled': str(coupled), 'enabled': str(snap['enabled']),
             'peer_age_s': f'{age:.4f}' if age is not None else 'none',
@@ -508,7 +516,8 @@ class Controller(Node):
         # the on-set check of a k, d or Lambda change (``_guard_check``) in the executor, from
         # the memo of earlier evaluations where it can
         self.guard = Guard(model, self.dt, enabled=g['guard_enabled'], analysis=AnalysisProcess())
-        self._guard_pool = ThreadPoolExecutor(1, thread_name_prefix=f'{self.role}-guard')
+        self._guard_pool = ThreadPoolExecutor(1, thread_name_prefix=f'{self.role}-guard',
+                                              initializer=lower_this_thread)
         self.pub_model = self.create_publisher(String, '~/model', QOS_MODEL)
         self.pub_model.publish(String(data=model.to_json()))
         # the peer's model, pinned to one sender as the peer's poses are (``PeerModelInput``)

@@ -300,11 +300,12 @@ def _stop(procs):
 
 def _report(session, out, diagnostics):
     """plot_session on the recording, and the two sites' last servo timing."""
-    from pd_teleop.recording.plot_session import load, session_record, write_results
+    from pd_teleop.recording.plot_session import load, print_engagement, session_record, write_results
     messages, metadata, complete = load(session)
     rec = session_record(messages, metadata)
     summary = write_results(rec, out, metadata, complete)
     print_table(summary)
+    print_engagement(summary)
     for s in SITES:
         d = diagnostics.get(s)
         if d:

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pd_teleop import quaternion as quat
 from pd_teleop.experiment import print_table, summarize
 from pd_teleop.defaults import DRIVER_STATUS_PREFIX, ROLES
 from pd_teleop.recording.session_arrays import experiment_record
@@ -226,6 +227,7 @@ def main(argv=None):
         out.mkdir(parents=True, exist_ok=True)
         summary = write_results(rec, out, metadata, complete)
     print_table(summary)
+    print_engagement(summary)
     print(f'wrote {out / "summary.json"} and the figures to {out}/')
     return 0
 
@@ -238,6 +240,39 @@ def quiet_numpy():
         warnings.simplefilter('ignore', RuntimeWarning)
         warnings.filterwarnings('ignore', message='No artists with labels found')
         yield
+
+
+def engagement(rec):
+    """How the coupling began: each site's first coupled sample [s, session time] (None: it
+    never coupled), the time between the two, and the offset the coupling started from at
+    the first of them: |p_l - p_r| [m] and the angle of xi_l (x) xi_r* [rad]. V at coupling
+    (``summarize``) needs both sites coupled: it is smaller when one site coupled earlier and
+    pulled its arm toward the other."""
+    first = {}
+    for site in ('l', 'r'):
+        flags = rec.get(f'coupled_{site}')
+        first[site] = (int(np.argmax(flags)) if flags is not None and flags.any() else None)
+    out = {f'first_coupled_{name}_s': float(rec['t'][i]) if i is not None else None
+           for name, i in (('local', first['l']), ('remote', first['r']))}
+    if first['l'] is None or first['r'] is None:
+        return dict(out, engage_skew_s=None, position_error_at_engage_m=None,
+                    orientation_error_at_engage_rad=None)
+    i = min(first['l'], first['r'])
+    angle = quat.angle(quat.disparity(rec['xi_l'][i], rec['xi_r'][i]))
+    return dict(out, engage_skew_s=abs(float(rec['t'][first['l']] - rec['t'][first['r']])),
+                position_error_at_engage_m=float(np.linalg.norm(rec['p_l'][i] - rec['p_r'][i])),
+                orientation_error_at_engage_rad=float(angle))
+
+
+def print_engagement(summary):
+    """One line: when each site coupled and the offset the coupling started from."""
+    if summary.get('engage_skew_s') is None:
+        print('  engagement: the two sites were never both coupled')
+        return
+    print(f"  engagement: local at {summary['first_coupled_local_s']:.3f} s, remote at "
+          f"{summary['first_coupled_remote_s']:.3f} s ({summary['engage_skew_s'] * 1e3:.0f} ms "
+          f"apart), from {summary['position_error_at_engage_m'] * 1e3:.1f} mm and "
+          f"{summary['orientation_error_at_engage_rad']:.3f} rad")
 
 
 def write_results(rec, out, metadata, complete=True):
@@ -253,6 +288,7 @@ def write_results(rec, out, metadata, complete=True):
     summary['servo_timing'] = {
         site: {k: float(v[1][-1]) for k, v in d.items() if v[1].size}
         for site, d in rec['diagnostics'].items()}
+    summary.update(engagement(rec))
     if 'pd_teleop.counts' in metadata:
         summary['recorder_counts'] = {k: json.loads(v) for k, v in metadata['pd_teleop.counts'].items()}
     (out / 'summary.json').write_text(json.dumps(_finite(summary), indent=2, default=_json,

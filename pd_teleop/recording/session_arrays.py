@@ -82,13 +82,14 @@ def experiment_record(pose_l, pose_r, energy_l, energy_r, config, dt, external=N
 
     V_l = column(energy_l, 'kinetic') + column(energy_l, 'filter')
     V_r = column(energy_r, 'kinetic') + column(energy_r, 'filter')
-    coupled = ((column(energy_l, 'coupled', 'previous') > 0.5)
-               & (column(energy_r, 'coupled', 'previous') > 0.5))
+    coupled_l = column(energy_l, 'coupled', 'previous') > 0.5
+    coupled_r = column(energy_r, 'coupled', 'previous') > 0.5
+    coupled = coupled_l & coupled_r
     V = np.where(coupled, V_l + config['k_l'] / config['k_r'] * V_r + column(energy_l, 'W'), np.nan)
     rec = {
         't': grid, 'p_l': p_l, 'xi_l': xi_l, 'p_r': p_r, 'xi_r': xi_r, 'e': e,
         'twist_l': twist(grid, p_l, xi_l), 'twist_r': twist(grid, p_r, xi_r), 'V': V,
-        'coupled': coupled,
+        'coupled': coupled, 'coupled_l': coupled_l, 'coupled_r': coupled_r,
         'saturated': (column(energy_l, 'saturated', 'previous') > 0.5)
         | (column(energy_r, 'saturated', 'previous') > 0.5),
         'at_limit': np.zeros(grid.size, dtype=bool),

@@ -50,6 +50,16 @@ def spin_seconds(values):
     return spin_us * 1e-6
 
 
+def executor_priority_row():
+    return Param('executor_priority', 10, "SCHED_FIFO priority of the controller's executor "
+                 "thread and of the servo process's main thread, which answers it (with "
+                 'servo_process only): below servo_priority and dds_priority, above every '
+                 'normal thread, so that ~/engage, parameter changes and diagnostics are served '
+                 'sooner while the real-time servo threads fill the cores (two sites engaged '
+                 'together couple closer in time; docs/performance.md); 0: leave them',
+                 read_only=True, lo=0, hi=99)
+
+
 def dds_priority_row():
     return Param('dds_priority', 60, "SCHED_FIFO priority of Fast DDS's reception threads (as "
                  'servo_priority); above servo_priority (50), a message is delivered when it '

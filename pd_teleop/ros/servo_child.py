@@ -63,6 +63,7 @@ def serve(conn, cfg, stop_flag=None):
     import rclpy
     from rclpy.signals import SignalHandlerOptions
     from pd_teleop.ros.site_servo import SiteServo
+    from pd_teleop.servo import raise_this_thread
     from pd_teleop.ros.startup import StartupError
 
     events = collections.deque()        # appended by the servo thread, drained by this one
@@ -121,7 +122,10 @@ def serve(conn, cfg, stop_flag=None):
         except Exception as exc:  # noqa: BLE001 - any start-up failure, as one line
             conn.send(('error', f'servo process: {type(exc).__name__}: {exc}', []))
             return
-        answer('ready', side.info())
+        # this thread answers the controller's queries (its executor waits on them): raised
+        # as the controller's executor is (``executor_priority``), below the servo thread
+        scheduling = raise_this_thread(cfg['executor_priority'])
+        answer('ready', dict(side.info(), main_scheduling=scheduling))
         silent, heard = False, False             # the watch starts with the first query
         while True:
             try:
