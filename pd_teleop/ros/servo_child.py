@@ -34,6 +34,7 @@ import multiprocessing
 import os
 import signal
 import threading
+from multiprocessing.connection import wait as wait_for
 
 ANSWER_TIMEOUT = 2.0    #: a query unanswered this long is a failed servo process [s]
 START_TIMEOUT = 60.0    #: the child's start-up (imports, model, device) at most [s]
@@ -49,16 +50,25 @@ class ServoProcessError(RuntimeError):
     """The servo process died, did not answer in time, or failed to start."""
 
 
-def _terminate(signum, frame):
-    raise SystemExit(0)
-
-
 def serve(conn, cfg, stop_flag=None):
     """The child's main: the servo side on a node of its own until told to close (module
     docstring). cfg: ``SiteServo``'s, plus node_name, namespace, domain_id and transports
     (Fast DDS's ``FASTDDS_BUILTIN_TRANSPORTS`` for this process: ``servo_transports``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, _terminate)
+    # SIGTERM sets a flag and wakes the loop (a self-pipe): an exception raised by a handler
+    # could land anywhere, even in the close below, and skip it (Fast DDS then destroyed at
+    # the interpreter's exit: std::terminate)
+    wake_r, wake_w = os.pipe()
+    os.set_blocking(wake_w, False)
+    terminated = []
+
+    def on_sigterm(signum, frame):
+        terminated.append(signum)
+        try:
+            os.write(wake_w, b'x')
+        except OSError:
+            pass
+    signal.signal(signal.SIGTERM, on_sigterm)
     os.environ['FASTDDS_BUILTIN_TRANSPORTS'] = cfg['transports']   # read by the participant
     import rclpy
     from rclpy.signals import SignalHandlerOptions
@@ -107,7 +117,8 @@ def serve(conn, cfg, stop_flag=None):
     from rclpy.executors import SingleThreadedExecutor
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    threading.Thread(target=executor.spin, name='parameter-services', daemon=True).start()
+    services = threading.Thread(target=executor.spin, name='parameter-services', daemon=True)
+    services.start()
     side = None
     try:
         try:
@@ -127,15 +138,20 @@ def serve(conn, cfg, stop_flag=None):
         scheduling = raise_this_thread(cfg['executor_priority'])
         answer('ready', dict(side.info(), main_scheduling=scheduling))
         silent, heard = False, False             # the watch starts with the first query
-        while True:
+        while not terminated:
             try:
-                if heard and not conn.poll(SILENCE_HOLD):  # the controller froze: no checks run
+                ready = wait_for([conn, wake_r], SILENCE_HOLD if heard else None)
+                if terminated:
+                    break
+                if not ready:                    # the controller froze: no checks run
                     if not silent:
                         side.command('hold', f'no word from the controller for '
                                              f'{SILENCE_HOLD:g} s (frozen?)')
                         log('error', 'servo process: no word from the controller for '
                             f'{SILENCE_HOLD:g} s: coupling held (~/engage re-engages)')
                         silent = True
+                    continue
+                if conn not in ready:
                     continue
                 silent, heard = False, True
                 msg = conn.recv()
@@ -155,12 +171,17 @@ def serve(conn, cfg, stop_flag=None):
         if side is not None:
             side.close()                         # zero torque, device stopped
         executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        services.join(1.0)
+        clean = not services.is_alive()          # else rclpy is still in use by that thread
+        if clean:
+            node.destroy_node()
+            rclpy.try_shutdown()
         try:
             conn.send(('closed', None, drain()))
         except (OSError, ValueError):
             pass
+        if not clean:       # the interpreter's exit would destroy Fast DDS under that thread
+            os._exit(0)
 
 
 class ServoChild:
