@@ -191,9 +191,8 @@ def test_the_process_wide_ros_args_reach_the_servo_process(domain, client, tmp_p
     try:
         def nodes():
             return set(client.node.get_node_names_and_namespaces_with_enclaves())
-        client.wait_for(lambda: ('controller_servo', '/local', '/pd_teleop/local') in nodes(), 60,
-                        'the servo node in the enclave', (p,))
-        assert ('controller', '/local', '/pd_teleop/local') in nodes(), nodes()
+        both = {('controller_servo', '/local', '/pd_teleop/local'), ('controller', '/local', '/pd_teleop/local')}
+        client.wait_for(lambda: both <= nodes(), 60, 'both nodes in the enclave', (p,))
         # --disable-rosout-logs: neither node has a /rosout publisher (the client's has one)
         rosout = {(i.node_namespace, i.node_name) for i in
                   client.node.get_publishers_info_by_topic('/rosout')}
