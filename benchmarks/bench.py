@@ -959,13 +959,13 @@ def main(argv=None):
     ap.add_argument('--history', type=Path, default=ROOT / 'benchmarks' / 'history.jsonl')
     ap.add_argument('--alone', type=float, default=60.0, help='seconds of the one-site run')
     ap.add_argument('--pair', type=float, default=60.0, help='seconds of the two-site run')
-    ap.add_argument('--topic', type=float, default=10.0, help='seconds of the device:=topic run')
+    ap.add_argument('--topic', type=float, default=5.0, help='seconds of the device:=topic run')
     ap.add_argument('--spin', type=float, default=0.0,
                     help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait; '
                     'default 0: not run)')
-    ap.add_argument('--thread', type=float, default=15.0,
+    ap.add_argument('--thread', type=float, default=10.0,
                     help='seconds of the one-site run with servo_process:=false')
-    ap.add_argument('--pair-thread', type=float, default=20.0,
+    ap.add_argument('--pair-thread', type=float, default=12.0,
                     help='seconds of the two-site run with servo_process:=false')
     ap.add_argument('--page-from', type=Path, default=None,
                     help='only write the page (--doc) from an existing bench.json')
