@@ -958,7 +958,7 @@ def main(argv=None):
     ap.add_argument('--doc', type=Path, default=ROOT / 'docs' / 'performance.md')
     ap.add_argument('--history', type=Path, default=ROOT / 'benchmarks' / 'history.jsonl')
     ap.add_argument('--alone', type=float, default=60.0, help='seconds of the one-site run')
-    ap.add_argument('--pair', type=float, default=60.0, help='seconds of the two-site run')
+    ap.add_argument('--pair', type=float, default=45.0, help='seconds of the two-site run')
     ap.add_argument('--topic', type=float, default=5.0, help='seconds of the device:=topic run')
     ap.add_argument('--spin', type=float, default=0.0,
                     help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait; '
