@@ -349,13 +349,8 @@ class ServoLoop:
 
     def _set_priority(self):
         """SCHED_FIFO at ``priority`` for this thread if permitted (root or CAP_SYS_NICE)."""
-        if self.priority <= 0:
-            return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
-            self.scheduling = f'SCHED_FIFO {self.priority}'
-        except (PermissionError, OSError, AttributeError) as exc:
-            self.scheduling = f'SCHED_OTHER (SCHED_FIFO {self.priority} refused: {exc})'
+        if self.priority > 0:
+            self.scheduling = raise_this_thread(self.priority)
 
     def _run(self):
         self._set_priority()

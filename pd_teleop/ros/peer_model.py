@@ -20,6 +20,8 @@ The subscription is never run by an executor (``servo_io.servo_subscription``): 
 the node takes it every ``period`` with each message's publisher GID (``take_latest``),
 which rclpy's own callbacks do not give.
 """
+import time
+
 from std_msgs.msg import String
 
 from pd_teleop.guard import SiteModel
@@ -28,6 +30,8 @@ from pd_teleop.ros.servo_io import servo_subscription, take_latest
 
 #: how many refused publishers' newest models are kept for ``engage``
 KEPT_SENDERS = 4
+#: a flood of refused models reads the graph (milliseconds under load) at most this often [s]
+LOOK_PERIOD = 1.0
 
 
 class PeerModelInput:
@@ -39,6 +43,7 @@ class PeerModelInput:
         self.pin = SenderPin(node, topic)
         self.rejected = 0          #: models refused: other sender, malformed, our own role
         self._kept = {}            # gid -> the newest refused model (String) of that publisher
+        self._looked = -LOOK_PERIOD   # when _keep last read the graph [s, monotonic]
         self._log = node.get_logger()
         self.sub = servo_subscription(node, String, topic, self.offer, qos)
         self.timer = node.create_timer(period, self.take)
@@ -78,9 +83,14 @@ class PeerModelInput:
         self.apply(peer)
 
     def _keep(self, gid, msg):
-        """The newest refused model of ``gid``; only publishers still in the graph (and
-        ``gid``, which discovery may not list yet) keep theirs, ``KEPT_SENDERS`` at most."""
-        graph = self.pin.look()
+        """The newest refused model of ``gid``; only publishers in the graph (read at most
+        every ``LOOK_PERIOD``: a flood of models costs no graph query each) and ``gid``, which
+        discovery may not list yet, keep theirs, ``KEPT_SENDERS`` at most."""
+        now = time.monotonic()
+        if now - self._looked >= LOOK_PERIOD:
+            self.pin.look()
+            self._looked = now
+        graph = self.pin.graph
         kept = {g: m for g, m in self._kept.items() if g in graph and g != gid}
         kept[gid] = msg
         while len(kept) > KEPT_SENDERS:                        # the oldest out

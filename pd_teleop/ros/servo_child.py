@@ -182,6 +182,8 @@ def serve(conn, cfg, stop_flag=None):
             pass
         if not clean:       # the interpreter's exit would destroy Fast DDS under that thread
             os._exit(0)
+        os.close(wake_r)
+        os.close(wake_w)
 
 
 class ServoChild:
