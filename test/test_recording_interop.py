@@ -8,9 +8,10 @@ machine, stopped with SIGINT.
   (``@foxglove/rosmsg`` with ``ros2: true``, ``@foxglove/rosmsg2-serialization``,
   ``@mcap/core``), installed at pinned versions into ``$PD_TELEOP_NODE_MODULES`` (default
   ``~/.cache/pd_teleop-node``); skipped, saying why, without node/npm or the registry.
-* ``mcap doctor --strict-message-order`` (the official Rust CLI, built from
-  github.com/foxglove/mcap ``rust/cli``: ``cargo build --release -p mcap-cli``) found as
-  ``$PD_TELEOP_MCAP_CLI`` or ``mcap`` on PATH; skipped, saying why, when absent.
+* ``mcap doctor --strict-message-order`` (the official Rust CLI of github.com/foxglove/mcap,
+  ``rust/cli``): ``$PD_TELEOP_MCAP_CLI`` if set, else the one installed at
+  ``${XDG_CACHE_HOME:-~/.cache}/pd_teleop/mcap-cli/bin/mcap``, else ``mcap`` on PATH;
+  skipped, saying where it was looked for, when there is none.
 * rosbag2's rules, restated from its Jazzy sources: the schema text
   (``local_message_definition_source.cpp``), the ``rosbag2`` metadata record as
   ``YAML::convert<BagMetadata>::decode`` reads it (``yaml.hpp``, version 9), the channel
@@ -145,13 +146,28 @@ def test_the_foxglove_check_rejects_the_old_schema_layout(node_modules, tmp_path
 
 
 # --- mcap doctor ----------------------------------------------------------------------------
+def cached_mcap_cli():
+    """Where the official MCAP CLI is installed for this suite, outside the repository."""
+    cache = os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache'
+    return Path(cache) / 'pd_teleop' / 'mcap-cli' / 'bin' / 'mcap'
+
+
 @pytest.fixture(scope='session')
 def mcap_cli():
-    cli = os.environ.get('PD_TELEOP_MCAP_CLI') or shutil.which('mcap')
-    if not cli or not Path(cli).is_file():
-        pytest.skip('mcap doctor: the official MCAP CLI is not installed (build it from '
-                    'github.com/foxglove/mcap: cargo build --release -p mcap-cli, then set '
-                    'PD_TELEOP_MCAP_CLI to target/release/mcap)')
+    """The official MCAP CLI: $PD_TELEOP_MCAP_CLI, else the cached one, else ``mcap`` on PATH."""
+    override, cached = os.environ.get('PD_TELEOP_MCAP_CLI'), cached_mcap_cli()
+    if override:
+        cli = override
+        if not (Path(cli).is_file() and os.access(cli, os.X_OK)):
+            pytest.skip(f'mcap doctor: PD_TELEOP_MCAP_CLI={cli} is not an executable file')
+    elif cached.is_file() and os.access(cached, os.X_OK):
+        cli = str(cached)
+    else:
+        cli = shutil.which('mcap')
+        if not cli:
+            pytest.skip(f'mcap doctor: the official MCAP CLI is not installed: not at {cached}, '
+                        'no mcap on PATH, PD_TELEOP_MCAP_CLI not set (install it there: a release '
+                        'binary or one built from a foxglove/mcap source tree, rust/cli)')
     out = subprocess.run([cli, '--version'], capture_output=True, text=True, timeout=30)
     if out.returncode != 0 or 'mcap' not in out.stdout:
         pytest.skip(f'mcap doctor: {cli} is not the MCAP CLI ({out.stdout}{out.stderr})')
