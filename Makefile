@@ -1,5 +1,6 @@
 # pd_teleop — set-up and entry points.
-#   make test                 lint (ruff) and the test suite (creates .venv on first use)
+#   make test                 lint (ruff) and the test suite, every skip with its reason
+#                             (creates .venv on first use)
 #   make demo [OUT=dir]       the two sites as two processes over DDS, MuJoCo arms, real time
 #   make experiment OUT=dir   replicate the paper's Section IV (no DDS, deterministic)
 #   make docs                 regenerate the parameter tables of docs/nodes.md
@@ -47,7 +48,7 @@ $(VENV)/.installed: requirements.txt requirements-ros.txt setup.py package.xml
 	touch $@
 
 test: venv lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -rs
 
 # ruff (pinned in requirements.txt), configured in ruff.toml
 lint: venv
