@@ -7,7 +7,8 @@ machine, stopped with SIGINT.
 * Foxglove: ``test/interop/foxglove_decode.mjs`` with the npm packages Foxglove uses
   (``@foxglove/rosmsg`` with ``ros2: true``, ``@foxglove/rosmsg2-serialization``,
   ``@mcap/core``), installed at pinned versions into ``$PD_TELEOP_NODE_MODULES`` (default
-  ``~/.cache/pd_teleop-node``); skipped, saying why, without node/npm or the registry.
+  ``~/.cache/pd_teleop-node``); skipped, saying why, without node/npm or the registry, or
+  when ``npm install`` fails or has not finished within ``NPM_TIMEOUT`` s.
 * ``mcap doctor --strict-message-order`` (the official Rust CLI of github.com/foxglove/mcap,
   ``rust/cli``): ``$PD_TELEOP_MCAP_CLI`` if set, else the one installed at
   ``${XDG_CACHE_HOME:-~/.cache}/pd_teleop/mcap-cli/bin/mcap``, else ``mcap`` on PATH;
@@ -21,6 +22,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 from pathlib import Path
 
@@ -34,6 +36,7 @@ from ros_helpers import Client, recorder
 HERE = Path(__file__).resolve().parent
 NPM_PACKAGES = ('@mcap/core@2.2.2', '@foxglove/rosmsg@5.0.5',
                 '@foxglove/rosmsg2-serialization@3.1.0', 'fzstd@0.1.1')
+NPM_TIMEOUT = 300                   # s, for four small packages: a hung npm is a skip, not an error
 TOPICS = [f'/{s}/{t}' for s in ('local', 'remote') for t in (
     'pose', 'joint_states', 'controller/pose_error', 'controller/velocity_estimate',
     'controller/joint_state', 'controller/energy')] + ['/diagnostics', '/parameter_events']
@@ -99,13 +102,63 @@ def node_modules():
             return False
     if not have():
         where.mkdir(parents=True, exist_ok=True)
-        out = subprocess.run([npm, 'install', '--prefix', str(where), '--no-audit', '--no-fund',
-                              '--no-save', *NPM_PACKAGES], capture_output=True, text=True,
-                             timeout=300)
-        if out.returncode != 0 or not have():
-            pytest.skip(f'Foxglove parser check: npm install {" ".join(NPM_PACKAGES)} failed: '
-                        f'{out.stderr.strip()[-500:]}')
+        why = npm_install(npm, where, NPM_PACKAGES)
+        if why is None and not have():
+            why = f'npm install exited 0, but {installed} lacks {" ".join(NPM_PACKAGES)}'
+        if why is not None:
+            pytest.skip(f'Foxglove parser check: {why}')
     return installed
+
+
+def npm_install(npm, where, packages, timeout=NPM_TIMEOUT):
+    """None if ``npm install`` of ``packages`` into ``where`` exits 0 within ``timeout`` s, else why.
+
+    npm runs in a session of its own: on a timeout it is killed with all it started, so that
+    nothing is left holding its output open.
+    """
+    try:
+        proc = subprocess.Popen([npm, 'install', '--prefix', str(where), '--no-audit', '--no-fund',
+                                 '--no-save', *packages], stdin=subprocess.DEVNULL,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+    except OSError as e:
+        return f'npm could not be started: {e}'
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        try:
+            _, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            err = ''
+        return f'npm install timed out after {timeout} s{last_lines(err)}'
+    if proc.returncode != 0:
+        return f'npm install {" ".join(packages)} failed (exit status {proc.returncode}){last_lines(err)}'
+    return None
+
+
+def last_lines(text, chars=500):
+    text = (text or '').strip()
+    return f': {text[-chars:]}' if text else ''
+
+
+def test_a_hung_or_failing_npm_install_is_a_reason_to_skip(tmp_path):
+    """What the Foxglove check skips with when npm hangs (its child too) or fails."""
+    import time
+    hung, failing = tmp_path / 'hung-npm', tmp_path / 'failing-npm'
+    hung.write_text('#!/bin/sh\necho "npm http fetch GET https://registry.npmjs.org/fzstd" >&2\n'
+                    'sleep 60\n')
+    failing.write_text('#!/bin/sh\necho "npm error code E404" >&2\nexit 1\n')
+    for f in (hung, failing):
+        f.chmod(0o755)
+    start = time.monotonic()
+    why = npm_install(str(hung), tmp_path, NPM_PACKAGES[:1], timeout=1)
+    assert time.monotonic() - start < 10, why                 # the sleeping child is gone too
+    assert why == 'npm install timed out after 1 s: npm http fetch GET https://registry.npmjs.org/fzstd'
+    why = npm_install(str(failing), tmp_path, NPM_PACKAGES[:1])
+    assert why == 'npm install @mcap/core@2.2.2 failed (exit status 1): npm error code E404'
+    assert npm_install(str(tmp_path / 'no-npm'), tmp_path, NPM_PACKAGES[:1]).startswith(
+        'npm could not be started:')
 
 
 def foxglove(node_modules, path):
