@@ -42,8 +42,8 @@ import numpy as np
 from . import quaternion as quat
 from .defaults import check_role
 from .filter import VelocityFilter, as_lambda
+from .limits import limit_torques, limited
 
-_sum = np.add.reduce          # one reduction, without ndarray.sum's Python wrapper
 _NAN4 = np.full(4, np.nan)    # xi_peer of a decoupled sample (copied, never handed out)
 
 
@@ -86,43 +86,6 @@ def coupling_torques(J, e_ij, y_dot, xi, k, d):
     J (6, n) world-aligned Jacobian of (2); the other arguments as in ``coupling_wrench``.
     """
     return J.T @ coupling_wrench(e_ij, y_dot, xi, k, d)
-
-
-def limit_torques(tau_c, g_bar, tau_max):
-    """Scale the coupling torque so every joint stays within its limit; keep its direction.
-
-    Returns (tau, alpha) with tau = alpha tau_c + g_bar, alpha in [0, 1] the largest value for
-    which |tau_j| <= tau_max_j on every joint. Scaling the whole coupling torque (instead of
-    clipping each joint) keeps the end-effector wrench J^T-consistent: clipping one joint of
-    J^T u changes the wrench's direction and can drive the arms apart when the gimbal
-    saturates. If gravity alone exceeds a limit (alpha = 0), that joint is clipped.
-    """
-    tau_c = np.asarray(tau_c, dtype=float)
-    g_bar = np.asarray(g_bar, dtype=float)
-    tau_max = np.asarray(tau_max, dtype=float)
-    total = tau_c + g_bar
-    over = (np.abs(total) > tau_max) & (tau_c != 0.0)          # joints over their limit
-    # the scale that brings each of them to its limit, at least 0 (gravity alone over it)
-    a = (np.copysign(tau_max[over], tau_c[over]) - g_bar[over]) / tau_c[over]
-    alpha = float(min(1.0, np.maximum(a, 0.0).min())) if a.size else 1.0
-    return np.clip(alpha * tau_c + g_bar, -tau_max, tau_max), alpha
-
-
-def _limited(tau_c, g_bar, tau_max, total):
-    """``limit_torques`` on lists of n floats, given total = tau_c + g_bar: (tau (n floats),
-    alpha). The servo path's version (n is 6: Python floats cost less than the ufuncs and
-    boolean indexing of the reference); a NaN stays a NaN, as there."""
-    alpha = 1.0
-    for c, g, m, t in zip(tau_c, g_bar, tau_max, total):
-        if abs(t) > m and c != 0.0:                  # this joint over its limit
-            a = (math.copysign(m, c) - g) / c        # the scale that brings it to the limit
-            if a < alpha:
-                alpha = a if a > 0.0 else 0.0
-    tau = []
-    for c, g, m in zip(tau_c, g_bar, tau_max):
-        v = alpha * c + g
-        tau.append(m if v > m else -m if v < -m else v)
-    return tau, alpha
 
 
 def check_gain(name, value):
@@ -294,7 +257,7 @@ class SiteController:
         if not math.isfinite(sum(total_l)) and not all(map(math.isfinite, total_l)):
             raise FloatingPointError(f'non-finite torque computed: coupling {tau_c}, '
                                      f'gravity {g_bar}')
-        tau, alpha = _limited(tau_c.tolist(), g_bar.tolist(), tau_max, total_l)
+        tau, alpha = limited(tau_c.tolist(), g_bar.tolist(), tau_max, total_l)
         return StepResult(np.array(tau), total, alpha, p, xi, xi_peer, e, y_dot, coupled)
 
     def _coupling(self, p, xi, p_peer, xi_peer, y_dot, scale):
@@ -356,15 +319,3 @@ def lyapunov_V(k_l, k_r, d_l, d_r, kinetic_l, kinetic_r, y_dot_l, y_dot_r, p_l, 
     V_l = kinetic_l + 0.5 * d_l * (y_dot_l @ y_dot_l)
     V_r = kinetic_r + 0.5 * d_r * (y_dot_r @ y_dot_r)
     return V_l + (k_l / k_r) * V_r + coupling_energy(k_l, p_l, xi_l, p_r, xi_r)
-
-
-def check_torques(tau, n):
-    """tau as a float (n,) array [N m]; ValueError on a wrong count or a non-finite value.
-
-    The one check of a torque command, used by every device back-end before it applies one.
-    """
-    tau = np.asarray(tau, dtype=float)
-    # a NaN or an infinity makes the sum non-finite; a finite sum needs no other test
-    if tau.shape != (n,) or not math.isfinite(_sum(tau)) and not np.all(np.isfinite(tau)):
-        raise ValueError(f'expected {n} finite joint torques [N m], got {tau!r}')
-    return tau

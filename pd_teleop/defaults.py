@@ -15,6 +15,8 @@
 from types import MappingProxyType
 
 ROLES = ('local', 'remote')
+#: a controller's device back-ends (``pd_teleop.ros.devices``)
+DEVICES = ('mujoco', 'topic', 'phantom')
 
 #: per role: (k [N/m, N m], d [N s/m, N m s]) of (12), the paper's Section IV
 PAPER_GAINS = MappingProxyType({'local': (17.0, 1.5), 'remote': (20.0, 7.0)})

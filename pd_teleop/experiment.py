@@ -25,46 +25,60 @@ import json
 import sys
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from . import quaternion as quat
 from .control import lyapunov_V
-from .defaults import (PAPER_GAINS, PAPER_LAMBDA, PHYSICS_DT, Q0, ROLES, SCENE, SHIPPED_GAINS,  # noqa: F401
-                       SHIPPED_LAMBDA, URDF)
+from .defaults import PAPER_GAINS, PAPER_LAMBDA, PHYSICS_DT, ROLES, SHIPPED_GAINS, SHIPPED_LAMBDA, URDF
 from .kinematics import ArmKinematics
 from .resources import data_path
 from .site import SiteCore
+from .site_params import site_params
 
 #: samples after the coupling's start outside which the torque-limited fraction is counted [s]
 SETTLE = 0.5
 
 
+#: the fields of a run that are not a site's parameters (the rest: ``ExperimentConfig.build``)
+RUN_FIELDS = ('t_on', 't_end', 'human', 'human_t_on', 'human_t_off', 'torque_limits', 'delay',
+              'delay_rl', 'delay_ms', 'delay_rl_ms', 'jitter', 'loss', 'seed', 'lag_l', 'lag_r')
+
+
+def _site(role, torque_limits=True, **values):
+    """A site's parameters for a run: the controller's snapshot (``site_params``), disabled
+    until the timeline's t_on, the paper's step at engagement (engage_ramp 0), and without
+    torque limits (bound 1e6 N m) when ``torque_limits`` is false."""
+    values = dict(enabled=False, engage_ramp=0.0, **values)
+    if not torque_limits:
+        values.setdefault('tau_max', (1e6,) * 6)
+    return site_params(role, None if torque_limits else (1e6,) * 6, **values)
+
+
 @dataclass
 class ExperimentConfig:
-    """Everything that defines a run; the defaults are the paper's experiment."""
+    """Everything that defines a run; the defaults are the paper's experiment.
 
-    k_l: float = PAPER_GAINS['local'][0]    #: local stiffness gain [N/m, N m]
-    d_l: float = PAPER_GAINS['local'][1]    #: local damping gain [N s/m, N m s]
-    k_r: float = PAPER_GAINS['remote'][0]   #: remote stiffness gain
-    d_r: float = PAPER_GAINS['remote'][1]   #: remote damping gain
-    Lambda: float = PAPER_LAMBDA  #: filter rates, both sites [1/s]
-    dt: float = 1e-3         #: servo period [s]
-    physics_dt: float = PHYSICS_DT  #: MuJoCo time step [s] (dt must be a multiple)
+    ``local`` and ``remote`` are the two sites' parameters, snapshots of the controller
+    node's own table (``site_params.controller_table``): gains, filter, rate, mode, limits,
+    timeouts, and the simulated device (q0, physics_dt, friction, wall), exactly as a
+    controller with ``device:=mujoco`` takes them. ``build`` makes one from keywords.
+    """
+
+    local: object = field(default_factory=lambda: _site('local', k=PAPER_GAINS['local'][0],
+                                                        d=PAPER_GAINS['local'][1],
+                                                        Lambda=PAPER_LAMBDA))
+    remote: object = field(default_factory=lambda: _site('remote', k=PAPER_GAINS['remote'][0],
+                                                         d=PAPER_GAINS['remote'][1],
+                                                         Lambda=PAPER_LAMBDA))
     t_on: float = 1.5        #: controllers switched on at [s]
     t_end: float = 25.0      #: end of the run [s]
-    engage_ramp: float = 0.0  #: coupling ramp at t_on [s] (0: the paper's step)
     human: bool = True       #: simulated human on the local arm (4 s to 22 s)
     human_t_on: float = 4.0
     human_t_off: float = 22.0
-    wall: bool = False       #: stiff wall in the remote environment
-    wall_point: tuple = (0.06, 0.0, 0.0)   #: a point of the wall plane [m] (as drawn)
-    wall_normal: tuple = (-1.0, 0.0, 0.0)  #: its normal, toward the free side
-    friction: bool = True    #: joint damping and Coulomb friction of the devices
     torque_limits: bool = True  #: the devices' torque limits (controller and actuators)
-    gravity: str = 'urdf'    #: gravity compensation: 'urdf' (Pinocchio) or 'paper' (16)
     delay: int = 0           #: transport delay local -> remote (and back, unless delay_rl) [samples]
     delay_rl: int = None     #: transport delay remote -> local [samples] (None: = delay)
     delay_ms: float = None   #: delay local -> remote [ms]; overrides delay (rounded to samples)
@@ -74,19 +88,51 @@ class ExperimentConfig:
     seed: int = 0            #: of the link's random jitter and loss (deterministic runs)
     lag_l: int = 0           #: local device lag: its torques drive the arm lag samples late
     lag_r: int = 0           #: remote device lag (a driver node over topics: ``TorqueLag``)
-    #: extra keyword arguments of both ``SiteCore`` s (e.g. a mode of the site); {} = none
-    site_options: dict = field(default_factory=dict)
-    q0_local: list = field(default_factory=lambda: list(Q0['local']))
-    q0_remote: list = field(default_factory=lambda: list(Q0['remote']))
+
+    @classmethod
+    def build(cls, gains='paper', **kw):
+        """A run from keywords: the run's own fields (``RUN_FIELDS``); a site parameter for
+        both sites by its row name (``Lambda=2000.0``, ``mode='pspm'``, ``engage_ramp=0.5``),
+        for one site with the suffix _l or _r (``k_l=17.0``, ``wall_r=True``); ``dt`` [s] for
+        ``rate_hz``; gains: 'paper' or 'shipped' (``defaults``) before those."""
+        table = PAPER_GAINS if gains == 'paper' else SHIPPED_GAINS
+        lam = PAPER_LAMBDA if gains == 'paper' else SHIPPED_LAMBDA
+        run = {k: kw.pop(k) for k in RUN_FIELDS if k in kw}
+        if 'dt' in kw:
+            kw['rate_hz'] = 1.0 / kw.pop('dt')
+        sites = {}
+        for role, suffix in (('local', '_l'), ('remote', '_r')):
+            k, d = table[role]
+            values = dict(k=k, d=d, Lambda=lam)
+            values.update({n: v for n, v in kw.items() if not n.endswith(('_l', '_r'))})
+            values.update({n[:-2]: v for n, v in kw.items() if n.endswith(suffix)})
+            sites[role] = _site(role, run.get('torque_limits', True), **values)
+        return cls(local=sites['local'], remote=sites['remote'], **run)
 
     @classmethod
     def shipped(cls, **kw):
         """The experiment with the package's shipped gains (``defaults.SHIPPED_GAINS``)."""
-        gains = dict(k_l=SHIPPED_GAINS['local'][0], d_l=SHIPPED_GAINS['local'][1],
-                     k_r=SHIPPED_GAINS['remote'][0], d_r=SHIPPED_GAINS['remote'][1],
-                     Lambda=SHIPPED_LAMBDA)
-        gains.update(kw)
-        return cls(**gains)
+        return cls.build('shipped', **kw)
+
+    @classmethod
+    def from_dict(cls, d):
+        """A config from its ``asdict`` form (a run's recorded ``config``)."""
+        d = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        for role in ROLES:
+            values = dict(d[role])
+            d[role] = site_params(role, values.get('tau_max') if not d.get('torque_limits', True)
+                                  else None, **values)
+        return cls(**d)
+
+    @property
+    def dt(self):
+        """The servo period [s] (both sites run at the local site's rate)."""
+        return 1.0 / self.local.rate_hz
+
+    @property
+    def physics_dt(self):
+        return self.local.physics_dt
+
 
     def link_delays(self):
         """(local -> remote, remote -> local) transport delays [servo samples]."""
@@ -100,6 +146,12 @@ class ExperimentConfig:
             if not (int(v) == v and v >= 0):
                 raise ValueError(f'delay {name} must be >= 0 samples, got {v}')
         return int(out[0]), int(out[1])
+
+
+def config_dict(cfg):
+    """A run's config as plain data (``asdict``, the sites' snapshots as dicts, and dt) for its
+    record and ``summary.json``."""
+    return dict(asdict(cfg), dt=cfg.dt)
 
 
 class Link:
@@ -158,21 +210,18 @@ class TorqueLag:
         return getattr(self._device, name)
 
 
-def _site(role, cfg):
+def _site_of(role, cfg):
     """(device, core) of one site: the MuJoCo device and the node's ``SiteCore``."""
     from .devices.mujoco_sim import MujocoDevice
-    q0 = cfg.q0_local if role == 'local' else cfg.q0_remote
-    device = MujocoDevice(SCENE[role], q0, physics_dt=cfg.physics_dt, friction=cfg.friction,
+    p = cfg.local if role == 'local' else cfg.remote
+    device = MujocoDevice(p.model, p.q0, physics_dt=p.physics_dt, friction=p.friction,
                           torque_limits=cfg.torque_limits)
+    if p.wall:
+        device.set_wall(True, p.wall_point, p.wall_normal)
     lag = cfg.lag_l if role == 'local' else cfg.lag_r
     if lag:
         device = TorqueLag(device, lag)
-    kin = ArmKinematics(data_path('urdf', URDF[role]))
-    k, d = (cfg.k_l, cfg.d_l) if role == 'local' else (cfg.k_r, cfg.d_r)
-    tau_max = device.torque_limit if cfg.torque_limits else np.full(6, 1e6)
-    core = SiteCore(device, kin, role, k, d, cfg.Lambda, cfg.dt, tau_max, gravity=cfg.gravity,
-                    enabled=False, engage_ramp=cfg.engage_ramp, peer_timeout=max(0.25, 10 * cfg.dt),
-                    **(cfg.site_options or {}))
+    core = SiteCore(device, ArmKinematics(data_path('urdf', p.urdf)), p)
     device.start()
     return device, core
 
@@ -185,18 +234,16 @@ def run(cfg=None, progress=None):
     callable(t_sim) called about every simulated second (or None).
     """
     cfg = cfg or ExperimentConfig()
-    if not (cfg.t_end > 0 and cfg.dt > 0 and cfg.physics_dt > 0):
-        raise ValueError(f't_end, dt and physics_dt must be > 0, got {cfg.t_end}, {cfg.dt}, {cfg.physics_dt}')
-    ratio = cfg.dt / cfg.physics_dt
-    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        raise ValueError(f'dt={cfg.dt} must be a multiple of physics_dt={cfg.physics_dt}')
+    if not cfg.t_end > 0:
+        raise ValueError(f't_end must be > 0, got {cfg.t_end}')
+    if cfg.local.rate_hz != cfg.remote.rate_hz:
+        raise ValueError(f'both sites must run at one rate, got {cfg.local.rate_hz} and '
+                         f'{cfg.remote.rate_hz} Hz')
     delay_lr, delay_rl = cfg.link_delays()
-    dev_l, core_l = _site('local', cfg)
-    dev_r, core_r = _site('remote', cfg)
+    dev_l, core_l = _site_of('local', cfg)
+    dev_r, core_r = _site_of('remote', cfg)
     rng = np.random.default_rng(cfg.seed)
     to_r, to_l = (Link(d, cfg.jitter, cfg.loss, rng) for d in (delay_lr, delay_rl))
-    if cfg.wall:
-        dev_r.set_wall(True, cfg.wall_point, cfg.wall_normal)
 
     n = int(round(cfg.t_end / cfg.dt))
     rec = {name: np.full((n, width), np.nan) for name, width in (
@@ -211,9 +258,9 @@ def run(cfg=None, progress=None):
     human_on = False
     for k in range(n):
         t = k * cfg.dt
-        if t >= cfg.t_on - 1e-12 and not core_l.enabled:
-            core_l.set_enabled(True)
-            core_r.set_enabled(True)
+        if t >= cfg.t_on - 1e-12 and not core_l.params.enabled:
+            for core in (core_l, core_r):
+                core.configure(replace(core.params, enabled=True))
         if cfg.human and not human_on and t >= cfg.human_t_on - 1e-12:
             dev_l.set_human(True, cfg.human_t_off - cfg.human_t_on)
             human_on = True
@@ -253,7 +300,7 @@ def run(cfg=None, progress=None):
             progress(t)
             next_report += 1.0
     rec['wall_seconds'] = time.perf_counter() - wall_t0
-    rec['config'] = asdict(cfg)
+    rec['config'] = config_dict(cfg)
     rec['lost_poses'] = to_l.lost + to_r.lost
     return rec
 
@@ -298,9 +345,10 @@ def lyapunov_max_increase(rec, include_saturated=False):
 
 def dissipation(rec):
     """The proof's dissipation rate d_l y_l'^T Lambda y_l' + (k_l/k_r) d_r y_r'^T Lambda y_r' [W]."""
-    c = rec['config']
-    return (c['d_l'] * c['Lambda'] * np.sum(rec['y_dot_l'] ** 2, axis=1)
-            + c['k_l'] / c['k_r'] * c['d_r'] * c['Lambda'] * np.sum(rec['y_dot_r'] ** 2, axis=1))
+    loc, rem = rec['config']['local'], rec['config']['remote']
+    return (loc['d'] * np.sum(np.asarray(loc['Lambda']) * rec['y_dot_l'] ** 2, axis=1)
+            + loc['k'] / rem['k'] * rem['d']
+            * np.sum(np.asarray(rem['Lambda']) * rec['y_dot_r'] ** 2, axis=1))
 
 
 def orientation_error(rec):
@@ -332,14 +380,15 @@ def quiet(summary):
 
 def predicted(cfg):
     """The linear analysis of this run's loop (``stability.margin``) as a dict, or None when
-    the sites run an option the analysis does not model (``site_options``)."""
-    if cfg.get('site_options'):
+    a site runs a mode the analysis does not model (``pspm``)."""
+    loc, rem = cfg['local'], cfg['remote']
+    if loc['mode'] != 'pd' or rem['mode'] != 'pd':
         return None
     from . import stability
-    plants = stability.package_plants(q_l=cfg['q0_local'], q_r=cfg['q0_local'])
-    lr = ExperimentConfig(**{k: v for k, v in cfg.items()}).link_delays()
-    loop = stability.LoopConfig(cfg['k_l'], cfg['d_l'], cfg['k_r'], cfg['d_r'], cfg['Lambda'],
-                                cfg['Lambda'], cfg['dt'], lr[0], lr[1], plants[0], plants[1],
+    plants = stability.package_plants(q_l=loc['q0'], q_r=loc['q0'])
+    lr = ExperimentConfig.from_dict(cfg).link_delays()
+    loop = stability.LoopConfig(loc['k'], loc['d'], rem['k'], rem['d'], list(loc['Lambda']),
+                                list(rem['Lambda']), cfg['dt'], lr[0], lr[1], plants[0], plants[1],
                                 lag_l=cfg.get('lag_l', 0), lag_r=cfg.get('lag_r', 0))
     mode = stability.dominant_mode(loop)
     # the critical gain scale (a bisection) only where the pose history is short
@@ -382,7 +431,7 @@ def summarize(rec):
         'config': cfg,
     }
     out['stable'] = quiet(out) if gimbal is not None else None
-    out['predicted'] = predicted(cfg) if 'q0_local' in cfg else None
+    out['predicted'] = predicted(cfg) if 'lag_l' in cfg else None
     return out
 
 
@@ -440,9 +489,10 @@ def gimbal_torque_figure(rec, path):
         ax.grid(alpha=0.3)
     axes[0].legend(loc='upper right', fontsize=8, ncol=3)
     axes[1].set_xlabel('t [s]')
-    axes[0].set_title(f"gimbal torques: k_l={c['k_l']:g}, d_l={c['d_l']:g}, k_r={c['k_r']:g}, "
-                      f"d_r={c['d_r']:g}, Lambda={c['Lambda']:g}, delays {ExperimentConfig(**c).link_delays()} "
-                      f"samples, physics_dt={c['physics_dt'] * 1e3:g} ms")
+    axes[0].set_title(f"gimbal torques: k_l={loc['k']:g}, d_l={loc['d']:g}, k_r={rem['k']:g}, "
+                      f"d_r={rem['d']:g}, Lambda={loc['Lambda'][0]:g}, delays "
+                      f"{ExperimentConfig.from_dict(c).link_delays()} samples, "
+                      f"physics_dt={loc['physics_dt'] * 1e3:g} ms")
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -470,15 +520,16 @@ def main(argv=None):
     parser.add_argument('--physics-dt', type=float, default=PHYSICS_DT,
                         help=f'MuJoCo time step [s] (default {PHYSICS_DT:g}: a continuous plant)')
     args, _ = parser.parse_known_args(argv)  # ignore --ros-args when started by ros2 run
-    make = ExperimentConfig.shipped if args.gains == 'shipped' else ExperimentConfig
-    cfg = make(gravity=args.gravity, wall=args.wall, human=not args.no_human,
-               friction=not args.no_friction, t_end=args.t_end, delay=args.delay,
-               delay_ms=args.delay_ms, jitter=args.jitter, loss=args.loss, seed=args.seed,
-               physics_dt=args.physics_dt)
+    cfg = ExperimentConfig.build(args.gains, gravity=args.gravity, wall_r=args.wall,
+                                 human=not args.no_human, friction=not args.no_friction,
+                                 t_end=args.t_end, delay=args.delay, delay_ms=args.delay_ms,
+                                 jitter=args.jitter, loss=args.loss, seed=args.seed,
+                                 physics_dt=args.physics_dt)
     out = args.out or Path('runs') / time.strftime('experiment-%Y%m%d-%H%M%S')
     out.mkdir(parents=True, exist_ok=True)
     print(f'experiment: {cfg.t_end:.0f} s of simulated teleoperation at {1 / cfg.dt:.0f} Hz '
-          f'(k_l={cfg.k_l}, d_l={cfg.d_l}, k_r={cfg.k_r}, d_r={cfg.d_r}, Lambda={cfg.Lambda})',
+          f'(k_l={cfg.local.k}, d_l={cfg.local.d}, k_r={cfg.remote.k}, d_r={cfg.remote.d}, '
+          f'Lambda={cfg.local.Lambda[0]})',
           flush=True)
 
     def progress(t):

@@ -1,31 +1,5 @@
 """The live guard: the transport delay measured at a site, and the predicted margin of its settings.
 
-Delay, with clocks that do not agree
-------------------------------------
-The two sites' clocks have an unknown offset (different machines), so a stamp from the peer
-cannot be subtracted from our own time. Each site instead times a round trip on its own
-clock only, as NTP does (Mills, RFC 5905, on-wire protocol without the offset part): every
-sample it sends a ``passivity.LinkPacket`` with
-
-    t_send   its own monotonic time,
-    t_echo   the newest t_send received from the peer,
-    hold     how long it held that echo before this send (on its own clock),
-
-and a site that receives an echo of its own t_send computes
-
-    rtt = t_receive - t_echo - hold        [s]
-
-where t_receive and t_echo are both on its own clock and ``hold`` is a short interval on the
-peer's (clock *rates* agree to parts per million; the offset cancels). The servo sampling
-at both ends (a packet waits for the peer's next sample) is inside ``hold``, so ``rtt`` is
-the transport of both ways plus at most one sample of reception quantisation per way. The
-one-way delay is taken as rtt / 2 (a symmetric link); the guard uses a high quantile of the
-recent round trips (``DelayEstimator``).
-
-An echo is checked before use: it must be one of our own recent send times (not in the
-future, not older than ``max_rtt``), so a corrupt or hostile packet cannot shrink or inflate
-the estimate beyond the packets we actually sent.
-
 The peer's model
 ----------------
 The analysis of the sampled loop needs both sites' models: URDF, gains k, d, Lambda, servo
@@ -66,74 +40,12 @@ import numpy as np
 
 from .defaults import check_role
 from .filter import as_lambda
-from .passivity import LinkPacket, check_mode, new_session
+from .passivity import check_mode
 
-MAX_RTT = 5.0          #: round trips above this are implausible and ignored [s]
-WINDOW = 1000          #: round trips kept for the estimate (1 s at 1 kHz)
-QUANTILE = 0.95        #: quantile of the recent round trips the guard uses
 #: longest round trip the guard analyses [s]: the loop's state grows by 6 per sample of
 #: delay, so beyond this one analysis takes minutes on a busy machine; a longer round trip
 #: is reported as not predicted (the regime of mode pspm)
 MAX_ANALYSED_RTT = 0.05
-
-
-class DelayEstimator:
-    """Round-trip timing on the own clock from echoed send times (module docstring).
-
-    ``outgoing(t, energy)`` builds the packet to send at own time t [s]; ``incoming(packet,
-    t)`` takes a peer packet received at own time t and returns the round trip it measured
-    [s] (None if it carried no usable echo).
-    """
-
-    def __init__(self, window=WINDOW, max_rtt=MAX_RTT, session=None):
-        self.session = new_session() if session is None else float(session)
-        self.max_rtt = float(max_rtt)
-        self._rtts = deque(maxlen=int(window))
-        self._echo = None           # (peer session, peer t_send, own reception time)
-        self._first_send = None     # own time of the first packet sent
-        self._last_send = None
-        self.rejected = 0           #: packets with an implausible echo or send time
-        self.last_rtt_time = None   #: own time of the newest round trip measured [s]
-
-    def outgoing(self, t, energy=0.0):
-        """The ``LinkPacket`` to send at own time t [s] carrying the cumulative ``energy`` [J]."""
-        if self._first_send is None:
-            self._first_send = t
-        self._last_send = t
-        if self._echo is None:
-            return LinkPacket(self.session, t, float('nan'), 0.0, float(energy))
-        _, t_peer, t_rx = self._echo
-        return LinkPacket(self.session, t, t_peer, max(0.0, t - t_rx), float(energy))
-
-    def incoming(self, packet, t):
-        """A peer packet received at own time t [s]; the round trip measured [s] or None."""
-        echo = self._echo
-        if echo is None or packet.session != echo[0] or packet.t_send > echo[1]:
-            self._echo = (packet.session, packet.t_send, t)
-        if math.isnan(packet.t_echo):
-            return None
-        rtt = t - packet.t_echo - packet.hold
-        if (self._first_send is None or packet.t_echo < self._first_send
-                or packet.t_echo > self._last_send or not 0.0 <= rtt <= self.max_rtt):
-            self.rejected += 1
-            return None
-        self._rtts.append(rtt)
-        self.last_rtt_time = t
-        return rtt
-
-    @property
-    def count(self):
-        return len(self._rtts)
-
-    def round_trip(self, quantile=QUANTILE):
-        """The ``quantile`` of the recent round trips [s] (None before any)."""
-        rtts = list(self._rtts)          # one copy: the servo thread appends meanwhile
-        if not rtts:
-            return None
-        return float(np.quantile(rtts, quantile))
-
-    def median(self):
-        return self.round_trip(0.5)
 
 
 def urdf_digest(path):
@@ -280,13 +192,7 @@ def _nice(increment):
 
 def _serve(conn, analysis, nice):
     """The worker: answer each (local, remote, rtt, dt) on ``conn`` with (True, Margin) or
-    (False, the exception), until the pipe closes or the parent dies."""
-    try:
-        import ctypes
-        import signal
-        ctypes.CDLL(None).prctl(1, int(signal.SIGKILL), 0, 0, 0)   # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+    (False, the exception), until the pipe closes."""
     _nice(nice)
     while True:
         try:
@@ -305,94 +211,61 @@ class AnalysisProcess:
 
     Called as ``Guard``'s ``analysis``: ``(local, remote, rtt, dt) -> Margin``, from any
     thread, one call at a time; the caller waits, without the interpreter lock, for the
-    worker. The worker (``spawn``: no copy of this process's threads) is started by the
-    first call, at ``nice``, and ends with this process (even a killed one). ValueError and
-    LinAlgError of the analysis reach the caller as they are (``Guard`` reports them); a
+    worker (a ``pd_teleop.child.Child``, started by the first call, at ``nice``). ValueError
+    and LinAlgError of the analysis reach the caller as they are (``Guard`` reports them); a
     worker that dies, or takes longer than ``timeout`` [s], gives a Margin that predicts
     nothing, with the reason, and the next call starts a new one. ``close`` ends the worker
     at once (SIGKILL) and a waiting call with it.
-
-    One process and one pipe, no ``multiprocessing.Pool``: a pool's ``terminate`` waits for
-    a lock its idle worker holds, so under load a node's shutdown waited on a starved nice-19
-    worker (once more than 10 s), and a node killed meanwhile left the worker blocked forever.
     """
 
     def __init__(self, analysis=None, nice=19, timeout=120.0):
         self.analysis = analysis or predicted_margin
         self.nice, self.timeout = int(nice), float(timeout)
-        self._proc = self._conn = None
+        self._child = None
         self._call = threading.Lock()       # one call at a time
         self._closed = False
 
-    def _start(self):
-        if self._proc is None:
-            import multiprocessing
-            ctx = multiprocessing.get_context('spawn')
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_serve, args=(child, self.analysis, self.nice),
-                               name='pd_teleop-guard-analysis', daemon=True)
-            proc.start()
-            child.close()
-            self._proc, self._conn = proc, parent
-        return self._conn
-
     def _stop_worker(self):
-        proc, conn, self._proc, self._conn = self._proc, self._conn, None, None
-        if proc is not None:
-            proc.kill()
-            proc.join(1.0)
-        if conn is not None:
-            conn.close()
-
-    def _wait_turn(self):
-        while not self._call.acquire(timeout=0.1):
-            if self._closed:
-                raise RuntimeError('closed')
+        child, self._child = self._child, None
+        if child is not None:
+            child.proc.kill()
+            child.close()
 
     def __call__(self, local, remote, rtt, dt):
-        import time
+        from .child import Child, ChildError
+
+        def unavailable(why):
+            return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {why}')
+        while not self._call.acquire(timeout=0.1):
+            if self._closed:
+                return unavailable('closed')
         try:
-            self._wait_turn()
+            if self._closed:
+                return unavailable('closed')
+            if self._child is None:
+                self._child = Child(_serve, (self.analysis, self.nice),
+                                    name='pd_teleop-guard-analysis')
             try:
+                self._child.send((local, remote, rtt, dt))
+                ok, value = self._child.receive(self.timeout, abort=lambda: self._closed)
+            except ChildError as exc:
                 if self._closed:
-                    raise RuntimeError('closed')
-                conn = self._start()
-                conn.send((local, remote, rtt, dt))
-                end = time.monotonic() + self.timeout
-                while not conn.poll(0.1):       # in steps, so that close() ends the wait
-                    if self._closed:
-                        raise RuntimeError('closed')
-                    if time.monotonic() > end:
-                        self._stop_worker()     # a late answer must not answer the next call
-                        return Margin(float('nan'), None, rtt, f'stability analysis took more '
-                                      f'than {self.timeout:g} s: not predicted')
-                try:
-                    ok, value = conn.recv()
-                except EOFError:                # the worker died
-                    if self._closed:
-                        raise RuntimeError('closed') from None
-                    self._proc.join(1.0)
-                    code = self._proc.exitcode
-                    self._stop_worker()
-                    return Margin(float('nan'), None, rtt, f'stability analysis worker ended '
-                                  f'(exit code {code}): not predicted')
-            finally:
-                self._call.release()
-        except (ValueError, np.linalg.LinAlgError):
-            raise
-        except Exception as exc:  # noqa: BLE001 - a failed worker predicts nothing, says why
-            return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {exc!r}')
+                    return unavailable('closed')
+                self._stop_worker()             # a late answer must not answer the next call
+                return Margin(float('nan'), None, rtt, f'stability analysis: {exc}: not predicted')
+        finally:
+            self._call.release()
         if ok:
             return value
         if isinstance(value, (ValueError, np.linalg.LinAlgError)):
             raise value
-        return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {value!r}')
+        return unavailable(repr(value))
 
     def close(self):
         self._closed = True
-        proc = self._proc
-        if proc is not None:
-            proc.kill()                       # a waiting call sees _closed, then the pipe
+        child = self._child
+        if child is not None:
+            child.proc.kill()                 # a waiting call sees _closed, then the pipe
         if self._call.acquire(timeout=2.0):
             try:
                 self._stop_worker()

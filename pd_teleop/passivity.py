@@ -40,8 +40,6 @@ stiff coupling and may rest apart (position drift) until dissipation refills the
 than the continuous proof says). Units: [m], unit quaternions, [J], [s]. No ROS here.
 """
 import math
-import random
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -59,52 +57,6 @@ def check_mode(mode):
     if mode not in MODES:
         raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
     return mode
-
-
-@dataclass(frozen=True)
-class LinkPacket:
-    """What a site sends its peer besides the pose, once per sample (untrusted on receipt).
-
-    session: random id of the sender's run (a restarted peer starts a new one); t_send [s]:
-    sender's monotonic clock at sending; t_echo [s]: the newest ``t_send`` the sender has
-    received from *us* (NaN before any), returned so we can time the round trip on our own
-    clock; hold [s]: how long the sender held that echo before sending (its clock);
-    energy [J]: cumulative energy the sender has put into the link toward us.
-    """
-
-    session: float
-    t_send: float
-    t_echo: float
-    hold: float
-    energy: float
-
-    FIELDS = ('session', 't_send', 't_echo', 'hold', 'energy')
-
-    def as_list(self):
-        return [self.session, self.t_send, self.t_echo, self.hold, self.energy]
-
-    @classmethod
-    def from_list(cls, values):
-        """A packet from 5 numbers; ValueError naming the field for anything implausible."""
-        values = [float(v) for v in values]
-        if len(values) != len(cls.FIELDS):
-            raise ValueError(f'link packet needs {len(cls.FIELDS)} values {cls.FIELDS}, '
-                             f'got {len(values)}')
-        session, t_send, t_echo, hold, energy = values
-        for name, v in (('session', session), ('t_send', t_send), ('hold', hold),
-                        ('energy', energy)):
-            if not math.isfinite(v):
-                raise ValueError(f'link packet {name} must be finite, got {v}')
-        if not (math.isnan(t_echo) or math.isfinite(t_echo)):
-            raise ValueError(f'link packet t_echo must be finite or NaN, got {t_echo}')
-        if hold < 0.0 or energy < 0.0:
-            raise ValueError(f'link packet hold and energy must be >= 0, got {hold}, {energy}')
-        return cls(session, t_send, t_echo, hold, energy)
-
-
-def new_session():
-    """A random session id (an integer below 2^31 held in a float, exact in float64)."""
-    return float(random.SystemRandom().randrange(1, 2 ** 31))
 
 
 class SetPositionModulator:

@@ -1,83 +1,109 @@
 """One site's servo sample, apart from ROS: the code path of the node and of the experiment.
 
-A ``SiteCore`` owns what happens at one site in one servo sample of ``dt`` seconds. The
-owner (the ``controller`` node's servo thread, or ``pd_teleop.experiment``) calls, per sample
-at time t [s] of its own clock:
+A ``SiteCore`` owns what happens at one site in one servo sample of dt = 1/``rate_hz``
+seconds. Its parameters are one snapshot of the controller's table
+(``pd_teleop.site_params``): it is built with one, and ``configure(params)`` hands it the
+whole new one at the start of a sample (no setter per parameter). The owner (the site's
+real-time process, or ``pd_teleop.experiment``) calls, per sample at time t [s] of its own
+clock:
 
     pose = core.sense(t)          device read -> q -> pose, Jacobian, filter (11), gravity;
                                   the pose (p, xi) to send to the peer, or None when the
                                   device cannot be read (zero torque is written at once)
     core.offer_peer(p, xi, stamp_ns, t)   whenever a peer pose arrives (any number per sample)
-    sample = core.act(t)          peer freshness -> engage ramp and gain slew -> law (12)
-                                  -> limits -> fallbacks -> write tau; a ``StepResult``
+    sample = core.act(t)          state -> engage ramp and gain slew -> law (12) -> limits
+                                  -> fallbacks -> write tau; a ``StepResult``
     core.sync()                   end of the sample (a simulated device advances by dt)
 
-Rules, in the order ``act`` applies them:
+The coupling's condition is one ``State`` (``state``), decided once per sample in
+``act`` (``_next_state``, the one place its transitions are written) and reported as it is
+(``/diagnostics``). A hold has a typed ``Cause``. Rules, in the order they apply:
 
-* **Device.** A ``DeviceError`` on reading makes the sample zero-torque with no pose sent
-  (the peer then decouples too); the site reports it once and again when readings resume.
-* **Peer.** The coupling is applied while ``enabled`` and the newest peer pose arrived at
-  most ``peer_timeout`` seconds ago (reception time on the owner's clock). Every offered
-  pose passes ``pd_teleop.plausibility.PoseCheck`` first (finite, unit, frame, reach,
-  speed, stamp order, stamp not ahead of the local clock); a refused pose is counted by
-  cause in ``refused`` and changes nothing (bytes that are no pose at all: cause
-  'malformed', ``refuse_malformed``). A held pose that is stale no longer blocks
-  newer stamps (a peer restarted with its clock behind).
-* **Pinning.** Poses are offered with their ``sender`` (the publisher's GID). The first
-  accepted sender is pinned (or the one ``release(pin=...)`` names); a pose from another
-  sender is refused (cause 'publisher') and holds the coupling off, as ``hold(reason)``
-  does (the owner's graph check). Only ``release`` (an explicit ~/engage) lifts a hold.
-* **Late samples.** A gap between two ``sense`` calls of more than 1.5 dt (a missed
-  deadline) first steps the filter (11) through the samples it missed, with the input
-  interpolated linearly from the last pose to this one: the velocity estimate is then the
-  average velocity over the gap, not the whole displacement over one dt (a damping kick
-  of d Lambda |dp| otherwise).
-* **Own stalls.** A gap between two ``sense`` calls longer than ``stall_threshold``
-  seconds decouples: the filter (11) restarts from the current pose (zero output, its
-  state is as stale as the peer pose held, which is dropped), and the coupling comes back
-  through the engage ramp from the current error once a fresh peer pose arrives.
-* **Engage.** On each (re)coupling the coupling torque ramps from 0 to full with
-  0.5 - 0.5 cos(pi s), s from 0 to 1 over ``engage_ramp`` seconds (0: the paper's step).
-  The ramp's rate is fixed when it starts: a change of ``engage_ramp`` applies from the
-  next engagement, so it never steps the torque mid-ramp.
-* **Gains.** k and d approach a new target with time constant ``gain_tau`` (a step in k
-  would step the torque by dk J^T e); Lambda changes at once, bumplessly (the filter
-  rescales its state); tau_max at once.
-* **Fallback.** A law that fails (a non-finite value, a bad peer pose) gives gravity
-  compensation only for that sample, within the limits.
-* **Mode** (``mode``, fixed at construction). ``'pd'``: the paper's law (12) as above.
-  ``'pspm'``: the same law toward a set-position that follows the peer's pose only as far
-  as an energy tank pays (``pd_teleop.passivity``): passive for any delay, jitter and loss.
-* **Link.** Besides the pose, each sample the site sends a ``passivity.LinkPacket``
-  (``link_packet``: echo for the round-trip timing of ``pd_teleop.guard.DelayEstimator``
-  and, in 'pspm', the tank's energy) and takes the peer's with ``offer_link``. Its sender
-  is pinned as the poses' is (``link_pinned``): a packet from another sender is dropped
-  and holds the coupling off until ``release``.
+* **Device** (``DEVICE_LOST``). A ``DeviceError`` on reading makes the sample zero-torque
+  with no pose sent (the peer then decouples too); reported once, and again when readings
+  resume; the filter then restarts (its state is as stale as after a stall).
+* **Own stalls** (``STALLED``). A gap between two ``sense`` calls (or between ``sense`` and
+  ``act``) longer than ``stall_threshold`` decouples: the filter (11) restarts from the
+  current pose and the peer pose held is dropped; the coupling comes back through the
+  engage ramp once a fresh peer pose arrives.
+* **Late samples.** A gap of more than 1.5 dt first steps the filter (11) through the samples
+  it missed, its input interpolated linearly from the last pose to this one, so the
+  velocity estimate is the average velocity over the gap (not a damping kick of
+  d Lambda |dp|).
+* **Peer.** Every offered pose passes ``pd_teleop.plausibility.PoseCheck`` (finite, unit,
+  frame, reach, speed, stamp order, stamp not ahead of the local clock); a refused pose is
+  counted by cause in ``refused`` and changes nothing ('malformed': bytes that are no pose,
+  ``refuse_malformed``). The coupling is applied while ``enabled``, not held, and the
+  newest accepted pose arrived at most ``peer_timeout`` ago (``WAITING`` otherwise).
+* **Pinning** (``HELD``). Poses and link packets come with their sender (the publisher's
+  GID); each input has a ``pinning.SenderPin``. A message from another sender is refused
+  and holds the coupling off (``Cause.POSE_PUBLISHER``, ``Cause.LINK_PUBLISHER``), as
+  ``hold(cause, detail)`` does for the owner (its graph check, a silent controller). Only
+  ``release`` (an explicit ~/engage) lifts a hold.
+* **Engage** (``RAMPING``). On each (re)coupling the coupling torque ramps from 0 to full
+  with 0.5 - 0.5 cos(pi s), s from 0 to 1 over ``engage_ramp`` seconds (0: the paper's step);
+  the ramp's rate is fixed when it starts.
+* **Gains.** k and d approach a new value with time constant ``GAIN_TAU`` (a step in k would
+  step the torque by dk J^T e); Lambda changes at once, bumplessly (the filter keeps its
+  state); tau_max at once.
+* **Fallback** (``FALLBACK``). A law that fails (a non-finite value, a bad peer pose) gives
+  gravity compensation only for that sample, within the limits.
+* **Mode.** ``'pd'``: the paper's law (12). ``'pspm'``: the same law toward a set-position
+  that follows the peer's pose only as far as an energy tank pays (``pd_teleop.passivity``).
+* **Link.** Each sample the site sends a ``link.LinkPacket`` (``link_packet``: the echo for the
+  round trip of ``link.DelayEstimator`` and, in 'pspm', the tank's energy) and takes the
+  peer's with ``offer_link``.
 
 State read by other threads (diagnostics) is replaced whole, never mutated in place.
 """
+import enum
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import quaternion as quat
-from .control import SiteController, coupling_energy, lyapunov_V  # noqa: F401 - lyapunov_V re-exported
+from .control import SiteController, coupling_energy
 from .defaults import check_role
 from .devices.base import DeviceError
+from .link import DelayEstimator, LinkPacket
+from .passivity import SetPositionModulator
 from .phantom_model import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
-from .guard import DelayEstimator                              # link and delay
-from .passivity import LinkPacket, SetPositionModulator, check_mode  # delay-robust mode
+from .pinning import SenderPin, gid_label
 from .plausibility import CAUSES, PoseCheck
 
 #: columns of the energy row (``SiteCore.energy_row``, the node's ``~/energy``)
 ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
 GAIN_TAU = 0.05   #: time constant with which k and d approach a new value [s]
-GRAVITY_MODELS = ('urdf', 'paper')
 #: refusal causes of peer poses counted in ``SiteCore.refused``
 REFUSAL_CAUSES = CAUSES + ('publisher', 'malformed')
 MAX_CATCH_UP = 10000     #: most filter samples stepped for one late sample
-STALL_THRESHOLD = 0.15   #: default own-loop gap that decouples [s] (docs/safety.md)
+
+
+class State(enum.Enum):
+    """The coupling's condition at a site (``SiteCore.state``), with the text reported."""
+
+    DISABLED = 'disabled (gravity only)'
+    WAITING = 'waiting for a fresh peer pose (gravity only)'
+    HELD = 'held until ~/engage (gravity only)'
+    STALLED = 'own servo loop stalled (gravity only, restarting)'
+    DEVICE_LOST = 'device lost (zero torque)'
+    FALLBACK = 'law failed this sample (gravity only)'
+    RAMPING = 'coupled, engage ramp under way'
+    COUPLED = 'coupled'
+
+    @property
+    def coupled(self):
+        return self in (State.RAMPING, State.COUPLED)
+
+
+class Cause(enum.Enum):
+    """Why the coupling is held until ~/engage (``SiteCore.cause``)."""
+
+    POSE_PUBLISHER = 'a second publisher on the peer topic'
+    LINK_PUBLISHER = 'a second publisher on the peer link topic'
+    GRAPH = "the peer topics' publishers changed"
+    CONTROLLER_SILENT = 'no word from the controller'
 
 
 def engage_scale(phase):
@@ -94,13 +120,8 @@ def gravity_model(kin, role, which):
     """The gravity compensation g_bar(q) (n,) [N m] of a site: 'urdf' (Pinocchio) or 'paper' (16)."""
     if which == 'urdf':
         return kin.gravity
-    if which == 'paper':
-        table = TABLE_I_LOCAL if check_role(role) == 'local' else TABLE_I_REMOTE
-
-        def gravity(q):
-            return gravity_eq16_urdf(q, table)
-        return gravity
-    raise ValueError(f'gravity must be one of {GRAVITY_MODELS}, got {which!r}')
+    table = TABLE_I_LOCAL if check_role(role) == 'local' else TABLE_I_REMOTE
+    return lambda q: gravity_eq16_urdf(q, table)
 
 
 @dataclass(frozen=True)
@@ -113,15 +134,6 @@ class PeerPose:
     stamp_ns: int
 
 
-def _sender_text(sender, names):
-    """A sender id for a message: 'node (gid hex)' by ``names`` {gid: node name}, or the
-    GID alone if the node is not named there (yet)."""
-    if not isinstance(sender, (bytes, bytearray)):
-        return str(sender)
-    name = names.get(bytes(sender))
-    return f'gid {sender.hex()}' if name is None else f'{name} (gid {sender.hex()})'
-
-
 def _quiet(level, text):
     """Default log sink of a core: nothing."""
 
@@ -129,51 +141,35 @@ def _quiet(level, text):
 class SiteCore:
     """One site: a device, its kinematics, the controller and the rules of the module docstring.
 
-    Parameters
-    ----------
-    device : a ``pd_teleop.devices.base.Device`` (started by the owner).
-    kin : ``ArmKinematics`` of the device's URDF.
-    role : 'local' or 'remote'.
-    k, d, Lambda, dt, tau_max : as ``SiteController`` (gains of (12), filter rates [1/s],
-        sample time [s], joint torque limits (n,) [N m]).
-    gravity : 'urdf' or 'paper' (``gravity_model``).
-    enabled : coupling wanted (``set_enabled``). engage_ramp [s], peer_timeout [s], gain_tau [s].
-    log : callable(level, text) with level 'info', 'warn' or 'error' for the site's events.
-    mode : 'pd' (the paper's law) or 'pspm' (the delay-robust mode, ``pd_teleop.passivity``).
-    tank : options of the ``passivity.SetPositionModulator`` in 'pspm' (tank_max, share, credit).
-    check : the ``PoseCheck`` of peer poses (default: finite, unit and stamp order only).
-    stall_threshold : own-loop gap that decouples [s] (None: off).
+    device : a ``pd_teleop.devices.base.Device`` (started by the owner); kin : the
+    ``ArmKinematics`` of its URDF; params : a snapshot of ``site_params.controller_table``
+    (role, rate, gains, limits, mode, timeouts); check : the ``PoseCheck`` of peer poses
+    (default: finite, unit and stamp order only); log : callable(level, text), level 'info',
+    'warn' or 'error', for the site's events.
     """
 
-    def __init__(self, device, kin, role, k, d, Lambda, dt, tau_max, gravity='urdf',
-                 enabled=True, engage_ramp=0.5, peer_timeout=0.25, gain_tau=GAIN_TAU, log=None,
-                 mode='pd', tank=None, check=None, stall_threshold=None):
-        self.device = device
-        self.kin = kin
-        self.role = check_role(role)
-        self.dt = float(dt)
-        self.ctrl = SiteController(kin, role, k, d, Lambda, dt, tau_max,
-                                   gravity=gravity_model(kin, role, gravity))
+    def __init__(self, device, kin, params, check=None, log=None):
+        self.device, self.kin, self.params = device, kin, params
+        self.role = check_role(params.role)
+        self.dt = 1.0 / params.rate_hz
+        self.mode = params.mode
+        self.ctrl = SiteController(kin, self.role, params.k, params.d, params.Lambda, self.dt,
+                                   params.tau_max, gravity=gravity_model(kin, self.role,
+                                                                         params.gravity))
         self.log = log or _quiet
-        self.enabled = bool(enabled)
-        self.engage_ramp = float(engage_ramp)
-        self.peer_timeout = float(peer_timeout)
-        self.gain_tau = float(gain_tau)
         self._gain_target = (self.ctrl.k, self.ctrl.d)
-        self.peer = None              #: newest accepted ``PeerPose`` (or None)
         self.check = check or PoseCheck(max_speed=None, future_tolerance=None)
-        self.check.expiry = self.peer_timeout
+        self.check.expiry = params.peer_timeout
+        self.state, self.cause = State.WAITING, None   #: the coupling's condition, a hold's cause
+        self.hold_detail = ''         #: the hold's details (who, what)
+        self.peer = None              #: newest accepted ``PeerPose`` (or None)
         #: peer poses refused, by cause (keys fixed: safe to copy from another thread)
         self.refused = dict.fromkeys(REFUSAL_CAUSES, 0)
         self.last_refusal = None      #: (cause, detail) of the newest refusal
-        self.pinned = None            #: sender whose poses are accepted (None: the next one)
-        self.link_pinned = None       #: sender whose link packets are accepted (None: the next)
+        self.pose_pin, self.link_pin = SenderPin(), SenderPin()   #: the peer's senders
         #: {gid: node name} of the senders the owner's graph check saw: names them in refusals
         #: (replaced whole, never changed in place)
         self.sender_names = {}
-        self.refused_link_sender = 0  #: link packets refused as from another sender
-        self.held = None              #: why the coupling is held off until ``release`` (or None)
-        self.stall_threshold = stall_threshold
         self.stalls = 0               #: own-loop stalls that decoupled
         self.longest_gap = 0.0        #: longest gap between two samples seen [s]
         self._t_sense = None
@@ -184,85 +180,59 @@ class SiteCore:
         self._tau_prev = None
         self._u_prev = None           # the last sample's pose (p (3,), xi (4,)): the filter input
         self.caught_up = 0            #: filter samples stepped for missed deadlines
-        self._was_coupled = False     # coupled at some time before (for 'coupled again')
-        self._why_decoupled = ''
-        self.coupled = False          #: the coupling was applied in the last sample
+        self._last_decoupling = None  # the state and detail the coupling last ended with
         self.device_error = None      #: text of the device's failure, None while it reads
         self.last = None              #: ``StepResult`` of the last sample that computed one
         self.q = None                 #: joint positions of the last sample read [rad]
         self.samples = 0              #: samples sensed
         self._phase = 0.0             # engage ramp progress in [0, 1]
         self._rate = 1.0              # ramp progress per sample of the running ramp
-        self._engaging = False        # this sample starts a coupling
         self._sensed = False
+        self._stalled_gap = None      # a stall found by sense, for this sample's state
         self._reference = None        # (device reference position, model position) at start
-        # --- delay-robust mode and link (see the Mode and Link rules) ---
-        self.mode = check_mode(mode)
-        self.tank = SetPositionModulator(**(tank or {})) if self.mode == 'pspm' else None
+        self.tank = (SetPositionModulator(params.tank_max, params.tank_share, params.tank_credit)
+                     if self.mode == 'pspm' else None)
         self._pose = None
         self.delay = DelayEstimator()
-        self.rejected_link = 0        #: peer link packets dropped as implausible
+        self.rejected_link = 0        #: peer link packets dropped (implausible, other sender)
         self._link_sample = None      # ``samples`` at the last link packet
 
-    # --- configuration (owner's thread between samples) --------------------------------------
-    def set_enabled(self, enabled):
-        self.enabled = bool(enabled)
-
-    def set_gain_targets(self, k=None, d=None):
-        """New targets for k and/or d (validated now), approached over ``gain_tau``."""
-        from .control import check_gain
-        k_t = self._gain_target[0] if k is None else check_gain('k', k)
-        d_t = self._gain_target[1] if d is None else check_gain('d', d)
-        self._gain_target = (k_t, d_t)
+    # --- configuration (owner's thread, between samples) ---------------------------------------
+    def configure(self, params):
+        """The whole new snapshot (validated by its table); the fixed rows stay as built."""
+        old, self.params = self.params, params
+        if (params.k, params.d) != (old.k, old.d):     # approached over GAIN_TAU: no step
+            self._gain_target = (float(params.k), float(params.d))
+        if params.Lambda != old.Lambda:
+            self.ctrl.set_gains(Lambda=params.Lambda)
+        if params.tau_max != old.tau_max:
+            self.ctrl.set_tau_max(params.tau_max)
+        self.check.expiry = params.peer_timeout
 
     @property
-    def gain_target(self):
-        """(k, d) the gains approach [N/m, N m; N s/m, N m s]."""
-        return self._gain_target
+    def coupled(self):
+        """The coupling was applied in the last sample."""
+        return self.state.coupled
 
-    def set_lambda(self, Lambda):
-        self.ctrl.set_gains(Lambda=Lambda)
-
-    def set_tau_max(self, tau_max):
-        self.ctrl.set_tau_max(tau_max)
-
-    def set_engage_ramp(self, seconds):
-        """Ramp time of the next engagement [s] (the running ramp keeps its rate)."""
-        if not (math.isfinite(seconds) and seconds >= 0.0):
-            raise ValueError(f'engage_ramp must be finite and >= 0 [s], got {seconds}')
-        self.engage_ramp = float(seconds)
-
-    def set_peer_timeout(self, seconds):
-        if not (math.isfinite(seconds) and seconds > 0.0):
-            raise ValueError(f'peer_timeout must be finite and > 0 [s], got {seconds}')
-        self.peer_timeout = float(seconds)
-        self.check.expiry = self.peer_timeout
-
-    def set_stall_threshold(self, seconds):
-        if seconds is not None and not (math.isfinite(seconds) and seconds > self.dt):
-            raise ValueError(f'stall_threshold must be finite and > dt = {self.dt:g} s, got {seconds}')
-        self.stall_threshold = None if seconds is None else float(seconds)
-
-    def hold(self, reason):
-        """Hold the coupling off until ``release`` (e.g. a second publisher on the peer topic)."""
-        if self.held is None:
-            self.held = str(reason)
+    def hold(self, cause, detail=''):
+        """Hold the coupling off until ``release`` (a ``Cause``, with its details)."""
+        if self.cause is None:
+            self.cause, self.hold_detail = Cause(cause), str(detail)
 
     def release(self, pin=None, link_pin=None):
         """Lift a hold (an explicit engage): pin ``pin`` for the poses and ``link_pin`` for the
         link packets (None: the next accepted sender), forget the pose reference (the next
         pose is checked on its own)."""
-        self.held = None
-        self.pinned = pin
-        self.link_pinned = link_pin
+        self.cause, self.hold_detail = None, ''
+        self.pose_pin.release(pin)
+        self.link_pin.release(link_pin)
         self.peer = None
         self.check.forget()
 
-    # --- the peer --------------------------------------------------------------------------------
-    @property
-    def reordered_peer(self):
-        """Peer poses dropped as older than the last accepted one."""
-        return self.refused['reordered']
+    # --- the peer ------------------------------------------------------------------------------
+    def _from(self, pin, sender):
+        names = self.sender_names
+        return f'from {gid_label(sender, names)}, pinned {gid_label(pin.pinned, names)}'
 
     def offer_peer(self, p, xi, stamp_ns, t, frame_id=None, now_ns=None, sender=None):
         """A peer pose received at time t [s] (p (3,) [m], xi (4,), its stamp [ns]).
@@ -271,15 +241,15 @@ class SiteCore:
         (the publisher's GID; None: not known, no pinning). Returns None if accepted, else
         the cause of the refusal (``REFUSAL_CAUSES``); ``last_refusal`` has the details.
         """
-        if sender is not None and self.pinned is not None and sender != self.pinned:
-            names = self.sender_names
-            return self._refuse('publisher', f'from {_sender_text(sender, names)}, pinned '
-                                f'{_sender_text(self.pinned, names)}', hold=True)
+        if not self.pose_pin.accepts(sender):
+            detail = self._from(self.pose_pin, sender)
+            self.hold(Cause.POSE_PUBLISHER, detail)
+            return self._refuse('publisher', detail)
         cause = self.check.check(p, xi, stamp_ns, t, frame_id=frame_id, now_ns=now_ns)
         if cause is not None:
             return self._refuse(cause, self.check.detail)
-        if sender is not None and self.pinned is None and self.held is None:
-            self.pinned = sender
+        if self.cause is None:
+            self.pose_pin.pin(sender)
         self.peer = PeerPose(np.asarray(p, dtype=float), np.asarray(xi, dtype=float), t,
                              int(stamp_ns))
         return None
@@ -288,11 +258,9 @@ class SiteCore:
         """Count a peer message that could not be decoded as a pose (cause 'malformed')."""
         return self._refuse('malformed', detail)
 
-    def _refuse(self, cause, detail, hold=False):
+    def _refuse(self, cause, detail):
         self.refused[cause] += 1
         self.last_refusal = (cause, detail)
-        if hold:
-            self.hold(f'a second publisher on the peer topic ({detail})')
         return cause
 
     def peer_age(self, t):
@@ -300,7 +268,7 @@ class SiteCore:
         peer = self.peer
         return None if peer is None else t - peer.received
 
-    # --- the sample ------------------------------------------------------------------------------
+    # --- the sample ----------------------------------------------------------------------------
     def sense(self, t):
         """Read the device and measure; the pose (p, xi) to send, or None (device failed)."""
         self._sensed = False
@@ -308,8 +276,8 @@ class SiteCore:
         if self._t_sense is not None:
             gap = t - self._t_sense
             self.longest_gap = max(self.longest_gap, gap)
-            if self.stall_threshold is not None and gap > self.stall_threshold:
-                self._stalled(gap)
+            if gap > self.params.stall_threshold:
+                self._stall(gap)
                 gap = None
         self._t_sense = t
         try:
@@ -320,7 +288,7 @@ class SiteCore:
         if self.device_error is not None:
             self.log('info', f'device reading again (was: {self.device_error})')
             self.device_error = None
-            self._restart()                        # its state is as stale as after a stall
+            self._restart()
             gap = None
         self.q = q
         self.samples += 1
@@ -350,6 +318,48 @@ class SiteCore:
             self.ctrl.filter.update(u0 + (u1 - u0) * (k / n))
         self.caught_up += n - 1
 
+    def _next_state(self, t):
+        """This sample's ``State`` and the detail of a decoupled one: the transitions, in one
+        place (module docstring's order)."""
+        if self.device_error is not None:
+            return State.DEVICE_LOST, f'device lost ({self.device_error})'
+        if self._stalled_gap is not None:
+            return State.STALLED, (f'own servo loop stalled {self._stalled_gap:.3f} s '
+                                   f'(stall_threshold {self.params.stall_threshold:g} s)')
+        if not self._sensed:
+            return State.FALLBACK, 'measurement failed'
+        if not self.params.enabled:
+            return State.DISABLED, 'disabled'
+        if self.cause is not None:
+            return State.HELD, f'held: {self.cause.value} ({self.hold_detail})'
+        peer = self.peer
+        if peer is None or t - peer.received > self.params.peer_timeout:
+            return State.WAITING, ('peer pose lost' if peer is None else
+                                   f'peer pose {t - peer.received:.3f} s old')
+        if self.coupled and self._phase >= 1.0:
+            return State.COUPLED, ''
+        return State.RAMPING, ''
+
+    def _enter(self, state, detail):
+        """Make ``state`` this sample's; log a coupling's start and end, start its ramp."""
+        was = self.state
+        if state.coupled and not was.coupled:
+            ramp = self.params.engage_ramp
+            # a ramp starts from zero coupling torque; without one (engage_ramp = 0, the
+            # paper's step) the law applies in full from this first coupled sample
+            self._phase, self._rate = (0.0, self.dt / ramp) if ramp > 0 else (1.0, 1.0)
+            state = State.RAMPING if ramp > 0 else State.COUPLED
+            if self.tank is not None:
+                self.tank.engage()
+            text = f' (engage ramp {ramp:g} s)' if ramp > 0 else ''
+            self.log('info', f'coupled{text}' if self._last_decoupling is None else
+                     f'coupled again{text} after: {self._last_decoupling}')
+        elif was.coupled and not state.coupled:
+            self._last_decoupling = detail
+            if state is not State.DEVICE_LOST:        # the loss itself was logged
+                self.log('warn', 'decoupled: ' + detail)
+        self.state = state
+
     def act(self, t):
         """Compute and write this sample's torque; the ``StepResult`` (None without one).
 
@@ -359,47 +369,29 @@ class SiteCore:
         too (decouple, gravity only, restart), or the coupling would come back at once,
         without the ramp.
         """
-        if self.device_error is not None:
-            return None
-        if (self._sensed and self.stall_threshold is not None and self._t_sense is not None
-                and t - self._t_sense > self.stall_threshold):
-            self._stalled(t - self._t_sense)
+        if (self._sensed and self._t_sense is not None
+                and t - self._t_sense > self.params.stall_threshold):
+            self._stall(t - self._t_sense)
             self._t_sense = t                      # counted once, not again by the next sense
             self._sensed = False
+        state, detail = self._next_state(t)
+        self._stalled_gap = None
+        self._enter(state, detail)
+        if state is State.DEVICE_LOST:
+            return None
         if not self._sensed:                       # q read but not measured: gravity only
-            self.coupled = False
             self.device.write_torques(self.ctrl.gravity_only(self.q))
             return None
         self._sensed = False
-        peer = self.peer
-        fresh = peer is not None and t - peer.received <= self.peer_timeout
-        couple = self.enabled and fresh and self.held is None
-        if couple and not self.coupled:
-            # a ramp starts from zero coupling torque; without one (engage_ramp = 0, the
-            # paper's step) the law applies in full from this first coupled sample
-            self._phase = 0.0 if self.engage_ramp > 0 else 1.0
-            self._rate = self.dt / self.engage_ramp if self.engage_ramp > 0 else 1.0
-            self._engaging = True                  # first sample of this coupling
-            ramp = f' (engage ramp {self.engage_ramp:g} s)' if self.engage_ramp > 0 else ''
-            self.log('info', f'coupled again{ramp} after: {self._why_decoupled}'
-                     if self._was_coupled else f'coupled{ramp}')
-            self._was_coupled = True
-        elif self.coupled and not couple:
-            self._decoupled('disabled' if not self.enabled else
-                            f'held: {self.held}' if self.held is not None else
-                            'peer pose lost' if peer is None else
-                            f'peer pose {t - peer.received:.3f} s old')
-        self.coupled = couple
         self._approach_gains()
         try:
-            if couple:
+            if state.coupled:
                 # the coupling's scale this sample: the spring and the damping the law applies
                 # are scale k and scale d, and the tank accounts for exactly those
                 scale = engage_scale(self._phase)
-                p_set, xi_set = self._set_position(peer, scale)   # the peer pose, or modulated
+                p_set, xi_set = self._set_position(self.peer, scale)
                 res = self.ctrl.act(p_set, xi_set, scale)
                 self._phase = min(1.0, self._phase + self._rate)
-                self._engaging = False
                 if self.tank is not None:
                     self.tank.dissipated(scale * self.ctrl.d, self.ctrl.filter.Lambda, res.y_dot,
                                          self.dt)
@@ -407,12 +399,12 @@ class SiteCore:
                 res = self.ctrl.act()
         except (ValueError, FloatingPointError) as exc:
             self.log('error', f'servo step failed, gravity only: {exc}')
-            self.coupled = False
+            self._enter(State.FALLBACK, f'servo step failed: {exc}')
             self.device.write_torques(self.ctrl.gravity_only(self.q))
             return None
         self.device.write_torques(res.tau)
         tau = res.tau.tolist()                     # the largest joint's change, on floats
-        if self._tau_prev is not None and couple:
+        if self._tau_prev is not None and state.coupled:
             step = max(abs(a - b) for a, b in zip(tau, self._tau_prev))
             if step > self.torque_step_max:
                 self.torque_step_max = step
@@ -428,17 +420,11 @@ class SiteCore:
         """End of the sample: the device advances by dt (a simulator) or does nothing."""
         self.device.sync(self.dt)
 
-    def _decoupled(self, why):
-        self._why_decoupled = why
-        self.log('warn', 'decoupled: ' + why)
-
-    def _stalled(self, gap):
-        """Own loop stalled ``gap`` seconds: decouple, restart the filter, drop the peer pose."""
+    def _stall(self, gap):
+        """Own loop stalled ``gap`` seconds: this sample is ``STALLED``; restart the filter,
+        drop the peer pose."""
         self.stalls += 1
-        if self.coupled:
-            self._decoupled(f'own servo loop stalled {gap:.3f} s (stall_threshold '
-                            f'{self.stall_threshold:g} s)')
-        self.coupled = False
+        self._stalled_gap = gap
         self._restart()
 
     def _restart(self):
@@ -450,7 +436,7 @@ class SiteCore:
 
     def zero_torque(self):
         """Command zero torque now (shutdown, a failed loop); errors are the device's."""
-        self.coupled = False
+        self.state = State.DISABLED
         self.device.write_torques(np.zeros(self.kin.nq))
 
     @property
@@ -463,14 +449,12 @@ class SiteCore:
         """True while k or d still approach their targets."""
         return (self.ctrl.k, self.ctrl.d) != self._gain_target
 
-    # --- delay-robust mode and link ---------------------------------------------------
+    # --- delay-robust mode and link ----------------------------------------------------------
     def _set_position(self, peer, scale=1.0):
         """The pose the law couples to: the peer's ('pd'), or the modulated one ('pspm'), its
         spring energy at the stiffness the law applies (scale k)."""
         if self.tank is None:
             return peer.p, peer.xi
-        if self._engaging:                         # first sample of a coupling
-            self.tank.engage()
         return self.tank.set_position(scale * self.ctrl.k, self._pose[0], self._pose[1], peer.p,
                                       peer.xi)
 
@@ -486,19 +470,15 @@ class SiteCore:
     def offer_link(self, values, t, sender=None):
         """A peer link packet (a ``LinkPacket`` or its 5 values) received at own time t [s].
 
-        sender: the publisher's GID (None: not known, no pinning). The first sender is pinned
-        (or the one ``release(link_pin=...)`` names), as for the poses: a packet from another
-        sender is dropped and holds the coupling off until ``release`` (its echo would fake
-        the round trip the guard predicts with, its energy would fill the tank of 'pspm').
-        Returns None if used, else the reason it was dropped.
+        sender: the publisher's GID (None: not known, no pinning), pinned as the poses' is:
+        a packet from another sender is dropped and holds the coupling off until ``release``
+        (its echo would fake the round trip the guard predicts with, its energy would fill
+        the tank of 'pspm'). Returns None if used, else the reason it was dropped.
         """
-        if sender is not None and self.link_pinned is not None and sender != self.link_pinned:
+        if not self.link_pin.accepts(sender):
             self.rejected_link += 1
-            self.refused_link_sender += 1
-            names = self.sender_names
-            reason = (f'link packet from {_sender_text(sender, names)}, pinned '
-                      f'{_sender_text(self.link_pinned, names)}')
-            self.hold(f'a second publisher on the peer link topic ({reason})')
+            reason = 'link packet ' + self._from(self.link_pin, sender)
+            self.hold(Cause.LINK_PUBLISHER, reason)
             return reason
         try:
             packet = values if isinstance(values, LinkPacket) else LinkPacket.from_list(values)
@@ -508,15 +488,15 @@ class SiteCore:
         except (ValueError, TypeError) as exc:
             self.rejected_link += 1
             return str(exc)
-        if sender is not None and self.link_pinned is None and self.held is None:
-            self.link_pinned = sender                  # the first sender of a valid packet
+        if self.cause is None:
+            self.link_pin.pin(sender)                  # the first sender of a valid packet
         return None
 
     def _approach_gains(self):
         k_t, d_t = self._gain_target
         k, d = self.ctrl.k, self.ctrl.d
         if k != k_t or d != d_t:
-            a = min(1.0, self.dt / self.gain_tau)
+            a = min(1.0, self.dt / GAIN_TAU)
             k, d = k + a * (k_t - k), d + a * (d_t - d)
             if abs(k - k_t) <= 1e-9 * k_t and abs(d - d_t) <= 1e-9 * d_t:
                 k, d = k_t, d_t
@@ -528,15 +508,12 @@ class SiteCore:
                      f'waiting for the device: {exc}' if self.samples == 0 else
                      f'device lost, zero torque, not sending the pose: {exc}')
         self.device_error = str(exc)
-        if self.coupled:
-            self._why_decoupled = f'device lost ({exc})'
-        self.coupled = False
         try:
             self.device.write_torques(np.zeros(self.kin.nq))
         except Exception as err:  # noqa: BLE001 - the device is already failing
             self.log('error', f'zero torque could not be written: {err}')
 
-    # --- what the site reports -------------------------------------------------------------------
+    # --- what the site reports -----------------------------------------------------------------
     def velocity_estimate(self, res):
         """[v; omega] (6,) [m/s, rad/s], world frame, from the filter output of ``res``.
 

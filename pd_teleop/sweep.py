@@ -6,8 +6,8 @@ For round-trip delays 0, 2, 5, 10, 20, 50, 100 ms (split into the two directions
 sample local -> remote) and pose loss 0 and 10 % each way, one ``experiment`` run (the
 paper's timeline: coupling at 1.5 s, the human from 4 s to 22 s, free until 25 s; seed 0) per
 gain set: the paper's gains and the shipped ones, plus any extra site configuration given
-with ``--site-option`` (e.g. a delay-robust mode of ``SiteCore``: ``--site-option mode=NAME
---label NAME``). Per run: stable or not (``experiment.quiet``: in the last second < 1 %
+with ``--site-option`` (a parameter of both sites, e.g. the delay-robust mode:
+``--site-option mode=pspm --label pspm``). Per run: stable or not (``experiment.quiet``: in the last second < 1 %
 torque-limited and gimbal torque spread < 5 mN m), the final errors, the largest error under
 the human, the torque-limited fraction of the coupled samples after the first 0.5 s, and
 the linear analysis' spectral radius. Writes ``sweep.json``, ``sweep.md`` (the table) and
@@ -31,16 +31,16 @@ def configurations(extra=None, label='extra'):
     """name -> (ExperimentConfig factory keyword args) of the gain sets to sweep."""
     out = {'paper': {}, 'shipped': {'shipped': True}}
     if extra:
-        out[label] = {'shipped': True, 'site_options': dict(extra)}
+        out[label] = {'shipped': True, 'sites': dict(extra)}
     return out
 
 
 def make_config(spec, rtt_ms, loss, t_end, dt=1e-3):
     """The ExperimentConfig of one sweep cell: rtt split ceil/floor into whole samples."""
     rtt = int(round(rtt_ms * 1e-3 / dt))
-    kw = dict(delay=(rtt + 1) // 2, delay_rl=rtt // 2, loss=loss, t_end=t_end, dt=dt,
-              site_options=spec.get('site_options', {}))
-    return ExperimentConfig.shipped(**kw) if spec.get('shipped') else ExperimentConfig(**kw)
+    return ExperimentConfig.build('shipped' if spec.get('shipped') else 'paper',
+                                  delay=(rtt + 1) // 2, delay_rl=rtt // 2, loss=loss, t_end=t_end,
+                                  dt=dt, **spec.get('sites', {}))
 
 
 def cell(summary):

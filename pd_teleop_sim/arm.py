@@ -10,7 +10,7 @@ site's world frame (the URDF's ``base_link``).
 import mujoco
 import numpy as np
 
-from pd_teleop.control import check_torques
+from pd_teleop.limits import check_torques
 from pd_teleop.phantom_model import JOINT_NAMES
 
 from .models import model_path

@@ -26,7 +26,7 @@ and declares what it can do beyond that (defaults here, overridden where it can)
 (not started, no data, stale data, a fault); the controller then commands zero torque and
 stops publishing its pose, so the peer decouples.
 """
-from pd_teleop.control import check_torques
+from pd_teleop.limits import check_torques
 
 
 class DeviceError(RuntimeError):

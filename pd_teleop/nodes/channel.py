@@ -25,7 +25,6 @@ would fall behind and drop); the delays are timed on this process's monotonic cl
 measured hold (median, max) per direction.
 """
 import heapq
-import os
 import threading
 import time
 
@@ -37,10 +36,12 @@ from rclpy.qos import QoSProfile
 from std_msgs.msg import Float64MultiArray
 
 from pd_teleop.defaults import ROLES
-from pd_teleop.ros.parameters import Param, ParameterTable
+from pd_teleop.params import Row, Table
+from pd_teleop.ros.parameters import NodeParameters
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.ros.servo_io import servo_subscription, take_latest
+from pd_teleop.ros.rclpy_api import PolledSubscription
 from pd_teleop.ros.startup import spin
+from pd_teleop.servo import raise_this_thread
 
 #: messages the relay's subscriptions keep between two of its ticks (20 ms at 1 kHz)
 RELAY_DEPTH = 20
@@ -50,52 +51,53 @@ QOS_RELAY = QoSProfile(reliability=QOS_LATEST.reliability, durability=QOS_LATEST
 STREAMS = (('pose', PoseStamped), ('link', Float64MultiArray))
 
 
-def channel_rows():
-    return [
-        Param('delay_ms', 0.0, 'constant delay of every message, each way', 'ms', lo=0.0,
-              hi=10000.0),
-        Param('jitter_ms', 0.0, 'extra delay, uniform in [0, jitter_ms], each message', 'ms',
-              lo=0.0, hi=10000.0),
-        Param('loss', 0.0, 'probability that a message is dropped', lo=0.0, hi=1.0),
-        Param('seed', 0, 'seed of the jitter and loss draws (0: a random seed)', lo=0,
-              hi=2 ** 31 - 1),
-        Param('tick_ms', 1.0, 'release timer period (resolution of the delays)', 'ms',
-              read_only=True, lo=0.05, hi=100.0),
-        Param('suffix', '_delayed', 'appended to a relayed topic\'s name', read_only=True),
-        Param('sites', list(ROLES), 'namespaces whose pose and link topics are relayed',
-              read_only=True),
-        Param('priority', 45, 'SCHED_FIFO priority of the relay thread (root or CAP_SYS_NICE, '
-              'else normal scheduling), below the servo threads (50) so it never delays them; '
-              '0: normal scheduling', read_only=True, lo=0, hi=99),
-    ]
+def channel_table():
+    ro = dict(live=False, consumer='node')
+    return Table('ChannelParams', [
+        Row('delay_ms', 0.0, 'constant delay of every message, each way', 'ms', consumer='node',
+            lo=0.0, hi=10000.0),
+        Row('jitter_ms', 0.0, 'extra delay, uniform in [0, jitter_ms], each message', 'ms',
+            consumer='node', lo=0.0, hi=10000.0),
+        Row('loss', 0.0, 'probability that a message is dropped', consumer='node', lo=0.0, hi=1.0),
+        Row('seed', 0, 'seed of the jitter and loss draws (0: a random seed)', consumer='node',
+            lo=0, hi=2 ** 31 - 1),
+        Row('tick_ms', 1.0, 'release timer period (resolution of the delays)', 'ms', lo=0.05,
+            hi=100.0, **ro),
+        Row('suffix', '_delayed', "appended to a relayed topic's name", **ro),
+        Row('sites', ROLES, 'namespaces whose pose and link topics are relayed', **ro),
+        Row('priority', 45, 'SCHED_FIFO priority of the relay thread (root or CAP_SYS_NICE, else '
+            'normal scheduling), below the servo threads (50) so it never delays them; 0: normal '
+            'scheduling', lo=0, hi=99, **ro),
+    ])
 
 
 class Channel(Node):
     def __init__(self, **kwargs):
         super().__init__('channel', **kwargs)
-        self.table = ParameterTable(self)
-        v = self.table.declare(channel_rows())
-        self._apply(v)
+        self.params = NodeParameters(self, channel_table())
+        self.params.declare()
+        v = self.params.start()
+        self._apply(v, ('delay_ms', 'jitter_ms', 'loss', 'seed'))
         self._queue = []          # (release time, n, publisher, raw message, stream)
         self._n = 0
         self.counts = {}
         self._holds = {}
         self.relays = {}
         self._subs = []
-        for site in v['sites']:
+        for site in v.sites:
             for suffix, msg_type in STREAMS:
                 src = f'/{site}/{suffix}'
-                dst = src + v['suffix']
+                dst = src + v.suffix
                 pub = self.create_publisher(msg_type, dst, QOS_LATEST)
                 handle = lambda raw, pub=pub, src=src: self._on_message(raw, pub, src)  # noqa: E731
-                sub = servo_subscription(self, msg_type, src, handle, QOS_RELAY, raw=True)
+                sub = PolledSubscription(self, msg_type, src, handle, QOS_RELAY, raw=True)
                 self._subs.append(sub)
                 self.counts[src] = {'relayed': 0, 'dropped': 0}
                 self._holds[src] = []
                 self.relays[src] = dst
-        self.table.on_change(self._apply)
-        self._tick = v['tick_ms'] * 1e-3
-        self._priority = v['priority']
+        self.params.on_change(self._apply)
+        self._tick = v.tick_ms * 1e-3
+        self._priority = v.priority
         self.scheduling = 'SCHED_OTHER'
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._relay, name='channel-relay', daemon=True)
@@ -104,15 +106,13 @@ class Channel(Node):
         self.create_timer(1.0, self._diagnostics)
         self.get_logger().info(
             'relaying ' + ', '.join(f'{a} -> {b}' for a, b in self.relays.items())
-            + f": delay {v['delay_ms']} ms, jitter {v['jitter_ms']} ms, loss {v['loss']}")
+            + f': delay {v.delay_ms} ms, jitter {v.jitter_ms} ms, loss {v.loss}')
 
-    def _apply(self, ch):
+    def _apply(self, p, changes):
         """New delay, jitter, loss or seed: used for the messages arriving from now on."""
-        for name in ('delay_ms', 'jitter_ms', 'loss'):
-            if name in ch:
-                setattr(self, name, float(ch[name]))
-        if 'seed' in ch:
-            self.rng = np.random.default_rng(int(ch['seed']) or None)
+        self.delay_ms, self.jitter_ms, self.loss = p.delay_ms, p.jitter_ms, p.loss
+        if 'seed' in changes:
+            self.rng = np.random.default_rng(p.seed or None)
 
     def _on_message(self, raw, pub, src):
         now = time.monotonic()
@@ -125,17 +125,14 @@ class Channel(Node):
 
     def _relay(self):
         """The relay thread: every tick take what arrived, release what is due."""
-        if self._priority > 0:          # a starved relay adds delay the sites did not ask for
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._priority))
-                self.scheduling = f'SCHED_FIFO {self._priority}'
-            except (OSError, AttributeError) as exc:
-                self.scheduling = f'SCHED_OTHER (SCHED_FIFO {self._priority} refused: {exc})'
-                self.get_logger().warn(f'relay thread: {self.scheduling}')
+        # a starved relay adds delay the sites did not ask for
+        self.scheduling = raise_this_thread(self._priority)
+        if 'refused' in self.scheduling:
+            self.get_logger().warn(f'relay thread: {self.scheduling}')
         deadline = time.monotonic()
         while not self._stop.is_set():
             for sub in self._subs:
-                take_latest(sub)
+                sub.take()
             self._release()
             deadline += self._tick
             delay = deadline - time.monotonic()

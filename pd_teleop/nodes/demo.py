@@ -17,7 +17,6 @@ jitter uniform in [0, J] ms, loss probability P; docs/delay.md) and point each s
 both sites in the delay-robust mode.
 """
 import argparse
-import ctypes
 import signal
 import subprocess
 import sys
@@ -35,6 +34,7 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import SetBool
 
+from pd_teleop.child import die_with_parent
 from pd_teleop.experiment import ExperimentConfig, print_table
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
@@ -44,19 +44,11 @@ from pd_teleop.ros.startup import handle_signals
 SITES = ROLES
 
 
-def _die_with_parent():
-    """In the child: receive SIGTERM if the demo process dies (no orphaned sites)."""
-    try:
-        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
 def start(module, args, log):
     """Start ``python -m module args``; its output goes to the file ``log``."""
     return subprocess.Popen([sys.executable, '-m', module, *args], stdout=open(log, 'w'),
                             stderr=subprocess.STDOUT, start_new_session=True,
-                            preexec_fn=_die_with_parent)
+                            preexec_fn=lambda: die_with_parent(signal.SIGTERM))
 
 
 def start_site(role, out, extra=()):
@@ -162,10 +154,11 @@ class Demo(Node):
 def _paper_config(args):
     gains = {s: yaml.safe_load(data_path('config', f'{s}.yaml').read_text())[f'/{s}/controller']
              ['ros__parameters'] for s in SITES}
-    return ExperimentConfig(k_l=gains['local']['k'], d_l=gains['local']['d'],
-                            k_r=gains['remote']['k'], d_r=gains['remote']['d'],
-                            Lambda=gains['local']['Lambda'][0], t_end=args.t_end,
-                            human=not args.no_human)
+    return ExperimentConfig.build(k_l=gains['local']['k'], d_l=gains['local']['d'],
+                                  k_r=gains['remote']['k'], d_r=gains['remote']['d'],
+                                  Lambda_l=tuple(gains['local']['Lambda']),
+                                  Lambda_r=tuple(gains['remote']['Lambda']), t_end=args.t_end,
+                                  human=not args.no_human)
 
 
 def main(argv=None):

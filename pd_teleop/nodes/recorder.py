@@ -57,10 +57,10 @@ from rclpy.parameter import parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from pd_teleop.recording.msgdef import DefinitionNotFound, definition
-from pd_teleop.ros.parameters import plain
+from pd_teleop.ros.parameters import from_ros
 from pd_teleop.recording.mcap_session import INFINITE, ReorderBuffer, SessionWriter
 from pd_teleop.resources import data_path
-from pd_teleop.ros.servo_io import servo_subscription
+from pd_teleop.ros.rclpy_api import PolledSubscription
 from pd_teleop.defaults import ROLES
 from pd_teleop.ros.startup import StartupError, spin, watch_failure
 
@@ -233,7 +233,7 @@ class Recorder(Node):
             self._single_publisher[topic] = len(infos) == 1
             self.received[topic], self.gaps[topic], self.peak[topic] = 0, 0, 0
             # taken by the recording thread only: no executor runs it
-            sub = servo_subscription(self, cls, topic, lambda m: None, sub_qos, raw=True)
+            sub = PolledSubscription(self, cls, topic, lambda m: None, sub_qos, raw=True)
             # the recording thread registers the channel, then starts taking from it
             self._pending.put(('channel', topic, type_name, text, profiles, type_hash(infos), sub))
             self._asked.add(topic)
@@ -258,7 +258,7 @@ class Recorder(Node):
             return
 
         def got_values(names, future):
-            values = {n: plain(parameter_value_to_python(v))
+            values = {n: from_ros(parameter_value_to_python(v))
                       for n, v in zip(names, future.result().values)}
             self._params[node] = values
             self._values[node] = dict(values, **self._values.get(node, {}))
@@ -341,11 +341,9 @@ class Recorder(Node):
         n, horizon = 0, float('inf')
         push = self._buffer.push
         for topic, sub in (subs or self._subs).items():
-            handle, cls = sub.handle, sub.msg_type
             k, last = 0, None
             while k < MAX_TAKE:
-                with handle:
-                    taken = handle.take_message(cls, True)
+                taken = sub.take_one()
                 if taken is None:
                     break
                 data, info = taken
@@ -405,9 +403,9 @@ class Recorder(Node):
             return
         current = self._values.setdefault(ev.node, {})
         for p in ev.new_parameters:                 # declared (start-up): a value, not a change
-            current[p.name] = plain(parameter_value_to_python(p.value))
+            current[p.name] = from_ros(parameter_value_to_python(p.value))
         for p in ev.changed_parameters:
-            new = plain(parameter_value_to_python(p.value))
+            new = from_ros(parameter_value_to_python(p.value))
             self.changes.append({'time_ns': received_ns, 'node': ev.node,
                                  'name': p.name, 'old': current.get(p.name), 'new': new})
             current[p.name] = new

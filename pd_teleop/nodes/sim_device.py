@@ -2,53 +2,37 @@
 
 For a controller started with ``device:=topic`` in another process or on another computer.
 Its physics loop runs in a thread of its own at ``rate_hz``; per period it applies the
-newest effort command (zero torque when none arrived within ``command_timeout``: a lost
-controller leaves the arm to gravity, as a real device's amplifier watchdog does),
-advances the physics by one period and publishes the joint positions.
+newest effort command (zero torque when none arrived within ``command_timeout``),
+advances the physics by one period and publishes the joint positions
+(``pd_teleop.ros.driver``: the topics, the pinned command sender, the loop lag and
+``/diagnostics``).
 
-Topics (in the node's namespace, both best effort, keep last 1):
+Topics (in the node's namespace, best effort, keep last 1):
     joint_states (out, sensor_msgs/JointState)   positions [rad], URDF convention
     effort_command (in, sensor_msgs/JointState)  effort [N m] by joint name
     human_wrench (in, geometry_msgs/WrenchStamped)  pushes the end-effector
-
-Each effort command's header stamp names the joint state it answers (``devices.topic``);
-the node counts how many samples late the answers drive the arm (``servo.LoopLag``) and
-publishes the counts on ``/diagnostics`` once a second (``ros.driver_status``).
-
-Effort commands are taken from one publisher only (``pd_teleop.ros.pinning``): the first
-sender is pinned, commands from any other are dropped, counted and the sender named in a
-throttled warning; once the pinned publisher has left the graph (a controller restart) the
-next sole publisher is pinned.
 """
 import queue
-import time
 
 import numpy as np
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
 
-from pd_teleop.ros.parameters import ParameterTable
-from pd_teleop.phantom_model import JOINT_NAMES
-from pd_teleop.servo import LoopLag, ServoLoop, drain
-from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.ros.rows import (dds_priority_row, driver_topic_rows, priority_row, rate_row,
-                                role_rows, sim_rows, spin_row, spin_seconds)
-from pd_teleop.ros.pinning import SenderPin, follow_graph_timer, pinned_efforts
-from pd_teleop.ros.conversions import joint_state_cdr, stamp_ns
-from pd_teleop.ros.servo_io import servo_subscription, take_latest
-from pd_teleop.ros.driver_status import driver_diagnostics
+from pd_teleop.params import Table
+from pd_teleop.ros.devices import Surroundings, WrenchInput, mujoco_device
+from pd_teleop.ros.driver import DriverIO
+from pd_teleop.ros.parameters import NodeParameters
 from pd_teleop.ros.startup import (StartupError, raise_dds_threads, refuse_unknown, spin,
                                    watch_failure)
-from pd_teleop.devices.from_parameters import SimulatedSurroundings
+from pd_teleop.servo import ServoLoop
+from pd_teleop.site_params import (driver_rows, physics_divides_period, priority_rows, rate_row,
+                                   role_row, simulation_rows, spin_below_period)
 
 
-def driver_rows():
-    return [
-        rate_row(),
-        priority_row(),
-        spin_row(),
-        dds_priority_row(),
-    ] + driver_topic_rows()
+def sim_device_table(role, namespace=None):
+    return Table('SimDeviceParams', [role_row(f'/{role}' if namespace is None else namespace),
+                                     rate_row(), *priority_rows(), *driver_rows(),
+                                     *simulation_rows(role)],
+                 [spin_below_period, physics_divides_period])
 
 
 class SimDevice(Node):
@@ -56,71 +40,46 @@ class SimDevice(Node):
         super().__init__('sim_device', **kwargs)
         self.failed = False
         self.loop = None
-        self.table = ParameterTable(self)
-        role = self.table.declare(role_rows(self))['role']
-        v = self.table.declare(driver_rows())
-        sv = self.table.declare(sim_rows(role))
-        self.dt = 1.0 / v['rate_hz']
+        ns = self.get_namespace()
+        self.params = NodeParameters(self, sim_device_table('local', ns))
+        role = self.params.declare(names=('role',))['role']
+        self.params.declare(sim_device_table(role, ns))
         try:
-            self.spin = spin_seconds(v)
-        except ValueError as exc:
-            raise StartupError(str(exc)) from exc
-        self._pending = queue.SimpleQueue()
-        try:
-            self.surroundings = SimulatedSurroundings(self, sv, self.dt, self._pending)
+            p = self.params.start()
+            self.device = mujoco_device(p)
         except (FileNotFoundError, ValueError) as exc:
             raise StartupError(str(exc)) from exc
-        self.device = self.surroundings.device
-        self.command_timeout = v['command_timeout']
-        self._command = None         # (tau, monotonic receive time, stamp it answers [ns])
-        self.lag = LoopLag()
-        self.rejected = 0
-        self.table.on_change(self._on_change)
-        self.pub = self.create_publisher(JointState, v['joint_states_topic'], QOS_LATEST)
-        self.sub = servo_subscription(self, JointState, v['effort_command_topic'],
-                                      self._on_command, QOS_LATEST)
-        self.pin = SenderPin(self, self.sub.topic_name)
-        follow_graph_timer(self, self.pin)
-        self._state_cdr = joint_state_cdr(JOINT_NAMES, ('position',))   # CDR bytes, as the controller
-        watch_failure(self)
         refuse_unknown(self)
+        self.dt = 1.0 / p.rate_hz
+        self._pending = queue.SimpleQueue()   # work for the physics thread
+        self.surroundings = Surroundings(self.device, p)
+        WrenchInput(self, p.human_wrench_topic, lambda w: self._pending.put(
+            self.surroundings.wrench(w)))
+        self.params.on_change(self._on_change)
+        watch_failure(self)
         self.device.start()
         self.loop = ServoLoop(self.dt, self._tick, name=f'{role}-sim', on_error=self._on_error,
-                              priority=v['servo_priority'], spin=self.spin)
+                              priority=p.servo_priority, spin=p.servo_spin_us * 1e-6)
+        self.io = DriverIO(self, p, role, self.loop, clamp=lambda tau: np.clip(
+            tau, -self.device.torque_limit, self.device.torque_limit))
         self.loop.start()
-        raise_dds_threads(self, v['dds_priority'])
-        driver_diagnostics(self, self.lag, lambda: self.rejected, self.loop, role)
-        self.get_logger().info(f"{role} simulated arm ({sv['model']}) at {v['rate_hz']:.0f} Hz on "
-                               f"{self.pub.topic_name}, efforts from {v['effort_command_topic']}")
+        raise_dds_threads(self, p.dds_priority)
+        self.get_logger().info(f'{role} simulated arm ({p.model}) at {p.rate_hz:.0f} Hz on '
+                               f'{self.io.pub.topic_name}, efforts from {p.effort_command_topic}')
 
-    def _on_change(self, ch):
-        self.command_timeout = ch.get('command_timeout', self.command_timeout)
-        self._pending.put(self.surroundings.apply(ch))
-
-    def _on_command(self, msg, info=None):
-        try:
-            tau = pinned_efforts(self.pin, msg, info, JOINT_NAMES)
-        except ValueError as exc:
-            return self._reject(str(exc))
-        self._command = (np.clip(tau, -self.device.torque_limit, self.device.torque_limit),
-                         time.monotonic(), stamp_ns(msg.header.stamp))
-
-    def _reject(self, why):
-        self.rejected += 1
-        self.get_logger().warn(f'effort command dropped: {why}', throttle_duration_sec=1.0)
+    def _on_change(self, snapshot, changes):
+        self.io.params = snapshot
+        run = self.surroundings.apply(snapshot)
+        if run is not None:
+            self._pending.put(run)
 
     def _tick(self, n, t_ns):
-        drain(self._pending)
-        take_latest(self.sub, self._on_command, with_info=True)
-        cmd = self._command
-        fresh = cmd is not None and time.monotonic() - cmd[1] <= self.command_timeout
-        self.device.write_torques(cmd[0] if fresh else np.zeros(self.device.nq))
-        if fresh:
-            self.lag.applied(n, cmd[2])
+        while not self._pending.empty():
+            self._pending.get_nowait()()
+        tau = self.io.command(n)
+        self.device.write_torques(tau if tau is not None else np.zeros(self.device.nq))
         self.device.sync(self.dt)
-        now_ns = self.get_clock().now().nanoseconds
-        self.pub.publish(self._state_cdr.pack(self.device.read_positions(), now_ns))
-        self.lag.published(n + 1, now_ns)              # the reading sample n + 1 starts from
+        self.io.publish(self.device.read_positions(), n + 1)   # the reading sample n + 1 starts from
 
     def _on_error(self, exc):
         if self.context.ok():

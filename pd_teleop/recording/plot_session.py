@@ -159,14 +159,14 @@ def session_record(messages, metadata, dt=1e-3):
         print('plot_session: the recording does not say the gains (no recorder metadata and '
               'no /parameter_events); V is not computed', file=sys.stderr)
     windows = [(a - t0, b - t0) for a, b in human_windows(timeline)]
-    lam = start['local']['Lambda']
-    cfg = {
-        'k_l': start['local']['k'] or float('nan'), 'd_l': start['local']['d'] or float('nan'),
-        'k_r': start['remote']['k'] or float('nan'), 'd_r': start['remote']['d'] or float('nan'),
-        'Lambda': float(np.atleast_1d(lam)[0]) if lam is not None else float('nan'),
-        'human': bool(windows), 'human_t_on': windows[0][0] if windows else 0.0,
-        'human_t_off': windows[0][1] if windows else 0.0, 't_on': 0.0,
-    }
+    def site(role):                                  # the gains V needs, as a run's config
+        g = start[role]
+        lam = g['Lambda']
+        return {'k': g['k'] or float('nan'), 'd': g['d'] or float('nan'),
+                'Lambda': tuple(np.atleast_1d(lam)) if lam is not None else (float('nan'),) * 7}
+    cfg = {'local': site('local'), 'remote': site('remote'), 'human': bool(windows),
+           'human_t_on': windows[0][0] if windows else 0.0,
+           'human_t_off': windows[0][1] if windows else 0.0, 't_on': 0.0}
 
     def external(t):
         mask = np.zeros(t.size, dtype=bool)

@@ -54,7 +54,7 @@ def experiment_record(pose_l, pose_r, energy_l, energy_r, config, dt, external=N
     """The experiment's record dict from two sites' time series.
 
     pose_* = (t, p, xi); energy_* = (t, rows (m, 5)); config: the experiment's config keys
-    (k_l, k_r, t_on, human, human_t_on, human_t_off, dt, ...); dt: grid step [s];
+    (local and remote {k, d, Lambda}, t_on, human, human_t_on, human_t_off); dt: grid step [s];
     external: callable(grid) -> bool mask of samples with a human or environment wrench.
     The grid spans the time both sites' poses cover, on the stamps' own time origin.
     V = V_l + (k_l/k_r) V_r + W, with V_i = kinetic_i + filter_i and W from the local site
@@ -85,7 +85,8 @@ def experiment_record(pose_l, pose_r, energy_l, energy_r, config, dt, external=N
     coupled_l = column(energy_l, 'coupled', 'previous') > 0.5
     coupled_r = column(energy_r, 'coupled', 'previous') > 0.5
     coupled = coupled_l & coupled_r
-    V = np.where(coupled, V_l + config['k_l'] / config['k_r'] * V_r + column(energy_l, 'W'), np.nan)
+    ratio = config['local']['k'] / config['remote']['k']
+    V = np.where(coupled, V_l + ratio * V_r + column(energy_l, 'W'), np.nan)
     rec = {
         't': grid, 'p_l': p_l, 'xi_l': xi_l, 'p_r': p_r, 'xi_r': xi_r, 'e': e,
         'twist_l': twist(grid, p_l, xi_l), 'twist_r': twist(grid, p_r, xi_r), 'V': V,

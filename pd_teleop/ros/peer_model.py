@@ -2,7 +2,7 @@
 
 A site model (``pd_teleop.guard.SiteModel``, JSON in a ``std_msgs/String``, latched) tells
 the guard the peer's gains, filter, rate, URDF and device lag, which it analyses the pair
-with. It is pinned as the peer's poses are (``pd_teleop.site.SiteCore``):
+with. It is pinned as the peer's poses are (a ``pd_teleop.pinning.SenderPin``):
 
 * the first sender of a valid model is pinned (a malformed model, or one with our own
   role, is refused and pins nobody);
@@ -16,17 +16,18 @@ with. It is pinned as the peer's poses are (``pd_teleop.site.SiteCore``):
 A restarted peer controller is a new publisher: its model waits for ``~/engage``, as its
 poses do (its servo node is a new sender of poses too).
 
-The subscription is never run by an executor (``servo_io.servo_subscription``): a timer of
-the node takes it every ``period`` with each message's publisher GID (``take_latest``),
-which rclpy's own callbacks do not give.
+The subscription is never run by an executor (``rclpy_api.PolledSubscription``): a timer
+of the node takes it every ``period`` with each message's publisher GID, which rclpy's own
+callbacks do not give.
 """
 import time
 
 from std_msgs.msg import String
 
 from pd_teleop.guard import SiteModel
-from pd_teleop.ros.pinning import SenderPin
-from pd_teleop.ros.servo_io import servo_subscription, take_latest
+from pd_teleop.pinning import SenderPin, gid_label
+from pd_teleop.ros.graph import publishers_by_gid
+from pd_teleop.ros.rclpy_api import PolledSubscription
 
 #: how many refused publishers' newest models are kept for ``engage``
 KEPT_SENDERS = 4
@@ -40,19 +41,20 @@ class PeerModelInput:
 
     def __init__(self, node, topic, role, apply, qos, period=0.2):
         self.node, self.topic, self.role, self.apply = node, topic, role, apply
-        self.pin = SenderPin(node, topic)
+        self.pin = SenderPin()
+        self.graph = {}            #: the model topic's publishers at the last look {gid: node}
         self.rejected = 0          #: models refused: other sender, malformed, our own role
         self._kept = {}            # gid -> the newest refused model (String) of that publisher
         self._looked = -LOOK_PERIOD   # when _keep last read the graph [s, monotonic]
         self._log = node.get_logger()
-        self.sub = servo_subscription(node, String, topic, self.offer, qos)
+        self.sub = PolledSubscription(node, String, topic, self.offer, qos, sender=True)
         self.timer = node.create_timer(period, self.take)
 
     def take(self):
         """Every model waiting now, with its sender (the timer). A take that fails (an rcl
         error, bytes that are no String) is counted and logged, never raised into the spin."""
         try:
-            take_latest(self.sub, with_info=True)
+            self.sub.take()
         except Exception as exc:  # noqa: BLE001 - network input: reported, the node goes on
             self.rejected += 1
             self._log.warn(f'peer model not taken: {type(exc).__name__}: {exc}',
@@ -62,11 +64,11 @@ class PeerModelInput:
         """One model with its message info (``publisher_gid``; None: sender not known)."""
         gid = None if info is None else info['publisher_gid']
         pin = self.pin
-        if gid is not None and pin.pinned is not None and gid != pin.pinned:
+        if not pin.accepts(gid):
             self.rejected += 1
             self._keep(gid, msg)
-            self._log.warn(f'peer model refused: from {pin.name(gid)}, pinned '
-                           f'{pin.name(pin.pinned)} (~/engage pins the sole publisher)',
+            self._log.warn(f'peer model refused: from {self.name(gid)}, pinned '
+                           f'{self.name(pin.pinned)} (~/engage pins the sole publisher)',
                            throttle_duration_sec=1.0)
             return
         try:
@@ -77,7 +79,7 @@ class PeerModelInput:
             self.rejected += 1
             self._log.warn(f'peer model ignored: {exc}', throttle_duration_sec=1.0)
             return
-        pin.accept(gid)                      # the first valid sender is pinned
+        pin.pin(gid)                         # the first valid sender is pinned
         self._log.info(f'peer model: {peer.role} {peer.urdf}, k={peer.k}, d={peer.d}, '
                        f'mode {peer.mode}, device lag {peer.lag}')
         self.apply(peer)
@@ -88,23 +90,27 @@ class PeerModelInput:
         discovery may not list yet, keep theirs, ``KEPT_SENDERS`` at most."""
         now = time.monotonic()
         if now - self._looked >= LOOK_PERIOD:
-            self.pin.look()
+            self.publishers()
             self._looked = now
-        graph = self.pin.graph
+        graph = self.graph
         kept = {g: m for g, m in self._kept.items() if g in graph and g != gid}
         kept[gid] = msg
         while len(kept) > KEPT_SENDERS:                        # the oldest out
             kept.pop(next(iter(kept)))
         self._kept = kept
 
+    def name(self, gid):
+        return gid_label(gid, self.graph)
+
     def publishers(self):
-        """{gid: node name} of the model topic's publishers now."""
-        return self.pin.look()
+        """{gid: node name} of the model topic's publishers now (kept for names)."""
+        self.graph = publishers_by_gid(self.node, self.topic)
+        return self.graph
 
     def engage(self):
         """``~/engage`` (the caller checked there is at most one publisher): the sole one
         pinned and its kept model applied; none: the next valid sender is pinned."""
-        graph = self.pin.look()
+        graph = self.publishers()
         if len(graph) != 1:
             self.pin.release(None)
             return
@@ -114,16 +120,16 @@ class PeerModelInput:
         self.pin.release(sole)
         kept = self._kept.pop(sole, None)
         if kept is None:
-            self._log.warn(f'peer model: now pinned {self.pin.name(sole)}, which has sent none '
+            self._log.warn(f'peer model: now pinned {self.name(sole)}, which has sent none '
                            'that was kept: the guard keeps analysing the previous model until '
                            'it publishes one')
             return
-        self._log.info(f'peer model: now pinned {self.pin.name(sole)}')
+        self._log.info(f'peer model: now pinned {self.name(sole)}')
         self.offer(kept, {'publisher_gid': sole})
 
     def diagnostics(self):
         """Its ``/diagnostics`` values."""
-        graph = self.pin.look()
+        graph = self.publishers()
         return {'rejected_peer_models': str(self.rejected),
-                'peer_model_publisher': self.pin.name(self.pin.pinned),
+                'peer_model_publisher': self.name(self.pin.pinned),
                 'peer_model_publishers': ', '.join(graph.values()) or 'none'}

@@ -208,10 +208,10 @@ def check_params_files(args):
 def refuse_unknown(node):
     """StartupError naming a parameter given to ``node`` (``-p``, ``--params-file``) that it
     does not declare, with the nearest declared name."""
-    given = getattr(node, '_parameter_overrides', {}) or {}
-    unknown = sorted(n for n in given if not node.has_parameter(n))
+    from pd_teleop.ros.rclpy_api import parameter_overrides
+    unknown = sorted(n for n in parameter_overrides(node) if not node.has_parameter(n))
     if unknown:
-        known = list(node._parameters)
+        known = list(node.get_parameters_by_prefix(''))
         hints = []
         for n in unknown:
             near = difflib.get_close_matches(n, known, n=1, cutoff=0.5)

@@ -21,21 +21,22 @@ joint state reaches the driver a sample later at best. Each effort command carri
 header stamp, the stamp of the joint state it answers, so the driver counts the lag of every
 sample it drives (``servo.LoopLag``, on its ``/diagnostics``; ``docs/stability.md``).
 
-Pinning: the joint states of one publisher only (``pd_teleop.ros.pinning``): the first
-sender is pinned; states from any other GID are refused (counted in ``rejected`` by cause)
-and, while they come, the device reads as lost; only ``release`` (the controller's explicit
-``~/engage``) pins the publisher the graph then shows alone.
+Pinning: the joint states of one publisher only (a ``pd_teleop.pinning.SenderPin``): the
+first sender is pinned; states from any other GID are refused (counted in ``rejected`` by
+cause) and, while they come, the device reads as lost; only ``release`` (the controller's
+explicit ``~/engage``) pins the publisher the graph then shows alone.
 """
 import time
 
 import numpy as np
 from sensor_msgs.msg import JointState
 
-from pd_teleop.ros.conversions import joint_state_cdr, joint_values, stamp_ns
 from pd_teleop.devices.base import Device, DeviceError
-from pd_teleop.ros.pinning import SenderPin
+from pd_teleop.pinning import SenderPin, gid_label
+from pd_teleop.ros.conversions import joint_state_cdr, joint_values, stamp_ns
+from pd_teleop.ros.graph import publishers_by_gid, sole_publisher
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.ros.servo_io import servo_subscription, take_latest
+from pd_teleop.ros.rclpy_api import PolledSubscription
 
 
 class TopicDevice(Device):
@@ -61,9 +62,10 @@ class TopicDevice(Device):
         self._states_topic = joint_states_topic
         self._pub = node.create_publisher(JointState, effort_command_topic, QOS_LATEST)
         # taken by the servo thread in read_positions (the executor never runs it)
-        self._sub = servo_subscription(node, JointState, joint_states_topic, self._on_state,
-                                       QOS_LATEST)
-        self.pin = SenderPin(node, self._sub.topic_name)
+        self._sub = PolledSubscription(node, JointState, joint_states_topic, self._on_state,
+                                       QOS_LATEST, sender=True)
+        self.pin = SenderPin()
+        self.names = {}              #: publishers of the joint states at the last ``look``
         self._cmd = joint_state_cdr(self.joint_names, ('effort',))   # CDR bytes
 
     def _reject(self, cause, why):
@@ -73,10 +75,10 @@ class TopicDevice(Device):
 
     def _on_state(self, msg, info=None):
         gid = None if info is None else info['publisher_gid']
-        if not self.pin.accept(gid):
+        if not self.pin.take(gid):
             self._intruder = gid
-            return self._reject('publisher', f'from {self.pin.name(gid)}, not the pinned '
-                                f'{self.pin.name(self.pin.pinned)} (~/engage pins the sole '
+            return self._reject('publisher', f'from {self.name(gid)}, not the pinned '
+                                f'{self.name(self.pin.pinned)} (~/engage pins the sole '
                                 'publisher)')
         try:
             q = joint_values(msg, 'position', self.joint_names)
@@ -99,18 +101,36 @@ class TopicDevice(Device):
         self._latest = (q, now)
         self._stamp = stamp_ns(msg.header.stamp)
 
+    def name(self, gid):
+        """'node (gid ..)' of a sender, from the last ``look``."""
+        return gid_label(gid, self.names)
+
+    def look(self):
+        """The publishers of the joint states now ({gid: node}, kept for names); not in the
+        servo thread."""
+        self.names = publishers_by_gid(self.node, self._sub.topic_name)
+        return self.names
+
+    def publisher_warning(self):
+        """A line naming the joint states' publishers when there are several, else None."""
+        graph = self.look()
+        if len(graph) <= 1:
+            return None
+        return (f'{len(graph)} publishers of joint states on {self._sub.topic_name}: '
+                + ', '.join(graph.values()) + f'; pinned {self.name(self.pin.pinned)}')
+
     def release(self):
         """Explicit engage: pin the publisher the graph shows alone (None: the next sender)."""
-        self.pin.release(self.pin.sole_publisher())
+        self.pin.release(sole_publisher(self.node, self._sub.topic_name))
         self._intruder = None
 
     def read_positions(self):
-        take_latest(self._sub, self._on_state, with_info=True)
+        self._sub.take()
         latest = self._latest
         if latest is None:
             if self._intruder is not None:
                 raise DeviceError(f'joint states on {self._states_topic} only from an unpinned '
-                                  f'publisher {self.pin.name(self._intruder)}')
+                                  f'publisher {self.name(self._intruder)}')
             raise DeviceError(f'no joint state received yet on {self._states_topic}')
         now = time.monotonic()
         age = now - latest[1]
@@ -119,7 +139,7 @@ class TopicDevice(Device):
                 self.losses += 1
             self._lost = True
             intruder = ('' if self._intruder is None else
-                        f'; states from the unpinned {self.pin.name(self._intruder)} refused '
+                        f'; states from the unpinned {self.name(self._intruder)} refused '
                         '(~/engage pins the sole publisher)')
             raise DeviceError(f'joint states on {self._states_topic} stale ({age:.3f} s old, '
                               f'timeout {self.timeout:g} s){intruder}')

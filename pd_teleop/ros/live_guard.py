@@ -1,0 +1,94 @@
+"""The controller's guard: its site model out, the peer's in, a prediction for every change.
+
+``LiveGuard`` publishes this site's ``guard.SiteModel`` (``~/model``, latched, again on
+each accepted change of k, d or Lambda), takes the peer's (``peer_model.PeerModelInput``,
+pinned to one sender) and keeps ``guard.Guard``'s prediction current: the analysis runs in
+a process of its own (``guard.AnalysisProcess``, never holding the servo thread's
+interpreter lock), waited on by one worker thread. ``veto`` is the parameters' on-set check
+(a change of k, d or Lambda the analysis predicts unstable is refused with the reason while
+``guard_enabled``), from the memo of earlier evaluations where it can; ``values`` are its
+``/diagnostics`` keys, and re-evaluate when the measured round trip moved.
+"""
+from concurrent.futures import ThreadPoolExecutor
+
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+from pd_teleop.guard import AnalysisProcess, Guard, SiteModel, urdf_digest
+from pd_teleop.ros.peer_model import PeerModelInput
+from pd_teleop.servo import lower_this_thread
+
+#: the site model: reliable, the last one kept for late subscribers (latched)
+QOS_MODEL = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: the peer model's subscription: ten kept between two takes (0.2 s; the history is one for
+#: all publishers of the topic, so a publisher sending more than that in 0.2 s still pushes
+#: others' out: it is then refused at ~/engage and named on /diagnostics)
+QOS_PEER_MODEL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: the parameters the analysis depends on
+ANALYSED = ('k', 'd', 'Lambda')
+
+
+class LiveGuard:
+    """The guard of the controller ``node`` with snapshot ``p``, URDF path ``urdf`` and the
+    device's loop lag ``lag`` [samples] (module docstring)."""
+
+    def __init__(self, node, p, urdf, lag, analysis=None):
+        self.node, self.mode = node, p.mode
+        model = SiteModel(p.role, p.urdf, urdf_digest(urdf), p.k, p.d, p.Lambda, p.rate_hz,
+                          p.mode, lag=lag)
+        self.guard = Guard(model, 1.0 / p.rate_hz, enabled=p.guard_enabled,
+                           analysis=analysis or AnalysisProcess())
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=f'{p.role}-guard',
+                                        initializer=lower_this_thread)
+        self.pub_model = node.create_publisher(String, '~/model', QOS_MODEL)
+        self.pub_model.publish(String(data=model.to_json()))
+        self.peer_model = PeerModelInput(node, p.peer_model_topic, p.role,
+                                         lambda peer: self.submit(self.guard.set_peer, peer),
+                                         QOS_PEER_MODEL)
+
+    def submit(self, fn, *args):
+        """Run a guard update in the worker; warn when its new margin predicts instability."""
+        def done(future):
+            if future.cancelled():                    # shutting down
+                return
+            exc = future.exception()
+            if exc is not None:
+                self.node.get_logger().error(f'guard: {exc!r}')
+            elif future.result() is not None and future.result().stable is False:
+                self.node.get_logger().warn(
+                    f'the guard predicts instability: {future.result().text}'
+                    + (' (mode pspm keeps the coupling passive)' if self.mode == 'pspm' else ''))
+        self._pool.submit(fn, *args).add_done_callback(done)
+
+    def veto(self, candidate, changes):
+        """On-set: why a change of k, d or Lambda is refused (None: accepted)."""
+        settings = {n: getattr(candidate, n) for n in ANALYSED if n in changes}
+        if not settings or not candidate.guard_enabled:
+            return None
+        return self.guard.check(**settings)
+
+    def changed(self, snapshot, changes):
+        """Accepted changes: the new model to the peer, the margin predicted again."""
+        self.guard.enabled = snapshot.guard_enabled
+        settings = {n: getattr(snapshot, n) for n in ANALYSED if n in changes}
+        if settings:
+            # the own model is updated here, in the executor, at once (a reference replaced
+            # whole): the next change and its check build on it even while the worker is
+            # still busy with an earlier evaluation; the worker only re-evaluates
+            own = self.guard.own = self.guard.own.with_settings(**settings)
+            self.pub_model.publish(String(data=own.to_json()))
+            self.submit(self.guard.evaluate)
+
+    def values(self, round_trip):
+        """Its ``/diagnostics`` values; re-evaluates on a change of the round trip [s]."""
+        self.submit(self.guard.set_delay, round_trip)
+        m = self.guard.margin
+        return {**self.peer_model.diagnostics(), 'predicted_rho': f'{m.rho:.5f}',
+                'predicted_margin': f'{m.margin:.5f}', 'prediction': m.text,
+                'guard_enabled': str(self.guard.enabled)}
+
+    def close(self):
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        self.guard.analysis.close()

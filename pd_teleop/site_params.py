@@ -1,0 +1,250 @@
+"""The tables of a site's parameters: the controller's, the simulation's, a driver's. No ROS.
+
+``controller_table(role, tau_limit, device)`` is the controller node's one table; its
+snapshot (``SiteParams`` of that table) is what the site core receives whole at the start
+of a sample, what the real-time process is configured with, and what the offline
+experiment runs each site with (``site_params``), so a parameter means the same in all
+three. ``simulation_rows`` (the MuJoCo back-end: also ``sim_device``'s) and ``driver_rows``
+(``sim_device`` and ``phantom_device``) are shared parts.
+"""
+from .defaults import (DEVICES, PHYSICS_DT, Q0, ROLES, SCENE, SHIPPED_GAINS, SHIPPED_LAMBDA,
+                       URDF, peer_of)
+from .params import Row, Table, unit_vector
+from .passivity import CREDIT, MODES, SHARE, TANK_MAX
+from .plausibility import FUTURE_TOLERANCE, MAX_RATE, MAX_SPEED, REACH_MARGIN
+
+GRAVITY_MODELS = ('urdf', 'paper')
+STALL_THRESHOLD = 0.15   #: default own-loop gap that decouples [s] (docs/safety.md)
+#: device:=topic: joint states older than this are a lost device [s] (docs/safety.md: the
+#: delivery gaps measured on this machine under load)
+DEVICE_TIMEOUT = 0.15
+#: device:=topic: joint states without a gap for this long before a lost device is back [s]
+DEVICE_RECOVERY = 0.05
+
+
+def role_row(namespace=''):
+    """The ``role`` row; its default is the namespace's last element if that is a role."""
+    ns_role = namespace.rstrip('/').rsplit('/', 1)[-1]
+    return Row('role', ns_role if ns_role in ROLES else '',
+               'which site this is; defaults to the namespace (/local, /remote)', live=False,
+               consumer='node', choices=ROLES,
+               hint=f'no -p role:=... given and the namespace {namespace!r} is not /local or '
+               '/remote: run with -r __ns:=/local (or /remote) or -p role:=local')
+
+
+def rate_row():
+    return Row('rate_hz', 1000.0, 'servo loop rate (the filter is discretised at 1/rate_hz)', 'Hz',
+               live=False, consumer='servo', lo=10.0, hi=10000.0)
+
+
+def priority_rows():
+    return [
+        Row('servo_priority', 50, 'SCHED_FIFO priority of the servo thread (needs root or '
+            'CAP_SYS_NICE, else a warning and normal scheduling); 0: normal scheduling',
+            live=False, consumer='servo', lo=0, hi=99),
+        Row('servo_spin_us', 0.0, 'the servo thread sleeps until this long before each '
+            'deadline, then waits for it busy: it starts each tick on time (a thread woken '
+            'from a sleep starts up to 0.2 ms late on a virtual machine, and runs slower), '
+            "for this share of a core, which the node's executor and other processes then "
+            'lack (docs/performance.md); 0: it sleeps to the deadline; not used by the HD '
+            'scheduler (device phantom); below the servo period', 'µs', live=False,
+            consumer='servo', lo=0.0, hi=900.0),
+        dds_priority_row(),
+    ]
+
+
+def dds_priority_row():
+    return Row('dds_priority', 60, "SCHED_FIFO priority of Fast DDS's reception threads (as "
+               'servo_priority); above servo_priority (50), a message is delivered when it '
+               'arrives, not when the servo thread next sleeps (docs/performance.md); 0: leave '
+               'them as they are', live=False, consumer='servo', lo=0, hi=99)
+
+
+def spin_below_period(p):
+    """rule: ``servo_spin_us`` below the servo period."""
+    if not p.servo_spin_us < 1e6 / p.rate_hz:
+        raise ValueError(f'servo_spin_us {p.servo_spin_us:g} µs must be below the servo period, '
+                         f'1/rate_hz = {1e6 / p.rate_hz:g} µs (rate_hz {p.rate_hz:g})')
+
+
+def stall_above_period(p):
+    """rule: ``stall_threshold`` above the servo period."""
+    if not p.stall_threshold > 1.0 / p.rate_hz:
+        raise ValueError(f'stall_threshold must be > the servo period {1.0 / p.rate_hz:g} s, got '
+                         f'{p.stall_threshold:g}')
+
+
+def physics_divides_period(p):
+    """rule: the servo period a whole multiple of ``physics_dt``."""
+    ratio = 1.0 / (p.rate_hz * p.physics_dt)
+    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        raise ValueError(f'servo period {1.0 / p.rate_hz} s is not a multiple of physics_dt '
+                         f'{p.physics_dt} s')
+
+
+def simulation_rows(role):
+    """The MuJoCo back-end (controller with device:=mujoco, and sim_device)."""
+    sim = 'simulation'
+    return [
+        Row('model', SCENE[role], 'MuJoCo scene (file under share/pd_teleop/models)',
+            live=False, consumer=sim),
+        Row('q0', tuple(Q0[role]), 'initial joint positions, URDF convention', 'rad', live=False,
+            consumer=sim, size=6),
+        Row('physics_dt', PHYSICS_DT, 'MuJoCo time step (default dt/20 at 1 kHz: a continuous '
+            'plant); the servo period must be a multiple', 's', live=False, consumer=sim,
+            lo=1e-5, hi=1e-2),
+        Row('friction', True, "the devices' joint damping and Coulomb friction", live=False,
+            consumer=sim),
+        Row('human', False, 'simulated human: true grasps the stylus now and moves it along '
+            'a scripted path for human_duration; false lets go', consumer=sim),
+        Row('human_duration', 18.0, 'how long the simulated human moves the arm', 's',
+            consumer=sim, lo=0.1, hi=3600.0),
+        Row('human_wrench_topic', 'human_wrench',
+            'geometry_msgs/WrenchStamped pushing the end-effector (world frame, at ee)',
+            live=False, consumer=sim),
+        Row('wall', False, 'stiff wall in the environment (u_e)', consumer=sim),
+        Row('wall_point', (0.06, 0.0, 0.0), 'a point of the wall plane', 'm', consumer=sim,
+            size=3),
+        Row('wall_normal', (-1.0, 0.0, 0.0), 'unit normal of the wall toward the free side',
+            consumer=sim, size=3, check=unit_vector),
+    ]
+
+
+def phantom_rows(prefix='device:=phantom: '):
+    """The OpenHaptics device of ``device:=phantom`` (controller) and of ``phantom_device``."""
+    return [
+        Row('device_name', '', prefix + 'OpenHaptics device name (empty: the default device)',
+            live=False, consumer='device'),
+        Row('hd_library', '', prefix + 'path of libHD.so (empty: $PD_TELEOP_HD_LIBRARY, else '
+            'libHD.so from the library path)', live=False, consumer='device'),
+        Row('hd_update_calibration', False, prefix + 'call hdUpdateCalibration when the device '
+            'asks for it (only with the arm in its reset position)', live=False,
+            consumer='device'),
+    ]
+
+
+def driver_rows():
+    """The topics and command timeout of a driver node (sim_device, phantom_device)."""
+    return [
+        Row('joint_states_topic', 'joint_states', 'joint positions out (JointState)',
+            live=False, consumer='device'),
+        Row('effort_command_topic', 'effort_command', 'joint efforts in (JointState)',
+            live=False, consumer='device'),
+        Row('command_timeout', 0.05, 'an effort command older than this is dropped (zero '
+            'torque)', 's', consumer='device', lo=0.001, hi=10.0),
+    ]
+
+
+def controller_table(role, tau_limit, device='mujoco', namespace=None):
+    """The controller's table for ``role``, its arm's effort limits ``tau_limit`` (n,) [N m]
+    (``tau_max``'s default and bound) and ``device`` (the simulation's rows with 'mujoco');
+    namespace: the node's, for the role's default (None: ``role``)."""
+    peer = peer_of(role)
+    k, d = SHIPPED_GAINS[role]
+    tau_limit = tuple(float(x) for x in tau_limit)
+    fixed = dict(live=False)
+    rows = [
+        role_row(f'/{role}' if namespace is None else namespace),
+        Row('device', 'mujoco', 'device back-end', consumer='device', choices=DEVICES, **fixed),
+        Row('urdf', URDF[role], 'URDF of the arm (file under share/pd_teleop/urdf, or an absolute '
+            'path)', consumer='core', **fixed),
+        Row('gravity', 'urdf', 'gravity compensation: urdf (Pinocchio) or paper (eq. 16)',
+            choices=GRAVITY_MODELS, **fixed),
+        rate_row(), *priority_rows(),
+        Row('executor_priority', 10, "SCHED_FIFO priority of the controller's executor thread "
+            "and of the real-time process's main thread, which answers it: below servo_priority "
+            'and dds_priority, above every normal thread, so that ~/engage, parameter changes '
+            'and diagnostics are served sooner while the real-time servo threads fill the cores '
+            '(two sites engaged together couple closer in time; docs/performance.md); 0: leave '
+            'them', consumer='node', lo=0, hi=99, **fixed),
+        Row('servo_transports', 'DEFAULT', "Fast DDS's transports in the real-time process "
+            '(FASTDDS_BUILTIN_TRANSPORTS): DEFAULT (shared memory and UDPv4), or UDPv4 only (a '
+            "reader's shared-memory port, locked by a thread that waits for a core, can block the "
+            'servo thread that writes to it for a third of a second on a loaded machine; over '
+            'UDP a slow reader loses samples instead: docs/performance.md)', consumer='servo',
+            choices=('DEFAULT', 'UDPv4'), **fixed),
+        Row('frame_id', 'world', "frame of the published poses (the site's world)",
+            consumer='servo', **fixed),
+        Row('pose_topic', 'pose', 'own end-effector pose (PoseStamped, out)', consumer='servo',
+            **fixed),
+        Row('peer_pose_topic', f'/{peer}/pose', "the peer's pose (PoseStamped, in)",
+            consumer='servo', **fixed),
+        Row('peer_urdf', URDF[peer], "URDF of the peer's arm: its reach bounds the peer poses "
+            'accepted', consumer='core', **fixed),
+        Row('peer_frame_id', 'world', 'frame_id a peer pose must carry', **fixed),
+        Row('reach_margin', REACH_MARGIN, "added to the peer arm's reach", 'm', lo=0.0, hi=1.0,
+            **fixed),
+        Row('peer_max_speed', MAX_SPEED, 'fastest plausible peer end-effector speed', 'm/s',
+            lo=0.01, hi=100.0, **fixed),
+        Row('peer_max_rate', MAX_RATE, 'fastest plausible peer end-effector rotation', 'rad/s',
+            lo=0.01, hi=1000.0, **fixed),
+        Row('stamp_tolerance', FUTURE_TOLERANCE, 'a peer stamp further ahead of the local clock '
+            "is refused (the sites' clocks must agree within it)", 's', lo=0.0, hi=10.0, **fixed),
+        Row('peer_graph_rate_hz', 10.0, 'rate of the check for other publishers on the peer '
+            'topic', 'Hz', consumer='node', lo=0.1, hi=100.0, **fixed),
+        Row('joint_states_topic', 'joint_states', 'device:=topic: joint positions in '
+            '(JointState)', consumer='device', **fixed),
+        Row('effort_command_topic', 'effort_command', 'device:=topic: joint efforts out '
+            '(JointState)', consumer='device', **fixed),
+        Row('device_timeout', DEVICE_TIMEOUT, 'device:=topic: joint states older than this are '
+            'a lost device (zero torque, no pose sent)', 's', consumer='device', lo=0.001,
+            hi=10.0, **fixed),
+        Row('device_recovery', DEVICE_RECOVERY, 'device:=topic: a lost device is back after '
+            'joint states for this long without a gap above device_timeout', 's',
+            consumer='device', lo=0.0, hi=10.0, **fixed),
+        *phantom_rows(),
+        # --- live: applied at the next servo sample ---
+        Row('k', k, 'stiffness gain k_i of (12)', 'N/m, N m', positive=True, hi=1e4),
+        Row('d', d, 'damping gain d_i of (12)', 'N s/m, N m s', positive=True, hi=1e4),
+        Row('Lambda', (SHIPPED_LAMBDA,) * 7, 'filter (11) rates: 7 values [p; xi] or one for all',
+            '1/s', size=(1, 7), scalar_ok=True, positive=True),
+        Row('tau_max', tau_limit, "joint torque limits, at most the URDF's effort limits", 'N m',
+            size=len(tau_limit), positive=True, hi=tau_limit),
+        Row('enabled', True, 'coupling engaged (also set by the ~/engage service)'),
+        Row('engage_ramp', 0.5, 'coupling torque ramps from 0 to full over this time when '
+            'engaging (0: a step, as in the paper); a change applies from the next engagement',
+            's', lo=0.0, hi=10.0),
+        Row('peer_timeout', 0.25, 'a peer pose older than this decouples the arms', 's',
+            lo=0.001, hi=10.0),
+        Row('stall_threshold', STALL_THRESHOLD, 'a servo period longer than this decouples; the '
+            'coupling comes back through the engage ramp; more than the servo period', 's',
+            lo=0.002, hi=10.0),
+        Row('diagnostics_rate_hz', 100.0, 'rate of ~/pose_error, ~/velocity_estimate, '
+            '~/joint_state, ~/energy', 'Hz', consumer='servo', lo=1.0, hi=10000.0),
+        # --- the delay-robust mode, the link and the guard ---
+        Row('mode', 'pd', "coupling: pd (the paper's law) or pspm (passive set-position "
+            'modulation, stable for any delay and loss; docs/delay.md)', choices=MODES, **fixed),
+        Row('tank_max', TANK_MAX, 'mode pspm: energy tank capacity', 'J', lo=1e-6, hi=10.0,
+            **fixed),
+        Row('tank_share', SHARE, 'mode pspm: fraction of the tank sent to the peer each sample',
+            lo=0.0, hi=1.0, **fixed),
+        Row('tank_credit', CREDIT, "mode pspm: fraction of the filter's dissipation credited to "
+            'the tank', lo=0.0, hi=1.0, **fixed),
+        Row('link_topic', 'link', 'own link packets (Float64MultiArray, out)', consumer='servo',
+            **fixed),
+        Row('link_rate_hz', 200.0, 'rate of the link packets (round-trip echo, tank energy); at '
+            'most rate_hz', 'Hz', consumer='servo', lo=1.0, hi=10000.0, **fixed),
+        Row('peer_link_topic', f'/{peer}/link', "the peer's link packets (in)", consumer='servo',
+            **fixed),
+        Row('peer_model_topic', f'/{peer}/controller/model', "the peer's site model (String, "
+            'JSON, latched; in)', consumer='guard', **fixed),
+        Row('guard_enabled', True, 'refuse a change of k, d or Lambda that the stability '
+            'analysis predicts unstable at the measured delay (false: warn only)',
+            consumer='guard'),
+    ]
+    rules = [spin_below_period, stall_above_period]
+    if device == 'mujoco':
+        rows += simulation_rows(role)
+        rules.append(physics_divides_period)
+    return Table('SiteParams', rows, rules)
+
+
+def site_params(role, tau_limit=None, /, **values):
+    """The controller's snapshot for ``role`` with ``values`` (the offline experiment's and the
+    tests' sites); tau_limit: the torque limits' bound (None: the role's URDF's effort limits)."""
+    if tau_limit is None:
+        from .kinematics import ArmKinematics
+        from .resources import data_path
+        tau_limit = ArmKinematics(data_path('urdf', values.get('urdf', URDF[role]))).effort_limit
+    values['role'] = role
+    return controller_table(role, tau_limit, values.get('device', 'mujoco')).snapshot(**values)
