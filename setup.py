@@ -37,7 +37,7 @@ setup(
             'plot_session = pd_teleop.recording.plot_session:main',
             'experiment = pd_teleop.experiment:main',
             'channel = pd_teleop.nodes.channel:main',
-            'stability_map = pd_teleop.stability:main',
+            'stability_map = pd_teleop.stability_map:main',
             'sweep = pd_teleop.sweep:main',
         ],
     },

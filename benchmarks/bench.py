@@ -8,13 +8,12 @@ step      ``SiteController.sense`` + ``act`` (kinematics, filter, law, limits) o
           trajectory, median/p99 [µs]; beside it the reference law (the readable functions
           ``pose_jacobian``, ``pose_error``, ``coupling_torques``, ``limit_torques``) and the
           step as it was before it was made fast (``BASELINE_COMMIT``, from git). tick: the
-          controller's servo tick with the MuJoCo device (``SiteCore`` read + step +
-          PoseStamped publish), without and with the simulator's physics (``sync``).
-alone     one controller (``config/local.yaml``, MuJoCo, its servo side in a process of its
-          own: ``servo_process``, the default) pinned to core 0, its peer replayed at 1 kHz
-          by ``peer_replay.py`` pinned to core 1; period figures from its ``/diagnostics``.
-thread    the same, the servo loop in a thread beside the executor (``servo_process:=false``,
-          the design before); spin: that with ``servo_spin_us:=150.0``.
+          real-time side's tick with the MuJoCo device (``SiteIO._tick``: ``SiteCore`` read +
+          step + PoseStamped publish), without and with the simulator's physics (``sync``).
+alone     one controller (``config/local.yaml``, MuJoCo, its real-time process) pinned to
+          core 0, its peer replayed at 1 kHz by ``peer_replay.py`` pinned to core 1; period
+          figures from its ``/diagnostics``. spin (only with ``--spin SECONDS``): the same with
+          ``servo_spin_us:=150.0``.
 pair      both controllers and the recorder, as in the demo; in this process, in the same
           run, a plain rclpy 1 kHz timer (SingleThreadedExecutor) that also sends a
           PoseStamped to ``echo.py`` and back (the round-trip baseline) and receives both
@@ -22,15 +21,15 @@ pair      both controllers and the recorder, as in the demo; in this process, in
           Cross-site latency: each controller's peer pose stamp (the publisher's clock at
           sensing) to the servo sample that takes it (``peer_latency_*`` in /diagnostics).
           Recorder: messages written per second and messages lost (transport gaps plus
-          received-but-not-written), from the MCAP's counts. pair_thread: the same with
-          ``servo_process:=false``.
+          received-but-not-written), from the MCAP's counts.
 topic     ``device:=topic``: a ``sim_device`` node and the controller in two processes.
 hd        the HD servo callback on the libHD.so test double (``hd_callback_jitter.py``).
 lockstep  ``pd_teleop.experiment`` (two sites, lock step): simulated seconds per wall second.
 
 Writes ``bench.json`` (to --out), appends it to ``benchmarks/history.jsonl`` and writes the
-Markdown page ``docs/performance.md`` (not with --smoke, which runs every part briefly and
-writes bench.json only). Timing depends on what else runs on the machine: the load average
+figures into the generated blocks of ``docs/performance.md`` and of the README (not with
+--smoke, which runs every part briefly and writes bench.json only); the prose around them
+is the page's own. Timing depends on what else runs on the machine: the load average
 before the run is recorded with the figures.
 """
 import argparse
@@ -180,39 +179,45 @@ def bench_step(n):
 
 
 def bench_tick(n, domain):
-    """The controller's own servo tick, ``SiteServo._tick`` [µs], hot and paced.
+    """The real-time side's own servo tick, ``SiteIO._tick`` [µs], hot and paced.
 
-    The node is built in this process with its servo thread stopped, and its tick is called
-    here (as ``test/test_controller_node.py`` does): drain, sense, the pose published, the
-    peer's taken (a second node of this process publishes one each sample), act, the state
-    messages, then ``device.sync`` (the physics, ``MujocoArm.step``, timed apart). Hot: ticks
-    back to back. Paced: at 1 kHz, sleeping to each deadline as the servo thread does; that
-    is what the live loop pays (a core that slept runs the same tick slower: caches, the
-    hypervisor).
+    The ``SiteIO`` is built in this process on a node of its own, its servo loop not started,
+    and its tick is called here (as ``test/test_site_io.py`` does): the pending work, sense,
+    the pose published, the peer's taken (a second node of this process publishes one each
+    sample), act, the state messages, then ``device.sync`` (the physics, ``MujocoArm.step``,
+    timed apart). Hot: ticks back to back. Paced: at 1 kHz, sleeping to each deadline as the
+    servo thread does; that is what the live loop pays (a core that slept runs the same tick
+    slower: caches, the hypervisor).
     """
     import rclpy
     from geometry_msgs.msg import PoseStamped
-    from rclpy.parameter import Parameter
     from pd_teleop.defaults import URDF
     from pd_teleop.kinematics import ArmKinematics
-    from pd_teleop.nodes.controller import Controller
     from pd_teleop.resources import data_path
     from pd_teleop.ros.conversions import PoseCdr
     from pd_teleop.ros.qos import QOS_LATEST
+    from pd_teleop.ros.site_io import SiteIO
+    from pd_teleop.site_params import controller_table
     from pd_teleop_sim.models import Q0
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain)
-    node = Controller(namespace='/local', context=ctx,
-                      parameter_overrides=[Parameter('servo_priority', value=0),
-                                           Parameter('servo_process', value=False)])
+    urdf = str(data_path('urdf', URDF['local']))
+    table = controller_table('local', ArmKinematics(urdf).effort_limit)
+    node = rclpy.create_node('controller_servo', namespace='/local', context=ctx)
+    topics = {'pose': '/local/pose', 'peer_pose': '/remote/pose', 'error': '/local/e',
+              'twist': '/local/v', 'joint': '/local/j', 'energy': '/local/energy',
+              'link': '/local/link', 'peer_link': '/remote/link', 'joint_states': '/j',
+              'effort_command': '/c'}
+    site = SiteIO(node, table, table.snapshot(servo_priority=0), topics, urdf,
+                  str(data_path('urdf', URDF['remote'])), lambda level, text: None)
     try:
-        node.site.servo.stop()
+        site.device.start()
         peer = rclpy.create_node('peer_replay', namespace='/remote', context=ctx)
         pub = peer.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
         cdr = PoseCdr('world')
         p_peer, xi_peer = ArmKinematics(data_path('urdf', URDF['remote'])).pose(Q0['remote'])
         clock = time.perf_counter_ns
-        dev, physics = node.site.device, [0]
+        dev, physics = site.device, [0]
         real_step = dev.sim.step
 
         def timed_step(dt):
@@ -234,12 +239,12 @@ def bench_tick(n, domain):
                     if wait > 0:
                         time.sleep(wait * 1e-9)
                 t0 = clock()
-                node.site._tick(i, time.monotonic_ns())
+                site._tick(i, time.monotonic_ns())
                 tick[i], phys[i] = clock() - t0, physics[0]
             skip = min(200, count // 10)
             return tick[skip:] * 1e-3, phys[skip:] * 1e-3
         run(min(n, 1000), False)                              # couple (engage ramp) and warm up
-        coupled = bool(node.site.core.coupled)
+        coupled = bool(site.core.coupled)
         hot, hot_phys = run(n, False)
         paced, paced_phys = run(n, True)
         return {'tick_us_median': pct(paced - paced_phys, 50),
@@ -253,7 +258,7 @@ def bench_tick(n, domain):
                 'tick_hot_physics_us_median': pct(hot_phys, 50),
                 'tick_coupled': coupled}
     finally:
-        node.close()
+        site.close()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
 
@@ -277,11 +282,11 @@ def bench_lockstep(t_end):
     from pd_teleop.experiment import ExperimentConfig, run
     cfg = ExperimentConfig(t_end=t_end, t_on=0.2 * t_end, human_t_on=0.3 * t_end,
                            human_t_off=0.9 * t_end)
+    scene = {'local': cfg.local.model, 'remote': cfg.remote.model}
     rec = run(cfg)
     # the physics alone: both arms' MuJoCo steps per servo sample, nothing else
     from pd_teleop_sim.arm import MujocoArm
-    from pd_teleop.defaults import SCENE
-    arms = [MujocoArm(SCENE[r], timestep=cfg.physics_dt) for r in ('local', 'remote')]
+    arms = [MujocoArm(scene[r], timestep=cfg.physics_dt) for r in ('local', 'remote')]
     n = int(round(min(t_end, 2.0) / cfg.dt))
     t0 = time.perf_counter()
     for _ in range(n):
@@ -586,12 +591,12 @@ ROWS = (  # (section, label, key, unit)
     ('step', 'reference law (readable functions), median', 'reference_step_us_median', 'µs'),
     ('step', 'reference law (readable functions), p99', 'reference_step_us_p99', 'µs'),
     ('step', 'servo step, paced at 1 kHz (sleeping between samples), median', 'step_paced_us_median', 'µs'),
-    ('tick', 'SiteServo._tick without the physics, paced at 1 kHz, median', 'tick_us_median', 'µs'),
-    ('tick', 'SiteServo._tick without the physics, paced, p99', 'tick_us_p99', 'µs'),
+    ('tick', 'SiteIO._tick without the physics, paced at 1 kHz, median', 'tick_us_median', 'µs'),
+    ('tick', 'SiteIO._tick without the physics, paced, p99', 'tick_us_p99', 'µs'),
     ('tick', "the sample's MuJoCo physics (device.sync, 20 steps), paced, median", 'tick_physics_us_median',
      'µs'),
-    ('tick', 'SiteServo._tick with the physics, paced, median', 'tick_with_physics_us_median', 'µs'),
-    ('tick', 'SiteServo._tick with the physics, paced, p99', 'tick_with_physics_us_p99', 'µs'),
+    ('tick', 'SiteIO._tick with the physics, paced, median', 'tick_with_physics_us_median', 'µs'),
+    ('tick', 'SiteIO._tick with the physics, paced, p99', 'tick_with_physics_us_p99', 'µs'),
     ('tick', 'hot (back to back): the tick without the physics, median', 'tick_hot_us_median', 'µs'),
     ('tick', 'hot: the physics, median', 'tick_hot_physics_us_median', 'µs'),
     ('tick', 'hot: the tick with the physics, median', 'tick_hot_with_physics_us_median', 'µs'),
@@ -608,12 +613,6 @@ ROWS = (  # (section, label, key, unit)
     ('spin', 'periods > 2 ms', 'alone_spin_over_2ms_per_min', '/min'),
     ('spin', 'missed deadlines', 'alone_spin_missed_per_min', '/min'),
     ('spin', "servo thread's CPU time per wall time", 'alone_spin_servo_cpu_share', '%'),
-    ('thread', 'period p99', 'alone_thread_period_ms_p99', 'ms'),
-    ('thread', 'period max', 'alone_thread_period_ms_max', 'ms'),
-    ('thread', 'periods > 2 ms', 'alone_thread_over_2ms_per_min', '/min'),
-    ('thread', 'missed deadlines', 'alone_thread_missed_per_min', '/min'),
-    ('thread', "servo thread's CPU time per wall time", 'alone_thread_servo_cpu_share', '%'),
-    ('thread', 'peer pose stamp -> used by the servo, p99', 'alone_thread_peer_latency_ms_p99', 'ms'),
     ('pair', 'servo period p50 (worse site)', 'pair_period_ms_p50', 'ms'),
     ('pair', 'servo period p99 (worse site)', 'pair_period_ms_p99', 'ms'),
     ('pair', 'servo period max (worse site, window)', 'pair_period_ms_max', 'ms'),
@@ -624,17 +623,6 @@ ROWS = (  # (section, label, key, unit)
     ('pair', 'plain rclpy 1 kHz timer: rate', 'baseline_timer_rate_hz', 'Hz'),
     ('pair', 'plain rclpy PoseStamped round trip p50', 'baseline_roundtrip_ms_p50', 'ms'),
     ('pair', 'plain rclpy PoseStamped round trip p99', 'baseline_roundtrip_ms_p99', 'ms'),
-    ('pair_thread', 'servo period p99 (worse site)', 'pair_thread_period_ms_p99', 'ms'),
-    ('pair_thread', 'servo period max (worse site, window)', 'pair_thread_period_ms_max', 'ms'),
-    ('pair_thread', 'periods > 2 ms (worse site)', 'pair_thread_over_2ms_per_min', '/min'),
-    ('pair_thread', 'missed deadlines (worse site)', 'pair_thread_missed_per_min', '/min'),
-    ('pair_thread', "servo thread's CPU time per wall time (busier site)",
-     'pair_thread_servo_cpu_share', '%'),
-    ('pair_thread', 'cross-site latency p99', 'pair_thread_cross_site_latency_ms_p99', 'ms'),
-    ('pair_thread', 'cross-site latency max (window)', 'pair_thread_cross_site_latency_ms_max', 'ms'),
-    ('pair_thread', 'plain rclpy 1 kHz timer: period p99', 'pair_thread_baseline_timer_period_ms_p99',
-     'ms'),
-    ('pair_thread', 'recorder: messages lost', 'pair_thread_recorder_dropped', ''),
     ('latency', 'peer pose stamp -> used by the servo, p50', 'cross_site_latency_ms_p50', 'ms'),
     ('latency', 'peer pose stamp -> used by the servo, p99', 'cross_site_latency_ms_p99', 'ms'),
     ('latency', 'peer pose stamp -> used by the servo, max', 'cross_site_latency_ms_max', 'ms'),
@@ -652,15 +640,11 @@ ROWS = (  # (section, label, key, unit)
     ('recorder', 'recorder: messages lost', 'recorder_dropped', ''),
 )
 SECTIONS = {'step': 'Step cost (in-process)',
-            'tick': "The controller's servo tick (in-process, the node's own SiteServo._tick)",
-            'alone': 'One site alone (peer replayed on the other core; the servo side in a process '
-                     'of its own, the default)',
-            'spin': 'One site alone, thread design, the last 150 µs before each deadline waited busy '
-                    '(servo_process:=false servo_spin_us:=150.0)',
-            'thread': 'One site alone, its servo loop in a thread beside the executor (servo_process:=false)',
-            'pair': 'Both sites and the recorder (as the demo, the default design), baselines in the same run',
-            'pair_thread': 'Both sites and the recorder, each servo loop in a thread beside its '
-                           'executor (servo_process:=false), in the same run',
+            'tick': "The real-time side's servo tick (in-process, SiteIO._tick)",
+            'alone': 'One site alone (peer replayed on the other core)',
+            'spin': 'One site alone, the last 150 µs before each deadline waited busy '
+                    '(servo_spin_us:=150.0)',
+            'pair': 'Both sites and the recorder (as the demo), baselines in the same run',
             'latency': 'Cross-site latency (same clock, loopback)', 'topic': 'device:=topic',
             'hd': 'HD servo callback', 'lockstep': 'Lock-step experiment', 'recorder': 'Recorder'}
 
@@ -701,10 +685,15 @@ def table(res):
     return '\n'.join(lines)
 
 
-def markdown(res):
+PAGE_BEGIN = '<!-- bench:begin (the figures of one `make bench` run; the text around is the page\'s) -->'
+README_BEGIN = '<!-- bench:begin (written by `make bench`) -->'
+BLOCK_END = '<!-- bench:end -->'
+
+
+def page_block(res):
+    """The figures of one run, for docs/performance.md's generated block."""
     m = res['machine']
-    out = ['<!-- Written by `make bench` (benchmarks/bench.py); edit the text there. -->',
-           '# Performance', '',
+    out = [PAGE_BEGIN,
            f"Measured by `make bench` at commit `{m['commit'][:12]}` on {m['time']}: "
            f"{m['cores']} cores, load average before the run "
            f"{', '.join(f'{x:.2f}' for x in m['loadavg_before'])} (1, 5, 15 min); "
@@ -713,230 +702,39 @@ def markdown(res):
            'run. Timing figures depend on what else the machine runs: compare runs by their '
            'load average.', '']
     for sec in sections_run(res):
-        out += [f'## {SECTIONS[sec]}', '', '| figure | value | unit | target |', '|---|---:|---|---|']
+        out += [f'### {SECTIONS[sec]}', '', '| figure | value | unit | target |',
+                '|---|---:|---|---|']
         for s, label, key, unit in ROWS:
             if s == sec:
                 out.append(f'| {label} | {fmt(key, res.get(key))} | {unit} | {verdict(key, res.get(key))} |')
         out.append('')
-    out += [NOTES]
-    return '\n'.join(out) + '\n'
+    return '\n'.join(out + [BLOCK_END])
 
 
-NOTES = """## How far each target is, and why
-
-- **Step** (target median <= 20 µs, p99 <= 50 µs, measured back to back). The step is
-  Pinocchio's in-place calls (about 1 µs each: joint Jacobians with the forward
-  kinematics, the `ee` placement, the frame Jacobian, the gravity), one pose conversion,
-  the filter advanced in place, then Python floats for the rest: the peer pose's checks
-  (finite, unit) and sign continuity, the pose error, Psi y_dot, the torque limits; numpy
-  only for the product with J (a numpy call on a 6-vector costs 0.3-0.8 µs, the same
-  arithmetic on floats a tenth of that). What remains is CPython's cost of the dozen
-  numpy and Pinocchio calls and the attribute look-ups. Compare a run's step with its
-  "before" row: the machine's speed varies by up to 2× over hours (the same "before"
-  took 91 µs in one run and 142 µs in another). "Before" is the step of the code base before this work,
-  loaded from git and run on the same samples in the same run; the reference law is
-  today's readable functions (which build U, S and Psi per sample), the arithmetic the
-  servo path is tested against. "Paced" is the same step once per 1 ms sleep, as the servo
-  thread runs it: on these virtual cores a thread that slept runs the same code two to
-  three times slower (measured: ten `struct.pack` calls take 5 µs back to back and 17 µs
-  right after a 1 ms sleep, and only a core kept busy through the whole period stays
-  fast), so the paced figures are the ones the loop's period budget has to hold.
-- **The tick** is the node's own `SiteServo._tick`, called in this process with the
-  servo thread stopped: drain, sense and act of `SiteCore`, the pose published as CDR
-  bytes, the peer's taken with its sender's GID, decoded and checked, the link packet, one
-  of the four state messages (these and the link packets packed as CDR bytes too,
-  `conversions.CdrTemplate`: 2-3 µs against 20-70 µs for building and converting the
-  message objects), and `device.sync`, the simulated arm's physics (20 MuJoCo
-  steps of 0.05 ms, the continuous plant of [stability.md](stability.md)), timed apart.
-  Together they take most of the 1 ms period when paced.
-- **One site alone / both sites** (p99 <= 1.05 / 1.1 ms, max < 2 ms, <= 1 / 10 missed
-  deadlines per minute). The servo thread sleeps to absolute deadlines at SCHED_FIFO where
-  permitted; the sleep itself is precise (the HD callback rows: the same kind of loop with
-  a light tick). A missed deadline is a sample that started more than a period late: the
-  tick ran past the next deadline, or the thread was kept from running (the other site's
-  servo thread, of the same priority, on its core; the interpreter lock held by the
-  executor; a page fault). The "servo thread's CPU time" rows are the share of a core the
-  servo thread used over the run (its `servo_cpu_share` in /diagnostics). Two sites, the
-  recorder (about 3,000 messages a second) and the bench's own baselines (a 1 kHz timer, a
-  round trip and both 1 kHz pose streams in one more Python process) need about all of these 2 cores; the plain rclpy
-  timer beside them shows what every other process is left with. On the hardware each
-  site runs on its own computer and has no physics to integrate (the PHANTOM's HD callback
-  reads encoders and writes currents). Runs vary with the machine: the same step took
-  24 µs in one run and 50 µs in another an hour apart, so compare figures within a run.
-- **Thread or process** (`servo_process`, true by default). In a thread, the servo loop
-  shares the interpreter lock with the node's executor: every executor wake-up (parameter
-  services, diagnostics, the graph check, discovery, the guard's callbacks) can hold it
-  when a sample is due. In a process of its own (`pd_teleop/ros/servo_child.py`) the servo
-  thread shares its interpreter only with a main thread that waits on the controller's
-  pipe and answers a query ten times a second (the graph check) and once a second
-  (diagnostics); the controller keeps its parameters, services, the guard and
-  `/diagnostics`, and hands every change over the pipe, applied at the start of the next
-  sample as in the thread design. Both designs run the same code (`SiteServo`). The
-  "thread" rows are the same site with `servo_process:=false`, in the same run. Alternated
-  A/B runs of the pair (30 s each, thread, process, process, thread): missed deadlines
-  1,344 and 1,613 per minute in threads against 143 and 997 in processes, period p99 2.35
-  and 2.29 ms against 1.21 and 1.86 ms. For one site alone the machine's swings were larger
-  than the difference (alternated 20 s runs: 340 and 8.6 missed deadlines per minute in a
-  thread, 57 and 43 in a process). What it costs: one more process per site (its start-up
-  about 2 s), a second node in the graph (`controller_servo` in the site's namespace, which
-  publishes the pose, link and state topics and is the peer's pinned publisher), and the
-  servo side's log lines reach the controller's log with its next query (up to 0.1 s).
-- **Stalls of a third of a second: where they come from** (`servo_transports`). The
-  whole-run latency maxima of 334-338 ms of earlier runs came back inside the measurement
-  window with servo processes: in 8 of 13 loaded pair runs a servo thread had a period of
-  334-675 ms, often both sites' in the same second. A probe reading each servo thread's
-  `/proc/<pid>/task/<tid>/{schedstat,syscall,stat}` every 2 ms during those runs found the
-  thread not runnable for 330-900 ms, asleep in a futex of a Fast DDS mutex (its stack in
-  `librmw_fastrtps`, `libfastrtps`, from rclpy's publish) or of a shared-memory port
-  (`/dev/shm/fastrtps_port*`), not waiting for a core: with shared memory a writer locks the
-  reader's port, and a reader's thread at normal scheduling, waiting for a core behind the
-  real-time threads that fill both, keeps every writer to that port waiting. With the
-  servo processes' Fast DDS on UDPv4 only (`servo_transports:=UDPv4`; loopback on one
-  computer, a full socket buffer drops instead of blocking) none of 5 loaded pair runs had
-  one (longest periods 14-60 ms). It is not the default: in the suite runs with it, a
-  reliable state sample was once missing from a recording (a slow reader loses samples over
-  UDP; the state topics now keep 10 s of history, beyond Fast DDS's 3 s heartbeat, so it can
-  be sent again), and the demo once coupled its sites far apart; neither was seen with
-  shared memory. (A controller's graph that missed the peer's servo publisher, first seen
-  with UDPv4, came back with shared memory: the controller's own DDS threads, at normal
-  scheduling, fell behind with discovery; they are raised now.) The same probe once found
-  a servo thread asleep 1.05 s to a deadline that one clock reading had moved ahead
-  (through the overrun catch-up); the loop now cuts a wait of more than two periods short
-  (`deadline_resets` on /diagnostics).
-- **Tried, measured, not kept** (A/B pair runs of 25 s, alternated): the controller's
-  executor thread at SCHED_FIFO 1 (so that a GIL it holds is never starved behind normal
-  threads): the cross-site latency p99 went from 3.7-5.5 ms to 540-710 ms, because the DDS
-  threads, at normal priority, then starve; the lock-step
-  experiment's two arms stepped in two threads: slower (2.3 against 1.6-1.9× real time).
-  Kept: the guard's stability analysis in a process of its own (`guard.AnalysisProcess`);
-  in a low-priority thread of the node it was preempted while holding the GIL, and both
-  sites' servo threads stalled 330-380 ms in some pair runs. Tried and not kept either: the
-  simulated arm's physics in a thread of its own beside the servo thread (`mj_step` releases
-  the GIL; the same numbers, sample by sample). One site alone missed fewer deadlines (9.8 ->
-  2.9 per minute, runs an hour apart), but in `make demo` the executors' answers to ~/engage
-  slowed, up to 240 ms, so the two sites coupled that far apart. No measurable difference
-  either (one site alone, three alternated runs of 30 s each): the executor's callbacks run
-  only between two servo ticks (a gate on the servo's idle time), and the interpreter's
-  switch interval at 20 µs instead of 100 µs; the runs' spread (7-184 missed deadlines per
-  minute) was larger than any effect.
-- **Optional: a busy wait before each deadline** (`servo_spin_us`, off by default). A thread
-  woken from a sleep starts up to 0.1-0.2 ms late on these virtual cores (p99 of the wake-up
-  of a bare SCHED_FIFO loop: 95-233 µs), and the tick after a sleep runs two to three times
-  slower than back to back. Sleeping to 150 µs before the deadline and waiting the rest busy
-  starts each tick on time for up to 15 % of a core. Alternated A/B runs of 30 s (every servo loop
-  of the run with it, then without): one site alone, missed deadlines 19.4 and 16.9 per
-  minute without against 3.8 and 0.0 with, period max 11.0 and 2.2 ms against 2.0 and 1.9 ms;
-  both sites and the recorder, missed deadlines 1,288 and 813 against 289 and 580 per
-  minute, cross-site latency p99 1.08 and 1.07 ms against 0.89 and 0.93 ms. At 300 µs the
-  pair overloaded (3,766 missed deadlines a minute, the plain timer's p99 578 ms): the busy
-  wait is CPU the other processes lack, and the node's own executor too: with 150 µs on
-  every loop, `make demo`'s two sites (engaged together by two service calls) coupled far
-  enough apart that the energy V at coupling fell from about 2.8 J to 0.2 J in a suite run,
-  and, with a variant that leaves the interpreter lock to others while it waits
-  (`time.sleep(0)` in the wait), in one of three runs; in none of three without. That is
-  why it is off by default. `make bench` measures it only when asked (`benchmarks/bench.py
-  --spin 15`): the "150 µs waited busy" rows are then the controller with
-  `servo_process:=false servo_spin_us:=150.0` in the same run (the figures above were all
-  measured in the thread design).
-- **The controller's executor above normal threads** (`executor_priority`, SCHED_FIFO 10,
-  with `servo_process`; also the servo process's main thread, which answers the executor's
-  queries). At normal scheduling the executor waits for a core behind the real-time threads,
-  and two sites engaged together by two `~/engage` calls (as `make demo` does) coupled up to
-  0.2 s (a loaded suite run: 0.7 s) apart; the site that coupled first pulled its arm toward
-  the other meanwhile (`make demo` reports the engagement). A/B, 40 engage pairs each, both
-  sites and the recorder beside two busy loops, alternated: the difference between the two
-  sites' answers was p90 37 and 25 ms, max 55 and 97 ms with it, against p90 102 and 46 ms,
-  max 165 and 170 ms without. It narrows the gap, it does not close it: the two calls are
-  still served by two processes. Processes it starts begin at normal scheduling
-  (`SCHED_RESET_ON_FORK`; the guard's analysis stays at nice 19), and the guard's worker
-  thread is lowered again.
-- **Kept: Fast DDS's reception threads above the servo thread** (`dds_priority`, SCHED_FIFO
-  60 against the servo's 50). At normal scheduling they wait while the real-time servo
-  threads fill both cores, and a message is delivered when a servo thread next sleeps.
-  A/B pair runs of 30 s, alternated (`dds_priority:=0`, then 60, twice): the cross-site
-  latency p99 went from 3.88 and 2.76 ms to 1.25 and 1.13 ms, its max from 80.8 and
-  10.6 ms to 5.7 and 7.5 ms. The servo periods got a little worse: p99 2.76 and 2.27 ms
-  against 3.08 and 2.52 ms, missed deadlines 2,701 and 1,308 against 3,046 and 1,862 per
-  minute. With `device:=topic` the loop lag (how many samples old the reading behind a
-  sample's torque is; [stability.md](stability.md#a-device-over-topics-the-loop-lag)) was 2
-  or more in 90 % of the driver's samples before, and in about a third after. What a
-  flooding node can then do is in [safety.md](safety.md#a-flooding-node).
-- **Cross-site latency** (p99 <= 1 ms one way). Measured from the peer's stamp (its clock
-  at sensing) to the servo sample that takes the pose, for poses taken while coupled. The
-  p50 and p99 are over the whole run; the max is over the measurement window, as the
-  periods' (the controller's `peer_latency_max_last_s_ms`), and the next row is the whole
-  run's, start-up included: three runs had a max of 334-338 ms there while the periods'
-  window max stayed at 6-11 ms. Two
-  free-running loops drift in phase, so a pose would wait anything up to one period for
-  the receiver's next sample (transport plus 0-1 ms). The remote site therefore locks its
-  phase half a period after the local's stamps (`pd_teleop.servo.PhaseLock`, at most 20 µs
-  of deadline shift per sample): each pose is then about 0.5 ms old when used, in both
-  directions, and the p99 is 0.5 ms plus the transport's and the loops' jitter. This holds
-  while the transport takes less than half a period; on an overloaded machine (the pair
-  rows) the transport itself is late: the "third process" row is the transport
-  (publication to reception) alone, taken by the bench's own executor, which also runs
-  the plain timer (a pessimistic figure).
-- **Lock step** (>= 20× real time: at most 50 µs of wall time per servo sample for both
-  sites together). Per sample: two SiteCores, both arms' physics at `PHYSICS_DT` (20 MuJoCo
-  steps each, the continuous plant the stability conclusions need), the simulated hand,
-  the energy V and the experiment's record of every sample. The "physics alone" rows bound
-  the speed from above: both arms' 40 MuJoCo steps alone take several times the 50 µs
-  budget, so the target is out of reach on a continuous plant; a coarser physics step
-  would meet it only by changing the plant the results are about.
-- **Recorder**: messages written per second of the whole session (both sites' 1 kHz
-  poses, the 100 Hz state topics, diagnostics) and the messages lost: transport gaps in
-  the publishers' sequence numbers plus received-but-not-written. Losses appear when the
-  machine is overloaded (the publishers' best-effort samples are dropped before they
-  reach the recorder).
-"""
-
-
-README_BEGIN = '<!-- bench:begin (written by `make bench`, benchmarks/bench.py: edit the text there) -->'
-README_END = '<!-- bench:end -->'
-
-
-def readme_section(res):
-    """The README's performance section: the targets of one run, measured, and why in brief."""
+def readme_block(res):
+    """The README's generated block: the targets of one run, measured."""
     m = res['machine']
     out = [README_BEGIN,
-           f"`make bench` (under 5 minutes) at commit `{m['commit'][:12]}`, {m['time'][:10]}, "
-           f"{m['cores']} cores, load average {m['loadavg_before'][0]:.2f} before the run; "
-           'all figures and the reasons: [docs/performance.md](docs/performance.md).', '',
+           f"`make bench` at commit `{m['commit'][:12]}`, {m['time'][:10]}, {m['cores']} cores, "
+           f"load average {m['loadavg_before'][0]:.2f} before the run; all figures and the "
+           'reasons: [docs/performance.md](docs/performance.md).', '',
            '| target | measured | |', '|---|---:|---|']
     for key, target, op, unit, what in TARGETS:
         out.append(f"| {what} {op} {target:g} {unit} | {fmt(key, res.get(key))} {unit} | "
                    f"{verdict(key, res.get(key)).split(' (')[0]} |")
-    out += ['', README_WHY.format(
-        tick=fmt('tick_us_median', res.get('tick_us_median')),
-        physics=fmt('tick_physics_us_median', res.get('tick_physics_us_median')),
-        hot=fmt('tick_hot_us_median', res.get('tick_hot_us_median')),
-        share=fmt('pair_servo_cpu_share', res.get('pair_servo_cpu_share')),
-        pair_missed=fmt('pair_missed_per_min', res.get('pair_missed_per_min')),
-        pair_thread_missed=fmt('pair_thread_missed_per_min', res.get('pair_thread_missed_per_min')),
-        thread_missed=fmt('alone_thread_missed_per_min', res.get('alone_thread_missed_per_min')),
-        missed=fmt('alone_missed_per_min', res.get('alone_missed_per_min'))), README_END]
-    return '\n'.join(out)
+    return '\n'.join(out + [BLOCK_END])
 
 
-README_WHY = """Why, in brief: the servo tick, paced at 1 kHz as the loop runs it, costs {tick} µs
-of Python (the same tick back to back: {hot} µs; a core that slept between samples runs it
-slower) plus {physics} µs of the simulated arm's physics (20 MuJoCo steps per sample, the
-continuous plant). Each site's servo thread then uses {share} % of a core, so two sites, the
-recorder and the baselines overload these 2 cores. On the hardware each site has its own
-computer and no physics to integrate. A peer pose reaches the other site's servo about half
-a period after it was sensed (the phase lock), plus what the transport adds; Fast DDS's
-reception threads run above the servo threads (`dds_priority`), so that it adds little.
-Each site's servo side runs in a process of its own (`servo_process`, the default), which no
-executor shares: in this run the pair missed {pair_missed} deadlines a minute, against
-{pair_thread_missed} with each servo loop in a thread beside its executor
-(`servo_process:=false`); one site alone {missed} against {thread_missed}."""
-
-
-def write_readme(res, path=ROOT / 'README.md'):
-    """Replace the README's section between the bench markers with ``readme_section(res)``."""
+def write_block(path, begin, block):
+    """Replace the block of ``path`` from the line ``begin`` to ``BLOCK_END`` with ``block``."""
     text = path.read_text()
-    a, b = text.index(README_BEGIN), text.index(README_END) + len(README_END)
-    path.write_text(text[:a] + readme_section(res) + text[b:])
+    a, b = text.index(begin), text.index(BLOCK_END, text.index(begin)) + len(BLOCK_END)
+    path.write_text(text[:a] + block + text[b:])
+
+
+def write_pages(res, doc, readme=ROOT / 'README.md'):
+    write_block(doc, PAGE_BEGIN, page_block(res))
+    write_block(readme, README_BEGIN, readme_block(res))
 
 
 def run_part(res, name, fn, *args):
@@ -963,26 +761,19 @@ def main(argv=None):
     ap.add_argument('--spin', type=float, default=0.0,
                     help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait; '
                     'default 0: not run)')
-    ap.add_argument('--thread', type=float, default=10.0,
-                    help='seconds of the one-site run with servo_process:=false')
-    ap.add_argument('--pair-thread', type=float, default=12.0,
-                    help='seconds of the two-site run with servo_process:=false')
     ap.add_argument('--page-from', type=Path, default=None,
                     help='only write the page (--doc) from an existing bench.json')
     args = ap.parse_args(argv)
     if args.page_from is not None:
         res = json.loads(args.page_from.read_text())
         print(table(res))
-        args.doc.write_text(markdown(res))
-        write_readme(res)
-        print(f'\nwrote {args.doc} and the README section from {args.page_from}')
+        write_pages(res, args.doc)
+        print(f'\nwrote the figures of {args.doc} and the README from {args.page_from}')
         return 0
     smoke = args.smoke
     seconds = {'alone': 2.0 if smoke else args.alone, 'pair': 2.0 if smoke else args.pair,
                'topic': 2.0 if smoke else args.topic, 'hd': 1.0 if smoke else 5.0,
-               'lockstep': 0.5 if smoke else 5.0, 'spin': 2.0 if smoke else args.spin,
-               'thread': 2.0 if smoke else args.thread,
-               'pair_thread': 2.0 if smoke else args.pair_thread}
+               'lockstep': 0.5 if smoke else 5.0, 'spin': 2.0 if smoke else args.spin}
     res = {'machine': machine(), 'smoke': smoke, 'seconds': seconds}
     domain = 150 + os.getpid() % 80
     t_start = time.monotonic()
@@ -1003,31 +794,14 @@ def main(argv=None):
                     'topic_device_period_ms_max': r['period_ms_max'],
                     'topic_device_missed_per_min': r['missed_per_min']}
         def spin():
-            r = bench_alone(domain, seconds['spin'], tmp, params=['servo_spin_us:=150.0',
-                                                                'servo_process:=false'])
+            r = bench_alone(domain, seconds['spin'], tmp, params=['servo_spin_us:=150.0'])
             return {f'alone_spin_{k}': r[k] for k in ('period_ms_p99', 'period_ms_max',
                                                      'over_2ms_per_min', 'missed_per_min',
                                                      'servo_cpu_share')}
-        def thread():
-            r = bench_alone(domain, seconds['thread'], tmp, params=['servo_process:=false'])
-            return {f'alone_thread_{k}': r[k] for k in ('period_ms_p99', 'period_ms_max',
-                                                       'over_2ms_per_min', 'missed_per_min',
-                                                       'servo_cpu_share', 'peer_latency_ms_p99')}
-
-        def pair_thread():
-            r = bench_pair(domain, seconds['pair_thread'], tmp, params=['servo_process:=false'])
-            keys = ('pair_period_ms_p99', 'pair_period_ms_max', 'pair_over_2ms_per_min',
-                    'pair_missed_per_min', 'pair_servo_cpu_share', 'cross_site_latency_ms_p99',
-                    'cross_site_latency_ms_max', 'baseline_timer_period_ms_p99', 'recorder_dropped')
-            out = {'pair_thread_' + k.removeprefix('pair_'): r[k] for k in keys}
-            out['pair_thread_sites'] = r['pair_sites']
-            return out
         run_part(res, 'alone', alone)
-        run_part(res, 'thread', thread)
         if seconds['spin'] > 0:
             run_part(res, 'spin', spin)
         run_part(res, 'pair', bench_pair, domain, seconds['pair'], tmp)
-        run_part(res, 'pair_thread', pair_thread)
         run_part(res, 'topic', topic)
     res['wall_seconds'] = round(time.monotonic() - t_start, 1)
     print(table(res))
@@ -1036,10 +810,9 @@ def main(argv=None):
     if not smoke:
         with open(args.history, 'a') as f:
             f.write(json.dumps(res) + '\n')
-        args.doc.write_text(markdown(res))
-        write_readme(res)
-        print(f'\nwrote {args.out / "bench.json"}, {args.doc}, the README section; appended to '
-              f'{args.history}')
+        write_pages(res, args.doc)
+        print(f'\nwrote {args.out / "bench.json"}, the figures of {args.doc} and the README; '
+              f'appended to {args.history}')
     else:
         print(f'\nwrote {args.out / "bench.json"} (smoke: no history, no page)')
     return 1 if res.get('errors') else 0

@@ -32,7 +32,7 @@ import numpy as np
 
 from . import quaternion as quat
 from .control import lyapunov_V
-from .defaults import PAPER_GAINS, PAPER_LAMBDA, PHYSICS_DT, ROLES, SHIPPED_GAINS, SHIPPED_LAMBDA, URDF
+from .defaults import PAPER_GAINS, PAPER_LAMBDA, PHYSICS_DT, ROLES, SHIPPED_GAINS, SHIPPED_LAMBDA
 from .kinematics import ArmKinematics
 from .resources import data_path
 from .site import SiteCore
@@ -482,6 +482,7 @@ def gimbal_torque_figure(rec, path):
     from .phantom_model import JOINT_NAMES
     fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, constrained_layout=True)
     c = rec['config']
+    loc, rem = c['local'], c['remote']
     for ax, key, site in zip(axes, ('tau_l', 'tau_r'), ROLES):
         for j in (3, 4, 5):
             ax.plot(rec['t'], rec[key][:, j] * 1e3, lw=0.6, label=JOINT_NAMES[j])

@@ -33,7 +33,6 @@ import json
 import math
 import os
 import threading
-from collections import deque
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -116,7 +115,7 @@ class SiteModel:
 
 
 @dataclass(frozen=True)
-class Margin:
+class Prediction:
     """A prediction for the current settings at a round-trip delay ``rtt`` [s].
 
     rho: spectral radius of the sampled two-site loop (NaN: not predicted); stable: rho < 1
@@ -164,7 +163,7 @@ def predicted_margin(local, remote, rtt, dt):
 
     The one call into ``pd_teleop.stability``: the spectral radius of the two-site loop
     (exact ZOH plant from the two URDFs, filter (11), law (12), the round trip split into
-    ceil and floor halves, each site's device lag). Returns a ``Margin``.
+    ceil and floor halves, each site's device lag). Returns a ``Prediction``.
     """
     from . import stability
     n = delay_samples(rtt, dt)
@@ -175,7 +174,7 @@ def predicted_margin(local, remote, rtt, dt):
     rho = stability.spectral_radius(cfg.with_delay(*stability.split_round_trip(n)))
     lags = (f', device lag {local.lag} (local) and {remote.lag} (remote) samples'
             if local.lag or remote.lag else '')
-    return Margin(float(rho), bool(rho < 1.0), rtt,
+    return Prediction(float(rho), bool(rho < 1.0), rtt,
                   f'spectral radius {rho:.4f} at a round trip of {n} samples '
                   f'({rtt * 1e3:.2f} ms measured){lags}')
 
@@ -191,7 +190,7 @@ def _nice(increment):
 
 
 def _serve(conn, analysis, nice):
-    """The worker: answer each (local, remote, rtt, dt) on ``conn`` with (True, Margin) or
+    """The worker: answer each (local, remote, rtt, dt) on ``conn`` with (True, Prediction) or
     (False, the exception), until the pipe closes."""
     _nice(nice)
     while True:
@@ -209,11 +208,11 @@ def _serve(conn, analysis, nice):
 class AnalysisProcess:
     """``analysis`` (default ``predicted_margin``) in a worker process (module docstring).
 
-    Called as ``Guard``'s ``analysis``: ``(local, remote, rtt, dt) -> Margin``, from any
+    Called as ``Guard``'s ``analysis``: ``(local, remote, rtt, dt) -> Prediction``, from any
     thread, one call at a time; the caller waits, without the interpreter lock, for the
     worker (a ``pd_teleop.child.Child``, started by the first call, at ``nice``). ValueError
     and LinAlgError of the analysis reach the caller as they are (``Guard`` reports them); a
-    worker that dies, or takes longer than ``timeout`` [s], gives a Margin that predicts
+    worker that dies, or takes longer than ``timeout`` [s], gives a Prediction that predicts
     nothing, with the reason, and the next call starts a new one. ``close`` ends the worker
     at once (SIGKILL) and a waiting call with it.
     """
@@ -235,7 +234,7 @@ class AnalysisProcess:
         from .child import Child, ChildError
 
         def unavailable(why):
-            return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {why}')
+            return Prediction(float('nan'), None, rtt, f'stability analysis unavailable: {why}')
         while not self._call.acquire(timeout=0.1):
             if self._closed:
                 return unavailable('closed')
@@ -252,7 +251,7 @@ class AnalysisProcess:
                 if self._closed:
                     return unavailable('closed')
                 self._stop_worker()             # a late answer must not answer the next call
-                return Margin(float('nan'), None, rtt, f'stability analysis: {exc}: not predicted')
+                return Prediction(float('nan'), None, rtt, f'stability analysis: {exc}: not predicted')
         finally:
             self._call.release()
         if ok:
@@ -279,7 +278,7 @@ class Guard:
     own : this site's ``SiteModel``; dt : servo period [s]; enabled : refuse changes predicted
     unstable (``check``) and warn; delay_step : relative change of the round trip that
     re-evaluates (and at least one sample). ``analysis`` : callable(local, remote, rtt, dt) ->
-    ``Margin`` (default ``predicted_margin``). Predictions are remembered per (models, round
+    ``Prediction`` (default ``predicted_margin``). Predictions are remembered per (models, round
     trip in samples): the analysis of a long delay takes seconds on a busy machine.
     """
 
@@ -292,7 +291,7 @@ class Guard:
         self.analysis = analysis or predicted_margin
         self._memo = {}
         self.rtt = None             #: round trip the last evaluation used [s]
-        self.margin = Margin(float('nan'), None, float('nan'), 'no peer model yet')
+        self.margin = Prediction(float('nan'), None, float('nan'), 'no peer model yet')
         self.evaluations = 0
 
     def _pair(self, own):
@@ -300,11 +299,11 @@ class Guard:
 
     def _predict(self, own, rtt):
         if self.peer is None:
-            return Margin(float('nan'), None, float('nan'), 'no peer model yet')
+            return Prediction(float('nan'), None, float('nan'), 'no peer model yet')
         if rtt is None:
-            return Margin(float('nan'), None, float('nan'), 'no round trip measured yet')
+            return Prediction(float('nan'), None, float('nan'), 'no round trip measured yet')
         if rtt > MAX_ANALYSED_RTT:
-            return Margin(float('nan'), None, rtt,
+            return Prediction(float('nan'), None, rtt,
                           f'round trip {rtt * 1e3:.1f} ms beyond the analysed '
                           f'{MAX_ANALYSED_RTT * 1e3:.0f} ms: not predicted (use mode pspm)')
         key = (own, self.peer, delay_samples(rtt, self.dt))
@@ -317,12 +316,12 @@ class Guard:
             self._memo[key] = m
             return m
         except (ImportError, AttributeError) as exc:
-            return Margin(float('nan'), None, rtt, f'stability analysis unavailable: {exc}')
+            return Prediction(float('nan'), None, rtt, f'stability analysis unavailable: {exc}')
         except (ValueError, np.linalg.LinAlgError) as exc:
-            return Margin(float('nan'), None, rtt, f'stability analysis failed: {exc}')
+            return Prediction(float('nan'), None, rtt, f'stability analysis failed: {exc}')
 
     def evaluate(self):
-        """Predict the current settings again; the new ``Margin``."""
+        """Predict the current settings again; the new ``Prediction``."""
         m = self._predict(self.own, self.rtt)
         if self.peer is not None and self.peer.mode != self.own.mode:
             m = replace(m, text=f'mixed modes (this site {self.own.mode}, the peer '
@@ -330,10 +329,6 @@ class Guard:
         self.margin = m
         self.evaluations += 1
         return self.margin
-
-    def set_own(self, own):
-        self.own = own
-        return self.evaluate()
 
     def set_peer(self, peer):
         """The peer's model (a ``SiteModel``); ValueError if it is not the other role."""
@@ -343,7 +338,7 @@ class Guard:
         return self.evaluate()
 
     def set_delay(self, rtt):
-        """A new round-trip estimate [s]; re-evaluates (returns the Margin) when, in samples,
+        """A new round-trip estimate [s]; re-evaluates (returns the Prediction) when, in samples,
         it moved by more than one sample and ``delay_step`` of the last one, else None."""
         if rtt is None:
             return None

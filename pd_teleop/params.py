@@ -109,8 +109,9 @@ class Row:
             if self.positive and not v > 0:
                 raise ValueError(f'{name} must be > 0{self._unit}, got {_plain(value)}')
             if (self.lo is not None and v < self.lo) or (hi is not None and v > hi):
-                raise ValueError(f'{name} must be in [{self.lo}, {_plain(self.hi)}]{self._unit}, '
-                                 f'got {_plain(value)}')
+                rule = (f'<= {_plain(self.hi)}' if self.lo is None else
+                        f'>= {self.lo}' if self.hi is None else f'in [{self.lo}, {_plain(self.hi)}]')
+                raise ValueError(f'{name} must be {rule}{self._unit}, got {_plain(value)}')
         if self.choices is not None and value not in self.choices:
             raise ValueError(f'{name} must be one of {", ".join(self.choices)}, got {value!r}'
                              + (f' ({self.hint})' if self.hint and value == '' else ''))
@@ -209,10 +210,10 @@ class Table:
             kind = 'double or double[]' if r.scalar_ok else r.kind
             text = r.description + (' (one of ' + ', '.join(f'`{c}`' for c in r.choices) + ')'
                                     if r.choices else '')
-            if r.lo is not None or r.hi is not None:
+            if r.lo is not None and r.hi is not None:
                 text += f'; range [{r.lo}, {_plain(r.hi)}]'
             elif r.positive:
-                text += '; > 0'
+                text += '; > 0' + (f', at most {_plain(r.hi)}' if r.hi is not None else '')
             out.append(f'| `{r.name}` | {kind} | `{_plain(r.default)}` | {r.unit} | '
                        f'{"yes" if r.live else "no"} | {r.consumer} | {text} |')
         return '\n'.join(out)

@@ -49,14 +49,11 @@ FUTURE_TOLERANCE = 0.1     #: a stamp this far ahead of the local clock is still
 
 @dataclass(frozen=True)
 class Reach:
-    """A sphere the end-effector cannot leave: centre (3,) [m] in the arm's world frame,
+    """A sphere the end-effector cannot leave: centre (3 floats) [m] in the arm's world frame,
     radius [m]."""
 
-    centre: np.ndarray
+    centre: tuple
     radius: float
-
-    def __post_init__(self):
-        object.__setattr__(self, 'centre_tuple', tuple(float(c) for c in self.centre))
 
 
 def reach_of(kin, margin=REACH_MARGIN):
@@ -80,7 +77,7 @@ def reach_of(kin, margin=REACH_MARGIN):
     centre = model.jointPlacements[chain[0]].translation.copy()   # its parent is the world
     radius = sum(float(np.linalg.norm(model.jointPlacements[k].translation)) for k in chain[1:])
     radius += float(np.linalg.norm(frame.placement.translation))
-    return Reach(centre, radius + float(margin))
+    return Reach(tuple(float(c) for c in centre), radius + float(margin))
 
 
 @dataclass(frozen=True)
@@ -166,7 +163,7 @@ class PoseCheck:
             return self._refuse('frame', f'frame_id {frame_id!r}, expected {self.frame_id!r}')
         pt = (px, py, pz)
         if self.reach is not None:
-            dist = math.dist(pt, self.reach.centre_tuple)
+            dist = math.dist(pt, self.reach.centre)
             if dist > self.reach.radius:
                 return self._refuse('reach', f'{dist:.4g} m from the arm\'s base, reach '
                                     f'{self.reach.radius:.4g} m')

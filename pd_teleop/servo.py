@@ -15,7 +15,6 @@ therefore lowers the switch interval to ``switch_interval`` (0.1 ms by default).
 """
 import gc
 import os
-import queue
 import sys
 import threading
 import time
@@ -191,7 +190,7 @@ class LoopLag:
     ``published(k, stamp_ns)``: the driver published the reading of sample k (the joint
     positions the torque of sample k would be computed from in the controller's own
     process) with this stamp. The controller's effort command carries that state's stamp
-    (``devices.topic``). ``applied(m, stamp_ns)``: in sample m the driver drives the arm
+    (``ros.topic_device``). ``applied(m, stamp_ns)``: in sample m the driver drives the arm
     with the command answering ``stamp_ns``; the lag is m - k (0: as a device in the
     controller's process). A command held over several samples counts once per sample, one
     sample older each time.
@@ -391,21 +390,3 @@ class ServoLoop:
             self.error = exc
             if self.on_error is not None:
                 self.on_error(exc)
-
-
-def drain(pending):
-    """Run every callable waiting in the queue ``pending`` (in the caller's thread).
-
-    The executor queues work for the servo thread (parameter changes); the servo thread
-    runs it at the start of its next sample. A callable that raises is skipped with a line
-    on stderr (the values were validated before queuing; the loop never stops for it).
-    """
-    while True:
-        try:
-            fn = pending.get_nowait()
-        except queue.Empty:
-            return
-        try:
-            fn()
-        except (ValueError, TypeError) as exc:
-            print(f'pd_teleop: a queued change failed and was skipped: {exc}', file=sys.stderr)

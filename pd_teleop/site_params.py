@@ -20,6 +20,9 @@ STALL_THRESHOLD = 0.15   #: default own-loop gap that decouples [s] (docs/safety
 DEVICE_TIMEOUT = 0.15
 #: device:=topic: joint states without a gap for this long before a lost device is back [s]
 DEVICE_RECOVERY = 0.05
+#: the controller's rows of the delay-robust mode, the link packets and the guard
+LINK_ROWS = ('mode', 'tank_max', 'tank_share', 'tank_credit', 'link_topic', 'link_rate_hz',
+             'peer_link_topic', 'peer_model_topic', 'guard_enabled')
 
 
 def role_row(namespace=''):
@@ -34,7 +37,7 @@ def role_row(namespace=''):
 
 def rate_row():
     return Row('rate_hz', 1000.0, 'servo loop rate (the filter is discretised at 1/rate_hz)', 'Hz',
-               live=False, consumer='servo', lo=10.0, hi=10000.0)
+               live=False, consumer='servo', lo=10.0, hi=20000.0)
 
 
 def priority_rows():

@@ -37,33 +37,42 @@ def test_every_key_is_present_and_a_number(smoke):
     assert not missing
     for k in KEYS:
         assert isinstance(res[k], (int, float)), (k, res[k])
-    assert res['recorder_dropped'] >= 0 and res['lockstep_realtime_factor'] > 0
+    assert res['recorder_messages'] > 0 and res['recorder_dropped'] <= res['recorder_messages']
+    assert res['lockstep_realtime_factor'] > 0
     assert res['step_us_median'] > 0 and res['alone_period_ms_p50'] > 0
 
 
 def test_machine_and_commit_are_recorded_and_the_table_printed(smoke):
     res, stdout = smoke
     m = res['machine']
-    assert m['cores'] >= 1 and len(m['loadavg_before']) == 3 and m['commit']
+    import os
+    assert m['cores'] == os.cpu_count() and len(m['loadavg_before']) == 3 and m['commit']
     assert res['smoke'] is True
     assert 'Step cost' in stdout and 'Cross-site latency' in stdout
 
 
-def test_a_full_run_writes_the_page_and_appends_the_history(tmp_path):
-    """The page is the run's output: markdown() of a bench.json, with a row for each key."""
+def test_a_full_run_writes_the_figures_into_the_pages_and_keeps_their_text(tmp_path):
+    """The figures are the run's output, written between the markers of docs/performance.md
+    and of the README; the hand-written text around them is kept as it is."""
     import sys
     sys.path.insert(0, str(ROOT / 'benchmarks'))
     import bench
     res = {k: 1.0 for k in KEYS}
     res.update(machine={'commit': 'abc', 'time': 't', 'cores': 2, 'loadavg_before': [0.1, 0.2, 0.3]},
                seconds={'alone': 60.0, 'pair': 60.0})
-    page = bench.markdown(res)
-    assert page.startswith('<!-- Written by `make bench`')
+    doc, readme = tmp_path / 'performance.md', tmp_path / 'README.md'
+    doc.write_text(f'# Page\nbefore\n{bench.PAGE_BEGIN}\nold figures\n{bench.BLOCK_END}\nafter\n')
+    readme.write_text(f'intro\n{bench.README_BEGIN}\nold\n{bench.BLOCK_END}\nwhy, by hand\n')
+    bench.write_pages(res, doc, readme)
+    page, front = doc.read_text(), readme.read_text()
+    assert page.startswith('# Page\nbefore\n') and page.endswith('\nafter\n')
+    assert 'old figures' not in page and front.endswith('why, by hand\n') and 'old' not in front
     for _key, target, op, unit, _ in bench.TARGETS:
         assert f'target {op} {target:g} {unit}' in page
+        assert f'{op} {target:g} {unit} |' in front
     assert 'load average before the run 0.10, 0.20, 0.30' in page
     # a part not run (the busy-wait run, --spin 0 by default) has no section, the others do
     assert '150 µs before each deadline' in page
     without = {k: v for k, v in res.items() if not k.startswith('alone_spin_')}
-    page = bench.markdown(without)
-    assert '150 µs before each deadline' not in page and '## One site alone' in page
+    page = bench.page_block(without)
+    assert '150 µs before each deadline' not in page and '### One site alone' in page

@@ -3,7 +3,8 @@ import pytest
 from numpy.testing import assert_allclose
 
 from pd_teleop import quaternion as quat
-from pd_teleop.control import Psi, SiteController, coupling_torques, limit_torques, lyapunov_V
+from pd_teleop.control import Psi, SiteController, coupling_torques, lyapunov_V
+from pd_teleop.limits import limit_torques
 from conftest import random_unit_quaternion
 
 

@@ -46,8 +46,11 @@ def section(text, node):
     return m.group(1)
 
 
-def endpoints(node):
-    """(topics, services) the node created, names relative to its namespace ('~' its own)."""
+def endpoints(node, also=None):
+    """(topics, services) the node created, names relative to its namespace ('~' its own);
+    also: the name of another node of the same namespace whose topics count as this one's
+    (the controller's real-time process), read from the graph."""
+    import time
     ns, fqn = node.get_namespace().rstrip('/'), node.get_fully_qualified_name()
 
     def relative(name):
@@ -58,6 +61,17 @@ def endpoints(node):
         return name
     topics = {relative(e.topic_name) for e in list(node.publishers) + list(node.subscriptions)
               if not ROS_BUILTIN.search(e.topic_name)}
+    if also is not None:
+        deadline, other = time.monotonic() + 20, set()
+        while time.monotonic() < deadline and len(other) < 8:    # until discovery lists them
+            try:
+                other = {t for get in (node.get_publisher_names_and_types_by_node,
+                                       node.get_subscriber_names_and_types_by_node)
+                         for t, _ in get(also, ns or '/') if not ROS_BUILTIN.search(t)}
+            except RuntimeError:                  # rcl: a node not discovered yet
+                pass
+            time.sleep(0.1)
+        topics |= {relative(t) for t in other}
     services = {relative(s.srv_name) for s in node.services if not ROS_BUILTIN.search(s.srv_name)}
     return topics, services
 
@@ -74,11 +88,11 @@ def documented(text, name):
     return f'| `{name}`' in text
 
 
-def undocumented(node, name):
+def undocumented(node, name, also=None):
     """(topics, services) of a live ``node`` (closed after), and those of them that its
     section ``name`` of docs/nodes.md does not name."""
     try:
-        topics, services = endpoints(node)
+        topics, services = endpoints(node, also)
     finally:
         node.close()
         node.destroy_node()
@@ -90,9 +104,8 @@ def undocumented(node, name):
 def test_every_controller_topic_and_service_is_in_its_table(context, device):
     from pd_teleop.nodes.controller import Controller
     node = Controller(namespace='/local', context=context, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('device', value=device),
-        Parameter('servo_process', value=False)])
-    topics, services, missing = undocumented(node, 'controller')
+        Parameter('servo_priority', value=0), Parameter('device', value=device)])
+    topics, services, missing = undocumented(node, 'controller', also='controller_servo')
     assert {'pose', '/remote/pose', '~/energy', '~/engage'} <= topics | services
     assert missing == [], f'controller ({device}): {missing} not in docs/nodes.md'
 

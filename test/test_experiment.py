@@ -6,19 +6,19 @@ import pytest
 
 from pd_teleop import experiment as ex
 
-SMALL_OFFSET = dict(q0_local=[0.05, 0.1, 0.05, 0.02, -0.02, 0.02],
-                    q0_remote=[0.0, 0.12, 0.02, 0.0, 0.0, 0.0])
+SMALL_OFFSET = dict(q0_l=(0.05, 0.1, 0.05, 0.02, -0.02, 0.02),
+                    q0_r=(0.0, 0.12, 0.02, 0.0, 0.0, 0.0))
 
 
 @pytest.fixture(scope='module')
 def default_run():
-    rec = ex.run(ex.ExperimentConfig())
+    rec = ex.run(ex.ExperimentConfig.build())
     return rec, ex.summarize(rec)
 
 
 def frictionless(dt):
-    cfg = ex.ExperimentConfig(t_on=0.0, t_end=0.3, human=False, friction=False,
-                              torque_limits=False, dt=dt, physics_dt=dt / 2, **SMALL_OFFSET)
+    cfg = ex.ExperimentConfig.build(t_on=0.0, t_end=0.3, human=False, friction=False,
+                                    torque_limits=False, dt=dt, physics_dt=dt / 2, **SMALL_OFFSET)
     return ex.run(cfg)
 
 
@@ -77,20 +77,21 @@ def test_gravity_compensation_holds_the_arms_before_coupling(default_run):
 
 def test_paper_gravity_model_leaves_a_residual():
     """With (16) instead of the URDF gravity the local arm moves while 'held' (see README)."""
-    rec = ex.run(ex.ExperimentConfig(t_end=1.4, human=False, gravity='paper'))
+    rec = ex.run(ex.ExperimentConfig.build(t_end=1.4, human=False, gravity='paper'))
     assert np.ptp(rec['p_l'], axis=0).max() > 1e-4
 
 
 def test_runs_are_deterministic():
-    a = ex.run(ex.ExperimentConfig(t_end=2.0, human=False))
-    b = ex.run(ex.ExperimentConfig(t_end=2.0, human=False))
+    a = ex.run(ex.ExperimentConfig.build(t_end=2.0, human=False))
+    b = ex.run(ex.ExperimentConfig.build(t_end=2.0, human=False))
     np.testing.assert_array_equal(a['p_l'], b['p_l'])
     np.testing.assert_array_equal(a['tau_r'], b['tau_r'])
 
 
 def test_wall_pushes_back_and_only_when_touched():
     # A wall x = -0.02 m facing +x, in the way of the human's path but clear of the start poses.
-    cfg = ex.ExperimentConfig(t_end=12.0, wall=True, wall_point=(-0.02, 0, 0), wall_normal=(1, 0, 0))
+    cfg = ex.ExperimentConfig.build(t_end=12.0, wall_r=True, wall_point_r=(-0.02, 0.0, 0.0),
+                                    wall_normal_r=(1.0, 0.0, 0.0))
     rec = ex.run(cfg)
     inside = rec['p_r'][:, 0] < -0.02
     assert inside.sum() > 100
@@ -123,14 +124,14 @@ def test_main_writes_summary_and_figures(tmp_path, capsys):
 
 def test_bad_configuration_is_refused():
     with pytest.raises(ValueError, match='multiple'):
-        ex.run(ex.ExperimentConfig(dt=1e-3, physics_dt=3e-4, t_end=0.01))
+        ex.run(ex.ExperimentConfig.build(dt=1e-3, physics_dt=3e-4, t_end=0.01))
     with pytest.raises(ValueError, match='gravity'):
-        ex.run(ex.ExperimentConfig(gravity='none', t_end=0.01))
+        ex.run(ex.ExperimentConfig.build(gravity='none', t_end=0.01))
 
 
 def roll_chatter(**kw):
     """Spread of the remote gimbal-roll torque over the last second of a free run [N m]."""
-    rec = ex.run(ex.ExperimentConfig(human=False, t_end=3.0, **kw))
+    rec = ex.run(ex.ExperimentConfig.build(human=False, t_end=3.0, **kw))
     return rec['tau_r'][-1000:, 5].std(), rec
 
 
@@ -158,21 +159,21 @@ def test_halving_the_physics_step_changes_no_reported_figure_materially():
 
 
 def test_delay_in_ms_and_each_way():
-    assert ex.ExperimentConfig(delay_ms=2.5).link_delays() == (2, 2)      # rounded half-even
-    assert ex.ExperimentConfig(delay_ms=3.0, delay_rl_ms=1.0).link_delays() == (3, 1)
-    assert ex.ExperimentConfig(delay=3, delay_rl=2).link_delays() == (3, 2)
+    assert ex.ExperimentConfig.build(delay_ms=2.5).link_delays() == (2, 2)      # rounded half-even
+    assert ex.ExperimentConfig.build(delay_ms=3.0, delay_rl_ms=1.0).link_delays() == (3, 1)
+    assert ex.ExperimentConfig.build(delay=3, delay_rl=2).link_delays() == (3, 2)
     with pytest.raises(ValueError, match='delay'):
-        ex.ExperimentConfig(delay_ms=-1.0).link_delays()
+        ex.ExperimentConfig.build(delay_ms=-1.0).link_delays()
 
 
 def test_delay_must_not_be_negative():
     with pytest.raises(ValueError, match='delay'):
-        ex.run(ex.ExperimentConfig(delay=-1, t_end=0.01))
+        ex.run(ex.ExperimentConfig.build(delay=-1, t_end=0.01))
 
 
 def test_lyapunov_check_is_nan_when_no_sample_qualifies():
     """Every coupled sample torque-limited: nothing was checked, so no '0 J' (NaN, count 0)."""
-    rec = ex.run(ex.ExperimentConfig(human=False, t_end=1.6))
+    rec = ex.run(ex.ExperimentConfig.build(human=False, t_end=1.6))
     rec['saturated'][:] = True
     s = ex.summarize(rec)
     assert np.isnan(s['lyapunov_max_increase']) and s['lyapunov_samples'] == 0

@@ -7,10 +7,10 @@ import pytest
 
 from pd_teleop import stability
 from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, SHIPPED_GAINS, SHIPPED_LAMBDA, URDF
-from pd_teleop.guard import (MAX_ANALYSED_RTT, AnalysisProcess, DelayEstimator, Guard, SiteModel,
-                             delay_samples,
+from pd_teleop.guard import (MAX_ANALYSED_RTT, AnalysisProcess, Guard, SiteModel, delay_samples,
                              predicted_margin, urdf_digest)
-from pd_teleop.passivity import LinkPacket
+from pd_teleop.link import DelayEstimator, LinkPacket
+from pd_teleop.site import Cause
 from pd_teleop.resources import data_path
 
 DT = 1e-3
@@ -171,48 +171,41 @@ def test_a_long_round_trip_is_not_predicted():
 
 
 def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason():
+    """The controller's on-set veto (real rclpy, its real-time process running): with the peer's
+    model and a round trip of 1.5 ms (its measurement from the link echoes: the estimator's
+    tests above), a k the analysis predicts unstable is refused with the reason and nothing
+    changes; with guard_enabled false it is applied, and the own model follows at once."""
     import rclpy
     from rclpy.parameter import Parameter
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+    from std_msgs.msg import String
 
     from pd_teleop.nodes.controller import Controller
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=99)
     k, d = SHIPPED_GAINS['local']
     node = Controller(namespace='/local', context=ctx, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('servo_process', value=False),
+        Parameter('servo_priority', value=0), Parameter('enabled', value=False),
         Parameter('k', value=k), Parameter('d', value=d),
         Parameter('Lambda', value=[SHIPPED_LAMBDA] * 7)])
+    guard = node.live_guard
     try:
-        node.site.servo.stop()
-        node.peer_model.offer(String(data=model('remote').to_json()))
-        # the peer echoes our sends after a transport of 1 ms (the rest of the time it says it
-        # held them): the node's own link path measures the round trip
-        for _ in range(20):
-            sent = node.site.core.link_packet(time.monotonic())
-            msg = Float64MultiArray()
-            msg.layout.dim = [MultiArrayDimension(label='remote:' + ','.join(LinkPacket.FIELDS))]
-            while time.monotonic() - sent.t_send < 0.0015:
-                time.sleep(0.0002)
-            hold = time.monotonic() - sent.t_send - 0.001
-            msg.data = LinkPacket(42.0, 1.0, sent.t_send, hold, 0.0).as_list()
-            node.site._on_link(msg)
-        assert 0.001 <= node.site.core.delay.median() < 0.004
-        node._guard_submit(node.guard.set_delay, node.site.core.delay.round_trip())
+        guard.peer_model.offer(String(data=model('remote').to_json()))
+        guard.submit(guard.guard.set_delay, 0.0015)
         deadline = time.monotonic() + 60
-        while node.guard.margin.stable is None and time.monotonic() < deadline:
+        while guard.guard.margin.stable is None and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert node.guard.margin.stable is True, node.guard.margin
+        assert guard.guard.margin.stable is True, guard.guard.margin
         res = node.set_parameters([Parameter('k', value=100.0)])   # rho 1.16 at 1 sample
         assert not res[0].successful and 'predicted unstable' in res[0].reason
         assert node.get_parameter('k').value == k                     # nothing changed
+        assert node.params.snapshot.k == k
         assert node.set_parameters([Parameter('guard_enabled', value=False)])[0].successful
         assert node.set_parameters([Parameter('k', value=100.0)])[0].successful
-        assert node.guard.own.k == 100.0                 # the own model, updated at once
+        assert guard.guard.own.k == 100.0                # the own model, updated at once
         deadline = time.monotonic() + 60                 # the worker predicts it again
-        while node.guard.margin.stable is not False and time.monotonic() < deadline:
+        while guard.guard.margin.stable is not False and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert node.guard.margin.stable is False, node.guard.margin
+        assert guard.guard.margin.stable is False, guard.guard.margin
     finally:
         node.close()
         node.destroy_node()
@@ -232,18 +225,18 @@ def test_the_peer_model_is_pinned_to_its_first_valid_sender_and_engage_repins_th
     from std_msgs.msg import String
     from std_srvs.srv import SetBool
 
-    from pd_teleop.nodes.controller import QOS_MODEL, Controller
+    from pd_teleop.nodes.controller import Controller
+    from pd_teleop.ros.live_guard import QOS_MODEL
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=98)
     node = Controller(namespace='/local', context=ctx, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('servo_process', value=False),
-        Parameter('dds_priority', value=0)])
+        Parameter('servo_priority', value=0), Parameter('dds_priority', value=0)])
     genuine = Node('controller', namespace='/remote', context=ctx)
     intruder = Node('intruder', context=ctx)
     executor = SingleThreadedExecutor(context=ctx)
     for n in (node, genuine, intruder):
         executor.add_node(n)
-    topic, peer_model = '/remote/controller/model', node.peer_model
+    topic, peer_model = '/remote/controller/model', node.live_guard.peer_model
 
     def spin_until(predicate, timeout, what):
         end = time.monotonic() + timeout
@@ -264,34 +257,34 @@ def test_the_peer_model_is_pinned_to_its_first_valid_sender_and_engage_repins_th
         other = intruder.create_publisher(String, topic, QOS_MODEL)
         other.publish(String(data='{"role": "remote", "k": '))             # malformed
         spin_until(lambda: peer_model.rejected >= 1, 20, 'the malformed model refused')
-        assert peer_model.pin.pinned is None and node.guard.peer is None
+        assert peer_model.pin.pinned is None and node.live_guard.guard.peer is None
         first = genuine.create_publisher(String, topic, QOS_MODEL)
         first.publish(remote_model(11.0))
-        spin_until(lambda: node.guard.peer is not None, 20, 'the first valid peer model')
-        assert node.guard.peer.k == 11.0
+        spin_until(lambda: node.live_guard.guard.peer is not None, 20, 'the first valid peer model')
+        assert node.live_guard.guard.peer.k == 11.0
         rejected = peer_model.rejected
         for _ in range(3):
             other.publish(remote_model(33.0))
         spin_until(lambda: peer_model.rejected >= rejected + 3, 10, 'the other models refused')
         executor.spin_once(timeout_sec=0.5)
         d = peer_model.diagnostics()
-        assert node.guard.peer.k == 11.0 and d['peer_model_publisher'].startswith('/remote/controller (gid ')
+        assert node.live_guard.guard.peer.k == 11.0 and d['peer_model_publisher'].startswith('/remote/controller (gid ')
         assert '/intruder' in d['peer_model_publishers'], d
         res = engage()
         assert not res.success and topic in res.message and '/intruder' in res.message
         genuine.destroy_publisher(first)
         publishers(1)
-        assert node.guard.peer.k == 11.0                  # no engage yet: still the first one
+        assert node.live_guard.guard.peer.k == 11.0                  # no engage yet: still the first one
         res = engage()
         assert res.success, res.message
-        spin_until(lambda: node.guard.peer.k == 33.0, 10, 'the kept model applied after engage')
+        spin_until(lambda: node.live_guard.guard.peer.k == 33.0, 10, 'the kept model applied after engage')
         assert peer_model.diagnostics()['peer_model_publisher'].startswith('/intruder (gid ')
         intruder.destroy_publisher(other)
         publishers(0)
         assert engage().success and peer_model.pin.pinned is None
         again = genuine.create_publisher(String, topic, QOS_MODEL)
         again.publish(remote_model(22.0))
-        spin_until(lambda: node.guard.peer.k == 22.0, 10, 'the next valid sender pinned')
+        spin_until(lambda: node.live_guard.guard.peer.k == 22.0, 10, 'the next valid sender pinned')
     finally:
         node.close()
         for n in (node, genuine, intruder):
@@ -300,8 +293,8 @@ def test_the_peer_model_is_pinned_to_its_first_valid_sender_and_engage_repins_th
 
 
 def test_a_forged_link_packet_is_counted_not_used():
-    from pd_teleop.experiment import ExperimentConfig, _site
-    _, core = _site('local', ExperimentConfig())
+    from pd_teleop.experiment import ExperimentConfig, _site_of
+    _, core = _site_of('local', ExperimentConfig())
     assert 'finite' in core.offer_link([1.0, float('inf'), 0.0, 0.0, 0.0], 0.0)
     assert 'needs 5' in core.offer_link([1.0, 2.0], 0.0)
     assert '>= 0' in core.offer_link([1.0, 2.0, float('nan'), -1.0, 0.0], 0.0)
@@ -310,38 +303,38 @@ def test_a_forged_link_packet_is_counted_not_used():
 
 
 def test_link_packets_from_a_second_sender_are_dropped_and_hold_the_coupling():
-    from pd_teleop.experiment import ExperimentConfig, _site
-    _, core = _site('local', ExperimentConfig())
+    from pd_teleop.experiment import ExperimentConfig, _site_of
+    _, core = _site_of('local', ExperimentConfig())
     peer, other = b'\x01' * 16, b'\x02' * 16
     echo = [1.0, 2.0, float('nan'), 0.0, 0.0]
     assert core.offer_link(echo, 0.0, sender=peer) is None      # the first sender: pinned
-    assert core.link_pinned == peer and core.held is None
+    assert core.link_pin.pinned == peer and core.cause is None
     assert core.offer_link([1.0, 3.0, float('nan'), 0.0, 0.0], 0.001, sender=peer) is None
     reason = core.offer_link([9.0, 1.0, float('nan'), 0.0, 0.0], 0.002, sender=other)
     assert reason is not None and other.hex() in reason and peer.hex() in reason
-    assert core.refused_link_sender == 1 and core.rejected_link == 1
-    assert core.held is not None and 'link' in core.held                # decoupled until engage
+    assert core.link_pin.refused == 1 and core.rejected_link == 1
+    assert core.cause is Cause.LINK_PUBLISHER and 'link' in core.hold_detail   # until engage
     assert core.offer_link(echo, 0.003, sender=peer) is None   # the pinned peer still counts
     core.release(pin=None, link_pin=other)                      # ~/engage names the sole one
-    assert core.held is None and core.link_pinned == other
+    assert core.cause is None and core.link_pin.pinned == other
     assert core.offer_link(echo, 0.004, sender=peer) is not None
     core.release()                                              # none named: the next sender
-    assert core.offer_link(echo, 0.005, sender=peer) is None and core.link_pinned == peer
+    assert core.offer_link(echo, 0.005, sender=peer) is None and core.link_pin.pinned == peer
     assert core.offer_link(echo, 0.006) is None                 # no sender known: no pinning
 
 
 def test_the_link_sender_is_pinned_only_by_a_valid_packet_and_not_during_a_hold():
-    from pd_teleop.experiment import ExperimentConfig, _site
-    _, core = _site('local', ExperimentConfig())
+    from pd_teleop.experiment import ExperimentConfig, _site_of
+    _, core = _site_of('local', ExperimentConfig())
     junk, peer = b'\x02' * 16, b'\x01' * 16
     echo = [1.0, 2.0, float('nan'), 0.0, 0.0]
     assert 'finite' in core.offer_link([1.0, float('inf'), 0.0, 0.0, 0.0], 0.0, sender=junk)
-    assert core.link_pinned is None                            # junk pins nobody
-    core.hold('a second publisher on the peer topic')          # e.g. the graph check
+    assert core.link_pin.pinned is None                        # junk pins nobody
+    core.hold(Cause.GRAPH, 'a second publisher on the peer topic')   # the graph check
     assert core.offer_link(echo, 0.001, sender=peer) is None   # used, but not pinned while held
-    assert core.link_pinned is None and core.refused_link_sender == 0
+    assert core.link_pin.pinned is None and core.link_pin.refused == 0
     core.release()
-    assert core.offer_link(echo, 0.002, sender=peer) is None and core.link_pinned == peer
+    assert core.offer_link(echo, 0.002, sender=peer) is None and core.link_pin.pinned == peer
 
 
 def _refuse_analysis(local, remote, rtt, dt):
@@ -360,7 +353,7 @@ def test_the_analysis_process_gives_the_same_margin_in_another_process():
     try:
         m = proc(local, remote, 0.002, DT)
         assert m == predicted_margin(local, remote, 0.002, DT)
-        pids = [proc._proc.pid]
+        pids = [proc._child.pid]
         assert pids and os.getpid() not in pids
         g = Guard(local, DT, analysis=proc)
         g.set_peer(remote)
@@ -425,10 +418,10 @@ def test_the_analysis_worker_ends_with_a_killed_parent(tmp_path):
         '    p = AnalysisProcess(analysis=_slow_analysis)\n'
         '    threading.Thread(target=p, args=(model("local"), model("remote"), 0.002, 1e-3),\n'
         '                     daemon=True).start()\n'
-        '    while p._proc is None:\n'
+        '    while p._child is None:\n'
         '        time.sleep(0.01)\n'
         '    time.sleep(1.0)\n'
-        '    print(p._proc.pid, flush=True)\n'
+        '    print(p._child.pid, flush=True)\n'
         '    time.sleep(60)\n')
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), *sys.path]))
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,

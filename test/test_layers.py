@@ -8,8 +8,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / 'pd_teleop'
-MATH = ('quaternion', 'filter', 'control', 'kinematics', 'phantom_model', 'defaults', 'site',
-        'experiment', 'servo')
+MATH = ('quaternion', 'filter', 'limits', 'control', 'kinematics', 'phantom_model', 'defaults',
+        'params', 'site_params', 'pinning', 'plausibility', 'link', 'passivity', 'guard',
+        'stability', 'site', 'experiment', 'servo', 'child')
 
 
 def imported_modules(path):
@@ -52,7 +53,8 @@ def test_the_hardware_path_does_not_import_the_simulation():
     pd_teleop_sim, also once the guard has built the linear plants of both sites' models."""
     code = ('import sys\n'
             'import pd_teleop.nodes.controller, pd_teleop.nodes.phantom_device\n'
-            'import pd_teleop.devices.openhaptics, pd_teleop.devices.from_parameters, pd_teleop.site\n'
+            'import pd_teleop.devices.openhaptics, pd_teleop.ros.devices, pd_teleop.site\n'
+            'import pd_teleop.ros.site_io, pd_teleop.ros.site_process\n'
             'from pd_teleop import guard\n'
             'from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA, URDF\n'
             'from pd_teleop.resources import data_path\n'
@@ -66,3 +68,15 @@ def test_the_hardware_path_does_not_import_the_simulation():
                          timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == '[]'
+
+
+def test_only_rclpy_api_reaches_into_rclpy():
+    """rclpy's private attributes and its handles' calls appear in ``ros/rclpy_api.py`` only."""
+    private = ('._parameter_overrides', '._parameters', '.handle.', 'take_message(',
+               '_rclpy', 'rcl_take', 'callback_group=')
+    for path in sorted(PKG.rglob('*.py')):
+        if path.name == 'rclpy_api.py':
+            continue
+        text = path.read_text()
+        found = [p for p in private if p in text]
+        assert not found, f'{path.relative_to(ROOT)} uses rclpy internals {found}'

@@ -141,7 +141,7 @@ def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_r
     """Link packets carry the echo of the round trip the guard predicts with and, in 'pspm',
     the tank's energy: their sender is pinned as the poses' is."""
     from std_msgs.msg import MultiArrayDimension
-    from pd_teleop.passivity import LinkPacket
+    from pd_teleop.link import LinkPacket
     with coupled_pair_and_intruder(domain, client, tmp_path) as (local, remote, procs, intruder):
         # a third node sends well-formed link packets with the remote's label: a fake echo
         # (a round trip of 0) and 1 J of tank energy a packet
@@ -259,9 +259,9 @@ def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client,
                         'two remote diagnostics while coupled', procs)
         before = max(steps)
         p0 = pose_of(client.latest['/local/pose'])
-        # the whole site stalls: the controller and its servo process (servo_process, the
-        # default: stopping the controller alone leaves the servo side running, coupled)
-        stalled = [remote.proc.pid, int(last_diag['servo_process'].split()[1])]
+        # the whole site stalls: the controller and its real-time process (stopping the
+        # controller alone leaves the real-time side running, coupled)
+        stalled = [remote.proc.pid, int(last_diag['realtime_process'].split()[1])]
         for pid in stalled:
             os.kill(pid, signal.SIGSTOP)
         client.spin_for(2.0)
@@ -335,18 +335,14 @@ def test_diagnostics_survive_a_flapping_device_and_the_logs_are_throttled(domain
 
 
 
-@pytest.mark.parametrize('sig, process', [(signal.SIGINT, False), (signal.SIGTERM, False),
-                                          (signal.SIGINT, True)])
-def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tmp_path, sig,
-                                                              process):
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tmp_path, sig):
     """device:=topic: the test is the driver (joint states) and the peer (a pose 10 mm off);
     the figure is the arrival of the first zero effort command after the signal (a command's
-    stamp is that of the joint state it answers, so arrival times are compared). process:
-    the servo side in a process of its own (servo_process:=true), which the signal does not
-    reach: the controller tells it."""
+    stamp is that of the joint state it answers, so arrival times are compared). The signal
+    reaches the controller, not its real-time process: the controller tells it."""
     local = controller(domain, tmp_path, 'local', 'device:=topic', 'engage_ramp:=0.0',
-                       f'servo_process:={str(process).lower()}',
-                       name=f'shutdown_{sig.name}_{"process" if process else "thread"}')
+                       name=f'shutdown_{sig.name}')
     try:
         client.subscribe(JointState, '/local/effort_command', QOS_LATEST, keep=True, arrival=True)
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)

@@ -128,7 +128,7 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
                         f'W = {2 * W1} J after k = {2 * k0}', (local,))
 
         for name, value, words in (('k', -1.0, 'out of range'), ('k', float('nan'), 'Parameter k'),
-                                   ('d', 0.0, 'd must be finite and > 0'), ('Lambda', [1.0, 2.0], '7 values'),
+                                   ('d', 0.0, 'd must be > 0'), ('Lambda', [1.0, 2.0], '1 or 7 values'),
                                    ('Lambda', [1000.0] * 6 + [-1.0], '> 0'),
                                    ('tau_max', [100.0] * 6, '<='), ('peer_timeout', 0.0, 'out of range'),
                                    ('role', 'remote', 'read-only'), ('device', 'topic', 'read-only'),

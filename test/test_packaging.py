@@ -151,35 +151,31 @@ def test_package_xml_declares_run_and_test_dependencies():
 def test_config_files_hold_the_papers_gains():
     """config/*.yaml hold the shipped gains of defaults.py (the controller's defaults too)."""
     from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA
-    from pd_teleop.nodes.controller import live_rows
+    from pd_teleop.site_params import controller_table
     for site in ('local', 'remote'):
         k, d = SHIPPED_GAINS[site]
         params = yaml.safe_load((ROOT / 'config' / f'{site}.yaml').read_text())
         p = params[f'/{site}/controller']['ros__parameters']
         assert (p['role'], p['k'], p['d']) == (site, k, d)
         assert p['Lambda'] == [SHIPPED_LAMBDA] * 7
-        rows = {r.name: r.default for r in live_rows(site, [1.0] * 6)}
-        assert (rows['k'], rows['d'], rows['Lambda']) == (k, d, [SHIPPED_LAMBDA] * 7)
+        rows = {n: r.default for n, r in controller_table(site, [1.0] * 6).rows.items()}
+        assert (rows['k'], rows['d'], rows['Lambda']) == (k, d, (SHIPPED_LAMBDA,) * 7)
 
 
 def test_docs_document_every_node_parameter_topic_and_service():
     """docs/nodes.md names every executable, parameter row, topic and service; the README
     names every executable; docs/install.md gives the commands of the ROS-native path.
     (test_docs.py checks the tables' content against the rows and the live nodes.)"""
-    from pd_teleop.defaults import URDF
-    from pd_teleop.kinematics import ArmKinematics
-    from pd_teleop.nodes import phantom_device
-    from pd_teleop.nodes.controller import link_rows, live_rows, structural_rows
-    from pd_teleop.nodes.sim_device import driver_rows
-    from pd_teleop.resources import data_path
-    from pd_teleop.ros.rows import sim_rows
+    from pd_teleop.nodes.channel import channel_table
+    from pd_teleop.nodes.phantom_device import phantom_device_table
+    from pd_teleop.nodes.sim_device import sim_device_table
+    from pd_teleop.site_params import controller_table
     nodes = (ROOT / 'docs' / 'nodes.md').read_text()
     readme = (ROOT / 'README.md').read_text()
     install = (ROOT / 'docs' / 'install.md').read_text()
-    limits = ArmKinematics(data_path('urdf', URDF['local'])).effort_limit
-    rows = (structural_rows('local') + live_rows('local', limits) + link_rows('local') + sim_rows('local')
-            + driver_rows() + phantom_device.driver_rows('local'))
-    for name in ['role'] + [r.name for r in rows]:
+    tables = (controller_table('local', [1.0] * 6), sim_device_table('local'),
+              phantom_device_table('local'), channel_table())
+    for name in [n for t in tables for n in t.rows]:
         assert f'| `{name}` |' in nodes, name
     for name in CONSOLE_SCRIPTS:
         assert f'| `{name}` |' in nodes, name

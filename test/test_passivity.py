@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from pd_teleop.control import coupling_energy
-from pd_teleop.passivity import LinkPacket, SetPositionModulator, check_mode
+from pd_teleop.link import LinkPacket
+from pd_teleop.passivity import SetPositionModulator, check_mode
 
 K = 20.0
 XI0 = np.array([1.0, 0.0, 0.0, 0.0])
@@ -115,8 +116,8 @@ def test_link_packets_and_modes_are_checked():
 
 def _run(mode, **kw):
     from pd_teleop.experiment import ExperimentConfig, quiet, run, summarize
-    cfg = ExperimentConfig(t_end=6.0, human_t_on=2.5, human_t_off=4.0, delay=50, loss=0.1,
-                           seed=3, site_options={'mode': mode}, **kw)
+    cfg = ExperimentConfig.build(t_end=6.0, human_t_on=2.5, human_t_off=4.0, delay=50, loss=0.1,
+                                 seed=3, mode=mode, **kw)
     rec = run(cfg)
     return rec, summarize(rec), quiet
 

@@ -54,7 +54,7 @@ def test_record_builds_the_experiments_arrays():
                               te >= 1.0, np.zeros(te.size)])
     rows_r = np.column_stack([np.full(te.size, 0.3), np.full(te.size, 0.4), np.full(te.size, 0.5),
                               te >= 1.0, np.zeros(te.size)])
-    cfg = dict(k_l=10.0, k_r=20.0, t_on=1.0, human=False, human_t_on=4.0, human_t_off=22.0)
+    cfg = dict(local={'k': 10.0}, remote={'k': 20.0}, t_on=1.0, human=False, human_t_on=4.0, human_t_off=22.0)
     rec = experiment_record((t, p_l, xi), (t + 5e-4, p_r, xi), (te, rows_l), (te, rows_r), cfg, 1e-3)
     assert rec['t'][0] == pytest.approx(5e-4) and rec['p_l'].shape == (rec['t'].size, 3)
     np.testing.assert_allclose(rec['e'][:, 0], 0.01)
@@ -78,7 +78,7 @@ def test_the_engagement_is_timed_per_site_with_the_offset_it_started_from():
     def rows(t_on):
         return np.column_stack([np.zeros(te.size), np.zeros(te.size), np.zeros(te.size),
                                 te >= t_on - 1e-9, np.zeros(te.size)])
-    cfg = dict(k_l=10.0, k_r=10.0, t_on=1.0, human=False, human_t_on=4.0, human_t_off=22.0)
+    cfg = dict(local={'k': 10.0}, remote={'k': 10.0}, t_on=1.0, human=False, human_t_on=4.0, human_t_off=22.0)
     rec = experiment_record((t, p_l, xi_l), (t, np.zeros((t.size, 3)), xi_r), (te, rows(1.0)),
                             (te, rows(1.2)), cfg, 1e-3)
     e = engagement(rec)
@@ -97,4 +97,4 @@ def test_record_refuses_recordings_that_do_not_overlap():
     late = (t + 5.0, np.zeros((t.size, 3)), xi)
     e = (np.zeros(0), np.zeros((0, 5)))
     with pytest.raises(ValueError, match='overlap'):
-        experiment_record(pose, late, e, e, dict(k_l=1.0, k_r=1.0), 1e-3)
+        experiment_record(pose, late, e, e, dict(local={'k': 1.0}, remote={'k': 1.0}), 1e-3)

@@ -9,7 +9,8 @@ from pd_teleop.devices.mujoco_sim import MujocoDevice
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.plausibility import CAUSES, PoseCheck, reach_of, turn_angle
 from pd_teleop.resources import data_path
-from pd_teleop.site import REFUSAL_CAUSES, SiteCore
+from pd_teleop.site import REFUSAL_CAUSES, Cause, SiteCore, State
+from pd_teleop.site_params import site_params
 from pd_teleop_sim.models import Q0
 
 DT = 1e-3
@@ -82,8 +83,8 @@ def core_on(role='remote', **kw):
     dev = MujocoDevice('scene_remote.xml' if role == 'remote' else 'scene_local.xml', Q0[role])
     dev.start()
     logs = []
-    core = SiteCore(dev, kin, role, 20.0, 7.0, 1000.0, DT, kin.effort_limit,
-                    log=lambda level, text: logs.append((level, text)), **kw)
+    core = SiteCore(dev, kin, site_params(role, k=20.0, d=7.0, Lambda=1000.0, **kw),
+                    log=lambda level, text: logs.append((level, text)))
     core.logs = logs
     return core
 
@@ -105,13 +106,14 @@ def test_pinning_a_second_sender_holds_the_coupling_until_release():
     target = p0[0] + [0.01, 0, 0]
     for i in range(1, 50):
         sample(core, i * DT, target, sender='genuine')
-    assert core.coupled and core.pinned == 'genuine'
+    assert core.coupled and core.pose_pin.pinned == 'genuine'
     t = 50 * DT
     core.sense(t)
     assert core.offer_peer(target + [0.03, 0, 0], XI, int(t * 1e9), t, sender='intruder') == 'publisher'
     core.act(t)
     core.sync()
-    assert not core.coupled and core.refused['publisher'] == 1 and 'intruder' in core.held
+    assert not core.coupled and core.refused['publisher'] == 1 and 'intruder' in core.hold_detail
+    assert core.state is State.HELD and core.cause is Cause.POSE_PUBLISHER
     for i in range(51, 80):                          # genuine poses keep coming: still held
         sample(core, i * DT, target, sender='genuine')
     assert not core.coupled and any('decoupled: held' in text for _, text in core.logs)
@@ -130,11 +132,12 @@ def test_a_refused_sender_is_named_by_the_graph_view_it_was_given():
     genuine, intruder = bytes(range(16)), bytes(range(16, 32))
     p0, _ = sample(core, 0.0)
     sample(core, DT, p0[0], sender=genuine)
-    assert core.pinned == genuine
+    assert core.pose_pin.pinned == genuine
     t = 2 * DT
     core.sense(t)
     assert core.offer_peer(p0[0], XI, int(t * 1e9), t, sender=intruder) == 'publisher'
-    assert core.last_refusal[1] == f'from gid {intruder.hex()}, pinned gid {genuine.hex()}'
+    assert core.last_refusal[1] == (f'from a node not in the graph (gid {intruder.hex()}), pinned '
+                                    f'a node not in the graph (gid {genuine.hex()})')
     core.sender_names = {genuine: '/remote/controller_servo', intruder: '/intruder'}
     assert core.offer_peer(p0[0], XI, int(t * 1e9), t, sender=intruder) == 'publisher'
     assert core.last_refusal[1] == (f'from /intruder (gid {intruder.hex()}), pinned '
@@ -173,8 +176,9 @@ def test_an_own_stall_decouples_and_recouples_through_the_ramp_without_a_step():
     assert peak > 0.1                                # the coupling did come back in full
     assert np.abs(coupling[0]).max() < 1e-9          # from zero coupling (ramp at 0) ...
     assert steps < 0.02 * peak, (steps, peak)        # ... without a step
-    # Without the stall rule: the full coupling at once (and a damping kick from the filter).
-    unguarded, before, _ = stalled_coupling(None)
+    # Without the stall rule (a threshold above the gap): the full coupling at once (and a
+    # damping kick from the filter).
+    unguarded, before, _ = stalled_coupling(10.0)
     assert np.abs(unguarded[0] - before).max() > 0.5 * peak
 
 
@@ -238,8 +242,7 @@ def test_a_late_sample_steps_the_filter_through_the_missed_ones():
     """A 20 ms gap of a moving arm: the estimate is the velocity, not the jump over one dt."""
     kin = ArmKinematics(data_path('urdf', URDF['local']))
     dev = HeldDevice(Q0['local'])
-    core = SiteCore(dev, kin, 'local', 17.0, 1.5, 1000.0, DT, kin.effort_limit,
-                    stall_threshold=0.15)
+    core = SiteCore(dev, kin, site_params('local', k=17.0, d=1.5, Lambda=1000.0))
     qdot = np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])          # waist at 0.5 rad/s
     t = 0.0
     for _ in range(200):

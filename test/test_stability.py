@@ -9,6 +9,7 @@ from numpy.testing import assert_allclose
 
 from pd_teleop import experiment as ex
 from pd_teleop import stability as st
+from pd_teleop import stability_map
 from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA
 from pd_teleop_sim.models import model_path
 
@@ -99,7 +100,7 @@ def test_shipped_gains_stable_with_margin_up_to_4ms_round_trip(shipped):
 
 def predicted_and_measured(cfg_loop, **kw):
     rho = st.spectral_radius(cfg_loop)
-    rec = ex.run(ex.ExperimentConfig(human=False, t_end=3.5, **kw))
+    rec = ex.run(ex.ExperimentConfig.build(human=False, t_end=3.5, **kw))
     return rho, ex.summarize(rec)
 
 
@@ -188,7 +189,7 @@ def test_loop_config_is_validated(paper):
 
 def test_stability_map_writes_json_and_figure(tmp_path):
     import json
-    assert st.main(['--out', str(tmp_path), '--quick', '--max-rtt', '2']) == 0
+    assert stability_map.main(['--out', str(tmp_path), '--quick', '--max-rtt', '2']) == 0
     out = json.loads((tmp_path / 'stability_map.json').read_text())
     assert out['sets']['paper']['by_round_trip'][0]['rho'] > 1.0
     assert out['sets']['shipped']['by_round_trip'][0]['rho'] < 1.0

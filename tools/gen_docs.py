@@ -1,12 +1,13 @@
-"""Regenerate the parameter tables of docs/nodes.md from the nodes' ``Param`` rows.
+"""Regenerate the parameter tables of docs/nodes.md from the nodes' parameter tables.
 
     .venv/bin/python tools/gen_docs.py            rewrite the generated blocks in place
     .venv/bin/python tools/gen_docs.py --check    exit 1 (and say which block) if stale
     make docs                                     the same as the first line
 
 Each generated block of docs/nodes.md sits between ``<!-- generated: NAME -->`` and
-``<!-- end generated -->``; the text between is ``pd_teleop.ros.parameters.markdown(rows)``
-of the rows the node declares (``tables``). Everything else in the page is hand-written.
+``<!-- end generated -->``; the text between is ``Table.markdown`` of the rows the node
+declares (``tables``), the controller's in three parts. Everything else in the page is
+hand-written.
 ``test/test_docs.py`` fails when a block differs from what this script writes.
 """
 import argparse
@@ -21,55 +22,51 @@ BLOCK = re.compile(r'(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- 
                    re.S)
 
 
-class _Namespace:
-    """Stands in for a node where a row only needs its namespace (``role_rows``)."""
-
-    def __init__(self, namespace):
-        self._namespace = namespace
-
-    def get_namespace(self):
-        return self._namespace
-
-
-def node_rows(role):
-    """{block name: rows} of every node's parameters, for ``role`` ('local' or 'remote')."""
+def node_tables(role):
+    """{block name: (table, row names or None for all)} of every node, for ``role``."""
     from pd_teleop.defaults import URDF
     from pd_teleop.kinematics import ArmKinematics
-    from pd_teleop.nodes import channel, controller, phantom_device, sim_device
+    from pd_teleop.nodes.channel import channel_table
+    from pd_teleop.nodes.phantom_device import phantom_device_table
+    from pd_teleop.nodes.sim_device import sim_device_table
     from pd_teleop.resources import data_path
-    from pd_teleop.ros.rows import role_rows, sim_rows
+    from pd_teleop.site_params import LINK_ROWS, controller_table, simulation_rows
 
-    effort_limit = ArmKinematics(data_path('urdf', URDF[role])).effort_limit
-    role_row = role_rows(_Namespace(f'/{role}'))
+    c = controller_table(role, ArmKinematics(data_path('urdf', URDF[role])).effort_limit)
+    sim = {r.name for r in simulation_rows(role)}
+    site = [n for n in c.rows if n not in sim and n not in LINK_ROWS]
     return {
-        'controller': role_row + controller.structural_rows(role),
-        'controller-live': controller.live_rows(role, effort_limit),
-        'controller-link': controller.link_rows(role),
-        'simulation': sim_rows(role),
-        'sim_device': role_row + sim_device.driver_rows(),
-        'phantom_device': role_row + phantom_device.driver_rows(role),
-        'channel': channel.channel_rows(),
+        'controller': (c, [n for n in site if not c.rows[n].live]),
+        'controller-live': (c, [n for n in site if c.rows[n].live]),
+        'controller-link': (c, list(LINK_ROWS)),
+        'simulation': (c, [n for n in c.rows if n in sim]),
+        'sim_device': (sim_device_table(role), [n for n in sim_device_table(role).rows
+                                                if n not in sim]),
+        'phantom_device': (phantom_device_table(role), None),
+        'channel': (channel_table(), None),
     }
 
 
 def role_defaults_table():
     """Markdown table of the rows whose default differs between the two roles."""
-    local, remote = node_rows('local'), node_rows('remote')
+    local, remote = node_tables('local'), node_tables('remote')
     out = ['| node table | parameter | `/local` default | `/remote` default |',
            '|---|---|---|---|']
     seen = set()
-    for block, rows in local.items():
-        for row_l, row_r in zip(rows, remote[block]):
-            if row_l.default != row_r.default and row_l.name not in seen:
-                seen.add(row_l.name)
-                out.append(f'| {block} | `{row_l.name}` | `{row_l.default}` | `{row_r.default}` |')
+    for block, (table, names) in local.items():
+        other = remote[block][0]
+        for name in names or table.rows:
+            a, b = table.rows[name].default, other.rows[name].default
+            if a != b and name not in seen:
+                seen.add(name)
+                show = (lambda v: list(v) if isinstance(v, tuple) else v)
+                out.append(f'| {block} | `{name}` | `{show(a)}` | `{show(b)}` |')
     return '\n'.join(out)
 
 
 def tables():
     """{block name: generated Markdown} of every block in docs/nodes.md."""
-    from pd_teleop.ros.parameters import markdown
-    out = {name: markdown(rows) for name, rows in node_rows('local').items()}
+    out = {name: table.markdown(names) for name, (table, names) in node_tables('local').items()}
     out['role-defaults'] = role_defaults_table()
     return out
 

@@ -18,7 +18,7 @@ exchange (``pd_teleop.ros.qos.QOS_LATEST``: best effort, volatile, keep last), e
 the channel's own subscriptions keep the last ``RELAY_DEPTH`` messages: between two ticks of
 the relay several poses arrive, and a network keeps them all. The relay runs in a
 thread of its own every ``tick_ms`` (the release resolution), taking the waiting messages
-itself (``pd_teleop.ros.servo_io``: at several kHz of messages an executor's callbacks
+itself (``pd_teleop.ros.rclpy_api.PolledSubscription``: at several kHz of messages an executor's callbacks
 would fall behind and drop); the delays are timed on this process's monotonic clock.
 
 ``~/stats`` (diagnostic counts on /diagnostics, 1 Hz): relayed, dropped, queued, and the

@@ -42,10 +42,9 @@ from rclpy.parameter import Parameter
 from std_srvs.srv import SetBool
 
 from pd_teleop.kinematics import ArmKinematics
-from pd_teleop.pinning import gid_label
 from pd_teleop.resources import data_path
 from pd_teleop.ros.devices import WrenchInput
-from pd_teleop.ros.diagnostics import diagnostic_array, status_values
+from pd_teleop.ros.diagnostics import diagnostic_array
 from pd_teleop.ros.graph import intrusion, listing, publishers_by_gid
 from pd_teleop.ros.live_guard import LiveGuard
 from pd_teleop.ros.parameters import NodeParameters
@@ -120,8 +119,8 @@ class Controller(Node):
         # executor (this thread) serves ~/engage, the parameters and the diagnostics
         self.dds_scheduling = raise_dds_threads(self, p.dds_priority)
         self.executor_scheduling = raise_this_thread(p.executor_priority)
-        self.guard = LiveGuard(self, p, urdf, info['loop_lag'])
-        self.params.veto(self.guard.veto)
+        self.live_guard = LiveGuard(self, p, urdf, info['loop_lag'])
+        self.params.veto(self.live_guard.veto)
         self.params.on_change(self._on_change)
         if p.device == 'mujoco':              # the pushing wrench, validated here
             WrenchInput(self, p.human_wrench_topic, lambda w: self._send(Wrench(tuple(w))))
@@ -142,7 +141,9 @@ class Controller(Node):
 
     # --- executor side -------------------------------------------------------------------------
     def _log(self, level, text):
-        """The real-time side's events: errors throttled (they can repeat each sample)."""
+        """The real-time side's events: errors throttled (they can repeat each sample), a
+        flapping device's lines to one a second each way (rclpy's logger wants one set of
+        filters per call site: hence one call each)."""
         logger = self.get_logger()
         if level == 'fatal':
             logger.fatal(text)
@@ -150,8 +151,10 @@ class Controller(Node):
             logger.error(text, throttle_duration_sec=1.0)
         elif level == 'warn':
             logger.warn(text)
+        elif text.startswith('device'):
+            logger.info(text, throttle_duration_sec=1.0)
         else:
-            logger.info(text, throttle_duration_sec=1.0 if text.startswith('device') else 0.0)
+            logger.info(text)
 
     def _failed(self, exc):
         if not self.failed:
@@ -182,7 +185,7 @@ class Controller(Node):
                 self.site.configure(snapshot)
             except SiteProcessError as exc:
                 self._failed(exc)
-        self.guard.changed(snapshot, changes)
+        self.live_guard.changed(snapshot, changes)
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{k}={list(v) if isinstance(v, tuple) else v}' for k, v in changes.items()))
 
@@ -207,7 +210,8 @@ class Controller(Node):
             self._check_graph()
             for topic, graph in ((self.peer_topic, self._graph),
                                  (self.link_topic, self._link_graph),
-                                 (self.guard.peer_model.topic, self.guard.peer_model.publishers())):
+                                 (self.live_guard.peer_model.topic,
+                                  self.live_guard.peer_model.publishers())):
                 if len(graph) > 1:
                     response.success = False
                     response.message = (f'not engaged: {len(graph)} publishers on {topic}: '
@@ -215,7 +219,7 @@ class Controller(Node):
                     return response
             self._send(Release(next(iter(self._graph), None), next(iter(self._link_graph), None)))
             self._graph_held = None
-            self.guard.peer_model.engage()
+            self.live_guard.peer_model.engage()
         result = self.set_parameters([Parameter('enabled', value=bool(request.data))])[0]
         response.success = result.successful
         response.message = ('coupling ' + ('engaged' if request.data else 'disengaged')
@@ -229,19 +233,18 @@ class Controller(Node):
         if st.failed is not None:           # the real-time process's loop (it logged why)
             self.failed = True
             raise SystemExit(1)
-        graph = self._graph | self._link_graph
-        level, message, values = status_values(st, lambda gid: gid_label(gid, graph))
+        level, message, values = st.level, st.message, dict(st.values)
         info = self.site.info
         values.update({
             'controller_dds_scheduling': self.dds_scheduling,
             'executor_scheduling': self.executor_scheduling,
             'servo_main_scheduling': info['main_scheduling'],
-            'servo_process': f"pid {info['pid']}",
+            'realtime_process': f"pid {info['pid']}",
             'intruder': self._graph_held or 'none',
             'peer_publishers': ', '.join(self._graph.values()) or 'none',
             'link_publishers': ', '.join(self._link_graph.values()) or 'none',
-            **self.guard.values(st.round_trip)})
-        m = self.guard.guard.margin
+            **self.live_guard.values(st.round_trip)})
+        m = self.live_guard.guard.margin
         if m.stable is False and level == DiagnosticStatus.OK:
             level, message = DiagnosticStatus.WARN, 'predicted unstable: ' + m.text
         self.pub_diag.publish(diagnostic_array(
@@ -257,8 +260,8 @@ class Controller(Node):
         """Stop the servo loop and leave zero torque on the device."""
         if self.site is not None:
             self.site.close()
-        if getattr(self, 'guard', None) is not None:
-            self.guard.close()
+        if getattr(self, 'live_guard', None) is not None:
+            self.live_guard.close()
 
 
 def main(args=None):

@@ -35,7 +35,8 @@ from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import SetBool
 
 from pd_teleop.child import die_with_parent
-from pd_teleop.experiment import ExperimentConfig, print_table
+from pd_teleop.experiment import ExperimentConfig
+from pd_teleop.recording.plot_session import report
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.defaults import DRIVER_STATUS_PREFIX, ROLES
@@ -215,7 +216,7 @@ def main(argv=None):
         node.destroy_node()
         rclpy.try_shutdown()
     try:
-        _report(session, out, diagnostics)
+        report(session, out, diagnostics)
     except (FileNotFoundError, ValueError, IndexError) as exc:
         print(f'demo: nothing to summarise: {exc}', file=sys.stderr)
         status = status or 1
@@ -289,29 +290,6 @@ def _stop(procs):
             print(f'demo: the {s} process did not stop on SIGINT; killing it', file=sys.stderr)
             p.kill()
             p.wait()
-
-
-def _report(session, out, diagnostics):
-    """plot_session on the recording, and the two sites' last servo timing."""
-    from pd_teleop.recording.plot_session import load, print_engagement, session_record, write_results
-    messages, metadata, complete = load(session)
-    rec = session_record(messages, metadata)
-    summary = write_results(rec, out, metadata, complete)
-    print_table(summary)
-    print_engagement(summary)
-    for s in SITES:
-        d = diagnostics.get(s)
-        if d:
-            print(f"  {s} servo loop: {d['rate_hz']} Hz, period p50 {d['period_p50_ms']} ms, "
-                  f"p99 {d['period_p99_ms']} ms, max {d['period_max_ms']} ms, "
-                  f"{d['overruns']} overruns")
-    counts = summary.get('recorder_counts', {})
-    if counts:
-        print(f"  recorder: {sum(counts['received'].values())} messages received, "
-              f"{sum(counts['written'].values())} written, "
-              f"{sum(counts['gaps'].values())} lost in transport")
-    print(f'wrote {out / "summary.json"} and the figures to {out}/ '
-          f'(again: plot_session {session} --out {out})', flush=True)
 
 
 if __name__ == '__main__':

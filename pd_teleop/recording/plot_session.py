@@ -322,5 +322,28 @@ def _json(x):
     raise TypeError(type(x))
 
 
+def report(session, out, diagnostics):
+    """The demo's end: this program on the recording, and the two sites' last servo timing
+    (``diagnostics``: {site: the last /diagnostics values})."""
+    messages, metadata, complete = load(session)
+    rec = session_record(messages, metadata)
+    summary = write_results(rec, out, metadata, complete)
+    print_table(summary)
+    print_engagement(summary)
+    for s in ROLES:
+        d = diagnostics.get(s)
+        if d:
+            print(f"  {s} servo loop: {d['rate_hz']} Hz, period p50 {d['period_p50_ms']} ms, "
+                  f"p99 {d['period_p99_ms']} ms, max {d['period_max_ms']} ms, "
+                  f"{d['overruns']} overruns")
+    counts = summary.get('recorder_counts', {})
+    if counts:
+        print(f"  recorder: {sum(counts['received'].values())} messages received, "
+              f"{sum(counts['written'].values())} written, "
+              f"{sum(counts['gaps'].values())} lost in transport")
+    print(f'wrote {out / "summary.json"} and the figures to {out}/ '
+          f'(again: plot_session {session} --out {out})', flush=True)
+
+
 if __name__ == '__main__':
     raise SystemExit(main())

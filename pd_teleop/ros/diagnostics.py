@@ -1,4 +1,4 @@
-"""A controller's ``/diagnostics``: one ``DiagnosticStatus`` per site, once a second.
+"""A site's ``/diagnostics``: one ``DiagnosticStatus`` per controller, once a second.
 
 The level and message come from the coupling's ``site.State`` as it is (MoveIt Servo's
 status codes are the model): OK while coupled (the engage ramp included), WARN while
@@ -8,6 +8,8 @@ instability or a kinematics mismatch turns an OK into a WARN. The values are the
 loop's timing, the coupling's state and inputs, the link and the guard
 (``docs/nodes.md`` lists them; ``benchmarks/bench.py`` reads the timing keys).
 """
+import time
+
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from pd_teleop.site import REFUSAL_CAUSES, State
@@ -21,17 +23,26 @@ def _ms(seconds):
     return f'{seconds * 1e3:.3f}'
 
 
-def status_values(st, label):
-    """(level, message, {key: text}) of a ``SiteStatus`` ``st``; label(gid) names a sender."""
-    level = LEVEL.get(st.state, DiagnosticStatus.WARN)
-    message = st.state.value
-    if st.state is State.DEVICE_LOST:
-        message = f'device: {st.device_error}'
-    elif st.state is State.HELD:
-        message = f'decoupled, held: {st.cause.value} ({st.hold_detail})'
-    s, lat, lock = st.stats, st.latency, st.phase_lock
+def status_values(io, label):
+    """(level, message, {key: text}) of a site's real-time side ``io`` (a ``SiteIO``), each
+    value it shares with its servo thread read once; the torque-step and peer-age maxima
+    restart. label(gid) names a sender."""
+    core, dev = io.core, io.device
+    state, cause, last, tank, delay = core.state, core.cause, core.last, core.tank, core.delay
+    step_max, core.torque_step_max = core.torque_step_max, 0.0
+    age_max, io.peer_age_max = io.peer_age_max, None
+    level = LEVEL.get(state, DiagnosticStatus.WARN)
+    message = state.value
+    if state is State.DEVICE_LOST:
+        message = f'device: {core.device_error}'
+    elif state is State.HELD:
+        message = f'decoupled, held: {cause.value} ({core.hold_detail})'
+    s, lat, lock, rtt = io.servo.stats.summary(), io.peer_latency.summary(), io.phase_lock, \
+        delay.round_trip()
+    age = core.peer_age(time.monotonic())
+    refused = dict(core.refused)
     values = {
-        'state': st.state.name.lower(), 'cause': st.cause.name.lower() if st.cause else 'none',
+        'state': state.name.lower(), 'cause': cause.name.lower() if cause else 'none',
         'rate_hz': f"{s['rate_hz']:.1f}", 'period_p50_ms': _ms(s['p50_s']),
         'period_p99_ms': _ms(s['p99_s']), 'period_max_ms': _ms(s['max_s']),
         'period_p99_last_1000_ms': _ms(s['recent_p99_s']),
@@ -39,49 +50,46 @@ def status_values(st, label):
         'overruns': str(s['overruns']), 'missed_deadlines': str(s['missed']),
         'deadline_resets': str(s['deadline_resets']), 'servo_cpu_share': f"{s['cpu_share']:.3f}",
         'periods': str(s['periods']), 'periods_over_1_5ms': str(s['over_1_5ms']),
-        'periods_over_2ms': str(s['over_2ms']), 'scheduling': st.scheduling,
-        'dds_scheduling': st.dds_scheduling,
-        'coupled': str(st.state.coupled), 'enabled': str(st.enabled),
-        'peer_age_s': f'{st.peer_age:.4f}' if st.peer_age is not None else 'none',
-        'refused_peer_poses': str(sum(st.refused.values())),
-        **{f'refused_{cause}': str(st.refused[cause]) for cause in REFUSAL_CAUSES},
-        'held': f'{st.cause.value} ({st.hold_detail})' if st.cause else 'no',
-        'pinned_peer': label(st.pinned), 'pinned_link_publisher': label(st.link_pinned),
-        'refused_link_publisher': str(st.refused_link_sender), 'stalls': str(st.stalls),
-        'torque_step_max_last_s': f'{st.torque_step_max:.4f}',
-        'longest_period_ms': f'{st.longest_gap * 1e3:.1f}',
-        'saturated': str(st.saturated) if st.saturated is not None else 'n/a',
+        'periods_over_2ms': str(s['over_2ms']), 'scheduling': io.servo.scheduling,
+        'dds_scheduling': io.dds_scheduling,
+        'coupled': str(state.coupled), 'enabled': str(core.params.enabled),
+        'peer_age_s': f'{age:.4f}' if age is not None else 'none',
+        'refused_peer_poses': str(sum(refused.values())),
+        **{f'refused_{c}': str(refused[c]) for c in REFUSAL_CAUSES},
+        'held': f'{cause.value} ({core.hold_detail})' if cause else 'no',
+        'pinned_peer': label(core.pose_pin.pinned),
+        'pinned_link_publisher': label(core.link_pin.pinned),
+        'refused_link_publisher': str(core.link_pin.refused), 'stalls': str(core.stalls),
+        'torque_step_max_last_s': f'{step_max:.4f}',
+        'longest_period_ms': f'{core.longest_gap * 1e3:.1f}',
+        'saturated': str(bool(last.saturated)) if last is not None else 'n/a',
         'peer_latency_p50_ms': _ms(lat['p50_s']), 'peer_latency_p99_ms': _ms(lat['p99_s']),
         'peer_latency_max_ms': _ms(lat['max_s']),
-        'peer_latency_max_last_s_ms': (f'{st.peer_age_max_ns * 1e-6:.3f}'
-                                       if st.peer_age_max_ns is not None else 'none'),
+        'peer_latency_max_last_s_ms': f'{age_max * 1e-6:.3f}' if age_max is not None else 'none',
         'phase_lock': 'peer' if lock else 'off',
-        'phase_lock_error_ms': ('off' if not lock else 'none yet' if not lock['updates'] else
-                                f"{lock['error_ns'] * 1e-6:.3f}"),
-        'mode': st.mode,
-        'round_trip_ms': _ms(st.round_trip) if st.round_trip is not None else 'none',
-        'round_trip_median_ms': (_ms(st.round_trip_median) if st.round_trip is not None
-                                 else 'none'),
-        'round_trip_samples': str(st.round_trip_samples),
-        'rejected_link_packets': str(st.rejected_link_packets),
+        'phase_lock_error_ms': ('off' if not lock else 'none yet' if not lock.updates else
+                                f'{lock.error_ns * 1e-6:.3f}'),
+        'mode': core.mode, 'round_trip_ms': _ms(rtt) if rtt is not None else 'none',
+        'round_trip_median_ms': _ms(delay.median()) if rtt is not None else 'none',
+        'round_trip_samples': str(delay.count),
+        'rejected_link_packets': str(core.rejected_link + delay.rejected),
     }
-    if st.tank is not None:
-        values.update({'tank_J': f"{st.tank['E']:.5f}",
-                       'set_position_lag_mm': f"{st.tank['lag'] * 1e3:.2f}",
-                       'tank_limited_samples': str(st.tank['limited'])})
-    dev = st.topic_device
-    if dev is not None:                             # device:=topic
-        values.update({f'rejected_joint_states_{c}': str(n) for c, n in dev['rejected'].items()})
-        gaps = dict(dev['gaps'])
+    if tank is not None:
+        values.update({'tank_J': f'{tank.E:.5f}', 'set_position_lag_mm': f'{tank.lag * 1e3:.2f}',
+                       'tank_limited_samples': str(tank.limited)})
+    if isinstance(getattr(dev, 'rejected', None), dict):    # device:=topic
+        values.update({f'rejected_joint_states_{c}': str(n) for c, n in dev.rejected.items()})
+        gaps = dict(dev.gaps)
         values['joint_state_gap_max_ms'] = f"{gaps.pop('max_s') * 1e3:.1f}"
         values.update({f'joint_state_gaps_over_{b * 1e3:g}_ms': str(n) for b, n in gaps.items()})
-        values['device_losses'] = str(dev['losses'])
-        values['joint_state_publisher'] = dev['publisher']
-    if st.mismatch is not None:
-        values['hd_transform_mismatch_mm'] = f'{st.mismatch * 1e3:.2f}'
-        if st.mismatch > TRANSFORM_TOLERANCE and level == DiagnosticStatus.OK:
+        values['device_losses'] = str(dev.losses)
+        values['joint_state_publisher'] = dev.name(dev.pin.pinned)
+    mismatch = core.kinematics_mismatch()
+    if mismatch is not None:
+        values['hd_transform_mismatch_mm'] = f'{mismatch * 1e3:.2f}'
+        if mismatch > TRANSFORM_TOLERANCE and level == DiagnosticStatus.OK:
             level = DiagnosticStatus.WARN
-            message = (f'HD transform and URDF kinematics disagree by {st.mismatch * 1e3:.1f} mm '
+            message = (f'HD transform and URDF kinematics disagree by {mismatch * 1e3:.1f} mm '
                        '(device_name, URDF or conventions?)')
     return level, message, values
 

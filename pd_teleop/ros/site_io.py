@@ -26,10 +26,13 @@ from pd_teleop import quaternion as quat
 from pd_teleop.defaults import peer_of
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.link import LinkPacket
+from pd_teleop.params import values_of
+from pd_teleop.pinning import gid_label
 from pd_teleop.plausibility import JUMP_SLACK, PoseCheck, reach_of
 from pd_teleop.ros.conversions import (PoseCdr, float64_array_cdr, joint_state_cdr, pose_from_cdr,
                                        twist_cdr)
 from pd_teleop.ros.devices import open_device
+from pd_teleop.ros.diagnostics import status_values
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rclpy_api import PolledSubscription
 from pd_teleop.ros.startup import StartupError, raise_dds_threads
@@ -50,41 +53,18 @@ def decimation_for(rate_hz, dt):
 
 @dataclass(frozen=True)
 class SiteStatus:
-    """What the real-time side reports once a second (``/diagnostics``; ``SiteIO.status``).
+    """What the real-time side reports once a second (``SiteIO.status``): its coupling's
+    ``State`` and hold ``Cause``, what the controller acts on, and the ``/diagnostics``
+    values as text (``ros.diagnostics.status_values``)."""
 
-    stats: ``PeriodStats.summary()`` of the servo loop; latency: ``LatencyStats.summary()``
-    of the peer pose's age at use; the other fields as ``SiteCore``'s of the same name.
-    """
-
-    stats: dict
-    scheduling: str
-    dds_scheduling: str
-    failed: Optional[str]
+    params: dict                #: the values of the snapshot the core runs with
     state: State
     cause: Optional[Cause]
-    hold_detail: str
-    device_error: Optional[str]
-    enabled: bool
-    peer_age: Optional[float]
-    refused: dict
-    pinned: Optional[bytes]
-    link_pinned: Optional[bytes]
-    refused_link_sender: int
-    torque_step_max: float
-    stalls: int
-    longest_gap: float
-    saturated: Optional[bool]
-    latency: dict
-    peer_age_max_ns: Optional[int]
-    phase_lock: Optional[dict]
-    mode: str
-    round_trip: Optional[float]
-    round_trip_median: Optional[float]
-    round_trip_samples: int
-    rejected_link_packets: int
-    tank: Optional[dict]
-    mismatch: Optional[float]
-    topic_device: Optional[dict]
+    failed: Optional[str]       #: the servo loop's error, once it failed
+    round_trip: Optional[float]  #: the link's round trip [s] (None before one)
+    level: bytes                #: the DiagnosticStatus level of the state
+    message: str
+    values: dict                #: {key: text}
 
 
 class SiteIO:
@@ -115,7 +95,7 @@ class SiteIO:
         self.core = SiteCore(self.device, kin, p, check=check, log=log)
         self.decimation = decimation_for(p.diagnostics_rate_hz, self.dt)
         self.peer_latency = LatencyStats()    # peer pose stamp -> taken for this sample [ns]
-        self._peer_age_max = None             # the largest of those since the last status
+        self.peer_age_max = None             # the largest of those since the last status
         self._peer_age, self.phase_lock = None, None
         self.servo, self.dds_scheduling = None, 'not started'
 
@@ -220,35 +200,12 @@ class SiteIO:
         return core.pose_pin.pinned, core.link_pin.pinned, warning
 
     def status(self):
-        """The ``SiteStatus`` now, each shared value read once (the servo thread replaces them
-        between reads); the torque-step and peer-age maxima restart."""
-        core, dev = self.core, self.device
-        last, tank, delay = core.last, core.tank, core.delay
-        step_max, core.torque_step_max = core.torque_step_max, 0.0
-        age_max, self._peer_age_max = self._peer_age_max, None
-        rtt, lock = delay.round_trip(), self.phase_lock
-        rejected = getattr(dev, 'rejected', None)
-        return SiteStatus(
-            stats=self.servo.stats.summary(), scheduling=self.servo.scheduling,
-            dds_scheduling=self.dds_scheduling, failed=self.failed, state=core.state,
-            cause=core.cause, hold_detail=core.hold_detail, device_error=core.device_error,
-            enabled=core.params.enabled, peer_age=core.peer_age(time.monotonic()),
-            refused=dict(core.refused), pinned=core.pose_pin.pinned,
-            link_pinned=core.link_pin.pinned, refused_link_sender=core.link_pin.refused,
-            torque_step_max=step_max, stalls=core.stalls, longest_gap=core.longest_gap,
-            saturated=None if last is None else bool(last.saturated),
-            latency=self.peer_latency.summary(), peer_age_max_ns=age_max,
-            phase_lock=None if lock is None else {'updates': lock.updates,
-                                                  'error_ns': lock.error_ns},
-            mode=core.mode, round_trip=rtt,
-            round_trip_median=delay.median() if rtt is not None else None,
-            round_trip_samples=delay.count,
-            rejected_link_packets=core.rejected_link + delay.rejected,
-            tank=None if tank is None else {'E': tank.E, 'lag': tank.lag, 'limited': tank.limited},
-            mismatch=core.kinematics_mismatch(),
-            topic_device=None if not isinstance(rejected, dict) else {
-                'rejected': dict(rejected), 'gaps': dict(dev.gaps), 'losses': dev.losses,
-                'publisher': dev.name(dev.pin.pinned)})
+        """The ``SiteStatus`` now, senders named by the controller's last graph (``pins``)."""
+        core = self.core
+        names = core.sender_names
+        level, message, values = status_values(self, lambda gid: gid_label(gid, names))
+        return SiteStatus(values_of(core.params), core.state, core.cause, self.failed,
+                          core.delay.round_trip(), level, message, values)
 
     # --- servo thread --------------------------------------------------------------------------
     def _warn(self, kind, text):
@@ -279,8 +236,8 @@ class SiteIO:
             self._peer_age = now_ns - stamp          # same clock as get_clock() (no sim time)
             if self.core.coupled:                    # used by the law: its age
                 self.peer_latency.add(self._peer_age)
-                if self._peer_age_max is None or self._peer_age > self._peer_age_max:
-                    self._peer_age_max = self._peer_age
+                if self.peer_age_max is None or self._peer_age > self.peer_age_max:
+                    self.peer_age_max = self._peer_age
         else:
             self._warn(cause, f'peer pose refused ({cause}): {self.core.last_refusal[1]}')
 

@@ -344,4 +344,5 @@ class SiteProcess:
         if self.child.ended != 'closed':
             self.log('warn' if self.child.ended == 'terminated' else 'error',
                      f'real-time process (pid {self.child.pid}) did not close in '
-                     f'{CLOSE_TIMEOUT:g} s: {self.child.ended}')
+                     f'{CLOSE_TIMEOUT:g} s: {self.child.ended}, exit code '
+                     f'{self.child.proc.exitcode}')

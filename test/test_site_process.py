@@ -1,11 +1,11 @@
-"""``servo_process:=true``: the servo side in a process of its own, with real rclpy over DDS.
+"""A site's two processes, with real rclpy over DDS: the controller and its real-time process.
 
-The controller keeps its parameters, services and diagnostics; the child process has the
+The controller keeps its parameters, services and diagnostics; the real-time process has the
 device, the core, the pose and link exchange and the state topics
-(``pd_teleop.ros.servo_child``). What must hold as in the thread design: the sites couple
-and converge, a parameter change and ~/engage reach the servo side, the pinned peer is the
-other site's servo node, and whichever of the two processes dies, the site decouples and
-no servo side is left running.
+(``pd_teleop.ros.site_process``). What must hold: the sites couple and converge, a parameter
+change and ~/engage reach the real-time side, the pinned peer is the other site's servo
+node, a frozen controller holds the coupling, and whichever of the two processes dies, the
+site decouples and no real-time side is left running.
 """
 import math
 import os
@@ -71,7 +71,7 @@ def children(pid):
 
 def servo_pid(client, site, procs):
     client.wait_for(lambda: f'{site}/controller' in client.diag, 20, f'{site} diagnostics', procs)
-    text = client.diag[f'{site}/controller']['servo_process']
+    text = client.diag[f'{site}/controller']['realtime_process']
     assert text.startswith('pid '), text
     return int(text.split()[1])
 
@@ -83,8 +83,8 @@ def engaged(client, site, on=True):
 
 def test_sites_in_servo_processes_couple_take_changes_and_decouple_when_either_process_dies(
         domain, client, tmp_path):
-    local = controller(domain, tmp_path, 'local', 'servo_process:=true', 'enabled:=false')
-    remote = controller(domain, tmp_path, 'remote', 'servo_process:=true', 'enabled:=false',
+    local = controller(domain, tmp_path, 'local', 'enabled:=false')
+    remote = controller(domain, tmp_path, 'remote', 'enabled:=false',
                         'servo_transports:=UDPv4')
     procs = (local, remote)
     try:
@@ -186,7 +186,7 @@ def test_the_process_wide_ros_args_reach_the_servo_process(domain, client, tmp_p
     node outside the controller's enclave would not get its permissions. The enclave is in
     the graph, next to each node's name."""
     p = NodeProcess('pd_teleop.nodes.controller', domain, tmp_path, 'enclave_controller',
-                    ['-r', '__ns:=/local', '-p', 'servo_process:=true', '--enclave', '/pd_teleop/local',
+                    ['-r', '__ns:=/local', '--enclave', '/pd_teleop/local',
                      '--log-level', 'info', '--disable-rosout-logs'])
     try:
         def nodes():
@@ -203,7 +203,7 @@ def test_the_process_wide_ros_args_reach_the_servo_process(domain, client, tmp_p
 
 
 def test_a_start_up_error_in_the_servo_process_is_one_line(domain, tmp_path):
-    p = controller(domain, tmp_path, 'local', 'servo_process:=true', 'device:=phantom',
+    p = controller(domain, tmp_path, 'local', 'device:=phantom',
                    'hd_library:=/nonexistent/libHD.so', name='nolib_process')
     p.proc.wait(60)
     out = p.output()
@@ -216,7 +216,7 @@ def test_a_stopped_servo_process_is_still_brought_to_zero_torque_at_shutdown(dom
     """The servo process stopped (SIGSTOP), then the controller told to stop: it cannot
     answer the close, so the controller sends SIGTERM and SIGCONT, which run its zero-torque
     path; both processes are gone within the close's time."""
-    local = controller(domain, tmp_path, 'local', 'servo_process:=true', name='stopped_child')
+    local = controller(domain, tmp_path, 'local', name='stopped_child')
     pid = None
     try:
         pid = servo_pid(client, 'local', (local,))
@@ -230,7 +230,7 @@ def test_a_stopped_servo_process_is_still_brought_to_zero_torque_at_shutdown(dom
             time.sleep(0.05)
         out = local.output()
         assert not alive(pid), out
-        assert 'closed after SIGTERM, exit code 0' in out, out   # its own close ran, not a kill
+        assert 'did not close in 5 s: terminated, exit code 0' in out, out   # its own close ran
         assert took < 12, (took, out)
     finally:
         local.stop()
