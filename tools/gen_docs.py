@@ -47,6 +47,10 @@ def node_tables(role):
     }
 
 
+def _plain(v):
+    return list(v) if isinstance(v, tuple) else v
+
+
 def role_defaults_table():
     """Markdown table of the rows whose default differs between the two roles."""
     local, remote = node_tables('local'), node_tables('remote')
@@ -59,8 +63,7 @@ def role_defaults_table():
             a, b = table.rows[name].default, other.rows[name].default
             if a != b and name not in seen:
                 seen.add(name)
-                show = (lambda v: list(v) if isinstance(v, tuple) else v)
-                out.append(f'| {block} | `{name}` | `{show(a)}` | `{show(b)}` |')
+                out.append(f'| {block} | `{name}` | `{_plain(a)}` | `{_plain(b)}` |')
     return '\n'.join(out)
 
 
