@@ -14,7 +14,7 @@ The margin
 ``predicted_margin`` asks the stability analysis of the linearised sampled loop for the
 spectral radius of the two-site loop at the measured delay; rho < 1 is stable and
 ``1 - rho`` the margin. ``Guard`` re-evaluates on each change of gains, Lambda, the peer's
-model, or the delay (by more than ``delay_step`` [s]), and ``check`` says why a candidate
+model, or the delay (by more than ``delay_step`` [s]), and ``refusal`` says why a candidate
 setting would be refused. In ``mode='pspm'`` (either site) the energy tanks keep the loop
 passive whatever the linear prediction of the law, so a predicted-unstable setting warns
 there but is not refused.
@@ -276,7 +276,7 @@ class Guard:
     """Predicted margin of one site's settings with its peer's at the measured delay.
 
     own : this site's ``SiteModel``; dt : servo period [s]; enabled : refuse changes predicted
-    unstable (``check``) and warn; delay_step : relative change of the round trip that
+    unstable (``refusal``) and warn; delay_step : relative change of the round trip that
     re-evaluates (and at least one sample). ``analysis`` : callable(local, remote, rtt, dt) ->
     ``Prediction`` (default ``predicted_margin``). Predictions are remembered per (models, round
     trip in samples): the analysis of a long delay takes seconds on a busy machine.
@@ -349,7 +349,7 @@ class Guard:
         self.rtt = float(rtt)
         return self.evaluate()
 
-    def check(self, **settings):
+    def refusal(self, **settings):
         """Why the own settings changed by ``settings`` (k, d, Lambda) would be refused, or None.
 
         Refused only when the guard is enabled, both sites run 'pd' and the analysis predicts

@@ -158,8 +158,8 @@ class SiteCore:
                                                                          params.gravity))
         self.log = log or _quiet
         self._gain_target = (self.ctrl.k, self.ctrl.d)
-        self.check = check or PoseCheck(max_speed=None, future_tolerance=None)
-        self.check.expiry = params.peer_timeout
+        self.pose_check = check or PoseCheck(max_speed=None, future_tolerance=None)
+        self.pose_check.expiry = params.peer_timeout
         self.state, self.cause = State.WAITING, None   #: the coupling's condition, a hold's cause
         self.hold_detail = ''         #: the hold's details (who, what)
         self.peer = None              #: newest accepted ``PeerPose`` (or None)
@@ -207,7 +207,7 @@ class SiteCore:
             self.ctrl.set_gains(Lambda=params.Lambda)
         if params.tau_max != old.tau_max:
             self.ctrl.set_tau_max(params.tau_max)
-        self.check.expiry = params.peer_timeout
+        self.pose_check.expiry = params.peer_timeout
 
     @property
     def coupled(self):
@@ -227,7 +227,7 @@ class SiteCore:
         self.pose_pin.release(pin)
         self.link_pin.release(link_pin)
         self.peer = None
-        self.check.forget()
+        self.pose_check.forget()
 
     # --- the peer ------------------------------------------------------------------------------
     def _from(self, pin, sender):
@@ -245,9 +245,9 @@ class SiteCore:
             detail = self._from(self.pose_pin, sender)
             self.hold(Cause.POSE_PUBLISHER, detail)
             return self._refuse('publisher', detail)
-        cause = self.check.check(p, xi, stamp_ns, t, frame_id=frame_id, now_ns=now_ns)
+        cause = self.pose_check.check(p, xi, stamp_ns, t, frame_id=frame_id, now_ns=now_ns)
         if cause is not None:
-            return self._refuse(cause, self.check.detail)
+            return self._refuse(cause, self.pose_check.detail)
         if self.cause is None:
             self.pose_pin.pin(sender)
         self.peer = PeerPose(np.asarray(p, dtype=float), np.asarray(xi, dtype=float), t,
@@ -432,7 +432,7 @@ class SiteCore:
         self.ctrl.filter.reset()
         self._u_prev = None
         self.peer = None
-        self.check.forget()
+        self.pose_check.forget()
 
     def zero_torque(self):
         """Command zero torque now (shutdown, a failed loop); errors are the device's."""

@@ -201,3 +201,12 @@ def engage(client, site, on=True):
     cl = client.node.create_client(SetBool, f'/{site}/controller/engage')
     assert cl.wait_for_service(timeout_sec=10)
     return client.call(lambda: cl.call_async(SetBool.Request(data=on)))
+
+
+def in_process(executor=True):
+    """Parameter overrides of a node built in the test's own process: no real-time scheduling
+    of its threads (the pytest process's main thread and DDS threads would keep it);
+    executor: the node has ``executor_priority`` (the controller)."""
+    from rclpy.parameter import Parameter
+    names = ('servo_priority', 'dds_priority') + (('executor_priority',) if executor else ())
+    return [Parameter(n, value=0) for n in names]

@@ -15,6 +15,7 @@ from rclpy.parameter import Parameter
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / 'tools'))
 import gen_docs  # noqa: E402
+from ros_helpers import in_process  # noqa: E402
 
 NODES_MD = ROOT / 'docs' / 'nodes.md'
 #: endpoints every rclpy node has: the parameter services, /rosout, /parameter_events
@@ -104,7 +105,7 @@ def undocumented(node, name, also=None):
 def test_every_controller_topic_and_service_is_in_its_table(context, device):
     from pd_teleop.nodes.controller import Controller
     node = Controller(namespace='/local', context=context, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('device', value=device)])
+        *in_process(), Parameter('device', value=device)])
     topics, services, missing = undocumented(node, 'controller', also='controller_servo')
     assert {'pose', '/remote/pose', '~/energy', '~/engage'} <= topics | services
     assert missing == [], f'controller ({device}): {missing} not in docs/nodes.md'
@@ -113,7 +114,7 @@ def test_every_controller_topic_and_service_is_in_its_table(context, device):
 def test_every_sim_device_topic_is_in_its_table(context):
     from pd_teleop.nodes.sim_device import SimDevice
     node = SimDevice(namespace='/local', context=context,
-                     parameter_overrides=[Parameter('servo_priority', value=0)])
+                     parameter_overrides=in_process(executor=False))
     topics, _, missing = undocumented(node, 'sim_device')
     assert {'joint_states', 'effort_command', 'human_wrench'} <= topics
     assert missing == [], f'sim_device: {missing} not in docs/nodes.md'

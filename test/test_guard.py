@@ -4,6 +4,7 @@ import time
 from pathlib import Path
 
 import pytest
+from ros_helpers import in_process
 
 from pd_teleop import stability
 from pd_teleop.defaults import PAPER_GAINS, PAPER_LAMBDA, SHIPPED_GAINS, SHIPPED_LAMBDA, URDF
@@ -113,15 +114,15 @@ def test_delay_in_samples_rounds_up_past_a_tenth_of_a_sample():
 
 def test_the_guard_refuses_a_change_predicted_unstable_and_says_why():
     g = Guard(model('local'), DT)
-    assert g.check(k=17.0, d=1.5) is None                 # no peer, no delay: nothing known
+    assert g.refusal(k=17.0, d=1.5) is None                 # no peer, no delay: nothing known
     g.set_peer(model('remote'))
     g.set_delay(0.002)
     assert g.margin.stable is True
-    reason = g.check(k=17.0, d=1.5, Lambda=[1000.0])
+    reason = g.refusal(k=17.0, d=1.5, Lambda=[1000.0])
     assert reason is not None and 'predicted unstable' in reason and 'spectral radius' in reason
-    assert g.check(k=12.0) is None
+    assert g.refusal(k=12.0) is None
     g.enabled = False
-    assert g.check(k=17.0, d=1.5, Lambda=[1000.0]) is None
+    assert g.refusal(k=17.0, d=1.5, Lambda=[1000.0]) is None
 
 
 def test_in_pspm_the_guard_only_warns():
@@ -129,7 +130,7 @@ def test_in_pspm_the_guard_only_warns():
     g.set_peer(model('remote', PAPER_GAINS, PAPER_LAMBDA, mode='pspm'))
     g.set_delay(0.002)
     assert g.margin.stable is False                       # the law alone: unstable
-    assert g.check(k=17.0) is None
+    assert g.refusal(k=17.0) is None
 
 
 def test_mixed_modes_are_said():
@@ -184,7 +185,7 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
     rclpy.init(context=ctx, domain_id=99)
     k, d = SHIPPED_GAINS['local']
     node = Controller(namespace='/local', context=ctx, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('enabled', value=False),
+        *in_process(), Parameter('enabled', value=False),
         Parameter('k', value=k), Parameter('d', value=d),
         Parameter('Lambda', value=[SHIPPED_LAMBDA] * 7)])
     guard = node.live_guard
@@ -221,7 +222,6 @@ def test_the_peer_model_is_pinned_to_its_first_valid_sender_and_engage_repins_th
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
-    from rclpy.parameter import Parameter
     from std_msgs.msg import String
     from std_srvs.srv import SetBool
 
@@ -230,7 +230,7 @@ def test_the_peer_model_is_pinned_to_its_first_valid_sender_and_engage_repins_th
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=98)
     node = Controller(namespace='/local', context=ctx, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('dds_priority', value=0)])
+        *in_process()])
     genuine = Node('controller', namespace='/remote', context=ctx)
     intruder = Node('intruder', context=ctx)
     executor = SingleThreadedExecutor(context=ctx)
@@ -357,7 +357,7 @@ def test_the_analysis_process_gives_the_same_margin_in_another_process():
         assert pids and os.getpid() not in pids
         g = Guard(local, DT, analysis=proc)
         g.set_peer(remote)
-        assert g.set_delay(0.002) == m and g.check(k=200.0) is not None
+        assert g.set_delay(0.002) == m and g.refusal(k=200.0) is not None
     finally:
         proc.close()
     assert proc(local, remote, 0.002, DT).stable is None      # closed: predicts nothing

@@ -4,6 +4,7 @@ import math
 import time
 
 import pytest
+from ros_helpers import in_process
 
 from pd_teleop.params import Row, Table
 from pd_teleop.site import engage_scale
@@ -164,7 +165,7 @@ def test_a_row_added_in_one_place_reaches_the_core_through_set_parameters(monkey
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=102)
     node = node_module.Controller(namespace='/local', context=ctx, parameter_overrides=[
-        Parameter('servo_priority', value=0), Parameter('enabled', value=False)])
+        *in_process(), Parameter('enabled', value=False)])
     try:
         d = node.describe_parameter('test_gain')
         assert 'added by this test [N/m]' in d.description and not d.read_only
@@ -172,10 +173,10 @@ def test_a_row_added_in_one_place_reaches_the_core_through_set_parameters(monkey
         assert not bad.successful and 'test_gain out of range' in bad.reason   # the descriptor's
         assert node.set_parameters([Parameter('test_gain', value=2.5)])[0].successful
         deadline = time.monotonic() + 10
-        while node.site.query(StatusQuery()).params['test_gain'] != 2.5:
+        while node.realtime.query(StatusQuery()).params['test_gain'] != 2.5:
             assert time.monotonic() < deadline, 'the core never ran with the new value'
             time.sleep(0.01)
-        assert node.site.query(StatusQuery()).params['k'] == 10.0        # the rest as it was
+        assert node.realtime.query(StatusQuery()).params['k'] == 10.0        # the rest as it was
     finally:
         node.close()
         node.destroy_node()

@@ -69,7 +69,7 @@ class Controller(Node):
     def __init__(self, **kwargs):
         super().__init__('controller', **kwargs)
         self.failed = False
-        self.site = None                      # the ``SiteProcess``
+        self.realtime = None                  # the site's real-time process (``SiteProcess``)
         ns = self.get_namespace()
         first = controller_table('local', (1.0,) * 6, namespace=ns)
         self.params = NodeParameters(self, first)
@@ -101,19 +101,19 @@ class Controller(Node):
         self._graph = {}                      # publishers on the peer topic: {gid: node name}
         self._link_graph = {}                 # publishers on the peer's link topic
         self._graph_held = None               # the hold the graph check asked for (or None)
-        self.site = SiteProcess(Start(
+        self.realtime = SiteProcess(Start(
             self.params.table, self.params.values(), f'{self.get_name()}_servo', ns,
             self.context.get_domain_id(), tuple(process_ros_args(command_line())), topics,
             urdf, peer_urdf), self._log)
         try:
             self._start(p, urdf)
         except BaseException:
-            self.site.close()
+            self.realtime.close()
             raise
 
     def _start(self, p, urdf):
         """The executor side, once the real-time process runs."""
-        info = self.site.info
+        info = self.realtime.info
         # this process's DDS reception threads keep the graph the intruder check reads
         # (discovery, node names) up to date while the real-time threads fill the cores; its
         # executor (this thread) serves ~/engage, the parameters and the diagnostics
@@ -165,7 +165,7 @@ class Controller(Node):
         """A message to the real-time process; one that is gone is a failed servo loop (the
         1 Hz watchdog then ends the node)."""
         try:
-            self.site.send(msg)
+            self.realtime.send(msg)
         except SiteProcessError as exc:
             self._failed(exc)
 
@@ -173,7 +173,7 @@ class Controller(Node):
         """A query of the real-time process; one that died or does not answer is a failed
         servo loop (logged, then the node exits)."""
         try:
-            return self.site.query(msg)
+            return self.realtime.query(msg)
         except SiteProcessError as exc:
             self._failed(exc)
             raise SystemExit(1) from exc
@@ -182,7 +182,7 @@ class Controller(Node):
         consumers = {self.params.table.rows[n].consumer for n in changes}
         if consumers - set(NODE_ONLY):
             try:
-                self.site.configure(snapshot)
+                self.realtime.configure(snapshot)
             except SiteProcessError as exc:
                 self._failed(exc)
         self.live_guard.changed(snapshot, changes)
@@ -234,7 +234,7 @@ class Controller(Node):
             self.failed = True
             raise SystemExit(1)
         level, message, values = st.level, st.message, dict(st.values)
-        info = self.site.info
+        info = self.realtime.info
         values.update({
             'controller_dds_scheduling': self.dds_scheduling,
             'executor_scheduling': self.executor_scheduling,
@@ -253,13 +253,13 @@ class Controller(Node):
 
     def on_shutdown_signal(self):
         """SIGINT/SIGTERM (signal thread): coupling off at the next servo sample."""
-        if self.site is not None:
-            self.site.stop_coupling()
+        if self.realtime is not None:
+            self.realtime.stop_coupling()
 
     def close(self):
         """Stop the servo loop and leave zero torque on the device."""
-        if self.site is not None:
-            self.site.close()
+        if self.realtime is not None:
+            self.realtime.close()
         if getattr(self, 'live_guard', None) is not None:
             self.live_guard.close()
 

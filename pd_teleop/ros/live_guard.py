@@ -67,7 +67,7 @@ class LiveGuard:
         settings = {n: getattr(candidate, n) for n in ANALYSED if n in changes}
         if not settings or not candidate.guard_enabled:
             return None
-        return self.guard.check(**settings)
+        return self.guard.refusal(**settings)
 
     def changed(self, snapshot, changes):
         """Accepted changes: the new model to the peer, the margin predicted again."""
