@@ -31,3 +31,13 @@ def libhd(tmp_path_factory):
     subprocess.run([cc, '-O2', '-Wall', '-Werror', '-shared', '-fPIC', '-pthread', '-o', str(out),
                     str(source), '-lm'], check=True, capture_output=True, text=True)
     return out
+
+
+@pytest.fixture
+def client(domain):
+    """A test node on the module's ROS ``domain`` (a fixture of the module), watching
+    /diagnostics (``ros_helpers.watch_diagnostics``)."""
+    from ros_helpers import Client, watch_diagnostics
+    c = watch_diagnostics(Client(domain))
+    yield c
+    c.close()

@@ -16,7 +16,7 @@ from std_msgs.msg import Float64MultiArray
 
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.site import ENERGY_COLUMNS
-from ros_helpers import Client, controller, engage, position_error, site_coupled, watch_diagnostics
+from ros_helpers import controller, engage, position_error, site_coupled
 
 W = ENERGY_COLUMNS.index('W')
 NAMES = ['waist', 'shoulder', 'elbow', 'gimbal_yaw', 'gimbal_pitch', 'gimbal_roll']
@@ -25,13 +25,6 @@ NAMES = ['waist', 'shoulder', 'elbow', 'gimbal_yaw', 'gimbal_pitch', 'gimbal_rol
 @pytest.fixture(scope='module')
 def domain():
     return 2 + 2 * ((os.getpid() + 17) % 49)     # even ids in [2, 98], apart from test_nodes'
-
-
-@pytest.fixture
-def client(domain):
-    c = watch_diagnostics(Client(domain))
-    yield c
-    c.close()
 
 
 coupled = site_coupled

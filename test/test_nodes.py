@@ -17,7 +17,7 @@ from std_srvs.srv import SetBool
 from pd_teleop.defaults import SHIPPED_GAINS
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.site import ENERGY_COLUMNS as ENERGY_LABELS
-from ros_helpers import (Client, controller, diagnostics_of, orientation_error, position_error,
+from ros_helpers import (controller, diagnostics_of, orientation_error, position_error,
                          sim_device)
 
 W = ENERGY_LABELS.index('W')
@@ -27,13 +27,6 @@ COUPLED = ENERGY_LABELS.index('coupled')
 @pytest.fixture(scope='module')
 def domain():
     return 1 + 2 * (os.getpid() % 50)          # odd ids in [1, 99]; test_recorder uses even
-
-
-@pytest.fixture
-def client(domain):
-    c = Client(domain)
-    yield c
-    c.close()
 
 
 def energy(client, site='local'):

@@ -18,21 +18,14 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
-from ros_helpers import (Client, NodeProcess, controller, engage, orientation_error,
-                         position_error, site_coupled, watch_diagnostics)
+from ros_helpers import (NodeProcess, controller, engage, orientation_error,
+                         position_error, site_coupled)
 
 
 
 @pytest.fixture(scope='module')
 def domain():
     return 103 + 2 * (os.getpid() % 20)      # odd ids in [103, 141], apart from the others
-
-
-@pytest.fixture
-def client(domain):
-    c = watch_diagnostics(Client(domain))
-    yield c
-    c.close()
 
 
 coupled = site_coupled
