@@ -34,16 +34,9 @@ controller and the torque comes back over DDS, so the torque computed from the r
 sample k drives the arm from sample k + lag on (``lag_l``, ``lag_r``; the state then holds
 the torques in flight).
 
-Entry points, all ROS-free (numpy and pinocchio only):
-
-    plant = ArmPlant.from_urdf(urdf, q, mjcf=None)                 # one arm at rest at q
-    cfg = LoopConfig(k_l, d_l, k_r, d_r, Lambda_l, Lambda_r, dt, delay_lr, delay_rl,
-                     plant_l, plant_r)
-    spectral_radius(cfg) -> float          # < 1: stable
-    margin(cfg) -> Margin                  # rho, stable, gain_scale, the dominant mode
-    package_plants(q_l=None, q_r=None)     # both PHANTOMs from the package's URDFs + MJCFs
-    critical_gain_scale(cfg), critical_damping(cfg); the maps and their figure are
-    ``pd_teleop.stability_map`` (the ``stability_map`` executable).
+Entry points (no ROS): ``ArmPlant.from_urdf`` (one arm at rest), ``package_plants`` (both
+PHANTOMs), ``LoopConfig``, ``spectral_radius`` (< 1: stable), ``margin``,
+``critical_gain_scale``, ``critical_damping``; the maps are ``pd_teleop.stability_map``.
 """
 import math
 import xml.etree.ElementTree as ET
@@ -54,9 +47,10 @@ import numpy as np
 import pinocchio as pin
 
 from . import quaternion as quat
-from .defaults import PAPER_GAINS, PAPER_LAMBDA, URDF
+from .defaults import PAPER_GAINS, PAPER_LAMBDA, Q0, URDF
 from .filter import as_lambda
 from .phantom_model import JOINT_NAMES
+from .resources import data_path
 
 #: joints of the gimbal (indices in JOINT_NAMES)
 GIMBAL = (3, 4, 5)
@@ -176,7 +170,6 @@ class ArmPlant:
             raise ValueError(f'q must be {model.nq} finite joint angles [rad], got {q!r}')
         if armature is None:
             if mjcf is None and Path(urdf).name in MJCF_OF_URDF:
-                from .resources import data_path
                 mjcf = data_path('models', MJCF_OF_URDF[Path(urdf).name])
             armature = mjcf_armature(mjcf) if mjcf is not None else np.zeros(model.nq)
         armature = np.asarray(armature, dtype=float)
@@ -237,11 +230,8 @@ def package_plants(q_l=None, q_r=None, damping_l=None, damping_r=None):
     (``pd_teleop_sim.models.Q0['local']``), a common end-effector pose (the two devices share
     their geometry up to the wrist point).
     """
-    from .resources import data_path
-    if q_l is None or q_r is None:
-        from pd_teleop.defaults import Q0
-        q_l = Q0['local'] if q_l is None else q_l
-        q_r = q_l if q_r is None else q_r
+    q_l = Q0['local'] if q_l is None else q_l
+    q_r = q_l if q_r is None else q_r
     return (ArmPlant.from_urdf(data_path('urdf', URDF['local']), q_l, damping=damping_l),
             ArmPlant.from_urdf(data_path('urdf', URDF['remote']), q_r, damping=damping_r))
 
@@ -251,14 +241,11 @@ def package_plants(q_l=None, q_r=None, damping_l=None, damping_r=None):
 class LoopConfig:
     """The sampled two-site loop: gains of (12), filter rates (11), period, transport, arms.
 
-    k_* [N/m, N m], d_* [N s/m, N m s]; Lambda_* one value or 7 [1/s]; dt [s]; delay_lr:
-    samples from the local pose's measurement to its use at the remote site, delay_rl the
-    other way (round trip = (delay_lr + delay_rl) dt); plants: ``ArmPlant``; substeps: None
-    for the exact ZOH of the continuous plant, n for MuJoCo's integrator at dt/n; lag_l,
-    lag_r: samples from a site's joint reading to the sample its torque is first applied in
-    (0: the same sample, a device in the controller's process; 1 or more: a driver over
-    topics, ``device:=topic``).
+    k_* [N/m, N m], d_* [N s/m, N m s]; Lambda_* one value or 7 [1/s]; dt [s]; delay_lr,
+    delay_rl [samples]: local -> remote and back; plants: ``ArmPlant``; substeps: None (exact
+    ZOH) or n (MuJoCo at dt/n); lag_l, lag_r [samples]: reading to torque (module docstring).
     """
+
 
     k_l: float = PAPER_GAINS['local'][0]
     d_l: float = PAPER_GAINS['local'][1]
@@ -360,16 +347,12 @@ def transition_matrix(cfg):
         Psi[:3, :3] = np.eye(3)
         Psi[3:, 3:] = 0.5 * quat.U(Pi.xi0).T
         JT = Pi.J.T
-        # torque rows: tau_i = T z
+        # torque rows: tau_i = T z; the peer's pose is its oldest one in flight
         T = np.zeros((n[i], N))
         T[:, ox[i]:ox[i] + n[i]] = -JT @ (k[i] * E_POSE @ Pi.J + d[i] * Psi @ Gi)
         T[:, oy[i]:oy[i] + 7] = d[i] * JT @ Psi @ np.diag(lam[i])
-        peer = k[i] * JT @ E_POSE @ Pj.J
-        if delay[j] == 0:
-            T[:, ox[j]:ox[j] + n[j]] += peer
-        else:
-            c = ob[j] + (delay[j] - 1) * n[j]
-            T[:, c:c + n[j]] += peer
+        c = ox[j] if delay[j] == 0 else ob[j] + (delay[j] - 1) * n[j]
+        T[:, c:c + n[j]] += k[i] * JT @ E_POSE @ Pj.J
         rows = slice(ox[i], ox[i] + 2 * n[i])
         A[rows, ox[i]:ox[i] + 2 * n[i]] += Phi
         if lag[i] == 0:
@@ -389,7 +372,7 @@ def transition_matrix(cfg):
         # poses of site i in flight: slot 0 = dq_i[k], slot m = slot m-1
         for m in range(delay[i]):
             r = ob[i] + m * n[i]
-            src = ox[i] if m == 0 else ob[i] + (m - 1) * n[i]
+            src = ox[i] if m == 0 else r - n[i]
             A[r:r + n[i], src:src + n[i]] = np.eye(n[i])
     return A
 
@@ -439,6 +422,12 @@ def equilibrium_basis(cfg):
     return Q, A
 
 
+def _complement(Q, A):
+    """W (N, N - n): an orthonormal complement of the equilibria Q in the state space of A."""
+    full, _ = np.linalg.qr(np.hstack((Q, np.eye(A.shape[0]))))
+    return full[:, Q.shape[1]:A.shape[0]]
+
+
 def reduced_matrix(cfg):
     """The transition matrix on the quotient by the equilibrium set (N - n, N - n).
 
@@ -448,8 +437,7 @@ def reduced_matrix(cfg):
     Q, A = equilibrium_basis(cfg)
     if not np.allclose(A @ Q, Q, atol=1e-9):
         raise ArithmeticError('the common-pose states are not fixed points of the loop model')
-    full, _ = np.linalg.qr(np.hstack((Q, np.eye(A.shape[0]))))
-    W = full[:, Q.shape[1]:A.shape[0]]
+    W = _complement(Q, A)
     return W.T @ A @ W
 
 
@@ -463,8 +451,7 @@ def dominant_mode(cfg, names=JOINT_NAMES):
     """The ``Mode`` of the eigenvalue of largest modulus (the one that decides stability)."""
     cfg = cfg.resolved()
     Q, A = equilibrium_basis(cfg)
-    full, _ = np.linalg.qr(np.hstack((Q, np.eye(A.shape[0]))))
-    W = full[:, Q.shape[1]:A.shape[0]]
+    W = _complement(Q, A)
     w, V = np.linalg.eig(W.T @ A @ W)
     i = int(np.argmax(np.abs(w)))
     nl, nr = cfg.plant_l.n, cfg.plant_r.n
@@ -472,8 +459,7 @@ def dominant_mode(cfg, names=JOINT_NAMES):
     amp = np.concatenate((np.abs(v[:nl]), np.abs(v[2 * nl:2 * nl + nr])))
     amp = amp / amp.sum() if amp.sum() > 0 else amp
     sites = [('local', names[j]) for j in range(nl)] + [('remote', names[j]) for j in range(nr)]
-    order = np.argsort(-amp)
-    joints = tuple((sites[j][0], sites[j][1], float(amp[j])) for j in order)
+    joints = tuple((*sites[j], float(amp[j])) for j in np.argsort(-amp))
     return Mode(rho=float(abs(w[i])), frequency_hz=float(abs(np.angle(w[i])) / (2 * np.pi * cfg.dt)),
                 joints=joints)
 
@@ -518,16 +504,14 @@ def critical_damping(cfg, joints=GIMBAL, D_max=1.0, tol=1e-3):
     """
     cfg = cfg.resolved()
 
-    def with_D(value):
-        out = []
-        for p in (cfg.plant_l, cfg.plant_r):
-            D = p.D.copy()
-            D[list(joints)] = value
-            out.append(p.with_damping(D))
-        return replace(cfg, plant_l=out[0], plant_r=out[1])
+    def with_D(p, value):
+        D = p.D.copy()
+        D[list(joints)] = value
+        return p.with_damping(D)
 
     def stable(value):
-        return spectral_radius(with_D(value)) < 1.0
+        return spectral_radius(replace(cfg, plant_l=with_D(cfg.plant_l, value),
+                                       plant_r=with_D(cfg.plant_r, value))) < 1.0
     if stable(0.0):
         return 0.0
     if not stable(D_max):
