@@ -8,10 +8,6 @@ skipped (no burst of catch-up ticks) and counted as missed.
 Timing is kept as a histogram of the measured periods (start-to-start, 10 µs bins up to
 50 ms, one overflow bin), so percentiles over a whole session cost O(1) memory, plus a
 window of the last ``window`` periods for "right now" figures.
-
-Python threads share the GIL: a thread that wakes up waits until the running one yields,
-which happens every ``sys.getswitchinterval()`` (5 ms by default). ``ServoLoop.start``
-therefore lowers the switch interval to ``switch_interval`` (0.1 ms by default).
 """
 import gc
 import os
@@ -24,16 +20,14 @@ import numpy as np
 
 BIN_NS = 10_000           #: histogram bin width [ns] (10 µs)
 N_BINS = 5_000            #: 50 ms of bins, then one overflow bin
-
-
-SWITCH_INTERVAL = 1e-4  #: interpreter thread switch interval for a servo loop [s]
+SWITCH_INTERVAL = 1e-4    #: interpreter thread switch interval for a servo loop [s]
 
 
 def prepare_interpreter(switch_interval=SWITCH_INTERVAL):
     """Before a servo loop starts: lower the thread switch interval, freeze the heap.
 
-    A thread that wakes up waits for the GIL up to the switch interval; ``gc.freeze()``
-    moves the start-up objects out of the collector's generations (shorter GC pauses).
+    A thread that wakes up waits for the GIL up to the switch interval (5 ms by default);
+    ``gc.freeze()`` moves the start-up objects out of the collector's generations.
     """
     if switch_interval is not None and sys.getswitchinterval() > switch_interval:
         sys.setswitchinterval(switch_interval)
@@ -149,20 +143,16 @@ class PeriodStats(LatencyStats):
 class PhaseLock:
     """Hold a loop's samples a set time after a peer loop's samples (cross-site latency).
 
-    Two free-running 1 kHz loops drift in phase: a pose waits anything from 0 to one period
-    T for the receiver's next sample, so the pose's age when used is the transport delay plus
-    up to T. One of the two sites (the follower) locks its phase instead: with a the age of
-    the newest peer sample when it is taken (this loop's clock minus the peer's stamp, the
-    same clock on one machine or with synchronised clocks),
+    Free-running loops drift in phase: a pose waits 0 to one period T for the receiver's
+    next sample. The follower site locks its phase instead: with a the age of the newest
+    peer sample when taken (this loop's clock minus the peer's stamp),
 
         err = wrap(a - target)  in [-T/2, T/2),      shift = clip(-gain err, +-max_step)
 
-    moves this loop's next deadlines by ``shift`` (``ServoLoop.shift``), a first-order loop
-    err <- (1 - gain) err. With target T/2 each site's pose is about T/2 old when the other
-    uses it, in both directions. Each period changes by at most ``max_step`` (2 % by
-    default), so the sample time the filter (11) assumes stays within that of dt. With
-    clocks that disagree by an offset the lock holds a different phase: the ages are then
-    no worse than the free-running range.
+    moves the next deadlines by ``shift`` (``ServoLoop.shift``): err <- (1 - gain) err. With
+    target T/2 each site's pose is about T/2 old when the other uses it. A period changes
+    by at most ``max_step`` (2 % by default), so the filter's (11) dt holds within that.
+    Clocks offset from each other shift the phase held, never beyond the free-running ages.
     """
 
     def __init__(self, period_ns, target_ns=None, gain=0.05, max_step_ns=20_000):
@@ -184,20 +174,14 @@ class PhaseLock:
 
 
 class LoopLag:
-    """A driver's count, per sample, of how old the reading is that the torque it applies was
-    computed from, in samples (``stability.LoopConfig.lag_l``).
+    """A driver's count, per sample, of the age in samples of the reading its torque was
+    computed from (``stability.LoopConfig.lag_l``).
 
-    ``published(k, stamp_ns)``: the driver published the reading of sample k (the joint
-    positions the torque of sample k would be computed from in the controller's own
-    process) with this stamp. The controller's effort command carries that state's stamp
-    (``ros.topic_device``). ``applied(m, stamp_ns)``: in sample m the driver drives the arm
-    with the command answering ``stamp_ns``; the lag is m - k (0: as a device in the
-    controller's process). A command held over several samples counts once per sample, one
-    sample older each time.
-
-    ``counts[i]``: samples driven at lag i (the last bin: that many or more); ``unknown``:
-    samples whose command answers none of the last ``window`` readings (a zero stamp, a
-    controller answering another driver, or older than the window).
+    ``published(k, stamp_ns)``: the reading of sample k went out with this stamp, which the
+    effort command answering it carries (``ros.topic_device``); ``applied(m, stamp_ns)``:
+    sample m drives the arm with that command, at lag m - k (a held command counts each
+    sample). ``counts[i]``: samples at lag i (the last bin: that many or more); ``unknown``:
+    commands answering none of the last ``window`` readings (a zero stamp, another driver's).
     """
 
     BINS = 4
@@ -291,18 +275,14 @@ class ServoLoop:
     if given). ``stop()`` ends the loop after the current tick and joins the thread.
 
     spin [s]: the thread sleeps until ``spin`` before each deadline, then waits for it busy
-    (0: it sleeps to the deadline). A thread woken from a sleep starts late by up to 0.1-0.2 ms
-    on these virtual cores, and the tick after a sleep runs slower; a busy wait starts the
-    tick on time, for up to ``spin / period`` of a core (docs/performance.md, "Optional: a
-    busy wait before each deadline").
+    (0: it sleeps to the deadline). A thread woken from a sleep starts up to 0.1-0.2 ms late
+    on these virtual cores and runs slower; a busy wait starts the tick on time, for up to
+    ``spin / period`` of a core (docs/performance.md).
 
-    The wait to a deadline is never longer than two periods: the next deadline is one period
-    after the last (the phase lock moves it by microseconds), so a longer wait means the
-    clock stepped (one reading ahead of the others makes the overrun catch-up jump the
-    deadline that far ahead, and the loop would then sleep through it: a 1.05 s sleep was
-    seen once on a loaded virtual machine). Such a wait is cut short, the deadline set to
-    now, and counted (``stats.deadline_resets``). clock: the monotonic clock [ns]; sleep: the
-    sleep [s] (a test may step the one and make the other advance a virtual clock).
+    A wait longer than two periods means the clock stepped (the overrun catch-up then jumps
+    the deadline ahead: a 1.05 s sleep was seen once on a loaded virtual machine); it is cut
+    short, the deadline set to now, and counted (``stats.deadline_resets``). clock: the
+    monotonic clock [ns]; sleep: the sleep [s] (a test may make both virtual).
     """
 
     def __init__(self, period, tick, name='servo', on_error=None, switch_interval=SWITCH_INTERVAL,
@@ -313,10 +293,7 @@ class ServoLoop:
             raise ValueError(f'servo spin must be in [0, period {period:g} s), got {spin}')
         self.spin_ns = int(round(spin * 1e9))
         self.period_ns = int(round(period * 1e9))
-        self.tick = tick
-        self.clock = clock
-        self.sleep = sleep
-        self.on_error = on_error
+        self.tick, self.clock, self.sleep, self.on_error = tick, clock, sleep, on_error
         self.switch_interval = switch_interval
         self.stats = PeriodStats(self.period_ns)
         self.priority = int(priority)
@@ -346,18 +323,13 @@ class ServoLoop:
     def running(self):
         return self._thread.is_alive()
 
-    def _set_priority(self):
-        """SCHED_FIFO at ``priority`` for this thread if permitted (root or CAP_SYS_NICE)."""
-        if self.priority > 0:
-            self.scheduling = raise_this_thread(self.priority)
-
     def _run(self):
-        self._set_priority()
+        if self.priority > 0:                      # SCHED_FIFO if permitted
+            self.scheduling = raise_this_thread(self.priority)
         self._started.set()
         T, spin, clock, sleep = self.period_ns, self.spin_ns, self.clock, self.sleep
-        deadline = clock()
-        last = None
-        n = 0
+        deadline, last, n = clock(), None, 0
+
         try:
             while not self._stop.is_set():
                 now = clock()
