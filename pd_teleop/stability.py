@@ -246,7 +246,6 @@ class LoopConfig:
     ZOH) or n (MuJoCo at dt/n); lag_l, lag_r [samples]: reading to torque (module docstring).
     """
 
-
     k_l: float = PAPER_GAINS['local'][0]
     d_l: float = PAPER_GAINS['local'][1]
     k_r: float = PAPER_GAINS['remote'][0]

@@ -14,25 +14,17 @@ Writing (``SessionWriter``), the records rosbag2's MCAP storage plugin writes
 * messages with log time = reception (rmw's ``received_timestamp``) and publish time = the
   publisher's ``source_timestamp``, as rosbag2 writes them; the sequence field holds the
   publisher's sequence number (the MCAP specification's meaning; rosbag2 writes 0);
-* zstd-compressed chunks (rosbag2's default is uncompressed; its ``zstd_fast`` preset
-  compresses the same way). Each closed chunk and each metadata record is flushed to the
-  file at once, and a chunk is closed at least every ``flush_period`` seconds
-  (``maybe_flush`` closes one also when no message arrives), so a killed writer loses at
-  most that much plus what had not yet been handed to it.
+* zstd-compressed chunks (as rosbag2's ``zstd_fast`` preset). Each closed chunk and each
+  metadata record is flushed at once, and a chunk is closed at least every
+  ``flush_period`` seconds (``maybe_flush``), so a killed writer loses at most that much.
 
-Log times never decrease in the file (``mcap doctor`` warns otherwise): the recorder hands
-messages over in reception order through a ``ReorderBuffer``; a message that would still
-go back in time (it arrived later than the reorder window allows) is written with the
-latest log time written so far and counted in ``late`` (with the largest correction),
-never dropped.
-
-Session metadata are MCAP metadata records too, each written at once (they survive a
-crash): ``pd_teleop.session``, ``pd_teleop.parameters <node>``,
-``pd_teleop.parameter_changes`` and ``pd_teleop.counts`` (see ``pd_teleop.nodes.recorder``).
+Log times never decrease in the file (``mcap doctor`` warns otherwise): messages come in
+reception order through a ``ReorderBuffer``; one that would still go back in time is
+written at the latest log time so far and counted in ``late``, never dropped. The session
+metadata (``pd_teleop.nodes.recorder``) are MCAP metadata records, each written at once.
 
 Reading (``read_session``): decodes with mcap-ros2-support from the schemas in the file; a
-file cut short (no summary, a partial last chunk) is read sequentially up to the last
-complete record.
+file cut short is read sequentially up to the last complete record.
 """
 import heapq
 import json
@@ -221,8 +213,7 @@ class SessionWriter:
         self._topics[topic] = {'name': topic, 'type': type_name,
                                'offered_qos_profiles': list(qos_profiles),
                                'type_description_hash': type_hash}
-        self.written[topic] = 0
-        self.late[topic] = 0
+        self.written[topic] = self.late[topic] = 0
 
     def write(self, topic, data, log_time, publish_time, sequence=0):
         """One message; its log time is raised to the latest written if it is earlier."""
@@ -275,17 +266,14 @@ def read_session(path, topics=None):
 
     messages: {topic: [(log_time_ns, publish_time_ns, decoded message)]} for ``topics``
     (all if None); metadata: {name: {key: value}} (the last record of each name);
-    complete: False if the file ended early (a crash), in which case everything up to the
-    last complete record is returned.
-    Channels that cannot be decoded here (no schema, or an encoding other than ros2msg,
-    e.g. rosbag2's ros2idl) and messages that fail to decode are skipped and counted in
-    ``metadata['pd_teleop.read']``; they do not end the reading.
+    complete: False if the file ended early (a crash): what came before is returned.
+    Channels that cannot be decoded here (no schema, or not ros2msg, e.g. rosbag2's ros2idl)
+    and messages that fail to decode are skipped, counted in ``metadata['pd_teleop.read']``.
     """
     from mcap_ros2.decoder import DecoderFactory
     factory = DecoderFactory()
     schemas, channels, decoders = {}, {}, {}
-    messages, metadata = {}, {}
-    skipped = {}
+    messages, metadata, skipped = {}, {}, {}
     complete = False
     with open(path, 'rb') as f:
         try:

@@ -16,12 +16,10 @@ rosbag2 (``rosbag2_cpp/.../local_message_definition_source.cpp``, Jazzy) builds 
   and that type's ``.msg`` text. Because a ``.msg`` file ends with a newline, a blank line
   precedes every separator.
 
-Where rosbag2 would not find a ``.msg`` file for some type of the tree (it would then fall
-back to the ``ros2idl`` encoding, e.g. for ``wstring``, which is not in rosbag2's list of
-primitive types), ``definition`` raises ``DefinitionNotFound`` rather than write a schema
-rosbag2 would not write. The ``.msg`` files are looked up in ``<prefix>/share/<pkg>/msg/``
-for every prefix of ``AMENT_PREFIX_PATH`` (a sourced ROS install or workspace) and for
-``sys.prefix`` (the PyPI wheels install them there).
+Where rosbag2 would find no ``.msg`` file for a type of the tree (it then falls back to
+``ros2idl``, e.g. for ``wstring``), ``definition`` raises ``DefinitionNotFound``. The files
+are looked up in ``<prefix>/share/<pkg>/msg/`` for every prefix of ``AMENT_PREFIX_PATH`` and
+for ``sys.prefix`` (where the PyPI wheels install them).
 """
 import os
 import re
@@ -45,9 +43,9 @@ class DefinitionNotFound(LookupError):
 
 def prefixes():
     """Install prefixes to search, in order."""
-    out = [Path(p) for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
-    out.append(Path(sys.prefix))
-    return out
+    ament = os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep)
+    return [Path(p) for p in ament if p] + [Path(sys.prefix)]
+
 
 
 def msg_file(type_name):
@@ -75,13 +73,8 @@ def dependencies(text, pkg):
     Names are as the fields write them (``std_msgs/Header``), with ``pkg/`` prefixed to a
     name without a package (``KeyValue`` in diagnostic_msgs is ``diagnostic_msgs/KeyValue``).
     """
-    deps = set()
-    for m in MSG_FIELD_TYPE.finditer(text):
-        name = m.group(1)
-        if name in PRIMITIVES:
-            continue
-        deps.add(name if '/' in name else f'{pkg}/{name}')
-    return sorted(deps)
+    names = {m.group(1) for m in MSG_FIELD_TYPE.finditer(text)} - PRIMITIVES
+    return sorted({n if '/' in n else f'{pkg}/{n}' for n in names})
 
 
 def definition(type_name):

@@ -14,14 +14,12 @@ the recording, ``<name>_figures/``):
 * ``loop_timing.png``: servo rate and period percentiles from ``/diagnostics``;
 * ``summary.json`` with the experiment's keys, plus the parameter changes and the timing.
 
-The time origin is the first sample both sites' poses cover. The coupling time is the
-first sample at which both sites report being coupled; the human's window comes from the
-local ``human`` / ``human_duration`` parameters as they changed during the session. A
-session without a human phase has no "max error under the human": ``summarize`` gives
-None (null in summary.json) for ``max_position_error_m`` and ``max_orientation_error_rad``
-and the table says "no human phase". Samples one site does not cover (NaN) are expected
-at the ends of a recording and give no numpy warning.
-A recording cut short (a killed recorder) is read up to its last complete chunk.
+The time origin is the first sample both sites' poses cover, the coupling time the first
+at which both report being coupled; the human's window comes from the local ``human`` /
+``human_duration`` parameters. Without a human phase the errors under the human are None
+(null in summary.json; "no human phase" in the table). Samples one site does not cover
+(NaN, at the ends) give no numpy warning. A recording cut short is read up to its last
+complete chunk.
 """
 import argparse
 import contextlib
@@ -61,6 +59,11 @@ def stamp_seconds(header):
     return header.stamp.sec + header.stamp.nanosec * 1e-9
 
 
+def _event_time(log_ns, ev):
+    """A parameter event's time [s]: its stamp, else (no stamp) its log time."""
+    return stamp_seconds(ev) if ev.stamp.sec else log_ns * 1e-9
+
+
 def pose_series(msgs):
     """(t [s], p (n, 3), xi (n, 4)) from [(log, publish, PoseStamped)], by header stamp."""
     t = np.array([stamp_seconds(m.header) for _, _, m in msgs])
@@ -84,8 +87,7 @@ def parameter_timeline(messages, metadata):
         changes = {p.name: parameter_value(p.value)
                    for p in list(ev.new_parameters) + list(ev.changed_parameters)}
         if changes:
-            timeline.setdefault(ev.node, []).append((stamp_seconds(ev) if ev.stamp.sec else
-                                                     log_ns * 1e-9, changes))
+            timeline.setdefault(ev.node, []).append((_event_time(log_ns, ev), changes))
     for node in timeline:
         timeline[node].sort(key=lambda x: x[0])
     return timeline
@@ -95,11 +97,9 @@ def parameter_changes(messages, timeline):
     """[(t [s], node, name, old, new)] of the changes (not declarations) on /parameter_events."""
     out = []
     for log_ns, _, ev in messages.get('/parameter_events', []):
-        t = stamp_seconds(ev) if ev.stamp.sec else log_ns * 1e-9
-        for p in ev.changed_parameters:
-            out.append((t, ev.node, p.name,
-                        value_at(timeline, ev.node, p.name, np.nextafter(t, -np.inf)),
-                        parameter_value(p.value)))
+        t = _event_time(log_ns, ev)
+        out += [(t, ev.node, p.name, value_at(timeline, ev.node, p.name, np.nextafter(t, -np.inf)),
+                 parameter_value(p.value)) for p in ev.changed_parameters]
     return sorted(out, key=lambda c: c[0])
 
 
@@ -151,10 +151,10 @@ def session_record(messages, metadata, dt=1e-3):
                      np.array([list(m.data) for _, _, m in msgs]).reshape(-1, 5))
     timeline = parameter_timeline(messages, metadata)
     t0 = max(pose['local'][0][0], pose['remote'][0][0])
-    gains = {s: {g: value_at(timeline, f'/{s}/controller', g, np.inf) for g in GAIN_NAMES}
-             for s in SITES}
-    start = {s: {g: value_at(timeline, f'/{s}/controller', g, t0) for g in GAIN_NAMES}
-             for s in SITES}
+    def gains_at(t):
+        return {s: {g: value_at(timeline, f'/{s}/controller', g, t) for g in GAIN_NAMES}
+                for s in SITES}
+    gains, start = gains_at(np.inf), gains_at(t0)
     if start['local']['k'] is None or start['remote']['k'] is None:
         print('plot_session: the recording does not say the gains (no recorder metadata and '
               'no /parameter_events); V is not computed', file=sys.stderr)
@@ -291,8 +291,8 @@ def write_results(rec, out, metadata, complete=True):
     summary.update(engagement(rec))
     if 'pd_teleop.counts' in metadata:
         summary['recorder_counts'] = {k: json.loads(v) for k, v in metadata['pd_teleop.counts'].items()}
-    (out / 'summary.json').write_text(json.dumps(_finite(summary), indent=2, default=_json,
-                                                 allow_nan=False) + '\n')
+    (out / 'summary.json').write_text(json.dumps(_finite(summary), indent=2, allow_nan=False)
+                                      + '\n')
     experiment_figures(rec, out)
     gains_figure(rec, out / 'gains.png')
     timing_figure(rec, out / 'loop_timing.png')
@@ -300,7 +300,7 @@ def write_results(rec, out, metadata, complete=True):
 
 
 def _finite(x):
-    """The summary with NaN and infinities as null (strict JSON)."""
+    """The summary as JSON values: numpy as Python, NaN and infinities as null (strict JSON)."""
     if isinstance(x, dict):
         return {k: _finite(v) for k, v in x.items()}
     if isinstance(x, np.ndarray):
@@ -312,14 +312,6 @@ def _finite(x):
     if isinstance(x, float) and not np.isfinite(x):
         return None
     return x
-
-
-def _json(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(type(x))
 
 
 def report(session, out, diagnostics):

@@ -16,7 +16,6 @@ from pd_teleop import quaternion as quat
 from pd_teleop.site import ENERGY_COLUMNS
 
 
-
 def unwrap(xi):
     """Sign-continuous copy of a quaternion sequence (n, 4): no jump between xi and -xi."""
     xi = np.array(xi, dtype=float)
@@ -87,7 +86,7 @@ def experiment_record(pose_l, pose_r, energy_l, energy_r, config, dt, external=N
     coupled = coupled_l & coupled_r
     ratio = config['local']['k'] / config['remote']['k']
     V = np.where(coupled, V_l + ratio * V_r + column(energy_l, 'W'), np.nan)
-    rec = {
+    return {
         't': grid, 'p_l': p_l, 'xi_l': xi_l, 'p_r': p_r, 'xi_r': xi_r, 'e': e,
         'twist_l': twist(grid, p_l, xi_l), 'twist_r': twist(grid, p_r, xi_r), 'V': V,
         'coupled': coupled, 'coupled_l': coupled_l, 'coupled_r': coupled_r,
@@ -97,4 +96,3 @@ def experiment_record(pose_l, pose_r, energy_l, energy_r, config, dt, external=N
         'external': external(grid) if external else np.zeros(grid.size, dtype=bool),
         'config': dict(config, dt=dt),
     }
-    return rec
