@@ -23,6 +23,14 @@ joint space (g_bar directly) rather than through (J^dagger)^T, which is the same
 singularities and stays bounded at them. No velocity is used anywhere: y_dot comes from the
 filter (11).
 
+One orientation hemisphere for the pair
+---------------------------------------
+The orientation part of e_ij is (10)'s beta~ times g(eta~) (``quaternion.hemisphere``):
+exactly (10) for disparities below 174 deg, and the same for either sign of a quaternion,
+so both sites compute opposite errors from any pair of poses (``law_error``), whatever
+sign each holds and whenever each (re)engaged. The spring's potential is then
+W = 1/2 k |p~|^2 + 2 k (1 - G(eta~)) (``coupling_energy``), the proof's W wherever g = 1.
+
 Cost of a sample
 ----------------
 ``Psi``, ``coupling_wrench`` and ``coupling_torques`` are the law written as the paper
@@ -43,6 +51,7 @@ from . import quaternion as quat
 from .defaults import check_role
 from .filter import VelocityFilter, as_lambda
 from .limits import limit_torques, limited
+from .quaternion import HEMISPHERE_BAND
 
 _NAN4 = np.full(4, np.nan)    # xi_peer of a decoupled sample (copied, never handed out)
 
@@ -53,6 +62,14 @@ def Psi(xi):
     out[:3, :3] = np.eye(3)
     out[3:, 3:] = 0.5 * quat.U(xi).T
     return out
+
+
+def law_error(p_i, xi_i, p_j, xi_j):
+    """The law's pose error (6,): [p_i - p_j; g(eta~) beta~_ij], (10) with one hemisphere
+    for the pair (module docstring); p_* [m] (3,), xi_* unit quaternions (4,)."""
+    e = quat.pose_error(p_i, xi_i, p_j, xi_j)
+    e[3:] *= quat.hemisphere(float(quat.disparity(xi_i, xi_j)[0]))
+    return e
 
 
 def law_12(role, e_ij, y_dot, xi, k, d, g=None):
@@ -216,13 +233,14 @@ class SiteController:
         self._sensed = (p, xi, J, y_dot, g_bar, xl)
         return p, xi
 
-    def act(self, p_peer=None, xi_peer=None, scale=1.0):
+    def act(self, p_peer=None, xi_peer=None, scale=1.0, k_scale=None):
         """The torque half of the sample ``sense`` measured: law (12)-(13) and limits.
 
         With ``p_peer=None`` (no peer pose, or coupling off) the torque is gravity
         compensation only. ``scale`` in [0, 1] multiplies the coupling torque (a soft engage
         ramps it from 0 to 1, so coupling starts without a torque step); 1 is the law as
-        written. Returns a ``StepResult``.
+        written; ``k_scale`` (None: ``scale``) scales the stiffness alone (the delay-robust
+        mode's tank pays for the spring, ``pd_teleop.passivity``). Returns a ``StepResult``.
         """
         if self._sensed is None:
             raise ValueError('act() needs a sense() of the same sample first')
@@ -239,7 +257,8 @@ class SiteController:
                 raise ValueError(f'peer position must be 3 finite values [m], got {p_peer!r}')
             xi_l = xl[3:]
             xi_peer = self._continuous_peer(xi_peer, xi_l)
-            e, u = self._coupling(xl[:3], xi_l, (qx, qy, qz), xi_peer, y_dot.tolist(), scale)
+            e, u = self._coupling(xl[:3], xi_l, (qx, qy, qz), xi_peer, y_dot.tolist(), scale,
+                                  k_scale)
             tau_c = np.array(u).dot(J)                  # J^T u (n,)
             e, xi_peer = np.array(e), np.array(xi_peer)
         else:
@@ -260,26 +279,30 @@ class SiteController:
         tau, alpha = limited(tau_c.tolist(), g_bar.tolist(), tau_max, total_l)
         return StepResult(np.array(tau), total, alpha, p, xi, xi_peer, e, y_dot, coupled)
 
-    def _coupling(self, p, xi, p_peer, xi_peer, y_dot, scale):
+    def _coupling(self, p, xi, p_peer, xi_peer, y_dot, scale, k_scale=None):
         """(e_ij (6 floats), u = scale (-k e_ij - d Psi(xi) y_dot) (6 floats)), the wrench whose
-        J^T u is ``coupling_torques``: ``quat.pose_error`` and Psi y_dot evaluated on scalars
-        (no Psi, U or S matrices built). p, p_peer: 3 floats [m]; xi, xi_peer: 4 floats;
-        y_dot: 7 floats."""
+        J^T u is ``coupling_torques``: ``law_error`` and Psi y_dot evaluated on scalars (no Psi,
+        U or S matrices built). p, p_peer: 3 floats [m]; xi, xi_peer: 4 floats; y_dot: 7
+        floats; k_scale: the stiffness's own scale (the delay-robust mode's tank), else
+        ``scale``."""
         px, py, pz = p
         qx, qy, qz = p_peer
         ei, bix, biy, biz = xi
         ej, bjx, bjy, bjz = xi_peer
         vx, vy, vz, w0, wx, wy, wz = y_dot
-        # e_ij (10): [p_i - p_j; eta_j beta_i - eta_i beta_j - beta_i x beta_j]
+        # e_ij (10): [p_i - p_j; g(eta~) (eta_j beta_i - eta_i beta_j - beta_i x beta_j)]
+        g = ei * ej + bix * bjx + biy * bjy + biz * bjz          # eta~ = eta_i eta_j + b_i.b_j
+        g = 1.0 if g >= HEMISPHERE_BAND else max(-1.0, g / HEMISPHERE_BAND)
         e = (px - qx, py - qy, pz - qz,
-             ej * bix - ei * bjx - (biy * bjz - biz * bjy),
-             ej * biy - ei * bjy - (biz * bjx - bix * bjz),
-             ej * biz - ei * bjz - (bix * bjy - biy * bjx))
+             g * (ej * bix - ei * bjx - (biy * bjz - biz * bjy)),
+             g * (ej * biy - ei * bjy - (biz * bjx - bix * bjz)),
+             g * (ej * biz - ei * bjz - (bix * bjy - biy * bjx)))
         # 1/2 U(xi)^T y_dot_w = 1/2 (-beta w0 + eta w_v + beta x w_v)
         ox = 0.5 * (-bix * w0 + ei * wx + (biy * wz - biz * wy))
         oy = 0.5 * (-biy * w0 + ei * wy + (biz * wx - bix * wz))
         oz = 0.5 * (-biz * w0 + ei * wz + (bix * wy - biy * wx))
-        k, d = -scale * self.k, -scale * self.d
+        k = -(scale if k_scale is None else k_scale) * self.k
+        d = -scale * self.d
         return e, (k * e[0] + d * vx, k * e[1] + d * vy, k * e[2] + d * vz,
                    k * e[3] + d * ox, k * e[4] + d * oy, k * e[5] + d * oz)
 
@@ -300,13 +323,16 @@ class SiteController:
 
 
 def coupling_energy(k, p_i, xi_i, p_j, xi_j):
-    """W = 1/2 k |p_i - p_j|^2 + k [(1 - eta~)^2 + |beta~|^2] [J], xi~ = xi_i (x) xi_j*.
+    """W = 1/2 k |p_i - p_j|^2 + 2 k (1 - G(eta~)) [J], xi~ = xi_i (x) xi_j*.
 
-    The potential of the coupling spring in the proof of Proposition 1 (k = k_l there).
+    The potential of the coupling spring of ``law_error``: the proof of Proposition 1's
+    k [(1 - eta~)^2 + |beta~|^2] = 2 k (1 - eta~) wherever eta~ >= ``HEMISPHERE_BAND``
+    (``quaternion.hemisphere_potential``), the same for either sign of xi_j (k = k_l in the
+    proof).
     """
-    xt = quat.disparity(xi_i, xi_j)
     dp = np.asarray(p_i) - np.asarray(p_j)
-    return 0.5 * k * (dp @ dp) + k * ((1.0 - xt[0]) ** 2 + xt[1:] @ xt[1:])
+    eta = float(np.dot(xi_i, xi_j))                       # eta~ = eta_i eta_j + b_i . b_j
+    return 0.5 * k * float(dp @ dp) + 2.0 * k * (1.0 - quat.hemisphere_potential(eta))
 
 
 def lyapunov_V(k_l, k_r, d_l, d_r, kinetic_l, kinetic_r, y_dot_l, y_dot_r, p_l, xi_l, p_r, xi_r):

@@ -15,9 +15,13 @@ The margin
 spectral radius of the two-site loop at the measured delay; rho < 1 is stable and
 ``1 - rho`` the margin. ``Guard`` re-evaluates on each change of gains, Lambda, the peer's
 model, or the delay (by more than ``delay_step`` [s]), and ``refusal`` says why a candidate
-setting would be refused. In ``mode='pspm'`` (either site) the energy tanks keep the loop
-passive whatever the linear prediction of the law, so a predicted-unstable setting warns
-there but is not refused.
+setting would be refused. It fails closed: where it cannot predict (no peer model or no
+round trip yet, a round trip beyond the analysed range, an estimate gone stale, the two
+sites in different modes) it refuses every change that raises k, d or Lambda, and says why;
+a change that only lowers them is accepted. With both sites in ``mode='pspm'`` the energy
+tanks keep the loop passive whatever the linear prediction of the law, and each site's
+tank pays for a gain change itself (``pd_teleop.passivity``), so a predicted-unstable
+setting warns there but is not refused.
 
 Where the analysis runs
 -----------------------
@@ -338,10 +342,14 @@ class Guard:
         return self.evaluate()
 
     def set_delay(self, rtt):
-        """A new round-trip estimate [s]; re-evaluates (returns the Prediction) when, in samples,
-        it moved by more than one sample and ``delay_step`` of the last one, else None."""
+        """A new round-trip estimate [s], or None (no estimate: none yet, or stale); re-evaluates
+        (returns the Prediction) when it came or went, or moved, in samples, by more than one
+        sample and ``delay_step`` of the last one; else None."""
         if rtt is None:
-            return None
+            if self.rtt is None:
+                return None
+            self.rtt = None
+            return self.evaluate()
         if self.rtt is not None:
             n, n_old = delay_samples(rtt, self.dt), delay_samples(self.rtt, self.dt)
             if abs(n - n_old) <= max(1.0, self.delay_step * n_old):
@@ -352,14 +360,31 @@ class Guard:
     def refusal(self, **settings):
         """Why the own settings changed by ``settings`` (k, d, Lambda) would be refused, or None.
 
-        Refused only when the guard is enabled, both sites run 'pd' and the analysis predicts
-        rho >= 1; an unknown prediction (no peer model, no delay yet) refuses nothing.
+        Nothing is refused with the guard off, or with both sites in 'pspm' (the tanks pay).
+        Otherwise a setting the analysis predicts unstable is refused, and where it cannot
+        predict (module docstring) a setting that raises any of k, d, Lambda is.
         """
-        if not self.enabled or self.own.mode != 'pd' or (self.peer and self.peer.mode != 'pd'):
+        if not self.enabled:
             return None
         candidate = self.own.with_settings(**settings)
-        m = self._predict(candidate, self.rtt)
+        peer = self.peer
+        if peer is not None and peer.mode != self.own.mode:
+            m = Prediction(float('nan'), None, float('nan'), f'mixed modes (this site '
+                           f'{self.own.mode}, the peer {peer.mode}): not passive with delay')
+        elif self.own.mode == 'pspm' and peer is not None:
+            return None
+        else:
+            m = self._predict(candidate, self.rtt)
         if m.stable is False:
             return (f'predicted unstable with the peer at the measured round trip: {m.text} '
                     f'(set guard_enabled:=false to apply anyway, or start both sites with mode:=pspm)')
+        if m.stable is None and _raises(self.own, candidate):
+            return (f'a raise of k, d or Lambda that cannot be predicted: {m.text}; lowering is '
+                    'accepted (set guard_enabled:=false to apply anyway)')
         return None
+
+
+def _raises(own, candidate):
+    """True if ``candidate`` (a ``SiteModel``) has a larger k, d or any Lambda than ``own``."""
+    return (candidate.k > own.k or candidate.d > own.d
+            or any(b > a for a, b in zip(own.Lambda, candidate.Lambda)))

@@ -26,9 +26,14 @@ the transport of both ways plus at most one sample of reception quantisation per
 one-way delay is taken as rtt / 2 (a symmetric link); the guard uses a high quantile of the
 recent round trips (``DelayEstimator``).
 
-An echo is checked before use: it must be one of our own recent send times (not in the
-future, not older than ``max_rtt``), so a corrupt or hostile packet cannot shrink or inflate
-the estimate beyond the packets we actually sent.
+An echo is checked before use, so that not even the pinned peer (a faulty one) can steer the
+estimate: its t_echo must lie within our own recent send times and not be older than the
+newest echo already used (the peer always echoes the newest it has: an older one is a
+replay, which would inflate the round trip), and its ``hold`` must not exceed what the peer
+can have held, the longest interval between two of our recent sends plus ``HOLD_SLACK``
+(our newest packet reached it at most that long before it sent; a larger hold would
+shrink the round trip). An estimate with no round trip measured for ``STALE`` seconds is
+no estimate (``round_trip(now)`` is None): the link went quiet.
 """
 import math
 import random
@@ -40,6 +45,8 @@ import numpy as np
 MAX_RTT = 5.0          #: round trips above this are implausible and ignored [s]
 WINDOW = 1000          #: round trips kept for the estimate (1 s at 1 kHz)
 QUANTILE = 0.95        #: quantile of the recent round trips the guard uses
+HOLD_SLACK = 0.002     #: a peer's hold may exceed our send interval by this (its sampling) [s]
+STALE = 2.0            #: no round trip for this long: no estimate [s]
 
 
 @dataclass(frozen=True)
@@ -102,15 +109,16 @@ class DelayEstimator:
         self._rtts = deque(maxlen=int(window))
         self._echo = None           # (peer session, peer t_send, own reception time)
         self._first_send = None     # own time of the first packet sent
-        self._last_send = None
-        self.rejected = 0           #: packets with an implausible echo or send time
+        self._sends = deque(maxlen=64)   # own recent send times [s]
+        self._newest_echo = -math.inf    # the newest t_echo used [s]
+        self.rejected = 0           #: packets with an implausible echo, hold or send time
         self.last_rtt_time = None   #: own time of the newest round trip measured [s]
 
     def outgoing(self, t, energy=0.0):
         """The ``LinkPacket`` to send at own time t [s] carrying the cumulative ``energy`` [J]."""
         if self._first_send is None:
             self._first_send = t
-        self._last_send = t
+        self._sends.append(t)
         if self._echo is None:
             return LinkPacket(self.session, t, float('nan'), 0.0, float(energy))
         _, t_peer, t_rx = self._echo
@@ -124,24 +132,36 @@ class DelayEstimator:
         if math.isnan(packet.t_echo):
             return None
         rtt = t - packet.t_echo - packet.hold
-        if (self._first_send is None or packet.t_echo < self._first_send
-                or packet.t_echo > self._last_send or not 0.0 <= rtt <= self.max_rtt):
+        sends = self._sends
+        if (not sends or packet.t_echo < self._first_send or packet.t_echo > sends[-1]
+                or packet.t_echo < self._newest_echo or packet.hold > self.max_hold()
+                or not 0.0 <= rtt <= self.max_rtt):
             self.rejected += 1
             return None
+        self._newest_echo = packet.t_echo
         self._rtts.append(rtt)
         self.last_rtt_time = t
         return rtt
+
+    def max_hold(self):
+        """The longest hold a peer can honestly report [s]: our longest recent send interval
+        plus ``HOLD_SLACK`` (no bound before two sends)."""
+        s = self._sends
+        if len(s) < 2:
+            return math.inf
+        return max(b - a for a, b in zip(s, list(s)[1:])) + HOLD_SLACK
 
     @property
     def count(self):
         return len(self._rtts)
 
-    def round_trip(self, quantile=QUANTILE):
-        """The ``quantile`` of the recent round trips [s] (None before any)."""
-        rtts = list(self._rtts)          # one copy: the servo thread appends meanwhile
-        if not rtts:
+    def round_trip(self, now=None, quantile=QUANTILE):
+        """The ``quantile`` of the recent round trips [s]; None before any, and when the
+        newest is more than ``STALE`` older than own time ``now`` [s] (None: not checked)."""
+        rtts, last = list(self._rtts), self.last_rtt_time   # one copy: the servo thread appends
+        if not rtts or (now is not None and last is not None and now - last > STALE):
             return None
         return float(np.quantile(rtts, quantile))
 
-    def median(self):
-        return self.round_trip(0.5)
+    def median(self, now=None):
+        return self.round_trip(now, 0.5)

@@ -31,8 +31,14 @@ is only missing), so delay, jitter and loss cannot make the coupling active; the
 always the law (12) toward a set-position between the old one and the received one (no
 torque spike from a late or jumping pose).
 
-Each coupling starts with the set-position at the received pose: the spring is created
-with its potential W_0 (bounded, once per engagement), so the arms converge after engaging.
+The tank pays for every change of the spring's energy that the controller causes, not only
+for the set-position's moves: a change of the stiffness the law applies (a gain change
+slewed by the core, the engage ramp's rise) costs dK w, w the spring's energy per unit of
+stiffness at the own pose and the set-position; the stiffness rises only as far as the tank
+pays (``stiffness``). Each coupling starts with the set-position at the site's own pose,
+so an engagement creates no spring energy either; the set-position then walks toward the
+peer as the tank pays. W is ``control.coupling_energy``: the law's own spring, the same for
+either sign of a quaternion, so the tank and the law price one hemisphere.
 
 The cost: the set-position lags the peer whenever the tank is short, so the arms feel less
 stiff coupling and may rest apart (position drift) until dissipation refills the tank;
@@ -63,10 +69,10 @@ class SetPositionModulator:
     """One site's passive set-position modulation and energy tank (module docstring).
 
     Per coupled servo sample: ``set_position(k, p, xi, p_peer, xi_peer)`` gives the
-    set-position (p_bar (3,) [m], xi_bar (4,)) for the law, then ``dissipated(d, Lambda,
-    y_dot, dt)`` credits the filter's dissipation and ``send()`` the cumulative energy for the
-    outgoing packet; ``receive(session, energy)`` whenever a peer packet arrives;
-    ``engage()`` at each (re)coupling.
+    set-position (p_bar (3,) [m], xi_bar (4,)) and the stiffness K <= k the law applies,
+    then ``dissipated(d, Lambda, y_dot, dt)`` credits the filter's dissipation and ``send()``
+    the cumulative energy for the outgoing packet; ``receive(session, energy)`` whenever a
+    peer packet arrives; ``engage(p, xi)`` at each (re)coupling, at the own pose.
 
     Parameters
     ----------
@@ -85,20 +91,30 @@ class SetPositionModulator:
         self.E = 0.0               #: tank level [J]
         self.sent = 0.0            #: cumulative energy sent to the peer [J]
         self.received = 0.0        #: cumulative energy accepted from the peer [J]
-        self.spent = 0.0           #: cumulative energy paid for set-position moves [J]
+        self.spent = 0.0           #: cumulative energy paid for set-position and stiffness [J]
         self.credited = 0.0        #: cumulative dissipation and released spring energy [J]
         self.discarded = 0.0       #: energy dropped at the cap [J]
         self.fraction = 1.0        #: how far the last step went toward the received pose
         self.limited = 0           #: samples where the set-position stopped short
         self.lag = 0.0             #: |received position - set-position| of the last sample [m]
+        self.stiffness = 0.0       #: the stiffness the spring has, paid for [N/m, N m]
         self._set = None           # (p_bar, xi_bar)
         self._peer_session = None
         self._peer_total = 0.0
 
-    def engage(self):
-        """A new coupling: the next set-position is the received pose (the spring is created)."""
-        self._set = None
-        self.fraction = 1.0
+    def engage(self, p, xi):
+        """A new coupling at the own pose (p (3,) [m], xi (4,)): the set-position starts
+        there and the spring at zero stiffness (no energy created)."""
+        self._set = (np.array(p, dtype=float), np.array(xi, dtype=float))
+        self.stiffness, self.fraction = 0.0, 1.0
+
+    def _pay(self, amount):
+        """Take ``amount`` [J] from the tank (a negative amount is credited)."""
+        if amount >= 0.0:
+            self.E -= amount
+            self.spent += amount
+        else:
+            self.credited += self._add(-amount)
 
     def _add(self, amount):
         room = self.tank_max - self.E
@@ -108,47 +124,49 @@ class SetPositionModulator:
         return accepted
 
     def set_position(self, k, p, xi, p_peer, xi_peer):
-        """The set-position for the law this sample: own pose (p, xi), received (p_peer, xi_peer).
+        """(p_bar, xi_bar, K): the set-position and the stiffness the law applies this sample.
 
-        k [N/m, N m] the stiffness of (12); quaternions unit and sign-matched to xi.
+        Own pose (p, xi), received (p_peer, xi_peer); k [N/m, N m] the stiffness the law
+        asks for (its gain times the engage ramp). The stiffness first goes toward k as far
+        as the tank pays, then the set-position toward the received pose at that stiffness.
         """
         p_peer = np.asarray(p_peer, dtype=float)
         xi_peer = quat.continuous(np.asarray(xi_peer, dtype=float), xi)
-        if self._set is None:
-            self._set = (p_peer.copy(), xi_peer.copy())
-            self.lag, self.fraction = 0.0, 1.0
-            return self._set
+        if self._set is None:                     # not engaged: start at the own pose
+            self.engage(p, xi)
         p0, xi0 = self._set
         xi0 = quat.continuous(xi0, xi_peer)
-        W0 = coupling_energy(k, p, xi, p0, xi0)
+        w = coupling_energy(1.0, p, xi, p0, xi0)  # the spring's energy per unit stiffness
+        K, cost = k, (k - self.stiffness) * w
+        if cost > self.E:                         # the stiffness the tank pays for
+            K, cost = self.stiffness + self.E / w, self.E
+        self._pay(cost)
+        self.stiffness = K
+        W0 = K * w
 
         def at(s):
             xs = (1.0 - s) * xi0 + s * xi_peer
             return p0 + s * (p_peer - p0), xs / np.linalg.norm(xs)
 
-        dW = coupling_energy(k, p, xi, p_peer, xi_peer) - W0
+        dW = coupling_energy(K, p, xi, p_peer, xi_peer) - W0
         if dW <= self.E:
             s, new = 1.0, (p_peer.copy(), xi_peer.copy())
         else:                                     # the furthest point the tank pays for
             lo, hi = 0.0, 1.0
             for _ in range(BISECTIONS):
                 mid = 0.5 * (lo + hi)
-                if coupling_energy(k, p, xi, *at(mid)) - W0 <= self.E:
+                if coupling_energy(K, p, xi, *at(mid)) - W0 <= self.E:
                     lo = mid
                 else:
                     hi = mid
             s, new = lo, at(lo)
-            dW = coupling_energy(k, p, xi, *new) - W0
+            dW = coupling_energy(K, p, xi, *new) - W0
             self.limited += 1
-        if dW >= 0.0:
-            self.E -= dW
-            self.spent += dW
-        else:
-            self.credited += self._add(-dW)
+        self._pay(dW)
         self._set = new
         self.fraction = s
         self.lag = float(np.linalg.norm(p_peer - new[0]))
-        return new
+        return new[0], new[1], K
 
     def dissipated(self, d, Lambda, y_dot, dt):
         """Credit ``credit`` d y_dot^T Lambda y_dot dt [J] of the filter (11) for one sample."""

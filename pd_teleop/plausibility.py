@@ -10,7 +10,8 @@ Every pose from the network is untrusted: a site couples only to a pose that is
                   angle(xi_last* (x) xi) <= omega_max dt + slack,
                   dt the time since the last accepted pose               cause 'speed'
     in order      stamp >= the last accepted stamp                       cause 'reordered'
-    not ahead     stamp <= the local clock + future_tolerance            cause 'future'
+    not ahead     stamp <= the local clock + future_tolerance, and ahead of
+                  the stream's own recent lead by at most STREAM_SLACK   cause 'future'
 
 ``PoseCheck.check`` returns None (accepted: it becomes the reference of the next checks) or
 the cause. A refused pose changes nothing, so it never poisons the acceptance of genuine
@@ -19,17 +20,25 @@ check, and a jump is measured from the last *accepted* pose. The reference expir
 ``expiry`` seconds (the site's ``peer_timeout``): a peer silent that long may be anywhere
 in its reach, or restarted with its clock behind.
 
-dt of the speed check is the larger of the reception interval (own monotonic clock [s]) and
-the stamp interval (the peer's clock): delivery jitter can bunch two poses together on
-reception, never on their stamps. Stamps are the peer's wall clock [ns] and the future
-check compares them with the local wall clock: the two sites' clocks must agree within
-``future_tolerance`` (NTP, chrony).
+dt of the speed check is the reception interval (own monotonic clock [s]), never the stamp
+interval, which the sender writes: a stamp cannot widen what a pose may jump (delivery
+bunching two poses together is covered by the jump's slack: at the fastest plausible speed
+a 1 kHz stream moves 3 mm a sample, the slack is 5 mm). Stamps are the peer's wall clock
+[ns] and the future check compares them with the local wall clock: the two sites' clocks
+must agree within ``future_tolerance`` (NTP, chrony). Within that tolerance a pose must not
+run ahead of its own stream either: its lead (stamp minus the local clock at reception) may
+exceed the median lead of the stream's recent accepted poses by at most ``STREAM_SLACK``
+(delivery only delays a pose, it never makes one early), so a run of poses stamped ahead,
+even from the pinned sender, is refused and cannot push the genuine stream out as
+"reordered". A peer whose clock steps forward further than that is refused until its
+reference expires (``expiry``: the site decouples, then couples again through its ramp).
 
 The reach of a serial arm from its first joint is at most the sum of the lengths of the
 joint placements after it and of the end-effector frame's (``reach_of``). Pure numpy and
 pinocchio model data; no ROS.
 """
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +54,8 @@ MAX_SPEED = 3.0            #: fastest plausible end-effector speed [m/s]
 MAX_RATE = 30.0            #: fastest plausible end-effector rotation [rad/s]
 JUMP_SLACK = 0.005         #: position jump accepted regardless of dt [m] (and /0.1 m as rad)
 FUTURE_TOLERANCE = 0.1     #: a stamp this far ahead of the local clock is still accepted [s]
+STREAM_SLACK = 0.01        #: a stamp this far ahead of its stream's median lead is accepted [s]
+STREAM_WINDOW = 256        #: accepted poses the stream's median lead is taken over
 
 
 @dataclass(frozen=True)
@@ -131,10 +142,15 @@ class PoseCheck:
         self.expiry = float(expiry)
         self.last = None           #: the last accepted pose (``Accepted``) or None
         self.detail = ''           #: the numbers behind the last refusal (for the log)
+        self._leads = deque(maxlen=STREAM_WINDOW)   # stamp - local clock of accepted poses [ns]
+        self._lead_ref = None      # their median, refreshed every 64 accepted poses [ns]
+        self._accepted = 0
 
     def forget(self):
-        """Drop the reference (the next pose is checked on its own)."""
+        """Drop the reference (the next pose is checked on its own) and the stream's lead."""
         self.last = None
+        self._leads.clear()
+        self._lead_ref = None
 
     def check(self, p, xi, stamp_ns, t, frame_id=None, now_ns=None):
         """None if the pose is plausible (it becomes the reference), else its cause.
@@ -168,20 +184,26 @@ class PoseCheck:
                 return self._refuse('reach', f'{dist:.4g} m from the arm\'s base, reach '
                                     f'{self.reach.radius:.4g} m')
         stamp_ns = int(stamp_ns)
-        if self.future_tolerance is not None and now_ns is not None:
-            ahead = (stamp_ns - int(now_ns)) * 1e-9
-            if ahead > self.future_tolerance:
-                return self._refuse('future', f'stamp {ahead:.4g} s ahead of the local clock '
-                                    f'(tolerance {self.future_tolerance:g} s)')
         last = self.last
         if last is not None and t - last.received > self.expiry:
-            last = self.last = None
+            self.forget()
+            last = None
+        lead = None
+        if self.future_tolerance is not None and now_ns is not None:
+            lead = stamp_ns - int(now_ns)
+            if lead * 1e-9 > self.future_tolerance:
+                return self._refuse('future', f'stamp {lead * 1e-9:.4g} s ahead of the local clock '
+                                    f'(tolerance {self.future_tolerance:g} s)')
+            ref = self._lead_ref
+            if ref is not None and (lead - ref) * 1e-9 > STREAM_SLACK:
+                return self._refuse('future', f'stamp {(lead - ref) * 1e-9:.4g} s ahead of its '
+                                    f"stream's recent median (tolerance {STREAM_SLACK:g} s)")
         if last is not None:
             if stamp_ns < last.stamp_ns:
                 return self._refuse('reordered', f'stamp {(last.stamp_ns - stamp_ns) * 1e-9:.4g} s '
                                     'older than the last accepted')
             if self.max_speed is not None:
-                dt = max(t - last.received, (stamp_ns - last.stamp_ns) * 1e-9, 0.0)
+                dt = max(t - last.received, 0.0)
                 jump = math.dist(pt, last.p)
                 allowed = self.max_speed * dt + self.slack
                 turn = turn_angle((w, x, y, z), last.xi)
@@ -190,6 +212,12 @@ class PoseCheck:
                     return self._refuse('speed', f'jump {jump:.4g} m, {turn:.4g} rad in {dt:.4g} s '
                                         f'(at most {allowed:.4g} m, {allowed_turn:.4g} rad)')
         self.last = Accepted(pt, (w, x, y, z), t, stamp_ns)
+        if lead is not None:
+            leads = self._leads
+            leads.append(lead)
+            self._accepted += 1
+            if len(leads) >= 16 and (self._lead_ref is None or self._accepted % 64 == 0):
+                self._lead_ref = sorted(leads)[len(leads) // 2]
         return None
 
     def _refuse(self, cause, detail):

@@ -13,6 +13,9 @@ import numpy as np
 
 #: Largest accepted deviation of |xi| from 1 for a measured or received quaternion.
 UNIT_TOLERANCE = 1e-6
+#: |eta~| below which the law's orientation error fades from one hemisphere to the other
+#: (``hemisphere``): disparities above 2 acos(0.05) = 174.3 deg
+HEMISPHERE_BAND = 0.05
 
 
 def skew(a):
@@ -79,6 +82,29 @@ def pose_error(p_i, xi_i, p_j, xi_j):
     e[:3] = np.asarray(p_i, dtype=float) - np.asarray(p_j, dtype=float)
     e[3:] = disparity(xi_i, xi_j)[1:]
     return e
+
+
+def hemisphere(eta, band=HEMISPHERE_BAND):
+    """g(eta~) = clip(eta~ / band, -1, 1), the factor of beta~ in the law's orientation error.
+
+    xi_j and -xi_j are one rotation, but (10)'s beta~ changes sign with xi_j: a law on beta~
+    alone pulls each site toward whichever sign it holds, and two sites holding different
+    signs (one re-engaged past 180 deg, the other continuous) pull the same way. g beta~ is
+    the same for both signs (g is odd), so both sites compute one error from one pair of
+    orientations: e_ij = -e_ji always. g = 1 (the paper's (10)) below 174.3 deg; through
+    180 deg the error turns over continuously. Its potential is ``hemisphere_potential``.
+    """
+    return min(1.0, max(-1.0, eta / band))
+
+
+def hemisphere_potential(eta, band=HEMISPHERE_BAND):
+    """G(eta~) with G' = g (``hemisphere``), even, C1: |eta~| outside the band,
+    eta~^2 / (2 band) + band / 2 inside. The spring's orientation potential is
+    2 k (1 - G(eta~)), which is the proof's k [(1 - eta~)^2 + |beta~|^2] = 2 k (1 - eta~)
+    wherever g = 1: d/dt 2 k (1 - G) = k g beta~^T omega~ by (9), the power of the law's
+    orientation term, so the proof's storage holds with it."""
+    a = abs(eta)
+    return a if a >= band else eta * eta / (2.0 * band) + 0.5 * band
 
 
 def U(xi):

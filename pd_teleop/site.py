@@ -298,6 +298,7 @@ class SiteCore:
             pose = self.ctrl.sense(q)
         except (ValueError, FloatingPointError) as exc:
             self.log('error', f'measurement failed, gravity only: {exc}')
+            self.ctrl.filter.reset()          # restarts from the next pose it can measure
             self._u_prev = None
             return None
         self._u_prev = pose                        # concatenated only for a catch-up
@@ -350,7 +351,7 @@ class SiteCore:
             self._phase, self._rate = (0.0, self.dt / ramp) if ramp > 0 else (1.0, 1.0)
             state = State.RAMPING if ramp > 0 else State.COUPLED
             if self.tank is not None:
-                self.tank.engage()
+                self.tank.engage(*self._pose)
             text = f' (engage ramp {ramp:g} s)' if ramp > 0 else ''
             self.log('info', f'coupled{text}' if self._last_decoupling is None else
                      f'coupled again{text} after: {self._last_decoupling}')
@@ -389,8 +390,8 @@ class SiteCore:
                 # the coupling's scale this sample: the spring and the damping the law applies
                 # are scale k and scale d, and the tank accounts for exactly those
                 scale = engage_scale(self._phase)
-                p_set, xi_set = self._set_position(self.peer, scale)
-                res = self.ctrl.act(p_set, xi_set, scale)
+                p_set, xi_set, k_scale = self._set_position(self.peer, scale)
+                res = self.ctrl.act(p_set, xi_set, scale, k_scale)
                 self._phase = min(1.0, self._phase + self._rate)
                 if self.tank is not None:
                     self.tank.dissipated(scale * self.ctrl.d, self.ctrl.filter.Lambda, res.y_dot,
@@ -450,13 +451,16 @@ class SiteCore:
         return (self.ctrl.k, self.ctrl.d) != self._gain_target
 
     # --- delay-robust mode and link ----------------------------------------------------------
-    def _set_position(self, peer, scale=1.0):
-        """The pose the law couples to: the peer's ('pd'), or the modulated one ('pspm'), its
-        spring energy at the stiffness the law applies (scale k)."""
+    def _set_position(self, peer, scale):
+        """(p_set, xi_set, k_scale): the pose the law couples to and its stiffness's scale:
+        the peer's and ``scale`` ('pd'), or the modulated ones ('pspm': the tank pays for the
+        set-position's moves and for every change of the stiffness scale k, the gain's slew
+        and the engage ramp included)."""
         if self.tank is None:
-            return peer.p, peer.xi
-        return self.tank.set_position(scale * self.ctrl.k, self._pose[0], self._pose[1], peer.p,
-                                      peer.xi)
+            return peer.p, peer.xi, scale
+        p_set, xi_set, K = self.tank.set_position(scale * self.ctrl.k, self._pose[0],
+                                                  self._pose[1], peer.p, peer.xi)
+        return p_set, xi_set, K / self.ctrl.k
 
     def link_packet(self, t):
         """The ``LinkPacket`` to send with this sample's pose (own time t [s]); any number of

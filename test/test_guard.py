@@ -114,7 +114,9 @@ def test_delay_in_samples_rounds_up_past_a_tenth_of_a_sample():
 
 def test_the_guard_refuses_a_change_predicted_unstable_and_says_why():
     g = Guard(model('local'), DT)
-    assert g.refusal(k=17.0, d=1.5) is None                 # no peer, no delay: nothing known
+    # no peer, no delay: nothing known, so a raise is refused (fails closed), a lowering not
+    assert 'cannot be predicted: no peer model yet' in g.refusal(k=17.0, d=1.5)
+    assert g.refusal(k=5.0, d=1.5) is None
     g.set_peer(model('remote'))
     g.set_delay(0.002)
     assert g.margin.stable is True

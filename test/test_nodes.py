@@ -115,6 +115,10 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
                         f'W = {W1} J', (local,))
 
         pc = client.params('/local/controller')
+        # no peer: the guard cannot predict, so it refuses a raise (fails closed), saying why
+        res = set_param(client, pc, 'k', 2 * k0)
+        assert not res.successful and 'cannot be predicted: no peer model yet' in res.reason
+        assert set_param(client, pc, 'guard_enabled', False).successful
         assert set_param(client, pc, 'k', 2 * k0).successful
         # k approaches 2 k0 with a 50 ms time constant: W doubles
         client.wait_for(lambda: energy(client)[W] == pytest.approx(2 * W1, rel=0.02), 10,
