@@ -93,6 +93,7 @@ class SetPositionModulator:
         self.received = 0.0        #: cumulative energy accepted from the peer [J]
         self.spent = 0.0           #: cumulative energy paid for set-position and stiffness [J]
         self.credited = 0.0        #: cumulative dissipation and released spring energy [J]
+        self.from_dissipation = 0.0   #: the part of it from the filter's dissipation [J]
         self.discarded = 0.0       #: energy dropped at the cap [J]
         self.fraction = 1.0        #: how far the last step went toward the received pose
         self.limited = 0           #: samples where the set-position stopped short
@@ -173,7 +174,9 @@ class SetPositionModulator:
         y_dot = np.asarray(y_dot, dtype=float)
         amount = self.credit * float(d) * float(y_dot @ (np.asarray(Lambda) * y_dot)) * float(dt)
         if math.isfinite(amount) and amount > 0.0:
-            self.credited += self._add(amount)
+            accepted = self._add(amount)
+            self.credited += accepted
+            self.from_dissipation += accepted
 
     def send(self, samples=1):
         """Move ``share`` per sample of the tank, for ``samples`` samples since the last send,

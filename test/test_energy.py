@@ -251,3 +251,107 @@ def test_a_read_that_cannot_be_measured_restarts_the_filter_too():
     core.sense(t)
     res = core.act(t)
     assert np.abs(res.y_dot).max() < 1e-9, res.y_dot
+
+
+# --- the ledger -------------------------------------------------------------------------------
+class Channel:
+    """One direction of the exchange in samples: random delay 0..4, loss, duplicates (so also
+    reordering), seeded."""
+
+    def __init__(self, rng, loss=0.1, duplicate=0.05):
+        self.rng, self.loss, self.duplicate, self.queue = rng, loss, duplicate, []
+
+    def send(self, k, item):
+        for _ in range(2 if self.rng.random() < self.duplicate else 1):
+            if self.rng.random() >= self.loss:
+                self.queue.append((k + int(self.rng.integers(0, 5)), item))
+
+    def deliver(self, k):
+        out = [item for due, item in self.queue if due <= k]
+        self.queue = [(due, item) for due, item in self.queue if due > k]
+        return out
+
+
+def spring(core, p=None, xi=None):
+    """The spring energy [J] the site's coupling holds (0 when decoupled), of its own pose
+    (p, xi) (default: the last sensed) to the set-position, at the stiffness paid for."""
+    tank = core.tank
+    if not core.coupled or tank._set is None or core.last is None:
+        return 0.0
+    if p is None:
+        p, xi = core.last.p, core.last.xi
+    return coupling_energy(tank.stiffness, p, xi, *tank._set)
+
+
+def ledger_run(seed, samples=120):
+    """One random sequence of events on a pspm pair; returns (largest excess of storage over
+    initial storage + operator work + credited dissipation, over the allowance of 1e-6 J an
+    event [J], that largest excess itself [J], events)."""
+    rng = np.random.default_rng(seed)
+    params = dict(mode='pspm', engage_ramp=float(rng.choice([0.0, 0.02])), tank_share=0.05)
+    cores = {}
+    for role in ('local', 'remote'):
+        core, dev = held_core(role, Q0[role], **params)
+        cores[role] = (core, dev, ArmKinematics(data_path('urdf', URDF[role])))
+    to = {'local': Channel(rng), 'remote': Channel(rng)}         # to[role]: what role receives
+    supplied, worst, raw, events = 0.0, -math.inf, -math.inf, 0
+    for k in range(samples):
+        t = (k + 1) * DT
+        for role, (core, dev, kin) in cores.items():
+            before = spring(core)
+            r = rng.random()
+            if r < 0.02:                                          # engage or disengage
+                core.configure(site_params(role, **params, enabled=not core.params.enabled))
+                events += 1
+            elif r < 0.04:                                        # a new k (slewed)
+                core.configure(site_params(role, **params, enabled=core.params.enabled,
+                                           k=float(rng.uniform(1.0, 200.0))))
+                events += 1
+            elif r < 0.05:                                        # a new Lambda
+                core.configure(site_params(role, **params, enabled=core.params.enabled,
+                                           k=core.params.k, Lambda=float(rng.uniform(200, 3000))))
+                events += 1
+            elif r < 0.06:                                        # an outage starts or ends
+                dev.fail = not dev.fail
+                events += 1
+            # the operator: a wander, and now and then a turn of the roll through 180 deg
+            step = rng.normal(0.0, 0.004, 6)
+            if rng.random() < 0.01 or getattr(dev, 'turning', 0):
+                dev.turning = getattr(dev, 'turning', 0) or 90
+                step[ROLL] += math.radians(4.0)
+                dev.turning -= 1
+            dev.q = np.clip(dev.q + step, kin.lower, kin.upper)
+            p_new, xi_new = kin.pose(dev.q)
+            supplied += spring(core, p_new, xi_new) - before     # the operator's work
+        poses = {role: cores[role][0].sense(t) for role in cores}
+        for role, (core, _, _) in cores.items():
+            peer = 'remote' if role == 'local' else 'local'
+            to[peer].send(k, (poses[role], int(round(t * 1e9)), core.link_packet(t)))
+        for role, (core, _, _) in cores.items():
+            for pose, stamp, packet in to[role].deliver(k):
+                core.offer_link(packet, t)
+                if pose is not None:
+                    core.offer_peer(pose[0], pose[1], stamp, t)
+            core.act(t)
+        tanks = [cores[r][0].tank for r in ('local', 'remote')]
+        in_flight = (tanks[0].sent - tanks[1].received) + (tanks[1].sent - tanks[0].received)
+        storage = sum(tk.E for tk in tanks) + sum(spring(c) for c, _, _ in cores.values()) + in_flight
+        credit = sum(tk.from_dissipation for tk in tanks)
+        excess = storage - (supplied + credit)
+        raw = max(raw, excess)
+        worst = max(worst, excess - 1e-6 * events - 1e-12)
+    return worst, raw, events
+
+
+def test_the_energy_ledger_holds_over_random_sequences_of_events():
+    """Over 1000 random sequences on a pair in mode pspm (engage and disengage, k and Lambda
+    changes, outages, turns through 180 deg, link packets and poses delayed, duplicated,
+    reordered and lost, the operator moving both arms), the storage (tanks + springs + the
+    energy in flight) never exceeds the initial storage (0) plus what the operator supplied
+    and the filters' dissipation credited, plus 1e-6 J per event (1e-12 J of rounding when
+    a sequence has none)."""
+    results = [ledger_run(seed) for seed in range(1000)]
+    events = sum(e for *_, e in results)
+    print(f'\nenergy ledger: 1000 sequences, {events} events, largest excess of the storage '
+          f'over its sources {max(r for _, r, _ in results):.3g} J')
+    assert max(w for w, _, _ in results) <= 0.0, max(results)
