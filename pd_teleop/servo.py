@@ -329,7 +329,6 @@ class ServoLoop:
         self._started.set()
         T, spin, clock, sleep = self.period_ns, self.spin_ns, self.clock, self.sleep
         deadline, last, n = clock(), None, 0
-
         try:
             while not self._stop.is_set():
                 now = clock()

@@ -7,19 +7,16 @@ name. Incoming wrenches and joint states are validated: a non-finite value or a 
 joint raises ValueError naming the field, and nothing is normalised silently. Peer poses are
 judged by the site (``pd_teleop.plausibility``: finite, unit, frame, reach, speed, stamp).
 
-The servo thread's own PoseStamped traffic (its pose out, the peer's in) skips the message
-objects: ``PoseCdr`` packs one in CDR (the serialised form ``Publisher.publish`` also takes)
-and ``pose_from_cdr`` reads one, each in well under a microsecond against about 20 and 30 µs
-for building or deserialising the Python message. The other messages a servo loop publishes
-(the state topics, link packets, joint states, effort commands) are packed by a
-``CdrTemplate`` in 2-3 µs, against 20-60 µs for the message objects. Tests check them
-byte for byte against ``rclpy.serialization``.
+The servo thread skips the message objects: ``PoseCdr`` packs a PoseStamped in CDR (which
+``Publisher.publish`` also takes) and ``pose_from_cdr`` reads one, each well under a
+microsecond against about 20 and 30 µs with the Python message; a ``CdrTemplate`` packs its
+other messages in 2-3 µs against 20-60 µs. Tests check them byte for byte against
+``rclpy.serialization``.
 """
 import struct
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
-
 
 
 def pose_to_msg(p, xi, stamp, frame_id):
@@ -80,24 +77,19 @@ class CdrTemplate:
     are fixed per publisher: the fixed bytes are laid out once, ``pack`` fills in the stamp
     and the float64 values.
 
-    Built field by field in the message's order: ``stamp()`` (a ``builtin_interfaces/Time``:
-    int32 sec, uint32 nanosec), ``u32(v)``, ``string(s)`` (uint32 length with the NUL, the
-    UTF-8 bytes, the NUL), ``f64(n)`` (n float64 filled per message; a sequence is
-    ``u32(n)`` then ``f64(n)``). Alignment is counted from the end of the 4-byte
-    encapsulation header, as CDR does; an empty ``f64(0)`` adds no padding (Fast CDR aligns
-    a sequence's elements only when there are some). Padding is written as zeros;
-    ``padding`` has its byte offsets (rclpy leaves them uninitialised). ``finish()`` after
-    the last field; then ``pack(values, stamp_ns)`` with ``values`` the float64 fields' values
-    in order, as one flat sequence of floats.
+    Built field by field in the message's order: ``stamp()`` (int32 sec, uint32 nanosec),
+    ``u32(v)``, ``string(s)`` (uint32 length with the NUL, the UTF-8 bytes, the NUL),
+    ``f64(n)`` (n float64 per message; a sequence is ``u32(n)`` then ``f64(n)``), then
+    ``finish()``. Alignment counts from the end of the 4-byte encapsulation header; an empty
+    ``f64(0)`` adds no padding (as Fast CDR). Padding is zeros, its byte offsets in
+    ``padding`` (rclpy leaves them uninitialised).
     """
 
     def __init__(self):
         self._fmt, self._slots, self._fixed = ['<'], [], bytearray(CDR_LE)
         self._off = 0                  # offset after the encapsulation header
         self.padding = set()           # byte offsets (in the whole buffer) of the padding
-        self.stamped = False
-        self.n_values = 0
-        self._struct = None
+        self.stamped, self.n_values, self._struct = False, 0, None
 
     def _align(self, n):
         pad = -self._off % n
@@ -210,7 +202,7 @@ def joint_state_cdr(names, fields, frame_id=''):
     t = CdrTemplate().stamp().string(frame_id).u32(len(names))
     for name in names:
         t.string(name)
-    for field in ('position', 'velocity', 'effort'):
+    for field in order:
         count = len(names) if field in fields else 0
         t.u32(count).f64(count)
     return t.finish()

@@ -4,20 +4,16 @@ For a controller started with ``device:=topic``. ``DriverIO`` is what both drive
 besides running their device:
 
 * the effort commands (``sensor_msgs/JointState``, by joint name), taken in the driver's
-  loop with their sender (``rclpy_api.PolledSubscription``), from one publisher only (a
-  ``pinning.SenderPin`` that follows the graph: once the pinned publisher has left, the
-  next sole one is pinned, ``graph.follow_graph``); a command from another sender, or a
-  malformed one, is dropped, counted and named in a throttled warning; a command older
-  than ``command_timeout`` is no command (zero torque: a lost controller leaves the arm to
-  gravity, as a real device's amplifier watchdog does);
+  loop with their sender, from one publisher only (``graph.follow_graph``: once the pinned
+  publisher has left, the next sole one is pinned); a command from another sender, or a
+  malformed one, is dropped, counted and named in a throttled warning; one older than
+  ``command_timeout`` is none (zero torque, as a real amplifier's watchdog);
 * the joint states (``joint_states``, CDR bytes, stamped with the sample time);
-* the loop lag: each command's header stamp names the joint state it answers
-  (``ros.topic_device``), so the driver counts how many samples late the commands drive
-  the arm (``servo.LoopLag``), and ``/diagnostics`` once a second: one ``DiagnosticStatus``
-  named ``pd_teleop driver: <node>`` (``defaults.DRIVER_STATUS_PREFIX``), WARN when more
-  than ``LATE_SHARE`` of the last second's samples were driven two or more samples late
-  (the shipped gains are predicted stable with one: ``docs/stability.md``), or none was
-  driven by a command at all.
+* the loop lag (``servo.LoopLag``: a command's stamp names the joint state it answers) and
+  ``/diagnostics`` once a second, ``pd_teleop driver: <node>``
+  (``defaults.DRIVER_STATUS_PREFIX``): WARN when more than ``LATE_SHARE`` of the last
+  second's samples were driven two or more samples late (the shipped gains are predicted
+  stable with one: ``docs/stability.md``), or none was driven by a command.
 """
 import time
 

@@ -1,13 +1,12 @@
 """The controller's guard: its site model out, the peer's in, a prediction for every change.
 
 ``LiveGuard`` publishes this site's ``guard.SiteModel`` (``~/model``, latched, again on
-each accepted change of k, d or Lambda), takes the peer's (``peer_model.PeerModelInput``,
-pinned to one sender) and keeps ``guard.Guard``'s prediction current: the analysis runs in
-a process of its own (``guard.AnalysisProcess``, never holding the servo thread's
-interpreter lock), waited on by one worker thread. ``veto`` is the parameters' on-set check
-(a change of k, d or Lambda the analysis predicts unstable is refused with the reason while
-``guard_enabled``), from the memo of earlier evaluations where it can; ``values`` are its
-``/diagnostics`` keys, and re-evaluate when the measured round trip moved.
+each accepted change of k, d or Lambda), takes the peer's (``peer_model.PeerModelInput``)
+and keeps ``guard.Guard``'s prediction current: the analysis runs in a process of its own
+(``guard.AnalysisProcess``: off the servo thread's interpreter lock), waited on by one
+worker thread. ``veto``, the on-set check, refuses a change predicted unstable while
+``guard_enabled``; ``values`` are its ``/diagnostics`` keys (re-evaluated when the round
+trip moved).
 """
 from concurrent.futures import ThreadPoolExecutor
 
@@ -21,9 +20,8 @@ from pd_teleop.servo import lower_this_thread
 #: the site model: reliable, the last one kept for late subscribers (latched)
 QOS_MODEL = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: the peer model's subscription: ten kept between two takes (0.2 s; the history is one for
-#: all publishers of the topic, so a publisher sending more than that in 0.2 s still pushes
-#: others' out: it is then refused at ~/engage and named on /diagnostics)
+#: the peer model's subscription: ten kept between two takes (0.2 s), one history for all
+#: publishers (a flooding one pushes others' out: refused at ~/engage, named on /diagnostics)
 QOS_PEER_MODEL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: the parameters the analysis depends on

@@ -1,24 +1,19 @@
 """The peer's site model (the other controller's ``~/model``), for the guard: one sender.
 
 A site model (``pd_teleop.guard.SiteModel``, JSON in a ``std_msgs/String``, latched) tells
-the guard the peer's gains, filter, rate, URDF and device lag, which it analyses the pair
-with. It is pinned as the peer's poses are (a ``pd_teleop.pinning.SenderPin``):
+the guard the peer's gains, filter, rate, URDF and device lag. It is pinned as the peer's
+poses are (a ``pd_teleop.pinning.SenderPin``):
 
-* the first sender of a valid model is pinned (a malformed model, or one with our own
-  role, is refused and pins nobody);
-* a model from any other publisher is refused, counted (``rejected``) and named in the log,
-  and the newest one of each such publisher still in the graph is kept (at most
-  ``KEPT_SENDERS``);
-* ``engage`` (the controller's ``~/engage``, which the caller refuses while the model topic
-  has several publishers) pins the sole publisher then and applies the model it had sent;
-  with no publisher, the next valid sender is pinned.
+* the first sender of a valid model is pinned (a malformed one, or one with our own role,
+  is refused and pins nobody);
+* a model from another publisher is refused, counted (``rejected``) and named in the log;
+  the newest of each such publisher still in the graph is kept (``KEPT_SENDERS`` at most);
+* ``engage`` (``~/engage``, refused by the caller while the topic has several publishers)
+  pins the sole publisher and applies its kept model; with none, the next valid sender.
 
 A restarted peer controller is a new publisher: its model waits for ``~/engage``, as its
-poses do (its servo node is a new sender of poses too).
-
-The subscription is never run by an executor (``rclpy_api.PolledSubscription``): a timer
-of the node takes it every ``period`` with each message's publisher GID, which rclpy's own
-callbacks do not give.
+poses do. A timer takes the subscription (``rclpy_api.PolledSubscription``) every
+``period`` with each message's publisher GID, which rclpy's callbacks do not give.
 """
 import time
 
@@ -63,12 +58,11 @@ class PeerModelInput:
     def offer(self, msg, info=None):
         """One model with its message info (``publisher_gid``; None: sender not known)."""
         gid = None if info is None else info['publisher_gid']
-        pin = self.pin
-        if not pin.accepts(gid):
+        if not self.pin.accepts(gid):
             self.rejected += 1
             self._keep(gid, msg)
             self._log.warn(f'peer model refused: from {self.name(gid)}, pinned '
-                           f'{self.name(pin.pinned)} (~/engage pins the sole publisher)',
+                           f'{self.name(self.pin.pinned)} (~/engage pins the sole publisher)',
                            throttle_duration_sec=1.0)
             return
         try:
@@ -79,7 +73,7 @@ class PeerModelInput:
             self.rejected += 1
             self._log.warn(f'peer model ignored: {exc}', throttle_duration_sec=1.0)
             return
-        pin.pin(gid)                         # the first valid sender is pinned
+        self.pin.pin(gid)                    # the first valid sender is pinned
         self._log.info(f'peer model: {peer.role} {peer.urdf}, k={peer.k}, d={peer.d}, '
                        f'mode {peer.mode}, device lag {peer.lag}')
         self.apply(peer)
@@ -92,8 +86,7 @@ class PeerModelInput:
         if now - self._looked >= LOOK_PERIOD:
             self.publishers()
             self._looked = now
-        graph = self.graph
-        kept = {g: m for g, m in self._kept.items() if g in graph and g != gid}
+        kept = {g: m for g, m in self._kept.items() if g in self.graph and g != gid}
         kept[gid] = msg
         while len(kept) > KEPT_SENDERS:                        # the oldest out
             kept.pop(next(iter(kept)))

@@ -3,25 +3,20 @@
 Three things a real-time site needs that rclpy 7 (Jazzy) has no public call for:
 
 * **A subscription no executor runs** (``PolledSubscription``). A servo loop takes its
-  peer's pose (and, with ``device:=topic``, its joint states) itself, each sample, so its
-  inputs never wait behind the executor's other work and the executor is never woken at
-  1 kHz for them (a woken executor holds the GIL the servo thread needs). The subscription
-  is in a callback group whose ``can_execute`` is always false (``_NeverRun``), so every
-  rclpy executor leaves it out of its wait set (``Executor._wait_for_ready_callbacks``
-  filters entities by their group's ``can_execute``), and ``take`` takes the waiting
-  messages with the subscription handle's ``take_message``, the call rclpy's own executors
-  make (``Executor._take_subscription``). The public alternative, a dedicated executor's
-  ``spin_once(timeout_sec=0)``, costs about four times as much per sample (measured here:
-  121 µs against 30 µs median for one PoseStamped). The endpoints stay on the node itself:
-  one node per site in the ROS graph, and remappings apply to these topics as to others.
-* **Who sent a message** (``sender=True``). rclpy 7 hands a message info without the
-  publisher's GID, although rmw's ``rmw_message_info_t`` has it; such a subscription takes
-  through rcl itself, ``rcl_take_serialized_message`` from the ``librcl.so`` rclpy has
-  loaded (ctypes), and deserialises with ``rclpy.serialization``; the info then has
-  ``publisher_gid`` (bytes, the GID ``Node.get_publishers_info_by_topic`` lists as
-  ``endpoint_gid``). A layout mistake there cannot couple a site to the wrong publisher: a
-  GID that matches no publisher of the graph is an unknown sender (the site stays
-  decoupled).
+  inputs itself each sample, so they never wait behind the executor's other work and the
+  executor (holding the GIL the servo thread needs) is never woken at 1 kHz for them. The
+  subscription's callback group never ``can_execute`` (``_NeverRun``), so every rclpy
+  executor leaves it out of its wait set (``Executor._wait_for_ready_callbacks``), and
+  ``take`` calls the handle's ``take_message`` as ``Executor._take_subscription`` does. The
+  public alternative, a dedicated executor's ``spin_once(timeout_sec=0)``, measured 121 µs
+  against 30 µs median for one PoseStamped. The endpoints stay on the node itself, so
+  remappings apply to them as to others.
+* **Who sent a message** (``sender=True``). rclpy 7's message info lacks the publisher's
+  GID, which rmw's ``rmw_message_info_t`` has: such a subscription takes with
+  ``rcl_take_serialized_message`` from rclpy's ``librcl.so`` (ctypes) and deserialises with
+  ``rclpy.serialization``; the info then has ``publisher_gid`` (bytes, as
+  ``Node.get_publishers_info_by_topic``'s ``endpoint_gid``). A layout mistake cannot couple
+  a site to the wrong publisher: a GID no publisher of the graph has is an unknown sender.
 * **The parameters given on the command line** (``parameter_overrides``), to refuse a
   misspelt one at start-up.
 
@@ -110,18 +105,13 @@ class PolledSubscription:
         arrival order. Returns how many were taken."""
         handle = handle or self.callback
         limit = self.limit if limit is None else limit
+        take, nargs = (self.take_one, 1) if self._taker is None else (self._taker.take, 2)
         n = 0
         while n < limit:
-            if self._taker is not None:
-                taken = self._taker.take()
-                if taken is None:
-                    return n
-                handle(*taken)
-            else:
-                taken = self.take_one()
-                if taken is None:
-                    return n
-                handle(taken[0])
+            taken = take()
+            if taken is None:
+                break
+            handle(*taken[:nargs])
             n += 1
         return n
 

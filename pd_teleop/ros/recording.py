@@ -106,8 +106,6 @@ def file_identity(kind, name):
         return {'name': name, 'error': str(exc)}
 
 
-
-
 class RecordingThread:
     """The recording thread of ``writer`` (module docstring); ``recorded_nodes``: the nodes
     whose parameter changes are kept; ``log``: a logger; ``priority``: SCHED_FIFO of the

@@ -1,17 +1,16 @@
 """A site's real-time side: its device, its ``SiteCore``, the pose and link exchange, state topics.
 
-``SiteIO`` runs in the site's real-time process (``pd_teleop.ros.site_process``) on that
-process's node, each sample of its servo loop (``ServoLoop``, or the PHANTOM's HD scheduler):
+``SiteIO`` runs in the site's real-time process (``pd_teleop.ros.site_process``), each
+sample of its servo loop (``ServoLoop``, or the PHANTOM's HD scheduler):
 
     configure the core with the newest snapshot -> core.sense -> publish the own pose (and,
     decimated, a link packet) -> take the newest peer pose and link packet -> core.act ->
     (decimated) a state topic -> core.sync
 
-The controller node reaches it only through typed messages (``site_process``): a new
-snapshot (``configure``), a hold, a release, a pushing wrench, each applied by the servo
-thread at the start of its next sample; ``status()`` and ``pins()`` answer its queries.
-Every topic name it is given is resolved already (absolute), and its events (the core's,
-refused peer poses, throttled to one a second per kind) go to ``log(level, text)``.
+The controller reaches it only through ``site_process``'s messages: ``configure``, a hold,
+a release, a wrench, applied by the servo thread at the start of its next sample; and the
+queries ``status()`` and ``pins()``. Its topic names come resolved; its events (refused
+peer poses throttled to one a second per kind) go to ``log(level, text)``.
 """
 import queue
 import time
@@ -107,8 +106,7 @@ class SiteIO:
         self.pub_twist = node.create_publisher(TwistStamped, topics['twist'], STATE_DEPTH)
         self.pub_joint = node.create_publisher(JointState, topics['joint'], STATE_DEPTH)
         self.pub_energy = node.create_publisher(Float64MultiArray, topics['energy'], STATE_DEPTH)
-        # the state messages as CDR bytes too (each packed in a few µs, against 20-60 µs for
-        # building and converting the message objects in the servo thread)
+        # the state messages as CDR bytes too
         self._twist_cdr = twist_cdr(p.frame_id)
         self._joint_cdr = joint_state_cdr(kin.joint_names, ('position', 'effort'))
         self._energy_cdr = float64_array_cdr(','.join(ENERGY_COLUMNS), len(ENERGY_COLUMNS))
@@ -179,10 +177,7 @@ class SiteIO:
         release = getattr(self.device, 'release', None)
         if release is not None:
             release()                          # a graph query: here, not in the servo thread
-
-        def run():
-            self.core.release(pin=pin, link_pin=link_pin)
-        self._pending.put(run)
+        self._pending.put(lambda: self.core.release(pin=pin, link_pin=link_pin))
 
     def wrench(self, w):
         if self.surroundings is None:
@@ -193,16 +188,14 @@ class SiteIO:
         """(pinned peer GID, pinned link GID, a warning about the joint states' publishers
         with ``device:=topic`` or None). names: {gid: node name} of the publishers the
         controller's graph check saw, kept to name a refused sender in the log."""
-        self.core.sender_names = dict(names)    # replaced whole: the servo thread reads it
-        core, warning = self.core, None
-        if hasattr(self.device, 'publisher_warning'):    # device:=topic
-            warning = self.device.publisher_warning()
+        core = self.core
+        core.sender_names = dict(names)    # replaced whole: the servo thread reads it
+        warning = getattr(self.device, 'publisher_warning', lambda: None)()   # device:=topic
         return core.pose_pin.pinned, core.link_pin.pinned, warning
 
     def status(self):
         """The ``SiteStatus`` now, senders named by the controller's last graph (``pins``)."""
-        core = self.core
-        names = core.sender_names
+        core, names = self.core, self.core.sender_names
         level, message, values = status_values(self, lambda gid: gid_label(gid, names))
         return SiteStatus(values_of(core.params), core.state, core.cause, self.failed,
                           core.delay.round_trip(), level, message, values)

@@ -1,14 +1,13 @@
 """A site's real-time process, and the controller's handle on it: typed messages over a pipe.
 
-A servo loop in a thread beside the controller's executor shares one interpreter lock with
-it, so every executor wake-up (parameter services, diagnostics, the graph check, discovery)
-can delay a servo sample: measured side by side (``make bench``, 2 cores), a pair of sites
-held a period p99 of 1.07 ms this way against 2.36 ms in threads (docs/performance.md).
-The controller therefore starts ``serve`` in a process of its own (``pd_teleop.child``),
-which builds the ``SiteIO`` (device, ``SiteCore``, pose and link exchange, state topics) on
-a node of its own, ``<controller>_servo`` in the same namespace, whose executor serves only
-its parameter services (``ros2 param list`` asks every node); its main thread waits on the
-pipe. The controller keeps its parameters, services, the guard and ``/diagnostics``.
+A servo thread beside the controller's executor shares its interpreter lock, so every
+executor wake-up can delay a servo sample: a pair of sites held a period p99 of 1.07 ms in
+processes against 2.36 ms in threads (``make bench``, 2 cores; docs/performance.md). The
+controller therefore starts ``serve`` in a process of its own (``pd_teleop.child``), which
+builds the ``SiteIO`` on a node ``<controller>_servo`` in the same namespace (its executor
+serves only its parameter services, which ``ros2 param list`` asks for); its main thread
+waits on the pipe. The controller keeps its parameters, services, the guard and
+``/diagnostics``.
 
 Messages (frozen dataclasses): to the process ``Configure`` (the whole new snapshot),
 ``Hold``, ``Release``, ``Wrench`` (applied at the start of the next sample, not answered),
@@ -17,15 +16,14 @@ Messages (frozen dataclasses): to the process ``Configure`` (the whole new snaps
 the events the real-time side logged since the last message (at most ``LOG_BACKLOG``; the
 controller logs them as its own).
 
-Failure and shutdown. The process leaves zero torque on the device and exits when the
-controller says ``Close``, when the pipe breaks (the controller died, even by SIGKILL), on
-SIGTERM. A controller that says nothing for ``SILENCE_HOLD`` (frozen: no intruder check, no
-guard) holds the coupling off (``Cause.CONTROLLER_SILENT``) until ``~/engage``. A shutdown
-signal stops the coupling through a flag in shared memory, read each sample; SIGINT is
-ignored (a Ctrl-C reaches the whole process group, and the controller, which also gets it,
-stops the coupling first and then closes the process). A failed servo loop (zero torque
-at once) is reported in the next ``Answer``; a process that died or does not answer is a
-failed servo loop for the controller, which then exits.
+Failure and shutdown. The process leaves zero torque on the device and exits on ``Close``,
+a broken pipe (the controller died, even by SIGKILL) or SIGTERM. A controller silent for
+``SILENCE_HOLD`` (frozen: no intruder check, no guard) holds the coupling off
+(``Cause.CONTROLLER_SILENT``) until ``~/engage``. A shutdown signal stops the coupling
+through a flag in shared memory, read each sample; SIGINT is ignored (a Ctrl-C reaches the
+whole process group: the controller stops the coupling, then closes the process). A failed
+servo loop (zero torque at once) is reported in the next ``Answer``; a process that died or
+does not answer is a failed servo loop for the controller, which then exits.
 """
 import collections
 import os
@@ -305,13 +303,16 @@ class SiteProcess:
             self.log(level, text)
         return reply
 
+    def _send(self, msg):
+        try:
+            self.child.send(msg)
+        except ChildError as exc:
+            raise SiteProcessError(str(exc)) from exc
+
     def send(self, msg):
         """A one-way message (``Configure``, ``Hold``, ``Release``, ``Wrench``)."""
         with self._lock:
-            try:
-                self.child.send(msg)
-            except ChildError as exc:
-                raise SiteProcessError(str(exc)) from exc
+            self._send(msg)
 
     def configure(self, snapshot):
         self.send(Configure(values_of(snapshot)))
@@ -319,10 +320,7 @@ class SiteProcess:
     def query(self, msg):
         """The answer to a ``PinsQuery`` or ``StatusQuery``."""
         with self._lock:
-            try:
-                self.child.send(msg)
-            except ChildError as exc:
-                raise SiteProcessError(str(exc)) from exc
+            self._send(msg)
             reply = self._receive(ANSWER_TIMEOUT)
         if not isinstance(reply, Answer):
             raise SiteProcessError(f'the real-time process answered {reply!r}')

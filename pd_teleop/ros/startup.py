@@ -76,17 +76,14 @@ def interrupt(signum, frame):
 class SignalThread:
     """Acts on SIGINT/SIGTERM at once, from a thread of its own (module docstring).
 
-    Python runs its signal handlers in the main thread only, between byte codes; the main
-    thread of a node waits in the executor's wait set, in C, until its next timer. Python's
-    C-level handler also writes the signal number to the wakeup fd (``signal.set_wakeup_fd``)
-    whichever thread the kernel interrupted: this thread reads it, calls the node's
-    ``on_shutdown_signal`` and wakes the executor through a guard condition whose callback
-    ends the spin. The Python handlers (``handle_signals``) stay as they were.
+    Python's C-level handler writes the signal number to the wakeup fd
+    (``signal.set_wakeup_fd``) whichever thread the kernel interrupted: this thread reads it,
+    calls the node's ``on_shutdown_signal`` and wakes the executor through a guard condition
+    whose callback ends the spin. The Python handlers (``handle_signals``) stay as they were.
     """
 
     def __init__(self):
-        self.node = None
-        self.wake = None
+        self.node = self.wake = None
         self.received = None              #: the first signal taken (or None)
         self._r, w = os.pipe()
         os.set_blocking(w, False)
@@ -100,9 +97,7 @@ class SignalThread:
                 data = os.read(self._r, 16)
             except OSError:
                 return
-            if not data or self.received is not None:
-                continue
-            if not any(b in (signal.SIGINT, signal.SIGTERM) for b in data):
+            if self.received is not None or not any(b in SHUTDOWN_SIGNALS for b in data):
                 continue
             self.received = data[0]
             hook = getattr(self.node, 'on_shutdown_signal', None)

@@ -3,28 +3,25 @@
     <joint_states_topic>     sensor_msgs/JointState in   positions [rad], URDF convention
     <effort_command_topic>   sensor_msgs/JointState out  effort [N m], names in model order
 
-Both best effort, keep last 1 (``QOS_LATEST``), on the controller's node; the servo
-thread takes the newest joint state itself in ``read_positions``. Joint states are matched by name (any
-order, extra joints ignored); a message without all the arm's joints, with a non-finite
-position or with positions and names of different lengths is dropped with a warning and
-counted. ``read_positions`` raises ``DeviceError`` until a first state arrives and when the
-newest one is older than ``timeout`` seconds (measured on reception, on this computer's
-monotonic clock, so the two computers' clocks need not agree).
+Both best effort, keep last 1 (``QOS_LATEST``), on the controller's node; the servo thread
+takes the newest joint state itself in ``read_positions``. Joint states are matched by name
+(``conversions.joint_values``); a malformed one is dropped with a warning and counted.
+``read_positions`` raises ``DeviceError`` until a first state arrives and when the newest
+is older than ``timeout`` seconds (on this computer's monotonic clock, at reception).
 
-Flapping: once lost, the device is back only after joint states have arrived without a gap
-longer than ``timeout`` for ``recovery`` seconds (a hysteresis: a driver delivering in
-bursts under load is not declared back and lost again every few samples). The delivery
-gaps are measured (``gaps``: the longest, and counts above 10, 20, 50 and 100 ms).
+Flapping: once lost, the device is back only after joint states without a gap longer than
+``timeout`` for ``recovery`` seconds (a driver delivering in bursts under load is not
+declared back and lost again every few samples). ``gaps``: the longest delivery gap, and
+counts above 10, 20, 50 and 100 ms.
 
-Loop lag (``loop_lag`` = 1, which the stability analysis models): the torque computed from a
-joint state reaches the driver a sample later at best. Each effort command carries, as its
-header stamp, the stamp of the joint state it answers, so the driver counts the lag of every
-sample it drives (``servo.LoopLag``, on its ``/diagnostics``; ``docs/stability.md``).
+Loop lag (``loop_lag`` = 1, as the stability analysis models): each effort command's header
+stamp is that of the joint state it answers, so the driver counts the lag of every sample
+it drives (``servo.LoopLag``, on its ``/diagnostics``; ``docs/stability.md``).
 
-Pinning: the joint states of one publisher only (a ``pd_teleop.pinning.SenderPin``): the
-first sender is pinned; states from any other GID are refused (counted in ``rejected`` by
-cause) and, while they come, the device reads as lost; only ``release`` (the controller's
-explicit ``~/engage``) pins the publisher the graph then shows alone.
+Pinning: the first sender of joint states is pinned (``pd_teleop.pinning.SenderPin``);
+states from any other GID are refused (``rejected``, by cause) and, while they come, the
+device reads as lost; only ``release`` (an explicit ``~/engage``) pins the publisher the
+graph then shows alone.
 """
 import time
 
@@ -49,8 +46,7 @@ class TopicDevice(Device):
         self.joint_names = tuple(joint_names)
         self.nq = len(self.joint_names)
         self.torque_limit = np.asarray(torque_limit, dtype=float)
-        self.timeout = float(timeout)
-        self.recovery = float(recovery)
+        self.timeout, self.recovery = float(timeout), float(recovery)
         self.rejected = {'malformed': 0, 'publisher': 0}   #: refused joint states, by cause
         self.gaps = {'max_s': 0.0, **{b: 0 for b in self.GAP_BINS}}
         self.losses = 0              #: times the device was declared lost after reading
