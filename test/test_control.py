@@ -3,7 +3,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from pd_teleop import quaternion as quat
-from pd_teleop.control import Psi, SiteController, coupling_torques, lyapunov_V
+from pd_teleop.control import Psi, SiteController, coupling_torques, law_error, lyapunov_V
 from pd_teleop.limits import limit_torques
 from conftest import random_unit_quaternion
 
@@ -197,7 +197,7 @@ def test_storage_rate_cancels_the_coupling_power(rng):
                               p_l0 + v_l * t, xi_l, p_r0 + v_r * t, xi_r)
         h = 1e-6
         dW = (V_at(h) - V_at(-h)) / (2 * h)
-        e = quat.pose_error(p_l0, xi_l0, p_r0, xi_r0)
+        e = law_error(p_l0, xi_l0, p_r0, xi_r0)     # (10) in one hemisphere: g(eta~) beta~
         assert_allclose(dW, k_l * (e[:3] @ (v_l - v_r) + e[3:] @ (w_l - w_r)), rtol=1e-6, atol=1e-8)
 
 
@@ -245,7 +245,7 @@ def test_servo_path_equals_the_reference_law_on_a_real_arm(rng):
         assert_allclose(np.abs(r.xi @ ref_arm.pose(q)[1]), 1.0, atol=1e-12)   # same rotation
         y_dot = f.update(np.concatenate((p, r.xi)))
         assert_allclose(r.y_dot, y_dot, atol=1e-9)
-        e = quat.pose_error(p, r.xi, p_peer, r.xi_peer)
+        e = law_error(p, r.xi, p_peer, r.xi_peer)
         assert_allclose(r.e, e, atol=1e-14)
         tau_c = scale * coupling_torques(J, e, y_dot, r.xi, 20.0, 7.0)
         tau, alpha = limit_torques(tau_c, ref_arm.gravity(q), arm.effort_limit)
@@ -277,3 +277,24 @@ def test_non_finite_gravity_is_refused_not_limited():
                        gravity=lambda q: np.array([np.nan, 0, 0, 0, 0, 0]))
     with pytest.raises(FloatingPointError, match='non-finite'):
         c.step(np.zeros(6), np.zeros(3), [1.0, 0, 0, 0])
+
+
+def test_the_laws_orientation_error_is_one_for_both_signs_and_the_papers_below_174_degrees(rng):
+    """g(eta~) beta~ (quaternion.hemisphere): (10) exactly while eta~ >= 0.05; the same for
+    xi_j and -xi_j; e_ij = -e_ji; continuous through 180 deg (g = eta~ / 0.05 inside)."""
+    for _ in range(200):
+        a, b = random_unit_quaternion(rng), random_unit_quaternion(rng)
+        p_a, p_b = rng.normal(size=3), rng.normal(size=3)
+        e = law_error(p_a, a, p_b, b)
+        assert_allclose(e, law_error(p_a, a, p_b, -b), atol=1e-15)
+        assert_allclose(e, -law_error(p_b, b, p_a, a), atol=1e-15)
+        eta = float(a @ b)
+        plain = quat.pose_error(p_a, a, p_b, b)
+        if eta >= 0.05:
+            assert_allclose(e, plain, atol=1e-15)
+        assert_allclose(e[3:], min(1.0, max(-1.0, eta / 0.05)) * plain[3:], atol=1e-15)
+    z = [0.0, 0.0, 1.0]
+    errors = [law_error(np.zeros(3), quat.from_axis_angle(z, np.radians(deg)), np.zeros(3),
+                        [1.0, 0.0, 0.0, 0.0])[5] for deg in np.linspace(170.0, 190.0, 2001)]
+    assert np.abs(np.diff(errors)).max() < 0.01                # no step through 180 deg
+    assert errors[0] > 0 > errors[-1]                          # it pulls the short way each side

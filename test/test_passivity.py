@@ -15,26 +15,43 @@ def rot_x(theta):
 
 
 def engaged(p_peer, **kw):
+    """A modulator engaged at the own pose (the origin) whose tank paid exactly for the
+    spring to p_peer at stiffness K."""
     m = SetPositionModulator(**kw)
-    m.engage()
-    m.set_position(K, np.zeros(3), XI0, p_peer, XI0)      # the spring is created here
+    m.engage(np.zeros(3), XI0)
+    m.E = coupling_energy(K, np.zeros(3), XI0, p_peer, XI0)
+    p, _, k = m.set_position(K, np.zeros(3), XI0, p_peer, XI0)
+    assert k == K and np.allclose(p, p_peer) and m.E == pytest.approx(0.0, abs=1e-12)
     return m
 
 
-def test_the_first_set_position_of_a_coupling_is_the_received_pose():
+def test_a_coupling_starts_at_the_own_pose_and_creates_no_energy():
+    """Engaged 5 cm and 0.2 rad from the peer with an empty tank: the full stiffness (free at
+    the own pose), the set-position stays there, nothing spent."""
     m = SetPositionModulator()
-    m.engage()
-    p, xi = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], rot_x(0.2))
-    np.testing.assert_allclose(p, [0.05, 0.0, 0.0])
-    np.testing.assert_allclose(xi, rot_x(0.2))
-    assert m.E == 0.0 and m.spent == 0.0
+    m.engage(np.zeros(3), XI0)
+    p, xi, k = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], rot_x(0.2))
+    np.testing.assert_allclose(p, [0.0, 0.0, 0.0], atol=1e-3)
+    assert k == K and m.E == 0.0 and m.spent == 0.0 and m.limited == 1
+
+
+def test_a_stiffness_rise_is_paid_and_stops_where_the_tank_does():
+    """Held 2 cm from the set-position: raising K 20 -> 200 costs (200 - 20) w, w = W per unit
+    stiffness; a tank of half that takes K half way, and a lowering is credited."""
+    m = engaged([0.02, 0.0, 0.0])
+    w = coupling_energy(1.0, np.zeros(3), XI0, [0.02, 0.0, 0.0], XI0)
+    m.E = 0.5 * (200.0 - K) * w
+    _, _, k = m.set_position(200.0, np.zeros(3), XI0, [0.02, 0.0, 0.0], XI0)
+    assert k == pytest.approx(K + 0.5 * (200.0 - K)) and m.E == pytest.approx(0.0, abs=1e-12)
+    _, _, k2 = m.set_position(K, np.zeros(3), XI0, [0.02, 0.0, 0.0], XI0)
+    assert k2 == K and m.E == pytest.approx((k - K) * w)
 
 
 def test_a_move_the_tank_pays_for_is_taken_whole_and_costs_its_energy():
     m = engaged([0.01, 0.0, 0.0])
-    m.E = 0.01
+    m.E, m.spent = 0.01, 0.0
     own = np.zeros(3)
-    p, _ = m.set_position(K, own, XI0, [0.02, 0.0, 0.0], XI0)
+    p, _, _ = m.set_position(K, own, XI0, [0.02, 0.0, 0.0], XI0)
     dW = coupling_energy(K, own, XI0, p, XI0) - coupling_energy(K, own, XI0, [0.01, 0, 0], XI0)
     np.testing.assert_allclose(p, [0.02, 0.0, 0.0])
     assert m.E == pytest.approx(0.01 - dW) and m.spent == pytest.approx(dW) and m.fraction == 1.0
@@ -43,27 +60,27 @@ def test_a_move_the_tank_pays_for_is_taken_whole_and_costs_its_energy():
 def test_a_short_tank_stops_the_set_position_on_the_way_and_empties():
     m = engaged([0.01, 0.0, 0.0])
     m.E = 0.5 * K * (0.015 ** 2 - 0.01 ** 2)              # pays for 0.01 -> 0.015 m only
-    p, _ = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], XI0)
+    p, _, _ = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], XI0)
     assert 0.0149 < p[0] <= 0.015 + 1e-12 and m.E >= 0.0 and m.E < 1e-5
     assert m.limited == 1 and 0 < m.fraction < 0.2
     assert m.lag == pytest.approx(0.05 - p[0])
-    p2, _ = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], XI0)   # nothing left: stays
+    p2, _, _ = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], XI0)   # nothing left
     assert p2[0] == pytest.approx(p[0], abs=1e-4)
 
 
 def test_a_move_that_relaxes_the_spring_is_free_and_credited():
     m = engaged([0.03, 0.0, 0.0])
-    p, _ = m.set_position(K, np.zeros(3), XI0, [0.01, 0.0, 0.0], XI0)
+    p, _, _ = m.set_position(K, np.zeros(3), XI0, [0.01, 0.0, 0.0], XI0)
     np.testing.assert_allclose(p, [0.01, 0.0, 0.0])
     assert m.E == pytest.approx(0.5 * K * (0.03 ** 2 - 0.01 ** 2))
 
 
 def test_orientation_moves_are_paid_too():
     m = engaged([0.0, 0.0, 0.0])
-    _, xi = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5))
+    _, xi, _ = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5))
     assert np.allclose(xi, XI0, atol=1e-3)                # an empty tank: no rotation
     m.E = 2.0                                             # W of 0.5 rad at k = 20: 1.24 J
-    _, xi = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5))
+    _, xi, _ = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5))
     np.testing.assert_allclose(xi, rot_x(0.5))
     assert m.E == pytest.approx(2.0 - coupling_energy(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5)))
 
@@ -115,9 +132,12 @@ def test_link_packets_and_modes_are_checked():
 
 
 def _run(mode, **kw):
+    """The experiment with both arms started at one pose (aligned: a pspm engagement creates
+    no spring energy, so from afar its tank has nothing to pull the arms together with)."""
+    from pd_teleop.defaults import Q0
     from pd_teleop.experiment import ExperimentConfig, quiet, run, summarize
     cfg = ExperimentConfig.build(t_end=6.0, human_t_on=2.5, human_t_off=4.0, delay=50, loss=0.1,
-                                 seed=3, mode=mode, **kw)
+                                 seed=3, mode=mode, q0_r=tuple(Q0['local']), **kw)
     rec = run(cfg)
     return rec, summarize(rec), quiet
 
