@@ -14,6 +14,14 @@ import numpy as np  # noqa: E402
 LOCAL, REMOTE = dict(color='tab:blue', label='local'), dict(color='tab:red', ls='--', label='remote')
 
 
+def _save(fig, path):
+    """Lay out, write and close ``fig``; returns ``path``."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _phases(ax, cfg):
     ax.axvline(cfg['t_on'], color='0.4', lw=0.8, ls=':')
     if cfg.get('human', False):
@@ -32,10 +40,7 @@ def _pair(rec, key_l, key_r, cols, labels, title, unit, path):
     axes[0].legend(loc='upper right', fontsize=8, ncol=2)
     axes[0].set_title(title)
     axes[-1].set_xlabel('t [s]')
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def experiment_figures(rec, out):
@@ -63,10 +68,7 @@ def experiment_figures(rec, out):
         _phases(ax, cfg)
         ax.legend(loc='upper right', fontsize=8, ncol=3)
     axes[-1].set_xlabel('t [s]')
-    fig.tight_layout()
-    fig.savefig(out / 'fig7_pose_errors.png', dpi=110)
-    plt.close(fig)
-    paths.append(out / 'fig7_pose_errors.png')
+    paths.append(_save(fig, out / 'fig7_pose_errors.png'))
 
     fig, ax = plt.subplots(figsize=(7, 3))
     ax.semilogy(t, np.where(rec['V'] > 0, rec['V'], np.nan), lw=1, color='k')
@@ -74,10 +76,7 @@ def experiment_figures(rec, out):
     ax.set_xlabel('t [s]')
     ax.set_title('Energy V = V_l + (k_l/k_r) V_r + W of the proof')
     _phases(ax, cfg)
-    fig.tight_layout()
-    fig.savefig(out / 'energy_V.png', dpi=110)
-    plt.close(fig)
-    paths.append(out / 'energy_V.png')
+    paths.append(_save(fig, out / 'energy_V.png'))
     return paths
 
 
@@ -87,13 +86,12 @@ def gains_figure(rec, path):
     fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 5))
     for ax, name in zip(axes, ('k', 'd', 'Lambda')):
         for site, style in (('local', LOCAL), ('remote', REMOTE)):
-            ts, vs, value = [], [], None
+            ts, vs = [], []
             for t, changes in rec['timeline'].get(f'/{site}/controller', []):
                 if name in changes:
                     value = changes[name]
-                    value = float(np.atleast_1d(value)[0]) if value is not None else None
                     ts.append(max(t, 0.0))
-                    vs.append(value)
+                    vs.append(float(np.atleast_1d(value)[0]) if value is not None else None)
             if ts:
                 ax.step(ts + [t_end], vs + [vs[-1]], where='post', lw=1.2, **style)
         ax.set_ylabel(name if name != 'Lambda' else 'Lambda[0] [1/s]')
@@ -102,10 +100,7 @@ def gains_figure(rec, path):
     axes[0].set_title('Gains over the session (start values, then each change)')
     axes[-1].set_xlabel('t [s]')
     axes[-1].set_xlim(0, t_end)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def timing_figure(rec, path):
@@ -126,7 +121,4 @@ def timing_figure(rec, path):
     axes[-1].set_xlabel('t [s]')
     for ax in axes:
         ax.grid(True, lw=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -37,12 +37,8 @@ def lambda_delay_map(cfg, lambdas, rtts):
 def report(cfg, rtts=(0, 1, 2, 3, 4, 5, 6, 8, 10)):
     """Summary of one gain set: per round trip, rho, critical gain scale and dominant mode."""
     cfg = cfg.resolved()
-    rows = []
-    for r in rtts:
-        c = cfg.with_delay(*split_round_trip(r))
-        m = margin(c)
-        rows.append({'rtt_samples': int(r), 'rtt_ms': r * cfg.dt * 1e3, **m.as_dict()})
-    return rows
+    return [{'rtt_samples': int(r), 'rtt_ms': r * cfg.dt * 1e3,
+             **margin(cfg.with_delay(*split_round_trip(r))).as_dict()} for r in rtts]
 
 
 def main(argv=None):

@@ -65,9 +65,8 @@ def table(results):
              '|---|---|---|---|---|---|---|---|']
     for r in results:
         c = r['cell']
-        rho = '—' if c['predicted_rho'] is None else f"{c['predicted_rho']:.4f}"
-        if r['loss']:
-            rho = '—'        # the linear analysis models no loss
+        # the linear analysis models no loss
+        rho = '—' if c['predicted_rho'] is None or r['loss'] else f"{c['predicted_rho']:.4f}"
         lines.append(f"| {r['gains']} | {r['rtt_ms']:g} | {r['loss']:.0%} | "
                      f"{'yes' if c['stable'] else '**no**'} | {rho} | "
                      f"{c['final_position_error_mm']:.2f} / {c['final_orientation_error_deg']:.2f} | "
