@@ -6,16 +6,11 @@ Jacobian of (2) with world-aligned axes, ``[v; omega] = J(q) q_dot`` with v the 
 the ``ee`` origin and omega the angular velocity, both in world coordinates
 (``pinocchio.LOCAL_WORLD_ALIGNED``).
 
-The Pinocchio model is built once; a single ``pinocchio.Data`` is reused as workspace, so
-one object must not be used from two threads at once.
-
-Per servo sample the work is Pinocchio's in-place algorithms on that workspace
-(``computeJointJacobians`` with the forward kinematics, ``updateFramePlacement`` of ``ee``
-only, ``getFrameJacobian``, ``computeGeneralizedGravity``) and one conversion of the pose
-to [p; xi] (``pinocchio.SE3ToXYZQUAT``, Eigen's robust rotation-to-quaternion). q is
-checked once per sample, by the public methods; ``pose_jacobian_checked`` and
-``gravity_checked`` are the same computations for a q the caller has already checked
-(``SiteController.sense``).
+The Pinocchio model is built once and one ``pinocchio.Data`` is reused as workspace (one
+object, one thread). Per sample: Pinocchio's in-place algorithms on it and one
+``pinocchio.SE3ToXYZQUAT`` (Eigen's robust rotation-to-quaternion). The public methods
+check q; ``pose_jacobian_checked`` and ``gravity_checked`` are the same computations for a
+q the caller has checked (``SiteController.sense``).
 """
 import math
 from pathlib import Path
@@ -24,15 +19,9 @@ import numpy as np
 import pinocchio as pin
 
 
-
 class ArmKinematics:
-    """Pose, Jacobian and gravity torques of one arm.
-
-    Parameters
-    ----------
-    urdf : path of the URDF file.
-    ee_frame : name of the end-effector frame in the URDF.
-    """
+    """Pose, Jacobian and gravity torques of the arm of ``urdf`` (a path), end-effector frame
+    ``ee_frame``."""
 
     def __init__(self, urdf, ee_frame='ee'):
         urdf = Path(urdf)

@@ -5,27 +5,24 @@ parallelogram (forearm), q4, q5 the gimbal yaw and pitch. The URDFs of this pack
 serial chain with a relative elbow, ``q3_urdf = q3_device - q2_device``
 (``device_to_urdf`` / ``urdf_to_device`` below).
 
-How (16) relates to the URDF gravity (checked in ``test/test_kinematics.py``): its second
-row is the shoulder torque of the *serial* chain (it contains the forearm and gimbal terms
-of the third row), so (16) gives serial-chain torques evaluated at device angles. In the
-vertical plane of the arm (q4 = 0) rows 1-3 equal the URDF's gravity exactly but for the
-small masses the table does not list (the 1 g gimbal rings of the URDF); rows 4-5 are an
-approximation of the gimbal terms (row 5 uses cos q3 cos q5 where the exact term is
-cos(q3 + q5)), and rows 2-3 ignore the gimbal yaw q4 (the stylus mass leaves the arm's
-plane when q4 != 0).
+How (16) relates to the URDF gravity (``test/test_kinematics.py``): its second row is the
+shoulder torque of the *serial* chain (with the forearm and gimbal terms of the third), so
+(16) gives serial-chain torques at device angles. In the arm's vertical plane (q4 = 0) rows
+1-3 equal the URDF's gravity but for the small masses the table does not list (the URDF's
+1 g gimbal rings); rows 4-5 approximate the gimbal terms (row 5 has cos q3 cos q5 for the
+exact cos(q3 + q5)), and rows 2-3 ignore the gimbal yaw q4.
 
 Row 4, a correction. The exact yaw gravity of the stylus (mass m3, COM lc3 along it) is
 -g m3 lc3 sin q3 cos q5 sin q4 (the potential m3 g lc3 (cos q4 cos q5 sin q3 + sin q5 cos q3));
 (16) prints +g m3 lc3 sin(q3 + q5) sin q4, the opposite sign, so compensating with it as
-printed *adds* to the yaw gravity torque instead of cancelling it. Our yaw convention is not
-the cause: row 4 is odd in q4, so reversing the yaw axis (q4 -> -q4, tau4 -> -tau4) leaves it
-unchanged, and rows 3 and 5, which agree with the URDF, fix the stylus direction. The sign is
-(16)'s: ``gravity_eq16`` applies ``ROW4_SIGN`` = -1 (``as_printed=True`` gives the paper's
-row). Over the joint ranges (20000 uniform samples, ``test/test_phantom.py``), (16) so
-corrected differs from the URDF gravity by at most 0.16 / 0.16 / 0.088 / 0.088 N m on rows
-2 / 3 / 4 / 5 for the local device (0.11 / 0.11 / 0.062 / 0.061 N m for the remote): rows
-2-3 up to about 1.8 m3 lc3 g (the ignored q4), rows 4-5 up to m3 lc3 g (0.088 N m local,
-0.062 N m remote). As printed, row 4 differs by up to 2 m3 lc3 g (0.176 N m).
+printed *adds* to the yaw gravity torque. Our yaw convention is not the cause: row 4 is odd
+in q4, so reversing the yaw axis leaves it unchanged, and rows 3 and 5, which agree with the
+URDF, fix the stylus direction. ``gravity_eq16`` applies ``ROW4_SIGN`` = -1
+(``as_printed=True`` gives the paper's row). Over the joint ranges (20000 uniform samples,
+``test/test_phantom.py``), (16) so corrected differs from the URDF gravity by at most
+0.16 / 0.16 / 0.088 / 0.088 N m on rows 2 / 3 / 4 / 5 for the local device (0.11 / 0.11 /
+0.062 / 0.061 N m for the remote): rows 2-3 up to about 1.8 m3 lc3 g (the ignored q4), rows
+4-5 up to m3 lc3 g. As printed, row 4 differs by up to 2 m3 lc3 g (0.176 N m).
 """
 from dataclasses import dataclass
 

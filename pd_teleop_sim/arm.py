@@ -23,12 +23,9 @@ class SimulationWarning(RuntimeError):
 class MujocoArm:
     """A MuJoCo scene holding one 6-DoF arm with motor actuators and an ``ee`` site.
 
-    Parameters
-    ----------
-    scene : file name of the scene under the package's models (e.g. ``scene_local.xml``).
-    timestep : physics time step [s]; default: the model's.
-    friction : keep the model's joint damping and Coulomb friction (False: frictionless).
-    torque_limits : keep the actuators' torque ranges (False: unlimited, for analysis).
+    scene: file name under the package's models (``scene_local.xml``); timestep [s]: the
+    model's if None; friction: keep the joint damping and Coulomb friction; torque_limits:
+    keep the actuators' torque ranges (False: unlimited, for analysis).
     """
 
     def __init__(self, scene, timestep=None, friction=True, torque_limits=True):
@@ -45,8 +42,7 @@ class MujocoArm:
             self.model.actuator_ctrllimited[:] = 0
             self.model.jnt_actfrclimited[:] = 0
         if not (self.model.geom_contype.any() and self.model.geom_conaffinity.any()):
-            # No geom pair can ever collide (contype_i & conaffinity_j is 0 for all): skip
-            # the collision pipeline (broad phase) each step; the dynamics are unchanged.
+            # no geom pair can ever collide: skip the collision pipeline (same dynamics)
             self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
         self.data = mujoco.MjData(self.model)
         names = tuple(mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_JOINT, i)
@@ -103,10 +99,8 @@ class MujocoArm:
             raise ValueError(f'duration {duration} s is not a multiple of the time step '
                              f'{self.model.opt.timestep} s')
         mujoco.mj_step(self.model, self.data, n)
-        # mj_step leaves positions-dependent quantities (site poses, M) of the previous
-        # state; recompute them (the position stage of mj_forward: kinematics, com, inertia,
-        # constraints) so the analysis reads match the new state. The next mj_step runs
-        # the whole mj_forward itself.
+        # mj_step leaves site poses and M of the previous state: the position stage of
+        # mj_forward brings them to the new one for the analysis reads
         mujoco.mj_fwdPosition(self.model, self.data)
         self.check_warnings()
 

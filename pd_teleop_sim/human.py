@@ -41,7 +41,6 @@ class SimulatedHand:
     The hand's impedance is passive, but its target moves, so the hand does net work on the
     arm, as a person does: this is the active operator of Section IV, not assumption A1.
 
-
     From ``t_on`` the hand holds the stylus where it is (anchor pose p0, xi0) and its target
     moves along a smooth Lissajous loop and a rotation swing, faded in and out so the target
     starts and ends at the anchor; from ``t_off`` it lets go (zero wrench). The wrench is

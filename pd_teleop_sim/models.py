@@ -6,16 +6,15 @@ The two devices (docs/models.md):
 * remote: PHANTOM Premium 1.5 High Force (6DOF), ``REMOTE_URDF`` / ``REMOTE_SCENE``.
 
 The URDF and MJCF models are serial chains whose joints, in order, are
-``pd_teleop.phantom_model.JOINT_NAMES`` (the
-same names for URDF joints, MJCF joints and MJCF actuators). Their elbow angle is RELATIVE
-to the upper arm, while the PHANTOM reports the ABSOLUTE parallelogram angle q3 [rad]::
+``pd_teleop.phantom_model.JOINT_NAMES`` (URDF joints, MJCF joints and actuators). Their
+elbow angle is RELATIVE to the upper arm, while the PHANTOM reports the ABSOLUTE
+parallelogram angle q3 [rad]::
 
     q_urdf[2] = q_device[2] - q_device[1]          (elbow = q3 - q2)
     q_urdf[i] = q_device[i]                        (every other joint)
 
-``device_to_urdf`` and ``urdf_to_device`` (defined in ``pd_teleop.phantom_model``) are the one
-place this relation lives. The MuJoCo
-joint angles equal the URDF's.
+``pd_teleop.phantom_model.device_to_urdf`` and ``urdf_to_device`` are the one place this
+relation lives. The MuJoCo joint angles equal the URDF's.
 
 World / ``base_link`` frame: z up, x toward the user (the HD device's +z), y = z x x (the HD
 device's +x); origin = the wrist point at the home pose (all angles zero). ``EE_FRAME`` is
@@ -28,7 +27,6 @@ from pd_teleop.resources import data_path
 
 LOCAL_URDF, REMOTE_URDF = URDF['local'], URDF['remote']
 LOCAL_SCENE, REMOTE_SCENE = SCENE['local'], SCENE['remote']
-
 
 
 def model_path(name: str) -> Path:

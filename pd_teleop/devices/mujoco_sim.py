@@ -29,15 +29,10 @@ from pd_teleop_sim.human import HandParameters, SimulatedHand, Wall
 class MujocoDevice(Device):
     """A simulated arm behind the ``Device`` interface.
 
-    Parameters
-    ----------
-    scene : MuJoCo scene file name (``pd_teleop_sim.models.LOCAL_SCENE`` / ``REMOTE_SCENE``).
-    q0 : (6,) initial joint positions [rad] (URDF convention), at rest.
-    physics_dt : MuJoCo time step [s] (default ``PHYSICS_DT``, the continuous plant); the servo
-        period must be a multiple of it.
-    friction : keep the devices' damping and Coulomb friction.
-    external_timeout : an external wrench older than this (simulated time) is dropped [s].
-    torque_limits : keep the actuators' torque ranges (False: unlimited, for analysis).
+    scene: MuJoCo scene file (``pd_teleop_sim.models.LOCAL_SCENE``); q0 (6,) [rad]: initial
+    joint positions, at rest; physics_dt [s]: MuJoCo's step (the servo period a multiple of
+    it); friction, torque_limits: as ``MujocoArm``'s; external_timeout [s, simulated]: an
+    external wrench older than this is dropped.
     """
 
     def __init__(self, scene, q0, physics_dt=PHYSICS_DT, friction=True, external_timeout=0.1,
@@ -116,15 +111,14 @@ class MujocoDevice(Device):
         if not self._started:
             raise DeviceError('MuJoCo device not started')
         t = self.time
-        u_h = np.zeros(6)
+        u_h, self.u_e = np.zeros(6), np.zeros(6)
         if self._hand is not None or self._wall is not None:
             p, xi = self.ee_pose()
             twist = self.sim.ee_twist()
             if self._hand is not None:
                 u_h += self._hand.wrench(t, p, xi, twist)
-            self.u_e = self._wall.u_e(p, twist) if self._wall is not None else np.zeros(6)
-        else:
-            self.u_e = np.zeros(6)
+            if self._wall is not None:
+                self.u_e = self._wall.u_e(p, twist)
         w, t_w = self._external
         if t - t_w <= self.external_timeout:
             u_h += w

@@ -15,13 +15,12 @@ in mm at indices 12-14, in the HD frame (world = ``R_WORLD_FROM_HD`` HD).
 Safety, all inside the callback:
 * force output is enabled only after the first valid reading (finite angles);
 * the device-joint torque is scaled, keeping its direction, so every joint stays within
-  ``torque_limit`` (``scale_to_limits``; the API subset used has no per-joint limit query;
-  the limits are the URDF's effort limits of the device). Clipping each joint after the
-  conversion to device joints would change the direction that ``limit_torques`` kept;
-* zero torque when the tick did not write a torque in this frame (a stale command), when
-  it raised, when ``hdGetError`` reports an error after a frame (the device is then
-  latched faulted: force output off, ``read_positions`` raises ``DeviceError`` with the
-  error text, until the device is opened again), and on ``stop``.
+  ``torque_limit`` (the URDF's effort limits; ``scale_to_limits``): a per-joint clip after
+  the conversion to device joints would change the direction ``limit_torques`` kept;
+* zero torque when the tick wrote no torque in this frame (a stale command), when it
+  raised, when ``hdGetError`` reports an error after a frame (the device is then latched
+  faulted: force output off, ``read_positions`` raises ``DeviceError``, until it is opened
+  again), and on ``stop``.
 """
 import ctypes
 import threading
@@ -55,16 +54,12 @@ _schedulers = {'running': 0}  # users of this process's HD scheduler (one per pr
 
 
 class PhantomDevice(Device):
-    """One PHANTOM opened by name (``''``: the default device of the HD configuration).
+    """One PHANTOM opened by ``name`` (of ``Phantom Configuration``; ``''``: the default).
 
-    Parameters
-    ----------
-    name : the device name of the OpenHaptics configuration (``Phantom Configuration``).
-    torque_limit : (6,) joint torque limits [N m] (device convention).
-    library : path of libHD.so (see ``pd_teleop.hd.load``).
-    update_calibration : when the device asks for a calibration update, call
-        hdUpdateCalibration(calibration_style) (only with the arm in its reset position);
-        otherwise refuse to open it with a message saying what to do.
+    torque_limit (6,) [N m]: joint torque limits (device convention); library: libHD.so's
+    path (``hd_api.load``); update_calibration: call hdUpdateCalibration(calibration_style)
+    when the device asks (only with the arm in its reset position), else refuse to open it
+    with a message saying what to do.
     """
 
     def __init__(self, name, torque_limit, library=None, update_calibration=False,
