@@ -10,16 +10,14 @@ jitter and a random loss, as a wide-area link would:
 
 Point the sites at the relayed topics (``peer_pose_topic:=/local/pose_delayed`` on the
 remote controller, and so on; ``demo --delay-ms D`` does it). Each message is held for
-``delay_ms`` + U(0, ``jitter_ms``) milliseconds after it arrived, then published as it came
-(raw CDR, stamps untouched), in the order of its release time, so a jittered message can
-overtake an older one (the receiving site drops it as reordered) — except with
-``jitter_ms`` 0. A message is dropped with probability ``loss``. QoS both ways as the pose
-exchange (``pd_teleop.ros.qos.QOS_LATEST``: best effort, volatile, keep last), except that
-the channel's own subscriptions keep the last ``RELAY_DEPTH`` messages: between two ticks of
-the relay several poses arrive, and a network keeps them all. The relay runs in a
-thread of its own every ``tick_ms`` (the release resolution), taking the waiting messages
-itself (``pd_teleop.ros.rclpy_api.PolledSubscription``: at several kHz of messages an executor's callbacks
-would fall behind and drop); the delays are timed on this process's monotonic clock.
+``delay_ms`` + U(0, ``jitter_ms``) ms after it arrived, then published as it came (raw CDR,
+stamps untouched) in the order of its release time, so a jittered message can overtake an
+older one (the receiving site drops it as reordered). A message is dropped with
+probability ``loss``. QoS as the pose exchange (``QOS_LATEST``), but the channel's
+subscriptions keep the last ``RELAY_DEPTH`` messages (several arrive between two ticks).
+A thread of its own relays every ``tick_ms`` (the release resolution), taking the waiting
+messages itself (``rclpy_api.PolledSubscription``: at several kHz an executor's callbacks
+would fall behind and drop), timed on this process's monotonic clock.
 
 ``~/stats`` (diagnostic counts on /diagnostics, 1 Hz): relayed, dropped, queued, and the
 measured hold (median, max) per direction.
@@ -29,7 +27,7 @@ import threading
 import time
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
@@ -37,6 +35,7 @@ from std_msgs.msg import Float64MultiArray
 
 from pd_teleop.defaults import ROLES
 from pd_teleop.params import Row, Table
+from pd_teleop.ros.diagnostics import diagnostic_array
 from pd_teleop.ros.parameters import NodeParameters
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.ros.rclpy_api import PolledSubscription
@@ -80,10 +79,7 @@ class Channel(Node):
         self._apply(v, ('delay_ms', 'jitter_ms', 'loss', 'seed'))
         self._queue = []          # (release time, n, publisher, raw message, stream)
         self._n = 0
-        self.counts = {}
-        self._holds = {}
-        self.relays = {}
-        self._subs = []
+        self.counts, self._holds, self.relays, self._subs = {}, {}, {}, []
         for site in v.sites:
             for suffix, msg_type in STREAMS:
                 src = f'/{site}/{suffix}'
@@ -154,10 +150,6 @@ class Channel(Node):
                 del holds[:1000]
 
     def _diagnostics(self):
-        status = DiagnosticStatus(name=f'pd_teleop: {self.get_fully_qualified_name()}',
-                                  hardware_id='channel', level=DiagnosticStatus.OK,
-                                  message=f'delay {self.delay_ms} ms, jitter {self.jitter_ms} ms, '
-                                          f'loss {self.loss}')
         values = {'queued': str(len(self._queue)), 'scheduling': self.scheduling}
         for src, c in self.counts.items():
             values[f'{src} relayed'] = str(c['relayed'])
@@ -166,10 +158,9 @@ class Channel(Node):
             if holds:
                 values[f'{src} hold_median_ms'] = f'{np.median(holds) * 1e3:.3f}'
                 values[f'{src} hold_max_ms'] = f'{np.max(holds) * 1e3:.3f}'
-        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.pub_diag.publish(msg)
+        self.pub_diag.publish(diagnostic_array(
+            self, f'pd_teleop: {self.get_fully_qualified_name()}', 'channel', DiagnosticStatus.OK,
+            f'delay {self.delay_ms} ms, jitter {self.jitter_ms} ms, loss {self.loss}', values))
 
     def close(self):
         """Stop the relay thread; queued messages are dropped."""

@@ -1,17 +1,15 @@
 """``controller``: one site of the teleoperator (``ros2 run pd_teleop controller``).
 
 Runs in the site's namespace (``/local`` or ``/remote``). The node is glue: its parameters
-(one table, ``pd_teleop.site_params.controller_table``), the ``~/engage`` service, the
-graph check, the guard and ``/diagnostics``. The site's samples run in its real-time process
-(``pd_teleop.ros.site_process``: the device, a ``pd_teleop.site.SiteCore``, the pose and
-link exchange and the state topics, on a node ``controller_servo`` in the same namespace),
-per sample at ``rate_hz``
+(``pd_teleop.site_params.controller_table``), the ``~/engage`` service, the graph check,
+the guard and ``/diagnostics``. The samples run in its real-time process
+(``pd_teleop.ros.site_process``, node ``controller_servo``) at ``rate_hz``
 
     core.sense -> publish the own pose -> take the newest peer pose -> core.act -> core.sync
 
-Every accepted parameter change sends the whole new snapshot there; the core takes it at
-the start of its next sample. The remote site's servo loop holds its samples half a period
-after the local pose stamps (``pd_teleop.servo.PhaseLock``).
+which takes each accepted parameter change (the whole new snapshot) at the start of its
+next sample. The remote site's samples are held half a period after the local pose stamps
+(``pd_teleop.servo.PhaseLock``).
 
 Topics (relative names resolve in the namespace; ``~`` is the node's own; the real-time
 process publishes the pose, the link packets and the state topics under the same names):

@@ -2,14 +2,13 @@
 
     make demo [OUT=dir]        or        ros2 run pd_teleop demo [--out dir]
 
-Starts ``recorder`` (to ``<run>/session.mcap``), then the local controller (MuJoCo arm and
-simulated human) and the remote controller (MuJoCo arm) as separate processes with
-``config/local.yaml`` and ``config/remote.yaml``, both disengaged; they talk only over DDS.
-This process drives the paper's timeline through the same interfaces a user has: the
-``~/engage`` services at ``t_on`` = 1.5 s, the local ``human`` parameter from 4 s for 18 s,
-then both arms are free until 25 s. It ends with ``plot_session`` on the recording: the
-experiment's summary and figures, in the run folder with the processes' logs. Ctrl-C stops
-the sites and the recorder and summarises what was recorded.
+Starts ``recorder`` (to ``<run>/session.mcap``), then the local (MuJoCo arm and simulated
+human) and the remote controller as processes with ``config/local.yaml`` and
+``config/remote.yaml``, both disengaged, talking only over DDS, and drives the paper's
+timeline through a user's interfaces: ``~/engage`` at ``t_on`` = 1.5 s, the local ``human``
+from 4 s for 18 s, free until 25 s. It ends with ``plot_session`` on the recording (summary
+and figures in the run folder, with the logs). Ctrl-C stops the sites and the recorder and
+summarises what was recorded.
 
 ``--delay-ms D --jitter-ms J --loss P`` put a ``channel`` between the sites (D ms each way,
 jitter uniform in [0, J] ms, loss probability P; docs/delay.md) and point each site's
@@ -53,10 +52,8 @@ def start(module, args, log):
 
 
 def start_site(role, out, extra=()):
-    """Start one controller process, disengaged; its output goes to out/<role>.log.
-
-    ``extra``: more ``-p name:=value`` parameters (the channel's topics, the mode).
-    """
+    """Start one controller process, disengaged, with the ``-p name:=value`` parameters
+    ``extra``; its output goes to out/<role>.log."""
     params = [a for p in extra for a in ('-p', p)]
     return start('pd_teleop.nodes.controller',
                  ['--ros-args', '-r', f'__ns:=/{role}', '--params-file',

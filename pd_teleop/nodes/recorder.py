@@ -5,40 +5,28 @@
 Without topics it records everything the two sites publish (``SITE_TOPICS``), subscribing
 to each when it appears; with topics it records those and refuses to start if one has no
 publisher within ``--discovery-timeout`` seconds. The file is what ``ros2 bag record -s
-mcap`` writes (see ``pd_teleop.recording``): raw CDR as received (raw subscriptions, no
-decode/encode), complete ``ros2msg`` schemas, ``cdr`` channels with the offered QoS
-profiles, log time = reception, publish time = the publisher's source timestamp.
+mcap`` writes (``pd_teleop.recording``): raw CDR as received, complete ``ros2msg`` schemas,
+``cdr`` channels with the offered QoS profiles, log time = reception, publish time = the
+publisher's source timestamp.
 
-Messages are taken from the subscriptions by a thread of its own (no executor round per
-message; the executor only discovers topics and nodes and fetches parameters), with a
-transport history of ``DEPTH`` per topic. Each round takes what waits on every
-subscription (at most ``MAX_TAKE`` per subscription, so a round always ends and a stop is
-honoured within a round even when messages arrive faster than they are taken), holds
-them in a reorder buffer and writes, in reception order (rmw's ``received_timestamp``),
-those received more than ``REORDER_NS`` before the round began; the file's log times
-therefore never decrease. A message that still arrives later than that is written at the
-latest log time so far and counted as late. A chunk is closed every ``FLUSH_PERIOD``.
-The process's threads (the transport's receive threads too) run at SCHED_FIFO
-``--priority`` (default ``PRIORITY``, below the servo loops) where that is permitted, so
-busy processes do not starve them; ``--priority 0`` leaves them to normal scheduling.
+A thread of its own takes the messages (``ros.recording.RecordingThread``: at most
+``MAX_TAKE`` per subscription and round, so a stop is honoured within a round; a transport
+history of ``DEPTH`` per topic) and writes them in reception order once the rounds are
+``REORDER_NS`` past them, so log times never decrease (a later one is written at the
+latest log time so far and counted as late); the executor only discovers topics and nodes
+and fetches parameters. The process's threads run at SCHED_FIFO ``--priority`` where
+permitted (below the servo loops; 0: normal scheduling).
 
-At the end (SIGINT, SIGTERM) the recording thread takes what is still waiting (at most
-``DRAIN_S`` seconds), writes everything it took, the counts and rosbag2's final metadata and
-closes the file; then the recorder prints, per topic, the messages received and written,
-the late ones and the gaps in the publisher's sequence numbers (messages the recorder
-never received: lost in transport or overwritten in its queue of ``DEPTH``;
-single-publisher topics), and the ingest latency (publication to the hand-over to the MCAP
-writer).
+At the end (SIGINT, SIGTERM) it takes what still waits (at most ``DRAIN_S``), writes it,
+the counts and rosbag2's final metadata, closes the file and prints per topic the messages
+received, written, late and never received (sequence gaps, single-publisher topics), and
+the ingest latency (publication to the hand-over to the MCAP writer).
 
-Session metadata: rosbag2's ``rosbag2`` record at the start and the end (see
-``pd_teleop.recording.mcap_session``); ``pd_teleop.session`` (start time, package version,
-ROS distro, topics, host); one ``pd_teleop.parameters <node>`` record per controller or
-sim_device node when it is first seen (all its parameters, and the SHA-256 of its URDF and
-MuJoCo model files); at the end ``pd_teleop.parameter_changes`` (time, node, name, old and
-new value of every change seen on ``/parameter_events``, which is recorded as a topic too)
-and ``pd_teleop.counts`` (``counts()``: per topic received, written, not written, late,
-sequence gaps, the most taken in one round; the ingest latency; what the stop took).
-The full description of the file is ``docs/recording.md``.
+Session metadata: ``rosbag2`` at the start and the end; ``pd_teleop.session`` (start time,
+package version, ROS distro, topics, host); ``pd_teleop.parameters <node>`` per controller
+or sim_device when first seen (its parameters, the SHA-256 of its URDF and MuJoCo model);
+at the end ``pd_teleop.parameter_changes`` (every change on ``/parameter_events``) and
+``pd_teleop.counts`` (``RecordingThread.counts``). The full description: ``docs/recording.md``.
 """
 import argparse
 import os
@@ -65,8 +53,7 @@ SITES = ROLES
 SITE_TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in (
     'pose', 'controller/pose_error', 'controller/velocity_estimate', 'controller/joint_state',
     'controller/energy', 'controller/model', 'link', 'joint_states', 'effort_command',
-    'human_wrench')) + (
-    '/diagnostics', '/parameter_events')
+    'human_wrench')) + ('/diagnostics', '/parameter_events')
 RECORDED_NODES = tuple(f'/{s}/{n}' for s in SITES for n in ('controller', 'sim_device'))
 
 
@@ -166,14 +153,11 @@ class Recorder(Node):
             self._params[node] = values
             rec = self.recording
             rec.values[node] = dict(values, **rec.values.get(node, {}))
-            files = {}
-            if 'urdf' in values:
-                files['urdf'] = file_identity('urdf', values['urdf'])
-            if 'model' in values:
-                files['model'] = file_identity('models', values['model'])
-            self.recording.pending.put(('metadata', f'pd_teleop.parameters {node}',
-                               {'node': node, 'time_ns': str(time.time_ns()),
-                                'parameters': values, 'files': files}))
+            files = {name: file_identity(kind, values[name])
+                     for name, kind in (('urdf', 'urdf'), ('model', 'models')) if name in values}
+            rec.pending.put(('metadata', f'pd_teleop.parameters {node}',
+                             {'node': node, 'time_ns': str(time.time_ns()), 'parameters': values,
+                              'files': files}))
             self.get_logger().info(f'parameters of {node} recorded ({len(values)})')
 
         def got_names(future):
