@@ -3,19 +3,14 @@
 A ``Row`` says everything about one parameter: its type (that of its default), default,
 bounds, unit, whether it is live (``ros2 param set``) or fixed at start-up, what it means and
 which part of the program uses it (``consumer``). A node's ``Table`` of rows is the only
-source; everything else is derived from it:
+source of the ROS declaration and its descriptors (``pd_teleop.ros.parameters``), the one
+validation (``Table.check`` and the cross-row ``rules``, at start-up and on every change),
+the docs' tables (``Table.markdown``, ``tools/gen_docs.py``) and a typed, frozen snapshot
+(``Table.snapshot``) that its consumer receives whole, never one setter per parameter.
 
-* the ROS declaration and its descriptors (``pd_teleop.ros.parameters``);
-* the one validation of a value, ``Table.check`` (and the table's cross-row ``rules``), run
-  on the values given at start-up and on every change;
-* the docs' parameter tables (``Table.markdown``, ``tools/gen_docs.py``);
-* a typed, frozen snapshot (``Table.snapshot``): a dataclass with one field per row, which
-  its consumer receives whole (the site core at the start of a sample), never one setter
-  per parameter.
-
-Adding a parameter is one row plus its use. Values in a snapshot are Python scalars and
-tuples (a ROS ``double[]`` is a tuple of floats). No ROS here: a check is a plain function
-that raises ValueError naming the parameter, the value and the rule.
+Values in a snapshot are Python scalars and tuples (a ROS ``double[]`` is a tuple of
+floats). No ROS here: a check is a plain function that raises ValueError naming the
+parameter, the value and the rule.
 """
 import math
 from dataclasses import dataclass, fields, make_dataclass, replace
@@ -139,19 +134,16 @@ class Table:
 
     rules: module-level functions(snapshot) raising ValueError, for what one row cannot say
     (``stall_threshold`` above the servo period, say). ``snapshot`` and ``replace`` run every
-    check; the snapshot type is a frozen dataclass named ``name`` with one field per row.
-    A table is picklable (it goes to the site's real-time process with the snapshot).
+    check. A table is picklable (it goes to the site's real-time process with the snapshot).
     """
 
     def __init__(self, name, rows, rules=()):
-        self.name = name
-        self.rows = {}
+        self.name, self.rows = name, {}
         for row in rows:
             if row.name in self.rows:
                 raise ValueError(f'{name}: parameter {row.name!r} twice')
             self.rows[row.name] = row
-        self.rules = tuple(rules)
-        self._type = None
+        self.rules, self._type = tuple(rules), None
 
     def __getstate__(self):
         return {'name': self.name, 'rows': self.rows, 'rules': self.rules, '_type': None}

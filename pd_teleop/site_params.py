@@ -145,56 +145,52 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
     peer = peer_of(role)
     k, d = SHIPPED_GAINS[role]
     tau_limit = tuple(float(x) for x in tau_limit)
-    fixed = dict(live=False)
+    def fixed(*args, **kw):            # a row fixed at start-up
+        return Row(*args, live=False, **kw)
     rows = [
         role_row(f'/{role}' if namespace is None else namespace),
-        Row('device', 'mujoco', 'device back-end', consumer='device', choices=DEVICES, **fixed),
-        Row('urdf', URDF[role], 'URDF of the arm (file under share/pd_teleop/urdf, or an absolute '
-            'path)', consumer='core', **fixed),
-        Row('gravity', 'urdf', 'gravity compensation: urdf (Pinocchio) or paper (eq. 16)',
-            choices=GRAVITY_MODELS, **fixed),
+        fixed('device', 'mujoco', 'device back-end', consumer='device', choices=DEVICES),
+        fixed('urdf', URDF[role], 'URDF of the arm (file under share/pd_teleop/urdf, or an absolute '
+              'path)', consumer='core'),
+        fixed('gravity', 'urdf', 'gravity compensation: urdf (Pinocchio) or paper (eq. 16)',
+              choices=GRAVITY_MODELS),
         rate_row(), *priority_rows(),
-        Row('executor_priority', 10, "SCHED_FIFO priority of the controller's executor thread "
-            "and of the real-time process's main thread, which answers it: below servo_priority "
-            'and dds_priority, above every normal thread, so that ~/engage, parameter changes '
-            'and diagnostics are served sooner while the real-time servo threads fill the cores '
-            '(two sites engaged together couple closer in time; docs/performance.md); 0: leave '
-            'them', consumer='node', lo=0, hi=99, **fixed),
-        Row('servo_transports', 'DEFAULT', "Fast DDS's transports in the real-time process "
-            '(FASTDDS_BUILTIN_TRANSPORTS): DEFAULT (shared memory and UDPv4), or UDPv4 only (a '
-            "reader's shared-memory port, locked by a thread that waits for a core, can block the "
-            'servo thread that writes to it for a third of a second on a loaded machine; over '
-            'UDP a slow reader loses samples instead: docs/performance.md)', consumer='servo',
-            choices=('DEFAULT', 'UDPv4'), **fixed),
-        Row('frame_id', 'world', "frame of the published poses (the site's world)",
-            consumer='servo', **fixed),
-        Row('pose_topic', 'pose', 'own end-effector pose (PoseStamped, out)', consumer='servo',
-            **fixed),
-        Row('peer_pose_topic', f'/{peer}/pose', "the peer's pose (PoseStamped, in)",
-            consumer='servo', **fixed),
-        Row('peer_urdf', URDF[peer], "URDF of the peer's arm: its reach bounds the peer poses "
-            'accepted', consumer='core', **fixed),
-        Row('peer_frame_id', 'world', 'frame_id a peer pose must carry', **fixed),
-        Row('reach_margin', REACH_MARGIN, "added to the peer arm's reach", 'm', lo=0.0, hi=1.0,
-            **fixed),
-        Row('peer_max_speed', MAX_SPEED, 'fastest plausible peer end-effector speed', 'm/s',
-            lo=0.01, hi=100.0, **fixed),
-        Row('peer_max_rate', MAX_RATE, 'fastest plausible peer end-effector rotation', 'rad/s',
-            lo=0.01, hi=1000.0, **fixed),
-        Row('stamp_tolerance', FUTURE_TOLERANCE, 'a peer stamp further ahead of the local clock '
-            "is refused (the sites' clocks must agree within it)", 's', lo=0.0, hi=10.0, **fixed),
-        Row('peer_graph_rate_hz', 10.0, 'rate of the check for other publishers on the peer '
-            'topic', 'Hz', consumer='node', lo=0.1, hi=100.0, **fixed),
-        Row('joint_states_topic', 'joint_states', 'device:=topic: joint positions in '
-            '(JointState)', consumer='device', **fixed),
-        Row('effort_command_topic', 'effort_command', 'device:=topic: joint efforts out '
-            '(JointState)', consumer='device', **fixed),
-        Row('device_timeout', DEVICE_TIMEOUT, 'device:=topic: joint states older than this are '
-            'a lost device (zero torque, no pose sent)', 's', consumer='device', lo=0.001,
-            hi=10.0, **fixed),
-        Row('device_recovery', DEVICE_RECOVERY, 'device:=topic: a lost device is back after '
-            'joint states for this long without a gap above device_timeout', 's',
-            consumer='device', lo=0.0, hi=10.0, **fixed),
+        fixed('executor_priority', 10, "SCHED_FIFO priority of the controller's executor thread "
+              "and of the real-time process's main thread, which answers it: below servo_priority "
+              'and dds_priority, above every normal thread, so that ~/engage, parameter changes '
+              'and diagnostics are served sooner while the real-time servo threads fill the cores '
+              '(two sites engaged together couple closer in time; docs/performance.md); 0: leave '
+              'them', consumer='node', lo=0, hi=99),
+        fixed('servo_transports', 'DEFAULT', "Fast DDS's transports in the real-time process "
+              '(FASTDDS_BUILTIN_TRANSPORTS): DEFAULT (shared memory and UDPv4), or UDPv4 only (a '
+              "reader's shared-memory port, locked by a thread that waits for a core, can block the "
+              'servo thread that writes to it for a third of a second on a loaded machine; over '
+              'UDP a slow reader loses samples instead: docs/performance.md)', consumer='servo',
+              choices=('DEFAULT', 'UDPv4')),
+        fixed('frame_id', 'world', "frame of the published poses (the site's world)", consumer='servo'),
+        fixed('pose_topic', 'pose', 'own end-effector pose (PoseStamped, out)', consumer='servo'),
+        fixed('peer_pose_topic', f'/{peer}/pose', "the peer's pose (PoseStamped, in)", consumer='servo'),
+        fixed('peer_urdf', URDF[peer], "URDF of the peer's arm: its reach bounds the peer poses "
+              'accepted', consumer='core'),
+        fixed('peer_frame_id', 'world', 'frame_id a peer pose must carry'),
+        fixed('reach_margin', REACH_MARGIN, "added to the peer arm's reach", 'm', lo=0.0, hi=1.0),
+        fixed('peer_max_speed', MAX_SPEED, 'fastest plausible peer end-effector speed', 'm/s',
+              lo=0.01, hi=100.0),
+        fixed('peer_max_rate', MAX_RATE, 'fastest plausible peer end-effector rotation', 'rad/s',
+              lo=0.01, hi=1000.0),
+        fixed('stamp_tolerance', FUTURE_TOLERANCE, 'a peer stamp further ahead of the local clock '
+              "is refused (the sites' clocks must agree within it)", 's', lo=0.0, hi=10.0),
+        fixed('peer_graph_rate_hz', 10.0, 'rate of the check for other publishers on the peer '
+              'topic', 'Hz', consumer='node', lo=0.1, hi=100.0),
+        fixed('joint_states_topic', 'joint_states', 'device:=topic: joint positions in '
+              '(JointState)', consumer='device'),
+        fixed('effort_command_topic', 'effort_command', 'device:=topic: joint efforts out '
+              '(JointState)', consumer='device'),
+        fixed('device_timeout', DEVICE_TIMEOUT, 'device:=topic: joint states older than this are '
+              'a lost device (zero torque, no pose sent)', 's', consumer='device', lo=0.001, hi=10.0),
+        fixed('device_recovery', DEVICE_RECOVERY, 'device:=topic: a lost device is back after '
+              'joint states for this long without a gap above device_timeout', 's',
+              consumer='device', lo=0.0, hi=10.0),
         *phantom_rows(),
         # --- live: applied at the next servo sample ---
         Row('k', k, 'stiffness gain k_i of (12)', 'N/m, N m', positive=True, hi=1e4),
@@ -215,22 +211,19 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
         Row('diagnostics_rate_hz', 100.0, 'rate of ~/pose_error, ~/velocity_estimate, '
             '~/joint_state, ~/energy', 'Hz', consumer='servo', lo=1.0, hi=10000.0),
         # --- the delay-robust mode, the link and the guard ---
-        Row('mode', 'pd', "coupling: pd (the paper's law) or pspm (passive set-position "
-            'modulation, stable for any delay and loss; docs/delay.md)', choices=MODES, **fixed),
-        Row('tank_max', TANK_MAX, 'mode pspm: energy tank capacity', 'J', lo=1e-6, hi=10.0,
-            **fixed),
-        Row('tank_share', SHARE, 'mode pspm: fraction of the tank sent to the peer each sample',
-            lo=0.0, hi=1.0, **fixed),
-        Row('tank_credit', CREDIT, "mode pspm: fraction of the filter's dissipation credited to "
-            'the tank', lo=0.0, hi=1.0, **fixed),
-        Row('link_topic', 'link', 'own link packets (Float64MultiArray, out)', consumer='servo',
-            **fixed),
-        Row('link_rate_hz', 200.0, 'rate of the link packets (round-trip echo, tank energy); at '
-            'most rate_hz', 'Hz', consumer='servo', lo=1.0, hi=10000.0, **fixed),
-        Row('peer_link_topic', f'/{peer}/link', "the peer's link packets (in)", consumer='servo',
-            **fixed),
-        Row('peer_model_topic', f'/{peer}/controller/model', "the peer's site model (String, "
-            'JSON, latched; in)', consumer='guard', **fixed),
+        fixed('mode', 'pd', "coupling: pd (the paper's law) or pspm (passive set-position "
+              'modulation, stable for any delay and loss; docs/delay.md)', choices=MODES),
+        fixed('tank_max', TANK_MAX, 'mode pspm: energy tank capacity', 'J', lo=1e-6, hi=10.0),
+        fixed('tank_share', SHARE, 'mode pspm: fraction of the tank sent to the peer each sample',
+              lo=0.0, hi=1.0),
+        fixed('tank_credit', CREDIT, "mode pspm: fraction of the filter's dissipation credited to "
+              'the tank', lo=0.0, hi=1.0),
+        fixed('link_topic', 'link', 'own link packets (Float64MultiArray, out)', consumer='servo'),
+        fixed('link_rate_hz', 200.0, 'rate of the link packets (round-trip echo, tank energy); at '
+              'most rate_hz', 'Hz', consumer='servo', lo=1.0, hi=10000.0),
+        fixed('peer_link_topic', f'/{peer}/link', "the peer's link packets (in)", consumer='servo'),
+        fixed('peer_model_topic', f'/{peer}/controller/model', "the peer's site model (String, "
+              'JSON, latched; in)', consumer='guard'),
         Row('guard_enabled', True, 'refuse a change of k, d or Lambda that the stability '
             'analysis predicts unstable at the measured delay (false: warn only)',
             consumer='guard'),
