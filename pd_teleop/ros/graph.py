@@ -1,18 +1,17 @@
 """Who publishes what, from the ROS graph: names for pinned senders, the intrusion policy.
 
 Every pinned input (``pd_teleop.pinning.SenderPin``) is refused message by message where it
-is taken; the graph adds what a message cannot say: a second publisher that has sent
-nothing yet, the node names behind GIDs (for the log and ``/diagnostics``), and who may
-take over once a pinned publisher left. Looked up on an executor, never in a servo thread.
+is taken; the graph (read on an executor, never in a servo thread) adds what a message
+cannot say: a second publisher that has sent nothing yet, the node names behind GIDs, and
+who may take over once a pinned publisher left.
 
 How a pin is lifted differs by who may decide:
 
 * a site (the peer's poses, link packets and model, the joint states of ``device:=topic``):
   only an explicit ``~/engage``; a publisher that restarted, or anything publishing after
   it died, stays refused until then (``intrusion``: the reason the coupling is held);
-* a driver node (effort commands; no operator at hand): once the pinned publisher has left
-  the graph, the next sole publisher is pinned (``follow_graph``): a restarted controller
-  drives the arm again; a second publisher next to the pinned one never does.
+* a driver node (effort commands; no operator at hand): once the pinned publisher left the
+  graph, the next sole publisher is pinned (``follow_graph``); a second one beside it never.
 """
 from pd_teleop.pinning import gid_label
 

@@ -1,13 +1,11 @@
 """A node's ``pd_teleop.params.Table`` declared on it: descriptors, one validation, a snapshot.
 
 ``NodeParameters(node, table)`` declares the rows (type from the default, range, read-only
-for the rows that are not live, the unit and choices in the description) and installs one
-on-set callback: every change, the values given at start-up (``--params-file``, ``-p``)
-included, is checked by the table (``Table.check``, then its rules on the candidate
-snapshot) and by the node's vetoes (the guard); a refused change leaves every parameter as
-it was, and the reason names the parameter, the value and the rule. After an accepted
-change ``snapshot`` is the new frozen snapshot, and each ``on_change`` listener gets it with
-the changed names.
+unless live, unit and choices in the description) and one on-set callback: every change,
+the start-up values (``--params-file``, ``-p``) included, is checked by the table (row,
+then rules) and by the node's vetoes (the guard); a refused change leaves every parameter
+as it was, with the reason. After an accepted change ``snapshot`` is the new snapshot, and
+each ``on_change`` listener gets it with the changed names.
 """
 from array import array
 

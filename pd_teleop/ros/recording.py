@@ -1,12 +1,10 @@
 """The recorder's recording thread, and what rosbag2 records of a topic (QoS, type hash, distro).
 
-``RecordingThread`` takes the messages from the recorder node's subscriptions
-(``rclpy_api.PolledSubscription``; no executor round per message), holds them in a reorder
-buffer and hands them to the MCAP writer (``pd_teleop.recording.mcap_session``) in reception
-order (module docstring of ``pd_teleop.nodes.recorder``); it counts what it received,
-wrote and never received (sequence gaps), the most taken in one round and the ingest
-latency, and keeps the parameter changes seen on ``/parameter_events``. The executor hands
-it new channels and metadata records through ``pending`` (the writer is the thread's only).
+``RecordingThread`` takes the recorder's subscriptions (``rclpy_api.PolledSubscription``)
+through a reorder buffer to the MCAP writer in reception order (``pd_teleop.nodes.recorder``),
+counts what it received, wrote and never received, the most taken in a round and the ingest
+latency, and keeps the changes seen on ``/parameter_events``. The executor hands it new
+channels and metadata records through ``pending`` (the writer is the thread's only).
 """
 import hashlib
 import importlib
@@ -79,15 +77,13 @@ def ros_distro():
 
 def offered_qos(infos):
     """rosbag2-style QoS dicts of the publishers, and the profile to subscribe with."""
-    profiles = []
-    for info in infos:
-        q = info.qos_profile
-        profiles.append({
-            'history': q.history.name.lower(), 'depth': q.depth,
-            'reliability': q.reliability.name.lower(), 'durability': q.durability.name.lower(),
-            'deadline': _duration(q.deadline), 'lifespan': _duration(q.lifespan),
-            'liveliness': q.liveliness.name.lower(),
-            'liveliness_lease_duration': _duration(q.liveliness_lease_duration)})
+    profiles = [{
+        'history': q.history.name.lower(), 'depth': q.depth,
+        'reliability': q.reliability.name.lower(), 'durability': q.durability.name.lower(),
+        'deadline': _duration(q.deadline), 'lifespan': _duration(q.lifespan),
+        'liveliness': q.liveliness.name.lower(),
+        'liveliness_lease_duration': _duration(q.liveliness_lease_duration)}
+        for q in (i.qos_profile for i in infos)]
     reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
     latched = infos and all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
                             for i in infos)
