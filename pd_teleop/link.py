@@ -47,6 +47,7 @@ WINDOW = 1000          #: round trips kept for the estimate (1 s at 1 kHz)
 QUANTILE = 0.95        #: quantile of the recent round trips the guard uses
 HOLD_SLACK = 0.002     #: a peer's hold may exceed our send interval by this (its sampling) [s]
 STALE = 2.0            #: no round trip for this long: no estimate [s]
+SEND_WINDOW = 64       #: own sends whose longest interval bounds a peer's hold
 
 
 @dataclass(frozen=True)
@@ -109,7 +110,9 @@ class DelayEstimator:
         self._rtts = deque(maxlen=int(window))
         self._echo = None           # (peer session, peer t_send, own reception time)
         self._first_send = None     # own time of the first packet sent
-        self._sends = deque(maxlen=64)   # own recent send times [s]
+        self._last_send = None      # own time of the newest packet sent [s]
+        self._gaps = deque()        # (index, gap) of recent send intervals, gaps decreasing
+        self._sent = 0              # packets sent
         self._newest_echo = -math.inf    # the newest t_echo used [s]
         self.rejected = 0           #: packets with an implausible echo, hold or send time
         self.last_rtt_time = None   #: own time of the newest round trip measured [s]
@@ -118,7 +121,15 @@ class DelayEstimator:
         """The ``LinkPacket`` to send at own time t [s] carrying the cumulative ``energy`` [J]."""
         if self._first_send is None:
             self._first_send = t
-        self._sends.append(t)
+        if self._last_send is not None:           # the window's largest interval, kept as a
+            gap, gaps = t - self._last_send, self._gaps   # decreasing deque (O(1) a packet)
+            while gaps and gaps[-1][1] <= gap:
+                gaps.pop()
+            gaps.append((self._sent, gap))
+            if gaps[0][0] <= self._sent - SEND_WINDOW:
+                gaps.popleft()
+        self._last_send = t
+        self._sent += 1
         if self._echo is None:
             return LinkPacket(self.session, t, float('nan'), 0.0, float(energy))
         _, t_peer, t_rx = self._echo
@@ -132,9 +143,9 @@ class DelayEstimator:
         if math.isnan(packet.t_echo):
             return None
         rtt = t - packet.t_echo - packet.hold
-        sends = self._sends
-        if (not sends or packet.t_echo < self._first_send or packet.t_echo > sends[-1]
-                or packet.t_echo < self._newest_echo or packet.hold > self.max_hold()
+        if (self._last_send is None or packet.t_echo < self._first_send
+                or packet.t_echo > self._last_send or packet.t_echo < self._newest_echo
+                or packet.hold > self.max_hold()
                 or not 0.0 <= rtt <= self.max_rtt):
             self.rejected += 1
             return None
@@ -144,12 +155,10 @@ class DelayEstimator:
         return rtt
 
     def max_hold(self):
-        """The longest hold a peer can honestly report [s]: our longest recent send interval
-        plus ``HOLD_SLACK`` (no bound before two sends)."""
-        s = self._sends
-        if len(s) < 2:
-            return math.inf
-        return max(b - a for a, b in zip(s, list(s)[1:])) + HOLD_SLACK
+        """The longest hold a peer can honestly report [s]: our longest interval between two
+        of the last ``SEND_WINDOW`` sends plus ``HOLD_SLACK`` (no bound before two sends)."""
+        gaps = self._gaps
+        return gaps[0][1] + HOLD_SLACK if gaps else math.inf
 
     @property
     def count(self):

@@ -355,3 +355,20 @@ def test_the_energy_ledger_holds_over_random_sequences_of_events():
     print(f'\nenergy ledger: 1000 sequences, {events} events, largest excess of the storage '
           f'over its sources {max(r for _, r, _ in results):.3g} J')
     assert max(w for w, _, _ in results) <= 0.0, max(results)
+
+
+def test_the_hold_bound_is_the_longest_of_the_recent_send_intervals():
+    """``max_hold`` (kept in O(1) a packet) equals the longest of the last 64 intervals between
+    own sends plus the slack, computed by brute force, on irregular send times."""
+    import random
+    from pd_teleop.link import HOLD_SLACK, SEND_WINDOW, DelayEstimator
+    rng, a, times, t = random.Random(1), DelayEstimator(), [], 0.0
+    assert a.max_hold() == math.inf
+    for _ in range(2000):
+        t += rng.choice([0.005, 0.005, 0.005, 0.001, 0.02, 0.003])
+        a.outgoing(t)
+        times.append(t)
+        w = times[-SEND_WINDOW - 1:]
+        if len(w) > 1:
+            assert a.max_hold() == pytest.approx(max(b - x for x, b in zip(w, w[1:])) + HOLD_SLACK,
+                                                 abs=1e-12)
