@@ -118,7 +118,12 @@ def test_main_writes_summary_and_figures(tmp_path, capsys):
     assert names == ['energy_V.png', 'fig5_positions.png', 'fig6_orientations.png',
                      'fig7_pose_errors.png', 'fig8_linear_velocities.png',
                      'fig9_angular_velocities.png', 'gimbal_torques.png']
-    assert s['predicted']['stable'] is False and s['stable'] in (True, False)
+    assert s['predicted']['stable'] is False
+    # 'stable' is the documented verdict (docs/stability.md), from the summary's own figures:
+    # in the last second fewer than 1 % of the samples torque-limited and every gimbal
+    # torque's spread below 5 mN m
+    assert s['stable'] is (s['last_second_saturated_fraction'] < 0.01
+                           and max(s['last_second_gimbal_torque_std_Nm']) < 5e-3), s
     assert 'final position error' in capsys.readouterr().out
 
 
