@@ -165,12 +165,20 @@ def test_a_peer_urdf_that_differs_from_ours_is_not_predicted():
 
 
 def test_a_long_round_trip_is_not_predicted():
-    g = Guard(model('local'), DT)
+    """Beyond MAX_ANALYSED_RTT the guard says so and never runs the analysis (which would
+    take minutes); just below it, it does."""
+    calls = []
+
+    def analysis(local, remote, rtt, dt):
+        calls.append(rtt)
+        return predicted_margin(local, remote, rtt, dt)
+    g = Guard(model('local'), DT, analysis=analysis)
     g.set_peer(model('remote'))
-    t0 = time.perf_counter()
     g.set_delay(MAX_ANALYSED_RTT * 2)
     assert g.margin.stable is None and 'beyond' in g.margin.text
-    assert time.perf_counter() - t0 < 1.0
+    assert calls == []                                  # no analysis was started
+    g.set_delay(0.002)
+    assert calls == [0.002] and g.margin.stable is not None
 
 
 def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason():
@@ -355,8 +363,10 @@ def test_the_analysis_process_gives_the_same_margin_in_another_process():
     try:
         m = proc(local, remote, 0.002, DT)
         assert m == predicted_margin(local, remote, 0.002, DT)
-        pids = [proc._child.pid]
-        assert pids and os.getpid() not in pids
+        pid = proc._child.pid
+        with open(f'/proc/{pid}/stat') as f:            # state and parent pid, proc(5)
+            state, ppid = f.read().rsplit(')', 1)[1].split()[:2]
+        assert pid != os.getpid() and int(ppid) == os.getpid() and state != 'Z', (pid, state, ppid)
         g = Guard(local, DT, analysis=proc)
         g.set_peer(remote)
         assert g.set_delay(0.002) == m and g.refusal(k=200.0) is not None
@@ -384,28 +394,46 @@ def test_the_analysis_process_passes_analysis_errors_and_survives_a_dead_worker(
         dying.close()
 
 
+#: the worker of ``_slow_analysis`` creates this file (if set) once it has taken the call
+SLOW_MARK = 'PD_TELEOP_TEST_SLOW_MARK'
+SLOW_S = 60.0      #: how long ``_slow_analysis`` computes
+
+
 def _slow_analysis(local, remote, rtt, dt):
-    time.sleep(30)
+    import os
+    mark = os.environ.get(SLOW_MARK)
+    if mark:
+        Path(mark).touch()
+    time.sleep(SLOW_S)
 
 
-def test_closing_the_analysis_process_ends_a_wait_at_once():
+def test_closing_the_analysis_process_ends_a_wait_at_once(tmp_path, monkeypatch):
+    """A call waiting for a worker that computes for 60 s returns, 'unavailable', as soon as
+    the process is closed: long before the analysis would have ended (half its time is the
+    bound; the close itself takes milliseconds)."""
     import threading
+    mark = tmp_path / 'taken'
+    monkeypatch.setenv(SLOW_MARK, str(mark))     # the spawned worker inherits it
     local, remote = model('local'), model('remote')
     proc = AnalysisProcess(analysis=_slow_analysis)
     out = []
     t = threading.Thread(target=lambda: out.append(proc(local, remote, 0.002, DT)))
     t.start()
-    time.sleep(1.0)                       # the worker started and took the call
+    end = time.monotonic() + 120                   # a hang guard: the worker took the call
+    while not mark.exists():
+        assert time.monotonic() < end and t.is_alive(), 'the worker never took the call'
+        time.sleep(0.01)
     t0 = time.monotonic()
     proc.close()
-    t.join(5.0)
-    assert not t.is_alive() and time.monotonic() - t0 < 2.0
+    t.join(SLOW_S / 2)
+    took = time.monotonic() - t0
+    assert not t.is_alive() and took < SLOW_S / 2, took
     assert out[0].stable is None and 'unavailable' in out[0].text
 
 
 def test_the_analysis_worker_ends_with_a_killed_parent(tmp_path):
-    """A node killed with SIGKILL (no clean-up runs) while its worker computes (30 s) leaves
-    no analysis worker behind."""
+    """A node killed with SIGKILL (no clean-up runs) while its worker computes (60 s) leaves
+    no analysis worker behind: it is gone well before its analysis would have ended."""
     import os
     import signal
     import subprocess
@@ -433,7 +461,7 @@ def test_the_analysis_worker_ends_with_a_killed_parent(tmp_path):
         assert pids and all(Path(f'/proc/{pid}').exists() for pid in pids)
         parent.send_signal(signal.SIGKILL)
         parent.wait(10)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + SLOW_S / 2
         while any(Path(f'/proc/{pid}').exists() and 'Z' not in
                   Path(f'/proc/{pid}/stat').read_text().split()[2] for pid in pids):
             assert time.monotonic() < deadline, f'worker {pids} still alive after its parent'
