@@ -5,7 +5,8 @@ from numpy.testing import assert_allclose
 
 from pd_teleop import quaternion as quat
 from pd_teleop.kinematics import ArmKinematics
-from pd_teleop.phantom_model import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
+from pd_teleop.phantom_model import (TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf,
+                                     urdf_to_device)
 from pd_teleop.resources import data_path
 
 URDFS = {'local': 'phantom_premium_1_5.urdf', 'remote': 'phantom_premium_1_5_high_force.urdf'}
@@ -95,8 +96,12 @@ def test_eq16_matches_urdf_gravity_in_the_arm_plane(arm, site, rng):
         q[3] = 0.0
         diff = gravity_eq16_urdf(q, P) - arm.gravity(q)
         assert np.all(np.abs(diff[:3]) <= bound), diff
-        # The gimbal rows are the paper's approximation: bounded by m3 lc3 g.
-        assert np.all(np.abs(diff[3:]) <= P.m3 * P.lc3 * 9.81 + 1e-12)
+        # The gimbal rows, by hand: in the plane (16)'s row 4 and the yaw gravity are both 0,
+        # and row 5's cos q3 cos q5 differs from the exact cos(q3 + q5) by sin q3 sin q5
+        # (device angles), to rounding; the roll has no gravity.
+        q3, q5 = urdf_to_device(q)[[2, 4]]
+        m = P.m3 * P.lc3 * 9.81
+        assert_allclose(diff[3:], [0.0, m * np.sin(q3) * np.sin(q5), 0.0], rtol=0, atol=1e-12)
     # Out of the plane rows 1-3 differ: (16) ignores the gimbal yaw.
     q = np.array([0.0, 0.3, 0.2, 1.2, 0.5, 0.0])
     assert abs(gravity_eq16_urdf(q, P)[1] - arm.gravity(q)[1]) > 2 * bound
@@ -158,4 +163,31 @@ def test_eq16_bounds_over_the_joint_ranges(arm, site):
     printed = max(abs(gravity_eq16_urdf(q, P, as_printed=True)[3] - arm.gravity(q)[3]) for q in Q)
     assert np.all(diff[1:3] <= 1.85 * m) and np.all(diff[1:3] > 1.5 * m)
     assert np.all(diff[3:5] <= m * (1 + 1e-6)) and max(diff[0], diff[5]) < 1e-12
+    # the bound is reached (the largest differences are within 3 % of it), and sample by
+    # sample the gimbal rows differ by the hand-derived terms (test below), to rounding
+    assert np.all(diff[3:5] > 0.97 * m), diff[3:5] / m
+    d = np.array([urdf_to_device(q) for q in Q])
+    q3, q4, q5 = d[:, 2], d[:, 3], d[:, 4]
+    rows = np.array([gravity_eq16_urdf(q, P)[3:5] - arm.gravity(q)[3:5] for q in Q])
+    assert_allclose(rows[:, 0], -m * np.cos(q3) * np.sin(q5) * np.sin(q4), rtol=0, atol=1e-12)
+    assert_allclose(rows[:, 1], m * np.sin(q3) * np.sin(q5) * np.cos(q4), rtol=0, atol=1e-12)
     assert 1.8 * m < printed <= 2.0 * m * (1 + 1e-6)
+
+
+def test_urdf_gimbal_gravity_is_the_stylus_potentials_gradient_by_hand(arm, site):
+    """Rows 4-6 of the URDF gravity against the hand derivation: the stylus (mass m3, COM
+    lc3 along it) has the potential m3 g lc3 (cos q4 cos q5 sin q3 + sin q5 cos q3) in device
+    angles, so yaw -m3 g lc3 sin q3 cos q5 sin q4, pitch m3 g lc3 (cos q3 cos q5 - cos q4
+    sin q3 sin q5), roll 0 (the gimbal rings sit on the axes). A gravity that left the gimbal
+    rows out (or scaled them) fails: they reach m3 lc3 g over the joint ranges."""
+    P = TABLE[site]
+    m = P.m3 * P.lc3 * 9.81
+    Q = np.random.default_rng(2).uniform(arm.lower, arm.upper, (500, 6))
+    g = np.array([arm.gravity(q) for q in Q])
+    d = np.array([urdf_to_device(q) for q in Q])
+    q3, q4, q5 = d[:, 2], d[:, 3], d[:, 4]
+    assert_allclose(g[:, 3], -m * np.sin(q3) * np.cos(q5) * np.sin(q4), rtol=0, atol=1e-12)
+    assert_allclose(g[:, 4], m * (np.cos(q3) * np.cos(q5) - np.cos(q4) * np.sin(q3) * np.sin(q5)),
+                    rtol=0, atol=1e-12)
+    assert_allclose(g[:, 5], 0.0, rtol=0, atol=1e-12)
+    assert np.abs(g[:, 4]).max() > 0.9 * m and np.abs(g[:, 3]).max() > 0.3 * m
