@@ -1,8 +1,10 @@
-"""The delay-robust mode: passive set-position modulation, the energy exchange, the site path."""
+"""The delay-robust mode: passive set-position modulation, the energy exchange, the site path.
+
+The spring energies the tank must pay are written by hand (``spring``), not taken from
+``control.coupling_energy``, which the modulator itself calls."""
 import numpy as np
 import pytest
 
-from pd_teleop.control import coupling_energy
 from pd_teleop.link import LinkPacket
 from pd_teleop.passivity import SetPositionModulator, check_mode
 
@@ -14,12 +16,19 @@ def rot_x(theta):
     return np.array([np.cos(theta / 2), np.sin(theta / 2), 0.0, 0.0])
 
 
+def spring(k, dx=0.0, theta=0.0):
+    """The coupling spring's energy by hand [J]: 1/2 k dx^2 for positions dx [m] apart, plus
+    2 k (1 - cos(theta / 2)) for orientations theta [rad] apart about one axis (eta~ =
+    cos(theta / 2); the law's one-hemisphere potential 2 k (1 - eta~) holds below 174 deg)."""
+    return 0.5 * k * dx ** 2 + 2.0 * k * (1.0 - np.cos(theta / 2))
+
+
 def engaged(p_peer, **kw):
     """A modulator engaged at the own pose (the origin) whose tank paid exactly for the
     spring to p_peer at stiffness K."""
     m = SetPositionModulator(**kw)
     m.engage(np.zeros(3), XI0)
-    m.E = coupling_energy(K, np.zeros(3), XI0, p_peer, XI0)
+    m.E = spring(K, np.linalg.norm(p_peer))
     p, _, k = m.set_position(K, np.zeros(3), XI0, p_peer, XI0)
     assert k == K and np.allclose(p, p_peer) and m.E == pytest.approx(0.0, abs=1e-12)
     return m
@@ -39,7 +48,7 @@ def test_a_stiffness_rise_is_paid_and_stops_where_the_tank_does():
     """Held 2 cm from the set-position: raising K 20 -> 200 costs (200 - 20) w, w = W per unit
     stiffness; a tank of half that takes K half way, and a lowering is credited."""
     m = engaged([0.02, 0.0, 0.0])
-    w = coupling_energy(1.0, np.zeros(3), XI0, [0.02, 0.0, 0.0], XI0)
+    w = spring(1.0, 0.02)                                 # 2e-4 J per N/m
     m.E = 0.5 * (200.0 - K) * w
     _, _, k = m.set_position(200.0, np.zeros(3), XI0, [0.02, 0.0, 0.0], XI0)
     assert k == pytest.approx(K + 0.5 * (200.0 - K)) and m.E == pytest.approx(0.0, abs=1e-12)
@@ -52,7 +61,7 @@ def test_a_move_the_tank_pays_for_is_taken_whole_and_costs_its_energy():
     m.E, m.spent = 0.01, 0.0
     own = np.zeros(3)
     p, _, _ = m.set_position(K, own, XI0, [0.02, 0.0, 0.0], XI0)
-    dW = coupling_energy(K, own, XI0, p, XI0) - coupling_energy(K, own, XI0, [0.01, 0, 0], XI0)
+    dW = spring(K, 0.02) - spring(K, 0.01)                # 3e-3 J: 0.01 -> 0.02 m at 20 N/m
     np.testing.assert_allclose(p, [0.02, 0.0, 0.0])
     assert m.E == pytest.approx(0.01 - dW) and m.spent == pytest.approx(dW) and m.fraction == 1.0
 
@@ -75,14 +84,18 @@ def test_a_move_that_relaxes_the_spring_is_free_and_credited():
     assert m.E == pytest.approx(0.5 * K * (0.03 ** 2 - 0.01 ** 2))
 
 
-def test_orientation_moves_are_paid_too():
-    m = engaged([0.0, 0.0, 0.0])
-    _, xi, _ = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5))
+@pytest.mark.parametrize('theta', [0.5, 3.0])
+def test_orientation_moves_are_paid_too(theta):
+    """A rotation of the received pose by theta about x: 2 K (1 - cos(theta / 2)), 1.24 J at
+    0.5 rad and 37.2 J at 3 rad (172 deg, still on the law's hemisphere)."""
+    m = engaged([0.0, 0.0, 0.0], tank_max=100.0)
+    _, xi, _ = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(theta))
     assert np.allclose(xi, XI0, atol=1e-3)                # an empty tank: no rotation
-    m.E = 2.0                                             # W of 0.5 rad at k = 20: 1.24 J
-    _, xi, _ = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5))
-    np.testing.assert_allclose(xi, rot_x(0.5))
-    assert m.E == pytest.approx(2.0 - coupling_energy(K, np.zeros(3), XI0, np.zeros(3), rot_x(0.5)))
+    m.E = 50.0
+    _, xi, _ = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(theta))
+    np.testing.assert_allclose(xi, rot_x(theta))
+    assert m.E == pytest.approx(50.0 - 2.0 * K * (1.0 - np.cos(theta / 2)), rel=1e-12)
+    assert m.spent == pytest.approx(spring(K, theta=theta), rel=1e-12)
 
 
 def test_the_filter_dissipation_is_credited_in_part_and_the_tank_is_capped():
