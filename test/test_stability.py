@@ -68,13 +68,48 @@ def test_zoh_is_the_limit_of_mujoco_substeps(paper):
 
 
 def test_common_pose_is_an_equilibrium_and_is_factored_out(paper):
+    """The reduced matrix drops exactly the six unit eigenvalues of the common poses: its
+    spectrum is the full transition matrix's less those (``nontrivial_radius`` takes them off
+    the full matrix's eigenvalues, without the equilibrium basis)."""
     cfg = paper.with_delay(2, 1)
     Q, A = st.equilibrium_basis(cfg)
     assert_allclose(A @ Q, Q, atol=1e-10)
     full = np.sort(np.abs(np.linalg.eigvals(A)))[::-1]
     reduced = np.sort(np.abs(np.linalg.eigvals(st.reduced_matrix(cfg))))[::-1]
     assert full.size - reduced.size == 6
-    assert st.spectral_radius(cfg) == pytest.approx(reduced[0])
+    assert st.spectral_radius(cfg) == pytest.approx(nontrivial_radius(A), rel=1e-9)
+
+
+def growth_rate(A, steps=20000, seed=3):
+    """The loop's growth rate per sample by iterating it: z[k+1] = A z[k] from a random state's
+    step (A - I) z (no component along the common poses, which A keeps), normalised each
+    sample; the mean log growth over the second half. It converges to the largest |eigenvalue|
+    apart from the equilibria's, at the rate of its gap to the next (about 2e-4 a sample here:
+    a few 1e-5 after 20000 samples; past about 50000, rounding feeds the kept common-pose
+    component back in and a decaying loop reads 1)."""
+    z = np.random.default_rng(seed).normal(size=A.shape[0])
+    w = A @ z - z
+    w /= np.linalg.norm(w)
+    logs = np.empty(steps)
+    for k in range(steps):
+        w = A @ w
+        logs[k] = np.log(np.linalg.norm(w))
+        w /= np.exp(logs[k])
+    return float(np.exp(logs[steps // 2:].mean()))
+
+
+@pytest.mark.parametrize('which', ['paper', 'paper 2+1', 'paper x 0.45', 'shipped', 'shipped 1+1',
+                                   'shipped lag 2'])
+def test_spectral_radius_is_the_growth_rate_of_the_iterated_loop(paper, shipped, which):
+    """rho, independently of the eigenvalue route: the growth per sample of the iterated loop
+    (``growth_rate``), on both sides of 1 (the paper's gains 1.030 and 1.111 with a 3-sample
+    round trip, 0.9994 at 0.45 of them; the shipped ones 0.9989, and 1.043 with two samples
+    of device lag)."""
+    cfg = {'paper': paper, 'paper 2+1': paper.with_delay(2, 1), 'paper x 0.45': paper.scaled(0.45),
+           'shipped': shipped, 'shipped 1+1': shipped.with_delay(1, 1),
+           'shipped lag 2': replace(shipped, lag_l=2)}[which]
+    rho = st.spectral_radius(cfg)
+    assert rho == pytest.approx(growth_rate(st.transition_matrix(cfg)), rel=1e-4)
 
 
 def test_papers_gains_relative_roll_mode_unstable_on_exact_zoh_stable_at_mujoco_half_step(paper):
