@@ -4,9 +4,11 @@ Every test module gets its own ROS domain id (``domain`` fixture), so its proces
 see other modules' or other users' nodes.
 """
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -210,3 +212,50 @@ def in_process(executor=True):
     from rclpy.parameter import Parameter
     names = ('servo_priority', 'dds_priority') + (('executor_priority',) if executor else ())
     return [Parameter(n, value=0) for n in names]
+
+
+#: a command prefix under which a process has no CAP_SYS_NICE, so no SCHED_FIFO (even as root,
+#: while RLIMIT_RTPRIO is 0); its children inherit the dropped capability
+NO_SYS_NICE = ('setpriv', '--inh-caps=-sys_nice', '--bounding-set=-sys_nice',
+               '--ambient-caps=-sys_nice')
+_PROBE = ('import os, sys\n'
+          'try:\n'
+          '    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[1])))\n'
+          '    print("permitted")\n'
+          'except OSError as exc:\n'
+          '    print("refused", exc)\n')
+
+
+def realtime_refusal(priority=1):
+    """None if this process may set SCHED_FIFO ``priority`` (root, CAP_SYS_NICE or a high enough
+    RLIMIT_RTPRIO), else the refusal's text. Tried on a thread of its own, which then ends:
+    the test process's own threads keep their scheduling. Processes the test starts have the
+    same permission (unless started under ``NO_SYS_NICE``)."""
+    out = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            out.append(None)
+        except OSError as exc:
+            out.append(str(exc))
+    t = threading.Thread(target=probe, name='sched-probe')
+    t.start()
+    t.join()
+    return out[0]
+
+
+def without_realtime():
+    """(prefix, None): a command prefix under which a process may not set SCHED_FIFO at any
+    priority (``()`` if this process may not already, ``NO_SYS_NICE`` if that works here),
+    or (None, why no such process can be started)."""
+    if realtime_refusal() is not None:
+        return (), None
+    if shutil.which('setpriv') is None:
+        return None, 'SCHED_FIFO is permitted here and setpriv (util-linux) is missing to drop it'
+    probe = subprocess.run([*NO_SYS_NICE, sys.executable, '-c', _PROBE, '1'], capture_output=True,
+                           text=True, timeout=120)
+    if probe.returncode != 0 or not probe.stdout.startswith('refused'):
+        return None, (f'SCHED_FIFO is permitted here, and still under {" ".join(NO_SYS_NICE)} '
+                      f'(RLIMIT_RTPRIO?): {probe.stdout.strip()} {probe.stderr.strip()}')
+    return NO_SYS_NICE, None

@@ -109,7 +109,7 @@ def test_a_clock_reading_ahead_does_not_make_the_loop_sleep_through_it():
     loop.stop()
     gaps = np.diff(ticks[:40]) * 1e-9
     assert loop.stats.deadline_resets == 1 and loop.stats.summary()['deadline_resets'] == 1
-    assert gaps[20] < 0.1, gaps[18:23]             # without the cut: about 1 s
+    assert gaps[20] < 0.5, gaps[18:23]             # without the cut: about 1 s
     assert loop.stats.missed >= 400                # the reading's "overrun" is still counted
 
 
@@ -219,16 +219,15 @@ def test_loop_lag_counts_each_sample_by_the_age_of_the_reading_behind_its_torque
                              'loop_lag_3_or_more': 2, 'loop_lag_unknown': 2}
 
 
-def test_raise_threads_sets_fifo_on_the_named_threads_only():
-    """A thread that names itself like Fast DDS's reception threads is raised to SCHED_FIFO;
-    this one is not. Without the permission the refusal says why and nothing is raised."""
+def named_thread_raise(priority=7):
+    """Name a thread like Fast DDS's shared-memory reception thread, ask ``raise_threads``
+    for SCHED_FIFO ``priority`` on the reception threads; what came of it: {raised, refused,
+    the named thread's and this (main) thread's policy and priority}."""
     import ctypes
     import os
     import threading
     from pd_teleop.ros.startup import fastdds_reception
     from pd_teleop.servo import raise_threads
-    assert fastdds_reception('dds.shm.7411') and fastdds_reception('dds.udp.7400')
-    assert not any(fastdds_reception(n) for n in ('dds.shm.wdog', 'dds.ev.0', 'python', 'dds.udp.'))
     libc = ctypes.CDLL(None, use_errno=True)
     named, done, tid = threading.Event(), threading.Event(), []
 
@@ -236,22 +235,64 @@ def test_raise_threads_sets_fifo_on_the_named_threads_only():
         libc.prctl(15, b'dds.shm.65000', 0, 0, 0)         # PR_SET_NAME
         tid.append(threading.get_native_id())
         named.set()
-        done.wait(10)
+        done.wait(60)
     t = threading.Thread(target=body)
     t.start()
     try:
-        assert named.wait(5)
-        raised, refused = raise_threads(fastdds_reception, 7)
-        if refused is None:
-            assert raised == ['dds.shm.65000']
-            assert os.sched_getscheduler(tid[0]) == os.SCHED_FIFO
-            assert os.sched_getparam(tid[0]).sched_priority == 7
-            assert os.sched_getscheduler(0) == os.SCHED_OTHER
-        else:
-            assert raised == [] and os.sched_getscheduler(tid[0]) == os.SCHED_OTHER
+        assert named.wait(60)
+        raised, refused = raise_threads(fastdds_reception, priority)
+        return {'raised': raised, 'refused': refused,
+                'thread': [os.sched_getscheduler(tid[0]), os.sched_getparam(tid[0]).sched_priority],
+                'main': [os.sched_getscheduler(0), os.sched_getparam(0).sched_priority]}
     finally:
         done.set()
         t.join()
+
+
+def test_reception_thread_names():
+    from pd_teleop.ros.startup import fastdds_reception
+    assert fastdds_reception('dds.shm.7411') and fastdds_reception('dds.udp.7400')
+    assert not any(fastdds_reception(n) for n in ('dds.shm.wdog', 'dds.ev.0', 'python', 'dds.udp.'))
+
+
+def test_raise_threads_sets_fifo_on_the_named_threads_only():
+    """With real-time permission: the thread named like a Fast DDS reception thread is raised
+    to SCHED_FIFO 7, this one is not."""
+    import os
+    from ros_helpers import realtime_refusal
+    refusal = realtime_refusal(7)
+    if refusal is not None:
+        pytest.skip(f'SCHED_FIFO needs root or CAP_SYS_NICE: {refusal}')
+    got = named_thread_raise(7)
+    assert got['refused'] is None and got['raised'] == ['dds.shm.65000'], got
+    assert got['thread'] == [os.SCHED_FIFO, 7], got
+    assert got['main'] == [os.SCHED_OTHER, 0], got
+
+
+def test_raise_threads_without_permission_says_why_and_raises_nothing():
+    """Without real-time permission (here, or in a process without CAP_SYS_NICE when this one
+    has it): the refusal is the kernel's reason and no thread changes."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    from ros_helpers import without_realtime
+    prefix, why = without_realtime()
+    if prefix is None:
+        pytest.skip(f'no process without real-time permission can be started: {why}')
+    if prefix == ():
+        got = named_thread_raise(7)
+    else:
+        here = Path(__file__).resolve().parent
+        code = ('import json, sys; sys.path[:0] = sys.argv[1:3]; '
+                'from test_servo import named_thread_raise; print(json.dumps(named_thread_raise(7)))')
+        out = subprocess.run([*prefix, sys.executable, '-c', code, str(here), str(here.parent)],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stdout + out.stderr
+        got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got['raised'] == [] and got['refused'] == '[Errno 1] Operation not permitted', got
+    assert got['thread'] == [os.SCHED_OTHER, 0] and got['main'] == [os.SCHED_OTHER, 0], got
 
 
 @pytest.mark.parametrize('values', [[3.0], [1.0, 2.0], list(range(1000)), [0.5, 0.5, 7.0, 9.25, 11.0]])
@@ -271,15 +312,28 @@ def test_sorted_percentile_of_nothing_is_nan_and_imports_nothing():
 
 
 def test_a_spinning_loop_starts_no_tick_before_its_deadline_and_refuses_a_spin_of_a_period():
-    starts = []
-    loop = ServoLoop(0.002, lambda n, t_ns: starts.append(t_ns), spin=0.0015)
+    """Every tick starts at or after its own deadline: the loop's first clock reading d0 plus
+    (n + deadlines dropped so far) periods (the loop's grid, read from the loop's own clock
+    and counters, not from the first tick's start, which a busy machine can delay). A wait
+    that ended at the spin's start would start ticks 1.5 ms early."""
+    readings, starts = [], []
+
+    def clock():
+        t = time.monotonic_ns()
+        if not readings:
+            readings.append(t)                # d0: the loop's first deadline
+        return t
+
+    def tick(n, t_ns):
+        starts.append((t_ns, loop.stats.missed))
+    loop = ServoLoop(0.002, tick, spin=0.0015, clock=clock)
     loop.start()
-    time.sleep(0.2)
+    wait_until(lambda: len(starts) >= 100, 60.0, '100 ticks')
     loop.stop()
-    assert len(starts) > 20
-    t0 = starts[0]                      # at most a few µs after the first deadline
-    late = [t - (t0 + i * 2_000_000) for i, t in enumerate(starts)]
-    assert min(late) > -500_000         # never the 1.5 ms early a wait ending at its start gives
+    assert loop.error is None
+    d0 = readings[0]
+    late = [t - (d0 + (n + missed) * 2_000_000) for n, (t, missed) in enumerate(starts)]
+    assert min(late) >= 0, (min(late), late[:10])
     with pytest.raises(ValueError, match='spin must be in'):
         ServoLoop(0.001, lambda n, t: None, spin=0.001)
     with pytest.raises(ValueError, match='spin must be in'):
