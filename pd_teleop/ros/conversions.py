@@ -3,9 +3,9 @@
 Poses travel as ``geometry_msgs/PoseStamped`` (position in metres, orientation with named
 fields x, y, z, w); inside the package they are ``p`` (3,) and ``xi = [eta, bx, by, bz]``.
 Twists and wrenches are ``[v; omega]`` and ``[f; m]`` (6,); joint states are read by joint
-name. Incoming wrenches and joint states are validated: a non-finite value or a missing
-joint raises ValueError naming the field, and nothing is normalised silently. Peer poses are
-judged by the site (``pd_teleop.plausibility``: finite, unit, frame, reach, speed, stamp).
+name. A non-finite value or a missing joint in a wrench or joint state raises ValueError
+naming the field (nothing normalised silently); peer poses are judged by the site
+(``pd_teleop.plausibility``).
 
 The servo thread skips the message objects: ``PoseCdr`` packs a PoseStamped in CDR (which
 ``Publisher.publish`` also takes) and ``pose_from_cdr`` reads one, each well under a
@@ -45,12 +45,9 @@ def stamp_ns(stamp):
 
 
 def joint_values(msg, field, names):
-    """A JointState field ('position' or 'effort') as an array in the order ``names``.
-
-    Joints are matched by name (any order, extra joints ignored). ValueError with the
-    reason if the field and the names differ in length, a joint is missing or a value is
-    not finite.
-    """
+    """A JointState field ('position' or 'effort') as an array in the order ``names``, matched
+    by name (any order, extra joints ignored). ValueError with the reason if the field and
+    the names differ in length, a joint is missing or a value is not finite."""
     values = getattr(msg, field)
     if len(values) != len(msg.name):
         raise ValueError(f'{len(msg.name)} names but {len(values)} {field} values')
@@ -74,14 +71,12 @@ _STAMP = object()                   # a CdrTemplate slot: the stamp's sec and na
 
 class CdrTemplate:
     """CDR bytes (XCDR1, little endian) of a message type whose strings and sequence lengths
-    are fixed per publisher: the fixed bytes are laid out once, ``pack`` fills in the stamp
-    and the float64 values.
-
-    Built field by field in the message's order: ``stamp()`` (int32 sec, uint32 nanosec),
-    ``u32(v)``, ``string(s)`` (uint32 length with the NUL, the UTF-8 bytes, the NUL),
-    ``f64(n)`` (n float64 per message; a sequence is ``u32(n)`` then ``f64(n)``), then
-    ``finish()``. Alignment counts from the end of the 4-byte encapsulation header; an empty
-    ``f64(0)`` adds no padding (as Fast CDR). Padding is zeros, its byte offsets in
+    are fixed per publisher: the fixed bytes laid out once, ``pack`` fills in the stamp and
+    the float64 values. Built field by field in the message's order: ``stamp()`` (int32 sec,
+    uint32 nanosec), ``u32(v)``, ``string(s)`` (uint32 length with the NUL, the UTF-8 bytes,
+    the NUL), ``f64(n)`` (n float64 per message; a sequence is ``u32(n)`` then ``f64(n)``),
+    then ``finish()``. Alignment counts from the end of the 4-byte encapsulation header; an
+    empty ``f64(0)`` adds no padding (as Fast CDR). Padding is zeros, its byte offsets in
     ``padding`` (rclpy leaves them uninitialised).
     """
 
@@ -163,12 +158,10 @@ class CdrTemplate:
 
 
 class PoseCdr:
-    """``geometry_msgs/PoseStamped`` with one fixed ``frame_id``, packed as CDR bytes.
-
-    Layout (offsets after the 4-byte encapsulation header): stamp sec int32, nanosec uint32,
-    frame_id (uint32 length with the NUL, the bytes, NUL), padding to 8, then seven float64:
-    position x, y, z and orientation x, y, z, w. The padding is written as zeros.
-    """
+    """``geometry_msgs/PoseStamped`` with one fixed ``frame_id``, packed as CDR bytes: after
+    the 4-byte encapsulation header, stamp sec int32, nanosec uint32, frame_id (uint32 length
+    with the NUL, the bytes, NUL), zero padding to 8, then seven float64: position x, y, z and
+    orientation x, y, z, w."""
 
     def __init__(self, frame_id):
         fid = frame_id.encode() + b'\0'
@@ -220,8 +213,7 @@ def pose_from_cdr(data):
 
     ValueError naming what is wrong with a buffer that is not one: too short, an unknown
     encapsulation, a frame_id that runs past the end or lacks its NUL, bytes left over, a
-    nanosec of 1e9 or more. The values themselves are not judged here (finite, unit: the
-    site's plausibility check, ``pd_teleop.plausibility.PoseCheck``).
+    nanosec of 1e9 or more. The values are judged by the site (``plausibility.PoseCheck``).
     """
     n = len(data)
     if n < 16 or data[0] != 0 or data[1] not in _CDR_HEAD:

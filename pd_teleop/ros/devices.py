@@ -14,14 +14,11 @@ from pd_teleop.ros.startup import StartupError
 
 
 def open_device(node, params, kin, topics=None):
-    """(device, surroundings) for ``params.device``; StartupError (one line) on failure.
-
-    node: the node holding the ``topic`` device's endpoints; params: the controller's (or
-    ``sim_device``'s) snapshot; kin: the arm's ``ArmKinematics`` (joint names, effort limits);
-    topics: the ``topic`` device's joint state and effort command topics as resolved by the
-    controller ({'joint_states', 'effort_command'}; None: as the snapshot names them).
-    ``surroundings`` is the MuJoCo back-end's ``Surroundings`` (None for the others).
-    """
+    """(device, surroundings: the MuJoCo back-end's ``Surroundings``, else None) for
+    ``params.device`` (a controller's or ``sim_device``'s snapshot); StartupError (one line) on
+    failure. node: the ``topic`` device's endpoints'; kin: the arm's ``ArmKinematics``;
+    topics: the ``topic`` device's resolved {'joint_states', 'effort_command'} (None: as the
+    snapshot names them)."""
     kind = params.device
     if kind == 'mujoco':
         try:

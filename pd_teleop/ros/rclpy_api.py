@@ -23,6 +23,7 @@ Three things a real-time site needs that rclpy 7 (Jazzy) has no public call for:
 ``check()`` verifies at import of a node that every internal used here exists, and fails
 with one clear line naming it otherwise (an rclpy that changed under this module).
 """
+import contextlib
 import ctypes
 import weakref
 
@@ -156,14 +157,11 @@ class _MessageInfo(ctypes.Structure):        # rmw_message_info_t
 
 def _loaded_library(name):
     """The path of ``name`` as this process loaded it (rclpy's own copy), else ``name``."""
-    try:
-        with open('/proc/self/maps') as maps:
-            for line in maps:
-                path = line.split()[-1]
-                if path.endswith('/' + name):
-                    return path
-    except OSError:
-        pass
+    with contextlib.suppress(OSError), open('/proc/self/maps') as maps:
+        for line in maps:
+            path = line.split()[-1]
+            if path.endswith('/' + name):
+                return path
     return name
 
 
@@ -189,11 +187,9 @@ def _rcl():
 
 
 class _GidTaker:
-    """Takes from a subscription with the sender's GID: ``rcl_take_serialized_message``.
-
-    One reused serialised buffer (rcl grows it as needed); ``take()`` returns
-    (msg, info) or None when nothing waits. RuntimeError if rcl reports an error.
-    """
+    """Takes from a subscription with the sender's GID (``rcl_take_serialized_message``, one
+    reused buffer rcl grows as needed): ``take()`` gives (msg, info), None when nothing
+    waits, RuntimeError if rcl reports an error."""
 
     def __init__(self, polled, capacity=1024):
         self.sub, self.raw, self.msg_type = polled.sub, polled.raw, polled.msg_type
@@ -224,7 +220,5 @@ class _GidTaker:
             'publication_sequence_number': info.publication_sequence_number}
 
     def __del__(self):
-        try:
+        with contextlib.suppress(Exception):     # interpreter shutdown
             self.rcutils.rcutils_uint8_array_fini(ctypes.byref(self.buffer))
-        except Exception:  # noqa: BLE001 - interpreter shutdown
-            pass

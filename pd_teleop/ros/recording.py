@@ -182,11 +182,9 @@ class RecordingThread:
                 self.writer.metadata(work[1], work[2])
 
     def _take_round(self, subs=None):
-        """Take up to MAX_TAKE messages from each subscription into the reorder buffer.
-
-        Returns (messages taken, horizon): every message received before the horizon has
-        been taken (a subscription cut off at MAX_TAKE may hold more after its last one).
-        """
+        """Take up to MAX_TAKE messages from each subscription into the reorder buffer:
+        (messages taken, horizon), every message received before the horizon taken (one cut
+        off at MAX_TAKE may hold more after its last one)."""
         n, horizon = 0, float('inf')
         push = self._buffer.push
         for topic, sub in (subs or self._subs).items():

@@ -12,6 +12,7 @@ a release, a wrench, applied by the servo thread at the start of its next sample
 queries ``status()`` and ``pins()``. Its topic names come resolved; its events (refused
 peer poses throttled to one a second per kind) go to ``log(level, text)``.
 """
+import contextlib
 import queue
 import time
 from dataclasses import dataclass
@@ -67,14 +68,12 @@ class SiteStatus:
 
 
 class SiteIO:
-    """One site's real-time side (module docstring).
-
-    node: the node its endpoints are on; table, params: the controller's table and snapshot;
-    topics: the resolved topic names {pose, peer_pose, error, twist, joint, energy, link,
-    peer_link, joint_states, effort_command}; urdf, peer_urdf: paths; log(level, text): its
-    events; stop_flag: a shared value whose ``value`` set stops the coupling (a shutdown
-    signal taken by another process). StartupError (one line) if the device cannot open.
-    """
+    """One site's real-time side (module docstring) on ``node``; table, params: the
+    controller's table and snapshot; topics: the resolved names {pose, peer_pose, error,
+    twist, joint, energy, link, peer_link, joint_states, effort_command}; urdf, peer_urdf:
+    paths; log(level, text): its events; stop_flag: a shared value whose ``value`` set stops
+    the coupling (a shutdown signal taken by another process). StartupError (one line) if the
+    device cannot open."""
 
     def __init__(self, node, table, params, topics, urdf, peer_urdf, log, stop_flag=None):
         self.node, self.table, self.params, self.log = node, table, params, log
@@ -290,9 +289,7 @@ class SiteIO:
         """The servo loop failed (its thread, or the HD callback): zero torque, then report it
         in the next status (the controller exits); the device is stopped by ``close``, never
         from inside the HD callback."""
-        try:
+        with contextlib.suppress(Exception):     # the device may be what failed
             self.core.zero_torque()
-        except Exception:  # noqa: BLE001 - the device may be what failed
-            pass
         self.failed = f'{type(exc).__name__}: {exc}'
         self.log('fatal', f'servo loop failed: {exc}; zero torque, stopping')

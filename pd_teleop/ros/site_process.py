@@ -26,6 +26,7 @@ servo loop (zero torque at once) is reported in the next ``Answer``; a process t
 does not answer is a failed servo loop for the controller, which then exits.
 """
 import collections
+import contextlib
 import os
 import signal
 import threading
@@ -160,10 +161,8 @@ def serve(conn, start, stop_flag):
 
     def on_sigterm(signum, frame):
         terminated.append(signum)
-        try:
+        with contextlib.suppress(OSError):
             os.write(wake_w, b'x')
-        except OSError:
-            pass
     signal.signal(signal.SIGTERM, on_sigterm)
     os.environ['FASTDDS_BUILTIN_TRANSPORTS'] = start.values['servo_transports']
     import rclpy
@@ -208,10 +207,8 @@ def serve(conn, start, stop_flag):
         if clean:
             node.destroy_node()
             rclpy.try_shutdown()
-        try:
+        with contextlib.suppress(OSError, ValueError):
             conn.send(Closed(events.drain()))
-        except (OSError, ValueError):
-            pass
         if not clean:       # the interpreter's exit would destroy Fast DDS under that thread
             os._exit(0)
         os.close(wake_r)
@@ -265,11 +262,8 @@ class SiteProcessError(RuntimeError):
 
 
 class SiteProcess:
-    """The controller's handle on its real-time process (module docstring).
-
-    start: the ``Start``; log(level, text): where the process's events go. StartupError
-    (its one line) if it does not start.
-    """
+    """The controller's handle on its real-time process (module docstring): start, the
+    ``Start``; log(level, text), its events. StartupError (one line) if it does not start."""
 
     def __init__(self, start, log):
         import multiprocessing

@@ -7,6 +7,7 @@ its next timer (Python runs a signal handler only between byte codes of the main
 up to a second later); the spin ends and ``close`` brings the device to rest. A second
 signal during the shutdown is ignored.
 """
+import contextlib
 import difflib
 import os
 import signal
@@ -102,15 +103,11 @@ class SignalThread:
             self.received = data[0]
             hook = getattr(self.node, 'on_shutdown_signal', None)
             if hook is not None:
-                try:
+                with contextlib.suppress(Exception):    # the shutdown goes on regardless
                     hook()
-                except Exception:  # noqa: BLE001 - the shutdown goes on regardless
-                    pass
             if self.wake is not None:
-                try:
-                    self.wake.trigger()   # the executor runs _end_spin at once
-                except Exception:  # noqa: BLE001 - already shut down
-                    pass
+                with contextlib.suppress(Exception):    # already shut down
+                    self.wake.trigger()                 # the executor runs _end_spin at once
 
     def attach(self, node):
         """The node to notify; a guard condition on it ends the spin when a signal came."""
@@ -144,11 +141,10 @@ def command_line():
 
 
 def process_ros_args(argv):
-    """The options of argv's ``--ros-args`` sections that apply to a whole process: log
-    levels, the log configuration and outputs, the security enclave (``PROCESS_ROS_ARGS``), as
-    a list for another process's ``--ros-args``, in their order. Remappings and parameters
-    are left out: they are the node's (the controller resolves its names itself). A
-    ``--log-file-name`` is left out too: two processes would write one file."""
+    """The options of argv's ``--ros-args`` sections that apply to a whole process
+    (``PROCESS_ROS_ARGS``: logging, the security enclave), in order, for another process's
+    ``--ros-args``; not the node's remappings and parameters (the controller resolves its
+    names itself), nor ``--log-file-name`` (two processes would write one file)."""
     out, inside, i = [], False, 0
     argv = list(argv)
     while i < len(argv):
@@ -181,11 +177,9 @@ def check_params_files(args):
         path = argv[i + 1]
         if not os.path.isfile(path):
             hint = ''
-            try:
+            with contextlib.suppress(FileNotFoundError, ValueError):
                 from pd_teleop.resources import data_path
                 hint = f'; the installed one is {data_path("config", os.path.basename(path))}'
-            except (FileNotFoundError, ValueError):
-                pass
             raise StartupError(f'params file {path} not found (relative to {os.getcwd()}){hint}')
         try:
             with open(path) as f:
@@ -217,9 +211,8 @@ def refuse_unknown(node):
 def spin(node_factory, args=None):
     """Jazzy entry point: init, build the node, spin, then close the node and shut down.
 
-    A start-up error (bad parameter, params file missing or not YAML, missing model or
-    library) is printed as one line and the process exits with status 2, so a wrong
-    ``--ros-args`` is not a traceback. SIGINT and SIGTERM end the spin with the context
+    A start-up error (bad parameter, params file, missing model or library) is one printed
+    line and exit status 2, not a traceback. SIGINT and SIGTERM end the spin with the context
     still valid, so ``close`` can still publish (a zero effort command) before the shutdown.
     """
     global _argv

@@ -3,11 +3,10 @@
     <joint_states_topic>     sensor_msgs/JointState in   positions [rad], URDF convention
     <effort_command_topic>   sensor_msgs/JointState out  effort [N m], names in model order
 
-Both best effort, keep last 1 (``QOS_LATEST``), on the controller's node; the servo thread
-takes the newest joint state itself in ``read_positions``. Joint states are matched by name
-(``conversions.joint_values``); a malformed one is dropped with a warning and counted.
-``read_positions`` raises ``DeviceError`` until a first state arrives and when the newest
-is older than ``timeout`` seconds (on this computer's monotonic clock, at reception).
+Both best effort, keep last 1 (``QOS_LATEST``). The servo thread takes the newest joint
+state itself in ``read_positions`` (by name, ``conversions.joint_values``; a malformed one
+is dropped, warned and counted), which raises ``DeviceError`` until a first state arrives
+and when the newest is older than ``timeout`` s (this computer's monotonic clock).
 
 Flapping: once lost, the device is back only after joint states without a gap longer than
 ``timeout`` for ``recovery`` seconds (a driver delivering in bursts under load is not
@@ -18,10 +17,9 @@ Loop lag (``loop_lag`` = 1, as the stability analysis models): each effort comma
 stamp is that of the joint state it answers, so the driver counts the lag of every sample
 it drives (``servo.LoopLag``, on its ``/diagnostics``; ``docs/stability.md``).
 
-Pinning: the first sender of joint states is pinned (``pd_teleop.pinning.SenderPin``);
-states from any other GID are refused (``rejected``, by cause) and, while they come, the
-device reads as lost; only ``release`` (an explicit ``~/engage``) pins the publisher the
-graph then shows alone.
+Pinning: the first sender of joint states is pinned (``pd_teleop.pinning.SenderPin``); any
+other's are refused (``rejected``, by cause) and, while they come, the device reads as lost;
+only ``release`` (an explicit ``~/engage``) pins the publisher the graph then shows alone.
 """
 import time
 
