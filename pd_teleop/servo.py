@@ -9,6 +9,7 @@ Timing is kept as a histogram of the measured periods (start-to-start, 10 µs bi
 50 ms, one overflow bin), so percentiles over a whole session cost O(1) memory, plus a
 window of the last ``window`` periods for "right now" figures.
 """
+import contextlib
 import gc
 import os
 import sys
@@ -24,21 +25,16 @@ SWITCH_INTERVAL = 1e-4    #: interpreter thread switch interval for a servo loop
 
 
 def prepare_interpreter(switch_interval=SWITCH_INTERVAL):
-    """Before a servo loop starts: lower the thread switch interval, freeze the heap.
-
-    A thread that wakes up waits for the GIL up to the switch interval (5 ms by default);
-    ``gc.freeze()`` moves the start-up objects out of the collector's generations.
-    """
+    """Before a servo loop starts: lower the thread switch interval (a woken thread waits for
+    the GIL up to it: 5 ms by default) and ``gc.freeze()`` the start-up objects."""
     if switch_interval is not None and sys.getswitchinterval() > switch_interval:
         sys.setswitchinterval(switch_interval)
     gc.freeze()
 
 
 def count_over(hist, threshold_ns):
-    """Entries of a ``BIN_NS`` histogram in bins starting at or above ``threshold_ns``.
-
-    With 10 µs bins, "periods > 2 ms" to the bin width (a period of 2.000-2.009 ms counts).
-    """
+    """Entries of a ``BIN_NS`` histogram in bins starting at or above ``threshold_ns``: with
+    10 µs bins, "periods > 2 ms" to the bin width (a period of 2.000-2.009 ms counts)."""
     return int(hist[min(int(threshold_ns) // BIN_NS, N_BINS):].sum())
 
 
@@ -56,17 +52,13 @@ def sorted_percentile(values, q):
 
 
 class LatencyStats:
-    """Histogram of latencies [ns] (``BIN_NS`` bins, one overflow bin) with p50/p99/max.
-
-    For a sample's age at its use (the peer pose's stamp to the servo sample that takes it);
-    a negative age (clocks of two machines) counts as 0 in the histogram, and as is in min.
-    """
+    """Histogram of latencies [ns] (``BIN_NS`` bins, one overflow bin) with p50/p99/max: a
+    sample's age at its use (the peer pose's stamp to the servo sample that takes it); a
+    negative age (clocks of two machines) counts as 0 in the histogram, and as is in min."""
 
     def __init__(self):
         self.hist = np.zeros(N_BINS + 1, dtype=np.int64)
-        self.n = 0
-        self.max_ns = 0
-        self.min_ns = 0
+        self.n = self.max_ns = self.min_ns = 0
 
     def add(self, ns):
         self.hist[min(max(ns, 0) // BIN_NS, N_BINS)] += 1
@@ -215,11 +207,9 @@ class LoopLag:
 
 
 def raise_threads(match, priority):
-    """SCHED_FIFO at ``priority`` for this process's threads whose name ``match(name)`` accepts.
-
-    Returns (raised names, refusal or None): no permission (root or CAP_SYS_NICE needed) is
-    a refusal with the reason; a thread that ends meanwhile is skipped.
-    """
+    """SCHED_FIFO at ``priority`` for this process's threads whose name ``match(name)`` accepts:
+    (raised names, refusal or None); no permission (root or CAP_SYS_NICE needed) is a refusal
+    with the reason; a thread that ends meanwhile is skipped."""
     raised = []
     try:
         tasks = os.listdir('/proc/self/task')
@@ -244,11 +234,9 @@ def raise_threads(match, priority):
 
 
 def raise_this_thread(priority):
-    """SCHED_FIFO ``priority`` for the calling thread, with ``SCHED_RESET_ON_FORK``: a process
-    it starts (``multiprocessing`` spawn) begins at normal scheduling. Threads it starts
-    inherit it (``lower_this_thread`` in a worker undoes that). Returns the scheduling it got,
-    as text; 0 leaves it. A refusal (root or CAP_SYS_NICE needed) is that text, not an error.
-    """
+    """SCHED_FIFO ``priority`` for the calling thread, with ``SCHED_RESET_ON_FORK`` (a spawned
+    process starts at normal scheduling; its threads inherit it, ``lower_this_thread`` undoes
+    that); 0 leaves it. Returns the scheduling it got as text, a refusal too (not an error)."""
     if priority <= 0:
         return 'unchanged (priority 0)'
     try:
@@ -261,18 +249,16 @@ def raise_this_thread(priority):
 
 def lower_this_thread():
     """Normal scheduling for the calling thread (a worker started by a raised thread)."""
-    try:
+    with contextlib.suppress(PermissionError, OSError, AttributeError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (PermissionError, OSError, AttributeError):
-        pass
 
 
 class ServoLoop:
     """Call ``tick(n, t_ns)`` every ``period`` seconds from a dedicated thread.
 
-    ``tick`` gets the tick count n and its start time (monotonic ns). An exception in
-    ``tick`` stops the loop and is kept in ``error`` (then ``on_error(exc)`` is called,
-    if given). ``stop()`` ends the loop after the current tick and joins the thread.
+    ``tick`` gets the tick count n and its start time (monotonic ns). An exception in ``tick``
+    stops the loop, is kept in ``error`` and goes to ``on_error(exc)`` if given. ``stop()``
+    ends the loop after the current tick and joins the thread.
 
     spin [s]: the thread sleeps until ``spin`` before each deadline, then waits for it busy
     (0: it sleeps to the deadline). A thread woken from a sleep starts up to 0.1-0.2 ms late

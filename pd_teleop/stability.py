@@ -1,10 +1,9 @@
 """Stability of the sampled, delayed two-site loop: (11) and (12) on a continuous plant.
 
-The paper's Proposition 1 is proved for continuous time without delay. The loop that runs is
-sampled every ``dt`` (the torque held constant over a sample: a zero-order hold) and the
-peer's pose arrives ``delay`` samples late. This module linearises that loop about a
-configuration of each arm at rest, with both end-effectors at one common pose, and gives the
-spectral radius of its transition matrix (stable if < 1).
+Proposition 1 is proved for continuous time without delay; the loop that runs is sampled
+every ``dt`` (a zero-order hold of the torque) and gets the peer's pose ``delay`` samples
+late. This module linearises it about both arms at rest at one common end-effector pose and
+gives the spectral radius of its transition matrix (stable if < 1).
 
 Model (both sites i, j in {l, r}, i != j; joint space, SI units, world frame of each site):
 
@@ -12,8 +11,8 @@ Model (both sites i, j in {l, r}, i != j; joint space, SI units, world frame of 
   URDF plus the rotor inertia (``armature``, which the URDF cannot hold: it is read from the
   MJCF twin), D_i the URDF's joint damping. Gravity compensation by the URDF model cancels
   gravity (no residual stiffness); Coulomb friction is left out (it only helps at rest).
-  Discretised exactly with a zero-order hold over dt (``zoh``), or, for comparison, as
-  MuJoCo's ``implicitfast`` integrator with n substeps (``mujoco_substeps``).
+  Discretised exactly with a zero-order hold over dt, or, for comparison, as MuJoCo's
+  ``implicitfast`` integrator with n substeps (``LoopConfig.substeps``).
 * Sensing: p_i = p0 + Jv_i dq_i; the orientation turns by phi_i = Jw_i dq_i (world frame),
   so xi_i = xi0 + 1/2 U(xi0) phi_i (8). The filter input [p; xi] is G_i dq_i with
   G_i = [Jv_i; 1/2 U(xi0) Jw_i] (7 x 6).
@@ -27,12 +26,10 @@ Model (both sites i, j in {l, r}, i != j; joint space, SI units, world frame of 
   (0: within the same sample, as ``experiment`` with no delay); the state holds the pose
   history (6 joint angles per sample in flight).
 
-The sample's torque is computed from the positions read at its start and held for dt (no
-computation delay), as in ``experiment`` and the controller node with an in-process device.
-A device driven over topics (``device:=topic``) answers later: its joint reading reaches the
-controller and the torque comes back over DDS, so the torque computed from the reading of
-sample k drives the arm from sample k + lag on (``lag_l``, ``lag_r``; the state then holds
-the torques in flight).
+The sample's torque is computed from the positions read at its start and held for dt, as
+with an in-process device. Over topics (``device:=topic``) the reading and the torque cross
+DDS, so the torque from the reading of sample k drives the arm from sample k + lag on
+(``lag_l``, ``lag_r``; the state then holds the torques in flight).
 
 Entry points (no ROS): ``ArmPlant.from_urdf`` (one arm at rest), ``package_plants`` (both
 PHANTOMs), ``LoopConfig``, ``spectral_radius`` (< 1: stable), ``margin``,
@@ -78,12 +75,11 @@ def expm(A):
     A = np.asarray(A, dtype=float)
     if A.ndim != 2 or A.shape[0] != A.shape[1] or not np.all(np.isfinite(A)):
         raise ValueError(f'expm needs a finite square matrix, got shape {A.shape}')
-    n = A.shape[0]
     norm = np.linalg.norm(A, 1)
     s = max(0, int(math.ceil(math.log2(norm / 5.371920351148152)))) if norm > 0 else 0
     A = A / (2.0 ** s)
     b = _PADE13
-    I = np.eye(n)
+    I = np.eye(A.shape[0])
     A2 = A @ A
     A4 = A2 @ A2
     A6 = A4 @ A2
@@ -97,11 +93,9 @@ def expm(A):
 
 # --- one arm ----------------------------------------------------------------------------------
 def mjcf_armature(path, joint_names=JOINT_NAMES):
-    """Rotor inertia (``armature``) [kg m^2] of each named joint of an MJCF robot file, (n,).
-
-    Reads the joint's own attribute, else the nearest ``<default class>`` that sets it (the
-    joint's class and its parents, then the childclass of enclosing bodies), else 0.
-    """
+    """Rotor inertia (``armature``) [kg m^2] of each named joint of an MJCF robot file, (n,):
+    the joint's own attribute, else the nearest ``<default class>`` that sets it (the joint's
+    class and its parents, then the childclass of enclosing bodies), else 0."""
     root = ET.parse(path).getroot()
     defaults = {}     # class -> (parent class, attributes of its <joint>)
 
@@ -142,11 +136,9 @@ def mjcf_armature(path, joint_names=JOINT_NAMES):
 
 @dataclass(frozen=True)
 class ArmPlant:
-    """One arm at rest at q0, linearised: what the loop model needs of it.
-
-    M (n, n) joint inertia with armature [kg m^2]; D (n,) joint viscous damping [N m s/rad];
-    J (6, n) world-aligned Jacobian of ``ee`` (2); xi0 (4,) its orientation; q0 (n,) [rad].
-    """
+    """One arm at rest at q0 (n,) [rad], linearised: M (n, n) joint inertia with armature
+    [kg m^2]; D (n,) joint viscous damping [N m s/rad]; J (6, n) world-aligned Jacobian of
+    ``ee`` (2); xi0 (4,), p0 (3,) [m] its pose."""
 
     M: np.ndarray
     D: np.ndarray
@@ -224,12 +216,9 @@ class ArmPlant:
 
 
 def package_plants(q_l=None, q_r=None, damping_l=None, damping_r=None):
-    """(plant_l, plant_r) of the package's two PHANTOMs (URDF + MJCF armature) at q_l, q_r.
-
-    Default configuration: both at the local arm's initial pose of the simulation
-    (``pd_teleop_sim.models.Q0['local']``), a common end-effector pose (the two devices share
-    their geometry up to the wrist point).
-    """
+    """(plant_l, plant_r) of the package's two PHANTOMs (URDF + MJCF armature) at q_l, q_r,
+    by default both at the local arm's initial pose ``Q0['local']``: a common end-effector
+    pose (the two devices share their geometry up to the wrist point)."""
     q_l = Q0['local'] if q_l is None else q_l
     q_r = q_l if q_r is None else q_r
     return (ArmPlant.from_urdf(data_path('urdf', URDF['local']), q_l, damping=damping_l),
@@ -305,12 +294,9 @@ def _discrete(plant, dt, substeps):
 
 
 def _layout(cfg):
-    """The state's layout of ``transition_matrix``: (n, delay, lag, ox, oy, ob, ot, N).
-
-    Per site (pairs, local first): n joints, delay of its poses and lag of its torques
-    [samples], offsets of its joint state, filter state, poses and torques in flight; N the
-    state's size.
-    """
+    """The state's layout of ``transition_matrix``: (n, delay, lag, ox, oy, ob, ot, N), per site
+    (pairs, local first) n joints, delay of its poses and lag of its torques [samples], offsets
+    of its joint state, filter state, poses and torques in flight; N the state's size."""
     n = (cfg.plant_l.n, cfg.plant_r.n)
     delay = (int(cfg.delay_lr), int(cfg.delay_rl))   # delay of the pose *sent by* site 0, 1
     lag = (int(cfg.lag_l), int(cfg.lag_r))
@@ -378,11 +364,8 @@ def transition_matrix(cfg):
 
 @dataclass(frozen=True)
 class Mode:
-    """The least stable mode: |z| (the spectral radius), frequency [Hz], joints.
-
-    ``joints``: (site, joint name, share) of the mode's joint motion, largest first, the
-    shares of |dq| summing to 1 over both arms.
-    """
+    """The least stable mode: |z| (the spectral radius), frequency [Hz], ``joints``: (site,
+    joint name, share) of its joint motion, largest first, the shares of |dq| summing to 1."""
 
     rho: float
     frequency_hz: float
@@ -476,11 +459,9 @@ def _bisect(stable, lo, hi, tol):
 
 
 def critical_gain_scale(cfg, s_max=64.0, tol=1e-3):
-    """Largest s such that k and d of both sites times s keep rho < 1 (inf up to s_max).
-
-    Below 1: the configured gains are unstable; the ratio is the gain margin. Only the
-    first crossing from s -> 0 upwards is sought (scales are tried on a doubling grid).
-    """
+    """Largest s such that k and d of both sites times s keep rho < 1 (inf up to s_max): the
+    gain margin (below 1: the gains are unstable). Only the first crossing from s -> 0
+    upwards is sought (scales are tried on a doubling grid)."""
     cfg = cfg.resolved()
 
     def stable(s):
@@ -497,10 +478,8 @@ def critical_gain_scale(cfg, s_max=64.0, tol=1e-3):
 
 
 def critical_damping(cfg, joints=GIMBAL, D_max=1.0, tol=1e-3):
-    """Smallest viscous damping [N m s/rad] of ``joints`` (both arms) that makes rho < 1.
-
-    0 if the loop is stable without damping on them, inf if D_max does not suffice.
-    """
+    """Smallest viscous damping [N m s/rad] of ``joints`` (both arms) that makes rho < 1: 0 if
+    the loop is stable without damping on them, inf if D_max does not suffice."""
     cfg = cfg.resolved()
 
     def with_D(p, value):
@@ -534,11 +513,8 @@ class Margin:
 
 
 def margin(cfg):
-    """The predicted margin of ``cfg``: ``Margin(rho, stable, gain_scale, mode)``.
-
-    ``gain_scale`` = ``critical_gain_scale(cfg)``: how much k and d may grow together before
-    the loop goes unstable (< 1: it already is; 2 = 6 dB of gain margin).
-    """
+    """The predicted ``Margin(rho, stable, gain_scale, mode)`` of ``cfg``; ``gain_scale``
+    (``critical_gain_scale``): how much k and d may grow together (2 = 6 dB of gain margin)."""
     cfg = cfg.resolved()
     mode = dominant_mode(cfg)
     return Margin(rho=mode.rho, stable=mode.rho < 1.0, gain_scale=critical_gain_scale(cfg), mode=mode)
