@@ -47,11 +47,9 @@ TIME_MAX_NS = 9223372036854775807               # rosbag2's starting time before
 
 
 def qos_yaml(profiles):
-    """rosbag2's ``offered_qos_profiles`` YAML (metadata version 9) for a list of dicts.
-
-    Each dict: history, depth, reliability, durability, liveliness (rmw's lower-case names)
-    and deadline, lifespan, liveliness_lease_duration as {sec, nsec}.
-    """
+    """rosbag2's ``offered_qos_profiles`` YAML (metadata version 9) for a list of dicts of
+    history, depth, reliability, durability, liveliness (rmw's lower-case names) and
+    deadline, lifespan, liveliness_lease_duration as {sec, nsec}."""
     return yaml_cpp_dump(qos_nodes(profiles))
 
 
@@ -115,11 +113,9 @@ def yaml_cpp_dump(node):
 
 
 def bag_metadata(file_name, ros_distro, topics, start_ns=None, end_ns=None):
-    """rosbag2's ``BagMetadata`` (version 9) as a dict in yaml-cpp's key order.
-
-    topics: [{name, type, offered_qos_profiles (dicts), type_description_hash,
-    message_count}]; start_ns/end_ns: first and last log time (None before any message).
-    """
+    """rosbag2's ``BagMetadata`` (version 9) as a dict in yaml-cpp's key order; topics:
+    [{name, type, offered_qos_profiles (dicts), type_description_hash, message_count}];
+    start_ns/end_ns: first and last log time (None before any message)."""
     count = sum(t['message_count'] for t in topics)
     start = TIME_MAX_NS if start_ns is None else start_ns
     duration = 0 if start_ns is None else end_ns - start_ns
@@ -148,14 +144,12 @@ def bag_metadata(file_name, ros_distro, topics, start_ns=None, end_ns=None):
 class ReorderBuffer:
     """Messages held back until no earlier one can still come: released in log-time order.
 
-    ``push`` any number of (log_time, topic, data, publish_time, sequence); ``pop_until(t)``
-    returns those with log_time <= t, oldest first (ties in the order pushed); ``pop_all``
-    the rest.
+    ``push`` (log_time, topic, data, publish_time, sequence); ``pop_until(t)`` returns those
+    with log_time <= t, oldest first (ties in the order pushed); ``pop_all`` the rest.
     """
 
     def __init__(self):
-        self._heap = []
-        self._n = 0
+        self._heap, self._n = [], 0
 
     def __len__(self):
         return len(self._heap)
@@ -176,10 +170,8 @@ class ReorderBuffer:
 
 
 class SessionWriter:
-    """An MCAP file being recorded. Raises OSError (with the path) if it cannot be written.
-
-    ros_distro goes to the rosbag2 record (rosbag2 writes ``$ROS_DISTRO``, "" if unset).
-    """
+    """An MCAP file being recorded (OSError with the path if it cannot be written); ros_distro
+    goes to the rosbag2 record (rosbag2 writes ``$ROS_DISTRO``, "" if unset)."""
 
     def __init__(self, path, chunk_size=256 * 1024, flush_period=0.5, ros_distro=''):
         self.path = Path(path)

@@ -68,11 +68,8 @@ def msg_text(type_name):
 
 
 def dependencies(text, pkg):
-    """The dependency names of a .msg text by rosbag2's rule, sorted (see the module doc).
-
-    Names are as the fields write them (``std_msgs/Header``), with ``pkg/`` prefixed to a
-    name without a package (``KeyValue`` in diagnostic_msgs is ``diagnostic_msgs/KeyValue``).
-    """
+    """The dependency names of a .msg text by rosbag2's rule, sorted (module docstring): as the
+    fields write them, ``pkg/`` prefixed to one without a package."""
     names = {m.group(1) for m in MSG_FIELD_TYPE.finditer(text)} - PRIMITIVES
     return sorted({n if '/' in n else f'{pkg}/{n}' for n in names})
 
@@ -104,10 +101,8 @@ def definition(type_name):
 
 
 def blocks(text):
-    """[(name, body)] of a complete definition: ('', root text) first, then each MSG block.
-
-    The inverse of ``definition`` (used by the tests): ``body`` is the type's .msg text.
-    """
+    """[(name, body)] of a complete definition: ('', root text) first, then each MSG block
+    (``body``: the type's .msg text); the inverse of ``definition``, for the tests."""
     parts = text.split(f'\n{SEPARATOR}\n')
     out = [('', parts[0])]
     for part in parts[1:]:

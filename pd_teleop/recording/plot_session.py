@@ -74,11 +74,9 @@ def pose_series(msgs):
 
 
 def parameter_timeline(messages, metadata):
-    """{node: [(t [s], {name: value})]}: start values, then every change, in time order.
-
-    The recorder's snapshot of a node's parameters holds from the start (t = -inf): a change
-    before it was taken is in it, and the change's own event repeats the same value.
-    """
+    """{node: [(t [s], {name: value})]}: start values, then every change, in time order. The
+    recorder's snapshot of a node's parameters holds from t = -inf: a change before it was
+    taken is in it, and the change's own event repeats the same value."""
     timeline = {}
     for key, rec in metadata.items():
         if key.startswith('pd_teleop.parameters'):

@@ -25,10 +25,8 @@ def unwrap(xi):
 
 
 def resample(t, p, xi, grid):
-    """Poses at the times ``grid`` (linear in p; normalised linear in the unwrapped xi).
-
-    Grid points outside [t[0], t[-1]] get NaN (no extrapolation).
-    """
+    """Poses at the times ``grid`` (linear in p; normalised linear in the unwrapped xi); NaN
+    outside [t[0], t[-1]] (no extrapolation)."""
     t = np.asarray(t, dtype=float)
     order = np.argsort(t, kind='stable')
     t, p, xi = t[order], np.asarray(p)[order], unwrap(np.asarray(xi)[order])
@@ -50,15 +48,14 @@ def twist(t, p, xi):
 
 
 def experiment_record(pose_l, pose_r, energy_l, energy_r, config, dt, external=None):
-    """The experiment's record dict from two sites' time series.
+    """The experiment's record dict from two sites' time series, on a grid over the time both
+    sites' poses cover (the stamps' own origin).
 
     pose_* = (t, p, xi); energy_* = (t, rows (m, 5)); config: the experiment's config keys
     (local and remote {k, d, Lambda}, t_on, human, human_t_on, human_t_off); dt: grid step [s];
     external: callable(grid) -> bool mask of samples with a human or environment wrench.
-    The grid spans the time both sites' poses cover, on the stamps' own time origin.
-    V = V_l + (k_l/k_r) V_r + W, with V_i = kinetic_i + filter_i and W from the local site
-    (NaN where a site could not tell).
-    """
+    V = V_l + (k_l/k_r) V_r + W, V_i = kinetic_i + filter_i, W the local site's (NaN where a
+    site could not tell)."""
     t0 = max(pose_l[0][0], pose_r[0][0])
     t1 = min(pose_l[0][-1], pose_r[0][-1])
     if not t1 > t0:
