@@ -56,19 +56,14 @@ class ArmKinematics:
         return np.array((x, y, z, eta, bx, by, bz))
 
     def pose_jacobian(self, q):
-        """End-effector pose and Jacobian at q (rad).
-
-        Returns (p, xi, J): p (3,) [m] and xi (4,) [eta, beta] of ``ee`` in the world frame
-        (xi with eta >= 0; the caller makes it sign-continuous), J (6, nq) world-aligned.
-        """
+        """(p, xi, J) at q [rad]: p (3,) [m] and xi (4,) [eta, beta] of ``ee`` in the world frame
+        (eta >= 0; the caller makes it sign-continuous), J (6, nq) world-aligned."""
         x, J = self.pose_jacobian_checked(self.check_q(q))
         return x[:3], x[3:], J
 
     def pose_jacobian_checked(self, q):
-        """``pose_jacobian`` for a q already checked (``check_q``): ([p; xi] (7,), J (6, nq)).
-
-        [p; xi] is one new array per call (p = x[:3] [m], xi = x[3:], eta >= 0), J too.
-        """
+        """``pose_jacobian`` for a q already checked (``check_q``): ([p; xi] (7,), J (6, nq)),
+        each a new array (p = x[:3] [m], xi = x[3:], eta >= 0)."""
         model, data, ee = self.model, self.data, self.ee_id
         pin.computeJointJacobians(model, data, q)          # forward kinematics + joint Jacobians
         x = self._pose_of(pin.updateFramePlacement(model, data, ee))

@@ -77,10 +77,8 @@ class MujocoArm:
         self.data.ctrl[:] = check_torques(tau, self.nq)
 
     def apply_ee_wrench(self, wrench):
-        """Apply an external wrench [f; m] (6,) [N, N m], world frame, at the ``ee`` point.
-
-        Held until the next call (it replaces the previous one).
-        """
+        """Apply an external wrench [f; m] (6,) [N, N m], world frame, at the ``ee`` point,
+        until the next call replaces it."""
         if not any(wrench):                           # none (the usual case): nothing to apply
             if self._wrench_applied:
                 self.data.qfrc_applied[:] = 0.0

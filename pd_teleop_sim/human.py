@@ -38,12 +38,11 @@ class HandParameters:
 class SimulatedHand:
     """A spring-damper hand coupled to a scripted target that moves the end-effector.
 
-    The hand's impedance is passive, but its target moves, so the hand does net work on the
-    arm, as a person does: this is the active operator of Section IV, not assumption A1.
-
-    From ``t_on`` the hand holds the stylus where it is (anchor pose p0, xi0) and its target
-    moves along a smooth Lissajous loop and a rotation swing, faded in and out so the target
-    starts and ends at the anchor; from ``t_off`` it lets go (zero wrench). The wrench is
+    The impedance is passive but the target moves, so the hand does net work on the arm, as a
+    person does: the active operator of Section IV, not assumption A1. From ``t_on`` it holds
+    the stylus where it is (anchor pose p0, xi0) and its target moves along a smooth Lissajous
+    loop and a rotation swing, faded in and out at the anchor; from ``t_off`` it lets go
+    (zero wrench). The wrench is
 
         f = K_p (p_target - p) + B_p (v_target - v),   m = K_o theta a + B_o (w_target - omega)
 
@@ -94,10 +93,10 @@ class SimulatedHand:
 class Wall:
     """A stiff unilateral wall: a plane through ``point`` whose free side ``normal`` faces.
 
-    The arm is inside when delta = -(p - point) . n > 0. The wall then pushes it out along n
-    with K delta + B (inward speed), never pulling; u_e of (5) (M x_dd + ... = u_r - u_e) is
-    the opposite of that force (the force the arm exerts on the wall), so the wrench applied
-    to the arm is -u_e. Defaults: the plane x = 0.06 m facing -x, as drawn in the remote scene.
+    The arm is inside when delta = -(p - point) . n > 0; the wall then pushes it out along n
+    with K delta + B (inward speed), never pulling. u_e of (5) (M x_dd + ... = u_r - u_e) is
+    the force the arm exerts on the wall, so the arm gets -u_e. Defaults: the plane
+    x = 0.06 m facing -x, as drawn in the remote scene.
     """
 
     point: tuple = (0.06, 0.0, 0.0)   #: a point of the plane [m]

@@ -1,20 +1,14 @@
-"""Names and paths of the PHANTOM robot models, and the device <-> model joint-angle relation.
+"""Names and paths of the PHANTOM robot models, and their joint and frame conventions.
 
 The two devices (docs/models.md):
 
 * local: PHANTOM Premium 1.5 (6DOF), ``LOCAL_URDF`` / ``LOCAL_SCENE``;
 * remote: PHANTOM Premium 1.5 High Force (6DOF), ``REMOTE_URDF`` / ``REMOTE_SCENE``.
 
-The URDF and MJCF models are serial chains whose joints, in order, are
-``pd_teleop.phantom_model.JOINT_NAMES`` (URDF joints, MJCF joints and actuators). Their
-elbow angle is RELATIVE to the upper arm, while the PHANTOM reports the ABSOLUTE
-parallelogram angle q3 [rad]::
-
-    q_urdf[2] = q_device[2] - q_device[1]          (elbow = q3 - q2)
-    q_urdf[i] = q_device[i]                        (every other joint)
-
-``pd_teleop.phantom_model.device_to_urdf`` and ``urdf_to_device`` are the one place this
-relation lives. The MuJoCo joint angles equal the URDF's.
+The URDF and MJCF models are serial chains of the joints ``pd_teleop.phantom_model.JOINT_NAMES``
+(URDF joints, MJCF joints and actuators) with a RELATIVE elbow, where the PHANTOM reports the
+ABSOLUTE parallelogram angle: ``phantom_model.device_to_urdf`` (elbow = q3 - q2) is the one
+place of that relation. The MuJoCo joint angles equal the URDF's.
 
 World / ``base_link`` frame: z up, x toward the user (the HD device's +z), y = z x x (the HD
 device's +x); origin = the wrist point at the home pose (all angles zero). ``EE_FRAME`` is

@@ -2,8 +2,7 @@
 
 * ``mujoco_sim.MujocoDevice``: a simulated PHANTOM (MuJoCo), in-process;
 * ``openhaptics.PhantomDevice``: the hardware through OpenHaptics (``hd_api`` binding);
-* ``pd_teleop.ros.topic_device.TopicDevice``: a driver node in another process (JointState
-  topics), with the ROS glue since it is made of topics.
+* ``pd_teleop.ros.topic_device.TopicDevice``: a driver node in another process (topics).
 
 Only ``base`` is imported here: each back-end pulls its own dependencies (mujoco, rclpy,
 libHD.so) when it is chosen.

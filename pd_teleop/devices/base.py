@@ -11,16 +11,13 @@ node, ``phantom`` for the hardware) and calls, from its servo thread only:
 
 and declares what it can do beyond that (defaults here, overridden where it can):
 
-    servo_loop(period, tick, ...)  the loop that calls tick each sample: a
-                                   ``pd_teleop.servo.ServoLoop`` thread, or the device's
-                                   own scheduler (the PHANTOM's HD servo callback)
+    servo_loop(period, tick, ...)  the loop that calls tick each sample: a ``ServoLoop``
+                            thread, or the device's own (the PHANTOM's HD servo callback)
     kinetic_energy()        1/2 q_dot^T M q_dot [J] (a simulator knows it), else NaN
     reference_position()    the device's own end-effector point [m], world axes, to check
                             the URDF kinematics against (the PHANTOM's HD transform), else None
-    loop_lag                samples from a reading to the first sample its torque can drive
-                            the arm in (0: in the controller's process; 1: a driver node over
-                            topics); the stability analysis models it
-                            (``stability.LoopConfig.lag_l``)
+    loop_lag                samples from a reading to the first sample its torque drives (0:
+                            in-process; 1: a driver over topics; ``stability.LoopConfig.lag_l``)
 
 ``read_positions`` raises ``DeviceError`` when the device cannot give a valid reading
 (not started, no data, stale data, a fault); the controller then commands zero torque and

@@ -1,10 +1,9 @@
 """ctypes binding to the OpenHaptics HD API (``libHD.so``): the calls pd_teleop uses.
 
-Loaded once per process by ``load(path)``: ``path`` (a parameter), else the environment
-variable ``PD_TELEOP_HD_LIBRARY``, else ``libHD.so`` from the loader's search path
-(``LD_LIBRARY_PATH``, ``/usr/lib``; OpenHaptics installs it in ``/usr/lib``). Every function
-gets its ``argtypes`` and ``restype``; a library that is missing, or lacks one of the
-functions, is an ``HDLibraryError`` naming what was looked for.
+Loaded once per process by ``load(path)``: ``path``, else ``$PD_TELEOP_HD_LIBRARY``, else
+``libHD.so`` from the loader's search path (OpenHaptics installs it in ``/usr/lib``). Every
+function gets its ``argtypes`` and ``restype``; a library that is missing, or lacks one of
+the functions, is an ``HDLibraryError`` naming what was looked for.
 
 Types and values are those of ``HD/hdDefines.h``: ``HHD``, ``HDenum`` and ``HDerror`` are
 ``unsigned int``; ``hdGetError`` returns the struct ``HDErrorInfo`` by value; the scheduler

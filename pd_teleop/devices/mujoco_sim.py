@@ -1,17 +1,14 @@
 """The MuJoCo device back-end: one simulated PHANTOM with its physical surroundings.
 
-Used in-process by the ``controller`` node (``device:=mujoco``) and by the ``sim_device``
-driver node. The physics advances in ``sync(dt)``, so the simulated time is the number of
-servo samples times dt (lock-step with the loop that drives it).
-
-The surroundings are switched by the owner at run time:
+Used in-process by the ``controller`` node (``device:=mujoco``) and by ``sim_device``. The
+physics advances in ``sync(dt)``: lock-step with the loop that drives it. The owner switches
+the surroundings at run time:
 
 * the simulated human (``set_human``): a spring-damper hand that grasps the stylus where it
   is and follows a scripted path for ``duration`` seconds (``pd_teleop_sim.human``);
 * a stiff wall (``set_wall``) for the remote environment ``u_e``;
-* an external wrench (``set_external_wrench``), e.g. from a ``WrenchStamped`` topic, added
-  to the hand's, held until replaced or until ``external_timeout`` seconds of simulated time
-  pass without a new one (a silent publisher does not keep pushing).
+* an external wrench (``set_external_wrench``, e.g. from a topic) added to the hand's, held
+  until replaced or for ``external_timeout`` s of simulated time (a silent publisher stops).
 
 All wrenches are [f; m] (6,) [N, N m] in the site's world frame, applied at the ``ee`` point.
 """

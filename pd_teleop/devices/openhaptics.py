@@ -22,6 +22,7 @@ Safety, all inside the callback:
   faulted: force output off, ``read_positions`` raises ``DeviceError``, until it is opened
   again), and on ``stop``.
 """
+import contextlib
 import ctypes
 import threading
 import time
@@ -40,11 +41,9 @@ LATCHING = frozenset(range(0x0200, 0x0400))
 
 
 def scale_to_limits(tau, limit):
-    """tau (n,) scaled by the largest s in (0, 1] with |s tau_j| <= limit_j on every joint.
-
-    Keeps the torque's direction (a per-joint clip would not). Example: tau (0.3, 0.1),
-    limit (0.15, 1.0) -> (0.15, 0.05).
-    """
+    """tau (n,) scaled by the largest s in (0, 1] with |s tau_j| <= limit_j on every joint,
+    keeping its direction (a per-joint clip would not): tau (0.3, 0.1), limit (0.15, 1.0)
+    -> (0.15, 0.05)."""
     tau = np.asarray(tau, dtype=float)
     over = np.abs(tau) > limit
     if not over.any():
@@ -228,10 +227,8 @@ class HDServoLoop:
         try:
             return self._serve()
         except BaseException as exc:  # noqa: BLE001 - zero torque, keep the scheduler sane
-            try:
+            with contextlib.suppress(Exception):
                 self.device._send(np.zeros(6))
-            except Exception:  # noqa: BLE001
-                pass
             self.error = exc
             return hd.HD_CALLBACK_CONTINUE
 
