@@ -23,16 +23,13 @@ _TYPES = {}   # (table name, fields) -> the snapshot dataclass
 
 @dataclass(frozen=True)
 class Row:
-    """One parameter (module docstring).
-
-    default: its type is the parameter's: float, int, bool, str, or a tuple of floats or
-    strings (a ROS array). lo/hi: inclusive bounds of a number or of each element of a
-    tuple (hi may be a tuple, per element); positive: the value (each element) must be > 0;
-    size: the length of a tuple, or the lengths allowed; choices: the strings allowed;
-    scalar_ok: a tuple row also takes one number for every element (``Lambda``); check: a
-    module-level function(name, value) raising ValueError with the reason, for what the
-    fields cannot say; hint: added to the refusal of an empty string by ``choices``.
-    """
+    """One parameter (module docstring). default: its type is the parameter's (float, int,
+    bool, str, or a tuple of floats or strings: a ROS array); lo/hi: inclusive bounds of a
+    number or of each element (hi may be a tuple, per element); positive: each value > 0;
+    size: a tuple's length, or the lengths allowed; choices: the strings allowed; scalar_ok: a
+    tuple row also takes one number for all (``Lambda``); check: a module-level
+    function(name, value) raising ValueError with the reason, for what the fields cannot
+    say; hint: added to ``choices``' refusal of an empty string."""
 
     name: str
     default: Any

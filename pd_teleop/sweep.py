@@ -2,16 +2,14 @@
 
     ros2 run pd_teleop sweep --out DIR        or        python -m pd_teleop.sweep --out DIR
 
-For round-trip delays 0, 2, 5, 10, 20, 50, 100 ms (split into the two directions, the odd
-sample local -> remote) and pose loss 0 and 10 % each way, one ``experiment`` run (the
-paper's timeline: coupling at 1.5 s, the human from 4 s to 22 s, free until 25 s; seed 0) per
-gain set: the paper's gains and the shipped ones, plus any extra site configuration given
-with ``--site-option`` (a parameter of both sites, e.g. the delay-robust mode:
-``--site-option mode=pspm --label pspm``). Per run: stable or not (``experiment.quiet``: in the last second < 1 %
-torque-limited and gimbal torque spread < 5 mN m), the final errors, the largest error under
-the human, the torque-limited fraction of the coupled samples after the first 0.5 s, and
-the linear analysis' spectral radius. Writes ``sweep.json``, ``sweep.md`` (the table) and
-``sweep.png`` to DIR. Runs one after another (no parallelism).
+For round-trip delays 0, 2, 5, 10, 20, 50, 100 ms (the odd sample local -> remote) and pose
+loss 0 and 10 % each way, one ``experiment`` run (the paper's timeline, seed 0) per gain
+set: the paper's, the shipped, and any extra one given with ``--site-option`` (a parameter
+of both sites: ``--site-option mode=pspm --label pspm``). Per run: stable or not
+(``experiment.quiet``: in the last second < 1 % torque-limited and gimbal torque spread
+< 5 mN m), the final errors, the largest error under the human, the torque-limited share of
+the coupled samples after 0.5 s, and the linear analysis' spectral radius. Writes
+``sweep.json``, ``sweep.md`` (the table) and ``sweep.png`` to DIR, one run after another.
 """
 import argparse
 import json

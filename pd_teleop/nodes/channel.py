@@ -19,8 +19,7 @@ A thread of its own relays every ``tick_ms`` (the release resolution), taking th
 messages itself (``rclpy_api.PolledSubscription``: at several kHz an executor's callbacks
 would fall behind and drop), timed on this process's monotonic clock.
 
-``~/stats`` (diagnostic counts on /diagnostics, 1 Hz): relayed, dropped, queued, and the
-measured hold (median, max) per direction.
+``/diagnostics`` (1 Hz): relayed, dropped, queued, and the hold (median, max) per direction.
 """
 import heapq
 import threading

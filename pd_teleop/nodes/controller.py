@@ -26,13 +26,12 @@ process publishes the pose, the link packets and the state topics under the same
 Service: ~/engage (std_srvs/SetBool) sets ``enabled``; true also lifts a hold, pinning the
 sole publisher of each peer topic (refused while a topic has several).
 
-Who may drive the arm: the site couples to one peer publisher only (``pinning.SenderPin``
-in the core), and the graph check (``peer_graph_rate_hz``) holds the coupling off when a
-second publisher appears on a peer topic or a new one takes the pinned one's place
-(``ros.graph.intrusion``), naming it in the log and on ``/diagnostics``.
+Who may drive the arm: one peer publisher only (``pinning.SenderPin`` in the core); the
+graph check (``peer_graph_rate_hz``, ``ros.graph.intrusion``) holds the coupling off, named
+in the log and on ``/diagnostics``, when a second publisher or a new one appears.
 
-Shutdown: SIGINT/SIGTERM stop the coupling at the next servo sample (zero torque is
-written from then on), then the real-time process closes, leaving zero torque.
+Shutdown: SIGINT/SIGTERM write zero torque from the next servo sample on, then the
+real-time process closes, leaving zero torque.
 """
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
@@ -139,9 +138,8 @@ class Controller(Node):
 
     # --- executor side -------------------------------------------------------------------------
     def _log(self, level, text):
-        """The real-time side's events: errors throttled (they can repeat each sample), a
-        flapping device's lines to one a second each way (rclpy's logger wants one set of
-        filters per call site: hence one call each)."""
+        """The real-time side's events: errors and a flapping device's lines throttled to one
+        a second (rclpy's logger keeps its filters per call site: hence one call each)."""
         logger = self.get_logger()
         if level == 'fatal':
             logger.fatal(text)
@@ -160,8 +158,7 @@ class Controller(Node):
         self.failed = True
 
     def _send(self, msg):
-        """A message to the real-time process; one that is gone is a failed servo loop (the
-        1 Hz watchdog then ends the node)."""
+        """A message to the real-time process; one gone is a failed servo loop (logged)."""
         try:
             self.realtime.send(msg)
         except SiteProcessError as exc:

@@ -1,11 +1,10 @@
 """``phantom_device``: one PHANTOM as a driver node (``ros2 run pd_teleop phantom_device``).
 
-For a controller started with ``device:=topic`` (in another process or on another
-computer). Its loop is the HD scheduler's 1 kHz callback: each frame it publishes the joint
-positions (URDF convention) and applies the newest effort command, clamped; zero torque
-when none arrived within ``command_timeout``, on a device error and on shutdown
-(``pd_teleop.devices.openhaptics``; the topics, the pinned command sender, the loop lag and
-``/diagnostics``: ``pd_teleop.ros.driver``).
+For a controller started with ``device:=topic`` in another process or on another computer.
+Each frame of the HD scheduler's 1 kHz callback (``pd_teleop.devices.openhaptics``) it
+publishes the joint positions and applies the newest effort command, clamped; zero torque
+when none arrived within ``command_timeout``, on a device error and on shutdown (the
+topics, the pinned command sender, the loop lag and ``/diagnostics``: ``ros.driver``).
 
 Topics (in the node's namespace, best effort, keep last 1):
     joint_states (out, sensor_msgs/JointState)   positions [rad], URDF convention

@@ -1,11 +1,10 @@
 """``sim_device``: the MuJoCo arm as a standalone driver node (``ros2 run pd_teleop sim_device``).
 
 For a controller started with ``device:=topic`` in another process or on another computer.
-Its physics loop runs in a thread of its own at ``rate_hz``; per period it applies the
-newest effort command (zero torque when none arrived within ``command_timeout``),
-advances the physics by one period and publishes the joint positions
-(``pd_teleop.ros.driver``: the topics, the pinned command sender, the loop lag and
-``/diagnostics``).
+A thread of its own, each period at ``rate_hz``, applies the newest effort command (zero
+torque when none arrived within ``command_timeout``), advances the physics by one period
+and publishes the joint positions (``pd_teleop.ros.driver``: the topics, the pinned
+command sender, the loop lag and ``/diagnostics``).
 
 Topics (in the node's namespace, best effort, keep last 1):
     joint_states (out, sensor_msgs/JointState)   positions [rad], URDF convention
