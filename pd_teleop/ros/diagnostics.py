@@ -37,9 +37,10 @@ def status_values(io, label):
         message = f'device: {core.device_error}'
     elif state is State.HELD:
         message = f'decoupled, held: {cause.value} ({core.hold_detail})'
-    s, lat, lock, rtt = io.servo.stats.summary(), io.peer_latency.summary(), io.phase_lock, \
-        delay.round_trip()
-    age = core.peer_age(time.monotonic())
+    now = time.monotonic()
+    s, lat, lock, rtt = (io.servo.stats.summary(), io.peer_latency.summary(), io.phase_lock,
+                         delay.round_trip(now))
+    age = core.peer_age(now)
     refused = dict(core.refused)
     values = {
         'state': state.name.lower(), 'cause': cause.name.lower() if cause else 'none',
@@ -70,7 +71,7 @@ def status_values(io, label):
         'phase_lock_error_ms': ('off' if not lock else 'none yet' if not lock.updates else
                                 f'{lock.error_ns * 1e-6:.3f}'),
         'mode': core.mode, 'round_trip_ms': _ms(rtt) if rtt is not None else 'none',
-        'round_trip_median_ms': _ms(delay.median()) if rtt is not None else 'none',
+        'round_trip_median_ms': _ms(delay.median(now)) if rtt is not None else 'none',
         'round_trip_samples': str(delay.count),
         'rejected_link_packets': str(core.rejected_link + delay.rejected),
     }

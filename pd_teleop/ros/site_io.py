@@ -197,7 +197,7 @@ class SiteIO:
         core, names = self.core, self.core.sender_names
         level, message, values = status_values(self, lambda gid: gid_label(gid, names))
         return SiteStatus(values_of(core.params), core.state, core.cause, self.failed,
-                          core.delay.round_trip(), level, message, values)
+                          core.delay.round_trip(time.monotonic()), level, message, values)
 
     # --- servo thread --------------------------------------------------------------------------
     def _warn(self, kind, text):
