@@ -3,6 +3,7 @@
 Every test module gets its own ROS domain id (``domain`` fixture), so its processes do not
 see other modules' or other users' nodes.
 """
+import bisect
 import os
 import shutil
 import signal
@@ -174,6 +175,49 @@ def orientation_error(msg):
     """Angle [rad] of the disparity in a ~/pose_error message."""
     o = msg.pose.orientation
     return 2.0 * float(np.arctan2(np.linalg.norm([o.x, o.y, o.z]), abs(o.w)))
+
+
+def window(client, key, seconds):
+    """(the messages of ``client.history[key]`` that arrived in the last ``seconds``, whether
+    that history began before the window) for a history kept with arrival times
+    (``subscribe(..., keep=True, arrival=True)``)."""
+    h = client.history.get(key, [])
+    start = time.monotonic() - seconds
+    i = bisect.bisect_right(h, start, key=lambda entry: entry[0])
+    return [m for _, m in h[i:]], i > 0
+
+
+def held(client, key, ok, seconds=2.0, rate=20.0):
+    """A property over time, sampled by every message: ok(msg) for every message of ``key``
+    that arrived in the last ``seconds``, at least ``rate`` per second of them, and the
+    history began before that window."""
+    recent, covered = window(client, key, seconds)
+    return covered and len(recent) >= rate * seconds and all(ok(m) for m in recent)
+
+
+def pose_error_within(position, angle):
+    """ok(msg) for ``held``: a ~/pose_error message within ``position`` [m] and ``angle`` [rad]."""
+    return lambda m: position_error(m) < position and orientation_error(m) < angle
+
+
+def pose_error_report(client, key, seconds=2.0):
+    """For a failure message: how many pose errors came in the last ``seconds`` and the worst."""
+    recent, _ = window(client, key, seconds)
+    if not recent:
+        return f'no pose error in the last {seconds} s'
+    return (f'{len(recent)} pose errors in the last {seconds} s, worst '
+            f'{max(map(position_error, recent)) * 1e3:.3f} mm, '
+            f'{np.degrees(max(map(orientation_error, recent))):.3f} deg')
+
+
+def wait_held(client, key, ok, timeout, what, procs=(), seconds=2.0, rate=20.0):
+    """``client.wait_for`` until ``held``; the timeout only catches a hang, and the failure
+    says how the last window looked (for pose errors)."""
+    try:
+        client.wait_for(lambda: held(client, key, ok, seconds, rate), timeout, what, procs)
+    except AssertionError as exc:
+        raise AssertionError(f'{exc}\n{pose_error_report(client, key, seconds)}'
+                             if key.endswith('pose_error') else str(exc)) from None
 
 
 def watch_diagnostics(client, depth=50):

@@ -17,8 +17,9 @@ from std_srvs.srv import SetBool
 from pd_teleop.defaults import SHIPPED_GAINS
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.site import ENERGY_COLUMNS as ENERGY_LABELS
-from ros_helpers import (controller, diagnostics_of, orientation_error, position_error,
-                         sim_device)
+from ros_helpers import (controller, diagnostics_of, held, pose_error_report, pose_error_within,
+                         position_error, realtime_refusal, sim_device, wait_held, window,
+                         without_realtime)
 
 W = ENERGY_LABELS.index('W')
 COUPLED = ENERGY_LABELS.index('coupled')
@@ -35,17 +36,20 @@ def energy(client, site='local'):
     return list(m.data) if m is not None else [math.nan] * len(ENERGY_LABELS)
 
 
-def converged(client, topic, within=1e-3):
-    m = client.latest.get(topic)
-    return m is not None and position_error(m) < within and orientation_error(m) < math.radians(1.0)
+#: within 1 mm and 1 deg (a ~/pose_error message)
+CONVERGED = pose_error_within(1e-3, math.radians(1.0))
+#: a wait that only catches a hang (the runs on a loaded 2-core machine vary widely)
+HANG = 300
 
 
 def test_two_controller_processes_converge_over_dds_and_decouple_when_the_peer_is_lost(
         domain, client, tmp_path):
+    """Engaged, the arms agree within 1 mm and 1 deg in every pose error over 2 s; the
+    peer killed, the local site decouples, says so, and keeps publishing its pose."""
     local = controller(domain, tmp_path, 'local', 'enabled:=false')
     remote = controller(domain, tmp_path, 'remote', 'enabled:=false')
     try:
-        client.subscribe(PoseStamped, '/local/controller/pose_error')
+        client.subscribe(PoseStamped, '/local/controller/pose_error', keep=True, arrival=True)
         client.subscribe(Float64MultiArray, '/local/controller/energy')
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
         client.wait_for(lambda: '/local/controller/pose_error' in client.latest, 40,
@@ -56,17 +60,17 @@ def test_two_controller_processes_converge_over_dds_and_decouple_when_the_peer_i
             engage = client.node.create_client(SetBool, f'/{site}/controller/engage')
             assert engage.wait_for_service(timeout_sec=10)
             assert client.call(lambda: engage.call_async(SetBool.Request(data=True))).success
-        client.wait_for(lambda: converged(client, '/local/controller/pose_error'), 20,
-                        'the arms to agree within 1 mm and 1 deg', (local, remote))
+        wait_held(client, '/local/controller/pose_error', CONVERGED, HANG,
+                  'every pose error over 2 s within 1 mm and 1 deg', (local, remote))
         assert energy(client)[COUPLED] == 1.0
         remote.stop(signal.SIGKILL)              # the peer disappears without a word
         client.wait_for(lambda: energy(client)[COUPLED] == 0.0,
-                        5, 'the local site to decouple', (local,))
+                        60, 'the local site to decouple', (local,))
         # the servo process's events reach the controller's log with its next query (10 Hz)
-        client.wait_for(lambda: 'decoupled: peer pose' in local.output(), 2,
+        client.wait_for(lambda: 'decoupled: peer pose' in local.output(), 30,
                         'the decoupling in the log', (local,))
         client.latest.pop('/local/pose', None)
-        client.wait_for(lambda: '/local/pose' in client.latest, 5, 'the local pose', (local,))
+        client.wait_for(lambda: '/local/pose' in client.latest, 30, 'the local pose', (local,))
     finally:
         assert local.stop() == 0, local.output()
         remote.stop()
@@ -93,7 +97,7 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
     try:
         client.subscribe(Float64MultiArray, '/local/controller/energy')
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
-        client.subscribe(JointState, '/local/controller/joint_state')
+        client.subscribe(JointState, '/local/controller/joint_state', keep=True, arrival=True)
         client.wait_for(lambda: '/local/pose' in client.latest, 40, 'the local pose', (local,))
         own = client.latest['/local/pose']
         peer_pub = client.node.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
@@ -108,10 +112,10 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
             peer_pub.publish(peer)
         client.node.create_timer(0.005, publish_peer)
         client.wait_for(lambda: not math.isnan(energy(client)[W]),
-                        10, 'W with the peer pose', (local,))
+                        60, 'W with the peer pose', (local,))
         k0 = SHIPPED_GAINS['local'][0]                               # the controller's default
         W1 = 0.5 * k0 * 0.01 ** 2                                    # 1/2 k |p~|^2
-        client.wait_for(lambda: energy(client)[W] == pytest.approx(W1, rel=0.02), 10,
+        client.wait_for(lambda: energy(client)[W] == pytest.approx(W1, rel=0.02), 60,
                         f'W = {W1} J', (local,))
 
         pc = client.params('/local/controller')
@@ -121,7 +125,7 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
         assert set_param(client, pc, 'guard_enabled', False).successful
         assert set_param(client, pc, 'k', 2 * k0).successful
         # k approaches 2 k0 with a 50 ms time constant: W doubles
-        client.wait_for(lambda: energy(client)[W] == pytest.approx(2 * W1, rel=0.02), 10,
+        client.wait_for(lambda: energy(client)[W] == pytest.approx(2 * W1, rel=0.02), 60,
                         f'W = {2 * W1} J after k = {2 * k0}', (local,))
 
         for name, value, words in (('k', -1.0, 'out of range'), ('k', float('nan'), 'Parameter k'),
@@ -152,20 +156,32 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
         assert [parameter_value_to_python(v) for v in got][:2] == [2 * k0, 2.5]
         assert list(parameter_value_to_python(got[2])) == [500.0]
 
-        # Torque limits act live; then engaging moves the arm onto the peer pose.
-        small = [0.3, 0.3, 0.3, 0.05, 0.05, 0.02]
-        assert set_param(client, pc, 'tau_max', small).successful
-        def within(limits):
-            m = client.latest.get('/local/controller/joint_state')
-            return m is not None and np.all(np.abs(m.effort) <= np.array(limits) + 1e-9)
-        client.wait_for(lambda: within(small), 5, 'efforts within the new limits', (local,))
+        # Torque limits act live: the gimbal pitch's gravity torque (about 0.09 N m) is above
+        # the new 0.05 N m before the change; after it, from the first compliant joint state
+        # on, every one over 2 s is within the new limits, the pitch held at its limit.
+        small = np.array([0.3, 0.3, 0.3, 0.05, 0.05, 0.02])
+        key = '/local/controller/joint_state'
+
+        def compliant(m):
+            return bool(np.all(np.abs(m.effort) <= small + 1e-9))
+        before, _ = window(client, key, 1.0)
+        assert before and not compliant(before[-1]), before[-1:] and before[-1].effort
+        assert set_param(client, pc, 'tau_max', small.tolist()).successful
+        client.wait_for(lambda: any(compliant(m) for m in window(client, key, 0.5)[0]), HANG,
+                        'a joint state within the new limits', (local,))
+        t1 = next(t for t, m in client.history[key] if compliant(m) and t > time.monotonic() - 1.0)
+        client.wait_for(lambda: time.monotonic() > t1 + 2.0, 60, '2 s of joint states', (local,))
+        after = [m for t, m in client.history[key] if t >= t1]
+        assert len(after) >= 40 and all(compliant(m) for m in after), [
+            list(m.effort) for m in after if not compliant(m)][:3]
+        assert any(abs(abs(m.effort[4]) - 0.05) < 1e-9 for m in after)   # the limit binds
         assert set_param(client, pc, 'tau_max', [1.72, 1.44, 1.44, 0.188, 0.188, 0.048]).successful
         engage = client.node.create_client(SetBool, '/local/controller/engage')
         assert engage.wait_for_service(timeout_sec=10)
         res = client.call(lambda: engage.call_async(SetBool.Request(data=True)))
         assert res.success, res.message
         client.wait_for(lambda: energy(client)[W] < 0.05 * W1,
-                        10, 'the arm to follow the peer pose', (local,))
+                        HANG, 'the arm to follow the peer pose', (local,))
     finally:
         assert local.stop() == 0, local.output()
 
@@ -183,30 +199,17 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
             found = [d for d in (diagnostics_of(m, node) for m in client.history.get('/diagnostics', []))
                      if d is not None]
             return found[-1] if found else None
-        def settled(window=2.0):
-            """Every pose error of the last ``window`` s within 4 mm and 1 deg: the Coulomb
-            friction's dead band of the shipped gains (0.04 N / 10 N/m, docs/stability.md;
-            on an overloaded machine the last millimetres below it took over 90 s in 2 of
-            about 25 runs, the driver at 800 Hz), and no gimbal chatter."""
-            h = client.history.get('/local/controller/pose_error', [])
-            now = time.monotonic()
-            recent = [m for t, m in h if t > now - window]
-            return (len(recent) >= 20 * window and h[0][0] < now - window
-                    and all(position_error(m) < 4e-3 and orientation_error(m) < math.radians(1.0)
-                            for m in recent))
+        # every pose error of the last 2 s within 4 mm and 1 deg: the Coulomb friction's
+        # dead band of the shipped gains (0.04 N / 10 N/m, docs/stability.md; on an
+        # overloaded machine the last millimetres below it took over 90 s in 2 of about 25
+        # runs, the driver at 800 Hz), and no gimbal chatter
+        key = '/local/controller/pose_error'
+        settled = pose_error_within(4e-3, math.radians(1.0))
         try:
-            client.wait_for(settled, 60, 'the arms to agree within 4 mm and 1 deg for 2 s', procs)
+            client.wait_for(lambda: held(client, key, settled), HANG,
+                            'the arms to agree within 4 mm and 1 deg for 2 s', procs)
         except AssertionError as exc:
-            h = client.history.get('/local/controller/pose_error')
-            m = h[-1][1] if h else None
-            recent = [m for t, m in h or () if t > time.monotonic() - 2.0]
-            exc = f'{exc}\n{len(recent)} pose errors in the last 2 s, worst ' + (
-                f'{max(position_error(m) for m in recent) * 1e3:.3f} mm, '
-                f'{math.degrees(max(orientation_error(m) for m in recent)):.3f} deg'
-                if recent else 'none')
-            last = 'none' if m is None else (f'{position_error(m) * 1e3:.3f} mm, '
-                                             f'{math.degrees(orientation_error(m)):.3f} deg')
-            raise AssertionError(f'{exc}\nlast pose error: {last}\nsim_device: '
+            raise AssertionError(f'{exc}\n{pose_error_report(client, key)}\nsim_device: '
                                  f"{newest('/local/sim_device')}\ncontroller: "
                                  f"{newest('/local/controller')}") from None
         # the driver counts, per sample, how old the reading behind its torque is; with the
@@ -217,18 +220,77 @@ def test_topic_device_with_a_separate_sim_device_node(domain, client, tmp_path):
             return [0] if lags is None else [int(lags[k]) for k in (
                 'loop_lag_0', 'loop_lag_1', 'loop_lag_2', 'loop_lag_3_or_more')]
         client.wait_for(lambda: sum(counts()) > 1000 and newest('/local/controller') is not None,
-                        10, 'a thousand samples counted by the driver')
+                        60, 'a thousand samples counted by the driver')
         c = counts()
         assert sum(c[:2]) > 0.5 * sum(c), newest('/local/sim_device')
-        assert newest('/local/controller')['dds_scheduling'].startswith(('SCHED_FIFO 60', 'SCHED_OTHER'))
         tau = np.array(client.latest['/local/effort_command'].effort)
         assert np.abs(tau).max() > 0.01            # gravity compensation at least
         assert procs[1].stop() == 0, procs[1].output()   # the controller stops: zero torque
         client.wait_for(lambda: np.all(np.array(client.latest['/local/effort_command'].effort) == 0.0),
-                        5, 'a zero effort command')
+                        30, 'a zero effort command')
     finally:
         for p in procs:
             p.stop()
+
+
+def reception_threads(pid):
+    """{thread name: (policy, real-time priority)} of the Fast DDS reception threads of process
+    ``pid``, from /proc (policy 0 SCHED_OTHER, 1 SCHED_FIFO; fields 41 and 40 of proc(5))."""
+    from pd_teleop.ros.startup import fastdds_reception
+    out = {}
+    for tid in os.listdir(f'/proc/{pid}/task'):
+        try:
+            with open(f'/proc/{pid}/task/{tid}/comm') as f:
+                name = f.read().strip()
+            with open(f'/proc/{pid}/task/{tid}/stat') as f:
+                fields = f.read().rsplit(')', 1)[1].split()
+        except OSError:
+            continue
+        if fastdds_reception(name):
+            out[f'{name} ({tid})'] = (int(fields[38]), int(fields[37]))
+    return out
+
+
+def dds_scheduling_of_a_controller(client, domain, tmp_path, name, prefix=()):
+    """Start a disengaged controller (under ``prefix``); (its servo process's dds_scheduling as
+    /diagnostics reports it, that process's reception threads from /proc, its log)."""
+    local = controller(domain, tmp_path, 'local', 'enabled:=false', name=name, prefix=prefix)
+    try:
+        client.wait_for(lambda: 'realtime_process' in client.diag.get('local/controller', {}),
+                        HANG, 'the diagnostics of the controller', (local,))
+        d = client.diag['local/controller']
+        pid = int(d['realtime_process'].split()[1])
+        return d['dds_scheduling'], reception_threads(pid), local.output()
+    finally:
+        assert local.stop() == 0, local.output()
+
+
+def test_with_real_time_permission_the_dds_reception_threads_run_at_sched_fifo_60(
+        domain, client, tmp_path):
+    """dds_priority 60 (the default): the servo process reports SCHED_FIFO 60 for its DDS
+    reception threads, and /proc shows every one of them at SCHED_FIFO 60."""
+    refusal = realtime_refusal(60)
+    if refusal is not None:
+        pytest.skip(f'SCHED_FIFO needs root or CAP_SYS_NICE: {refusal}')
+    text, threads, _ = dds_scheduling_of_a_controller(client, domain, tmp_path, 'fifo')
+    assert text.startswith('SCHED_FIFO 60 ('), text
+    assert threads and set(threads.values()) == {(1, 60)}, threads
+
+
+def test_without_real_time_permission_the_dds_reception_threads_stay_normal_saying_why(
+        domain, client, tmp_path):
+    """The controller without CAP_SYS_NICE (setpriv, when this process has it): the servo
+    process reports SCHED_OTHER with the kernel's refusal, and /proc shows every reception
+    thread at normal scheduling."""
+    prefix, why = without_realtime()
+    if prefix is None:
+        pytest.skip(f'no process without real-time permission can be started: {why}')
+    text, threads, out = dds_scheduling_of_a_controller(client, domain, tmp_path, 'no_fifo',
+                                                        prefix=prefix)
+    assert text.startswith('SCHED_OTHER (SCHED_FIFO 60 refused: [Errno 1] Operation not '
+                           'permitted'), text
+    assert threads and set(threads.values()) == {(0, 0)}, threads
+    assert 'SCHED_FIFO 60 refused' in out, out[-3000:]
 
 
 def test_bad_start_up_parameters_are_refused_with_a_reason(domain, tmp_path):
