@@ -27,10 +27,14 @@ SHIPPED_GAINS = MappingProxyType({'local': (10.0, 64.0), 'remote': (10.0, 64.0)}
 #: filter (11) rate of every channel, both sites, shipped [1/s]
 SHIPPED_LAMBDA = 2000.0
 
-#: MuJoCo time step of the simulated devices [s]: dt/20 at 1 kHz (``implicitfast``), so the
-#: simulated plant is continuous for the servo loop's zero-order hold (docs/stability.md;
-#: halving it changes no figure the experiment reports, test/test_experiment.py)
-PHYSICS_DT = 5e-5
+#: MuJoCo's step and integrator for the simulated devices: one RK4 step per 1 ms servo sample
+#: under the held torque, the exact zero-order hold of the continuous plant to five digits of
+#: the loop's spectral radius, and nearer a fine reference (RK4 at dt/10) than implicitfast at
+#: dt/20 in every reported figure, for a fraction of the cost (docs/experiment.md)
+PHYSICS_DT = 1e-3
+PHYSICS_INTEGRATOR = 'RK4'
+#: the MuJoCo integrators a simulated device may step with
+INTEGRATORS = ('RK4', 'implicitfast', 'implicit', 'Euler')
 
 #: per role: the initial joint angles [rad] (URDF convention) of the simulated arms, and the
 #: configuration the stability analysis linearises about

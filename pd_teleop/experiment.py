@@ -9,11 +9,13 @@ Run as ``ros2 run pd_teleop experiment`` or ``python -m pd_teleop.experiment --o
 Writes ``summary.json`` and the figures (Figs 5-9 of the paper, plus the energy V and the
 gimbal torques) to DIR. ``--gains shipped`` runs the package's shipped gains instead.
 
-The plant is continuous: MuJoCo steps at ``PHYSICS_DT`` = dt/20 (``implicitfast``) under a
-torque held over each 1 ms servo sample, so the hold is the real device's zero-order hold.
-At dt/2 the integrator's substeps shorten the hold and hide the paper's gains' instability
-(``pd_teleop.stability``; docs/stability.md); halving PHYSICS_DT again changes no reported
-figure materially (test/test_experiment.py). The summary reports, for the gains run, what the
+The plant is continuous: MuJoCo steps it with one RK4 step per 1 ms servo sample
+(``PHYSICS_DT``, ``PHYSICS_INTEGRATOR``) under the torque held over the sample, the real
+device's zero-order hold: for the linearised loop that is the exact hold to five digits of
+its spectral radius (``pd_teleop.stability``), and halving the step changes no reported
+figure materially (test/test_experiment.py; the integrators compared: docs/experiment.md).
+``implicitfast`` at dt/2, the models' integrator before, shortened the hold and hid the
+paper's gains' instability. The summary reports, for the gains run, what the
 linear analysis predicts (``predicted``) next to what the run did (``settled_*``).
 
 Transport: each way a delay in samples (``delay``, ``delay_rl``) or in milliseconds
@@ -214,8 +216,8 @@ def _site_of(role, cfg):
     """(device, core) of one site: the MuJoCo device and the node's ``SiteCore``."""
     from .devices.mujoco_sim import MujocoDevice
     p = cfg.local if role == 'local' else cfg.remote
-    device = MujocoDevice(p.model, p.q0, physics_dt=p.physics_dt, friction=p.friction,
-                          torque_limits=cfg.torque_limits)
+    device = MujocoDevice(p.model, p.q0, physics_dt=p.physics_dt, integrator=p.physics_integrator,
+                          friction=p.friction, torque_limits=cfg.torque_limits)
     if p.wall:
         device.set_wall(True, p.wall_point, p.wall_normal)
     lag = cfg.lag_l if role == 'local' else cfg.lag_r
@@ -519,7 +521,7 @@ def main(argv=None):
     parser.add_argument('--loss', type=float, default=0.0, help='probability a pose is lost, each way')
     parser.add_argument('--seed', type=int, default=0, help='seed of jitter and loss')
     parser.add_argument('--physics-dt', type=float, default=PHYSICS_DT,
-                        help=f'MuJoCo time step [s] (default {PHYSICS_DT:g}: a continuous plant)')
+                        help=f'MuJoCo time step [s] (default {PHYSICS_DT:g}: one RK4 step a sample)')
     args, _ = parser.parse_known_args(argv)  # ignore --ros-args when started by ros2 run
     cfg = ExperimentConfig.build(args.gains, gravity=args.gravity, wall_r=args.wall,
                                  human=not args.no_human, friction=not args.no_friction,

@@ -7,7 +7,8 @@ experiment runs each site with (``site_params``), so a parameter means the same 
 three. ``simulation_rows`` (the MuJoCo back-end: also ``sim_device``'s) and ``driver_rows``
 (``sim_device`` and ``phantom_device``) are shared parts.
 """
-from .defaults import (DEVICES, PHYSICS_DT, Q0, ROLES, SCENE, SHIPPED_GAINS, SHIPPED_LAMBDA,
+from .defaults import (DEVICES, INTEGRATORS, PHYSICS_DT, PHYSICS_INTEGRATOR, Q0, ROLES, SCENE,
+                       SHIPPED_GAINS, SHIPPED_LAMBDA,
                        URDF, peer_of)
 from .params import Row, Table, unit_vector
 from .passivity import CREDIT, MODES, SHARE, TANK_MAX
@@ -93,9 +94,12 @@ def simulation_rows(role):
             live=False, consumer=sim),
         Row('q0', tuple(Q0[role]), 'initial joint positions, URDF convention', 'rad', live=False,
             consumer=sim, size=6),
-        Row('physics_dt', PHYSICS_DT, 'MuJoCo time step (default dt/20 at 1 kHz: a continuous '
-            'plant); the servo period must be a multiple', 's', live=False, consumer=sim,
-            lo=1e-5, hi=1e-2),
+        Row('physics_dt', PHYSICS_DT, 'MuJoCo time step (default: one step per servo sample, '
+            'with RK4 the exact zero-order hold of the continuous plant); the servo period must '
+            'be a multiple', 's', live=False, consumer=sim, lo=1e-5, hi=1e-2),
+        Row('physics_integrator', PHYSICS_INTEGRATOR, "MuJoCo's integrator (docs/experiment.md: "
+            'RK4 at the servo period is nearer a fine reference than implicitfast at a twentieth '
+            'of it)', live=False, consumer=sim, choices=INTEGRATORS),
         Row('friction', True, "the devices' joint damping and Coulomb friction", live=False,
             consumer=sim),
         Row('human', False, 'simulated human: true grasps the stylus now and moves it along '

@@ -11,7 +11,8 @@ Model (both sites i, j in {l, r}, i != j; joint space, SI units, world frame of 
   URDF plus the rotor inertia (``armature``, which the URDF cannot hold: it is read from the
   MJCF twin), D_i the URDF's joint damping. Gravity compensation by the URDF model cancels
   gravity (no residual stiffness); Coulomb friction is left out (it only helps at rest).
-  Discretised exactly with a zero-order hold over dt, or, for comparison, as MuJoCo's
+  Discretised exactly with a zero-order hold over dt, as one RK4 step (the simulated
+  devices' own, equal to it to five digits of rho), or, for comparison, as MuJoCo's
   ``implicitfast`` integrator with n substeps (``LoopConfig.substeps``).
 * Sensing: p_i = p0 + Jv_i dq_i; the orientation turns by phi_i = Jw_i dq_i (world frame),
   so xi_i = xi0 + 1/2 U(xi0) phi_i (8). The filter input [p; xi] is G_i dq_i with
@@ -189,18 +190,27 @@ class ArmPlant:
     def discretise(self, dt, substeps=None):
         """(Phi, Gamma): x[k+1] = Phi x[k] + Gamma tau[k], x = [dq; dq'] (2n), tau held over dt.
 
-        ``substeps`` None: the exact zero-order hold of the continuous plant. An integer n:
-        MuJoCo's ``implicitfast`` step repeated n times at dt/n (velocity first, damping
-        implicit: v+ = v + h (M + h D)^-1 (tau - D v), q+ = q + h v+).
+        ``substeps`` None: the exact zero-order hold of the continuous plant. 'rk4': one
+        classical Runge-Kutta step over dt with tau held, the simulated devices' own step
+        (``defaults.PHYSICS_INTEGRATOR``): for x' = A x + B tau it is the hold's series to
+        fourth order, Phi = sum_{i<=4} (A dt)^i / i!, Gamma = sum_{i<4} (A dt)^i / (i+1)! B dt.
+        An integer n: MuJoCo's ``implicitfast`` step repeated n times at dt/n (velocity first,
+        damping implicit: v+ = v + h (M + h D)^-1 (tau - D v), q+ = q + h v+).
         """
         n = self.n
         Minv = np.linalg.inv(self.M)
-        if substeps is None:
+        if substeps is None or substeps == 'rk4':
             A = np.zeros((3 * n, 3 * n))
             A[:n, n:2 * n] = np.eye(n)
             A[n:2 * n, n:2 * n] = -Minv @ np.diag(self.D)
             A[n:2 * n, 2 * n:] = Minv
-            F = expm(A * dt)
+            if substeps is None:
+                F = expm(A * dt)
+            else:
+                F, term = np.eye(3 * n), np.eye(3 * n)
+                for i in range(1, 5):
+                    term = term @ (A * dt) / i
+                    F = F + term
             return F[:2 * n, :2 * n], F[:2 * n, 2 * n:]
         h = dt / int(substeps)
         W = np.linalg.inv(self.M + h * np.diag(self.D))
@@ -232,7 +242,7 @@ class LoopConfig:
 
     k_* [N/m, N m], d_* [N s/m, N m s]; Lambda_* one value or 7 [1/s]; dt [s]; delay_lr,
     delay_rl [samples]: local -> remote and back; plants: ``ArmPlant``; substeps: None (exact
-    ZOH) or n (MuJoCo at dt/n); lag_l, lag_r [samples]: reading to torque (module docstring).
+    ZOH), 'rk4' (one RK4 step: the simulated devices') or n (MuJoCo implicitfast at dt/n); lag_l, lag_r [samples]: reading to torque (module docstring).
     """
 
     k_l: float = PAPER_GAINS['local'][0]

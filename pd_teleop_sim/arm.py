@@ -24,12 +24,14 @@ class MujocoArm:
     """A MuJoCo scene holding one 6-DoF arm with motor actuators and an ``ee`` site.
 
     scene: file name under the package's models (``scene_local.xml``); timestep [s]: the
-    model's if None; friction: keep the joint damping and Coulomb friction; torque_limits:
+    model's if None; integrator: MuJoCo's ('RK4', 'implicitfast', ...; None: the model's); friction: keep the joint damping and Coulomb friction; torque_limits:
     keep the actuators' torque ranges (False: unlimited, for analysis).
     """
 
-    def __init__(self, scene, timestep=None, friction=True, torque_limits=True):
+    def __init__(self, scene, timestep=None, friction=True, torque_limits=True, integrator=None):
         self.model = mujoco.MjModel.from_xml_path(str(model_path(scene)))
+        if integrator is not None:
+            self.model.opt.integrator = getattr(mujoco.mjtIntegrator, 'mjINT_' + integrator.upper())
         self._wrench_applied = True        # qfrc_applied may hold a wrench (cleared on first use)
         if timestep is not None:
             if not (np.isfinite(timestep) and timestep > 0):

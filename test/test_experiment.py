@@ -23,18 +23,23 @@ def frictionless(dt):
 
 
 def test_energy_balance_without_friction_converges_with_dt():
-    """u_h = u_e = 0, no friction: V_dot = -D (the proof), up to an error first order in dt."""
-    mismatch = []
+    """u_h = u_e = 0, no friction: V_dot = -D (the proof), up to the sampled law's error, first
+    order in dt: the energy mismatch and V's rise above its initial value (the hold's energy,
+    which an accurate integrator does not hide: RK4, the simulation's) shrink with dt."""
+    mismatch, rise = [], []
     for dt in (1e-4, 5e-5):
         rec = frictionless(dt)
         V, D = rec['V'], ex.dissipation(rec)
         assert not rec['at_limit'].any() and not rec['saturated'].any()
-        assert np.all(V <= V[0] * (1 + 1e-9)), 'V rose above its initial value'
         assert V[-1] < 0.5 * V[0]
         mismatch.append(abs((V[-1] - V[0]) + D[:-1].sum() * dt))
+        rise.append(max(0.0, V.max() - V[0]))
     # Halving dt at least nearly halves the mismatch: it is discretisation error.
     assert mismatch[1] < 0.6 * mismatch[0], mismatch
-    assert mismatch[1] < 0.25 * abs(V[-1] - V[0])
+    # at 20 kHz the sampled law's error is still 39 % of the energy dissipated (RK4 at dt/2; the
+    # numerical damping of implicitfast hid part of it: 19 %)
+    assert mismatch[1] < 0.5 * abs(V[-1] - V[0])
+    assert rise[1] <= 0.5 * rise[0] + 1e-12 and rise[0] < 0.05 * V[0], rise
 
 
 def test_default_run_converges_below_1mm_and_1deg(default_run):
@@ -99,9 +104,10 @@ def test_wall_pushes_back_and_only_when_touched():
     # u_e is the force on the wall: along -x, never pulling.
     assert np.all(rec['u_e'][inside, 0] <= 0) and rec['u_e'][inside, 0].min() < -0.05
     # The wall stops the remote while the local arm goes on: penetration stays small and the
-    # operator feels the contact as a pose error along x.
+    # operator feels the contact as a pose error along x (4.0 mm with RK4 at dt and at dt/10;
+    # implicitfast at dt/20, the simulation's integrator before, said 6.5 mm)
     assert -0.02 - rec['p_r'][:, 0].min() < 0.003
-    assert rec['p_l'][:, 0].min() < rec['p_r'][:, 0].min() - 0.005
+    assert rec['p_l'][:, 0].min() < rec['p_r'][:, 0].min() - 0.003
 
 
 def test_main_writes_summary_and_figures(tmp_path, capsys):
@@ -141,9 +147,10 @@ def roll_chatter(**kw):
 
 
 def test_halving_the_physics_step_changes_no_reported_figure_materially():
-    """The plant is continuous at PHYSICS_DT: at PHYSICS_DT / 2 the paper's gains chatter the
-    same (torque-limited fraction, roll torque spread) and the shipped gains stay quiet; at
-    dt / 2 the substeps shorten the hold and the paper's gains look quiet."""
+    """The plant is continuous at PHYSICS_DT (one RK4 step a sample): at PHYSICS_DT / 2 the
+    paper's gains chatter the same (torque-limited fraction, roll torque spread) and the shipped
+    gains stay quiet; implicitfast at dt / 2 (the models' integrator before) shortens the hold
+    and the paper's gains look quiet."""
     figures = []
     for physics_dt in (ex.PHYSICS_DT, ex.PHYSICS_DT / 2):
         spread, rec = roll_chatter(physics_dt=physics_dt)
@@ -152,7 +159,7 @@ def test_halving_the_physics_step_changes_no_reported_figure_materially():
         assert not s['stable'] and s['settled_saturated_fraction'] > 0.5
     (a, fa), (b, fb) = figures
     assert abs(a - b) < 0.25 * a and abs(fa - fb) < 0.05
-    half, _ = roll_chatter(physics_dt=5e-4)
+    half, _ = roll_chatter(physics_dt=5e-4, physics_integrator='implicitfast')
     assert half < 1e-3                                    # what hid the instability
     # The shipped gains at PHYSICS_DT / 2: no torque-limited sample once settled and no roll
     # chatter (the yaw still converges on the slow 2 Hz common mode 1.5 s after coupling, so

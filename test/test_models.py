@@ -89,8 +89,8 @@ def device_fk(q_device, l1, l2):
 @pytest.mark.parametrize('name', ALL_MJCF)
 def test_mjcf_compiles_and_steps_without_warnings(name):
     m, d = load_mjcf(name)
-    assert m.opt.timestep == 0.0005
-    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    assert m.opt.timestep == 0.001                      # one RK4 step a servo sample
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     assert_array_equal(m.opt.gravity, [0, 0, -9.81])
     mujoco.mj_resetDataKeyframe(m, d, mj_id(m, mujoco.mjtObj.mjOBJ_KEY, 'home'))
     assert_array_equal(d.qpos, np.zeros(6))

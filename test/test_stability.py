@@ -67,6 +67,33 @@ def test_zoh_is_the_limit_of_mujoco_substeps(paper):
     assert errs[1] < 0.6 * errs[0]           # first order in the substep
 
 
+def test_the_simulations_rk4_step_is_the_exact_hold_to_five_digits_and_is_mujocos(paper):
+    """The experiment steps each arm with one MuJoCo RK4 step per servo sample: the analysis of
+    that plant ('rk4') gives the exact zero-order hold's spectral radius to 1e-5, with and
+    without delay (implicitfast at dt/20 under-states it by 0.004); and one MuJoCo RK4 step of
+    the arm near rest (no gravity, no Coulomb friction: the linear plant's terms) moves it as
+    the 'rk4' map does, to the linearisation's error."""
+    for rtt in (0, 2):
+        cfg = paper.with_delay(*st.split_round_trip(rtt))
+        exact = st.spectral_radius(cfg)
+        assert abs(st.spectral_radius(replace(cfg, substeps='rk4')) - exact) < 1e-5
+        assert exact - st.spectral_radius(replace(cfg, substeps=20)) > 3e-3
+    plant = paper.plant_l
+    Phi, Gam = plant.discretise(1e-3, 'rk4')
+    m = mujoco.MjModel.from_xml_path(str(model_path('scene_local.xml')))
+    m.opt.gravity[:] = 0.0
+    m.dof_frictionloss[:] = 0.0
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4 and m.opt.timestep == 1e-3
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(5)
+    dq, dv, tau = rng.normal(0, 1e-4, 6), rng.normal(0, 1e-3, 6), rng.normal(0, 1e-3, 6)
+    d.qpos[:], d.qvel[:], d.ctrl[:] = plant.q0 + dq, dv, tau
+    mujoco.mj_step(m, d)
+    want = Phi @ np.concatenate((dq, dv)) + Gam @ tau
+    got = np.concatenate((d.qpos - plant.q0, d.qvel))
+    assert_allclose(got, want, rtol=1e-3, atol=1e-9)
+
+
 def test_common_pose_is_an_equilibrium_and_is_factored_out(paper):
     """The reduced matrix drops exactly the six unit eigenvalues of the common poses: its
     spectrum is the full transition matrix's less those (``nontrivial_radius`` takes them off

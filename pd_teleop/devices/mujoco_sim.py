@@ -16,7 +16,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from pd_teleop.defaults import PHYSICS_DT
+from pd_teleop.defaults import PHYSICS_DT, PHYSICS_INTEGRATOR
 from pd_teleop.devices.base import Device, DeviceError
 
 from pd_teleop_sim.arm import MujocoArm
@@ -33,9 +33,9 @@ class MujocoDevice(Device):
     """
 
     def __init__(self, scene, q0, physics_dt=PHYSICS_DT, friction=True, external_timeout=0.1,
-                 torque_limits=True):
+                 torque_limits=True, integrator=PHYSICS_INTEGRATOR):
         self.sim = MujocoArm(scene, timestep=physics_dt, friction=friction,
-                             torque_limits=torque_limits)
+                             torque_limits=torque_limits, integrator=integrator)
         self.nq = self.sim.nq
         self.torque_limit = self.sim.torque_limit.copy()
         self.sim.set_positions(q0)

@@ -49,7 +49,7 @@ def mujoco_device(params):
     """The MuJoCo device of a snapshot with the simulation's rows (``simulation_rows``)."""
     from pd_teleop.devices.mujoco_sim import MujocoDevice
     return MujocoDevice(params.model, params.q0, physics_dt=params.physics_dt,
-                        friction=params.friction)
+                        integrator=params.physics_integrator, friction=params.friction)
 
 
 class Surroundings:

@@ -24,7 +24,7 @@
        capsules are visual and never contribute mass. -->
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
 
-  <option timestep="0.0005" integrator="implicitfast" gravity="0 0 -9.81"/>
+  <option timestep="0.001" integrator="RK4" gravity="0 0 -9.81"/>
 
   <default>
     <default class="phantom">
