@@ -22,19 +22,28 @@ pytestmark = pytest.mark.skipif(
     reason='needs root and iproute2 (ip netns) for two network namespaces')
 
 OBSERVER = textwrap.dedent('''
-    import math, sys, time
+    # converged: every pose error over the last 2 s within 2 mm and 2 deg (at least 40 of them)
+    import collections, math, sys, time
     import rclpy
     from geometry_msgs.msg import PoseStamped
     rclpy.init()
     node = rclpy.create_node('observer')
-    best = [math.inf]
+    best, first, recent = [math.inf], [None], collections.deque()
     def on_error(msg):
         p, o = msg.pose.position, msg.pose.orientation
         e = math.sqrt(p.x ** 2 + p.y ** 2 + p.z ** 2)
         a = 2.0 * math.atan2(math.sqrt(o.x ** 2 + o.y ** 2 + o.z ** 2), abs(o.w))
+        now = time.monotonic()
+        first[0] = first[0] or now
         best[0] = min(best[0], e)
-        if e < 2e-3 and a < math.radians(2.0):
-            print(f'converged {e * 1e3:.3f} mm {math.degrees(a):.3f} deg', flush=True)
+        recent.append((now, e, a))
+        while recent[0][0] < now - 2.0:
+            recent.popleft()
+        if (now - first[0] > 2.0 and len(recent) >= 40
+                and all(e < 2e-3 and a < math.radians(2.0) for _, e, a in recent)):
+            worst = max(e for _, e, _ in recent)
+            print(f'converged: {len(recent)} pose errors over 2 s, worst {worst * 1e3:.3f} mm, '
+                  f'{math.degrees(max(a for _, _, a in recent)):.3f} deg', flush=True)
             sys.exit(0)
     node.create_subscription(PoseStamped, '/local/controller/pose_error', on_error, 10)
     end = time.monotonic() + float(sys.argv[1])
@@ -88,8 +97,9 @@ def test_two_sites_in_two_network_namespaces_converge_over_static_peers(tmp_path
         script.write_text(OBSERVER)
         e = dict(os.environ, ROS_DOMAIN_ID=str(domain), **env(addr[1]),
                  PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get('PYTHONPATH')])))
-        obs = subprocess.run(['ip', 'netns', 'exec', ns[0], sys.executable, str(script), '60'],
-                             env=e, capture_output=True, text=True, timeout=120)
+        # the observer's 240 s only catch a hang
+        obs = subprocess.run(['ip', 'netns', 'exec', ns[0], sys.executable, str(script), '240'],
+                             env=e, capture_output=True, text=True, timeout=300)
         rx = rx_bytes(ns[0], dev[0]) - rx0
         print(f'\ntwo hosts: {obs.stdout.strip()}; {rx / 1e6:.1f} MB received over the veth')
         assert obs.returncode == 0, (obs.stdout + obs.stderr + local.output()[-2000:]
