@@ -16,14 +16,12 @@ class SenderPin:
     def __init__(self):
         self.pinned = None        #: GID (bytes) whose messages are accepted, None: the next one
         self.refused = 0          #: messages refused as from another sender
-        self.last_refused = None  #: GID of the newest refused sender
 
     def accepts(self, gid):
         """True if a message from ``gid`` may be used; a refusal is counted."""
         if gid is None or self.pinned is None or gid == self.pinned:
             return True
         self.refused += 1
-        self.last_refused = gid
         return False
 
     def pin(self, gid):

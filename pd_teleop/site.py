@@ -1,58 +1,29 @@
 """One site's servo sample, apart from ROS: the code path of the node and of the experiment.
 
-A ``SiteCore`` owns what happens at one site in one servo sample of dt = 1/``rate_hz``
-seconds. Its parameters are one snapshot of the controller's table
-(``pd_teleop.site_params``): it is built with one, and ``configure(params)`` hands it the
-whole new one at the start of a sample (no setter per parameter). The owner (the site's
-real-time process, or ``pd_teleop.experiment``) calls, per sample at time t [s] of its own
-clock:
+A ``SiteCore`` owns one site's servo sample of dt = 1/``rate_hz`` s. It is built with a
+snapshot of the controller's table (``pd_teleop.site_params``), and ``configure(params)``
+hands it the whole new one between samples. The owner (the site's real-time process, or
+``pd_teleop.experiment``) calls, per sample at time t [s] of its own clock:
 
-    pose = core.sense(t)          device read -> q -> pose, Jacobian, filter (11), gravity;
-                                  the pose (p, xi) to send to the peer, or None when the
-                                  device cannot be read (zero torque is written at once)
-    core.offer_peer(p, xi, stamp_ns, t)   whenever a peer pose arrives (any number per sample)
-    sample = core.act(t)          state -> engage ramp and gain slew -> law (12) -> limits
-                                  -> fallbacks -> write tau; a ``StepResult``
+    pose = core.sense(t)          device -> q -> pose, Jacobian, filter (11), gravity; the
+                                  pose (p, xi) to send, None when the device failed
+    core.offer_peer(p, xi, stamp_ns, t)   per peer pose received (any number per sample)
+    sample = core.act(t)          state -> engage ramp, gain slew -> law (12) -> limits -> tau
     core.sync()                   end of the sample (a simulated device advances by dt)
 
-The coupling's condition is one ``State`` (``state``), decided once per sample in
-``act`` (``_next_state``, the one place its transitions are written) and reported as it is
-(``/diagnostics``). A hold has a typed ``Cause``. Rules, in the order they apply:
-
-* **Device** (``DEVICE_LOST``). A ``DeviceError`` on reading makes the sample zero-torque
-  with no pose sent (the peer then decouples too); reported once, and again when readings
-  resume; the filter then restarts (its state is as stale as after a stall).
-* **Own stalls** (``STALLED``). A gap between two ``sense`` calls (or between ``sense`` and
-  ``act``) longer than ``stall_threshold`` decouples: the filter (11) restarts from the
-  current pose and the peer pose held is dropped; the coupling comes back through the
-  engage ramp once a fresh peer pose arrives.
-* **Late samples.** A gap of more than 1.5 dt first steps the filter (11) through the samples
-  it missed, its input interpolated linearly from the last pose to this one, so the
-  velocity estimate is the average velocity over the gap (not a damping kick of
-  d Lambda |dp|).
-* **Peer.** Every offered pose passes ``pd_teleop.plausibility.PoseCheck`` (finite, unit,
-  frame, reach, speed, stamp order, stamp not ahead of the local clock); a refused pose is
-  counted by cause in ``refused`` and changes nothing ('malformed': bytes that are no pose,
-  ``refuse_malformed``). The coupling is applied while ``enabled``, not held, and the
-  newest accepted pose arrived at most ``peer_timeout`` ago (``WAITING`` otherwise).
-* **Pinning** (``HELD``). Poses and link packets come with their sender (the publisher's
-  GID); each input has a ``pinning.SenderPin``. A message from another sender is refused
-  and holds the coupling off (``Cause.POSE_PUBLISHER``, ``Cause.LINK_PUBLISHER``), as
-  ``hold(cause, detail)`` does for the owner (its graph check, a silent controller). Only
-  ``release`` (an explicit ~/engage) lifts a hold.
-* **Engage** (``RAMPING``). On each (re)coupling the coupling torque ramps from 0 to full
-  with 0.5 - 0.5 cos(pi s), s from 0 to 1 over ``engage_ramp`` seconds (0: the paper's step);
-  the ramp's rate is fixed when it starts.
-* **Gains.** k and d approach a new value with time constant ``GAIN_TAU`` (a step in k would
-  step the torque by dk J^T e); Lambda changes at once, bumplessly (the filter keeps its
-  state); tau_max at once.
-* **Fallback** (``FALLBACK``). A law that fails (a non-finite value, a bad peer pose) gives
-  gravity compensation only for that sample, within the limits.
-* **Mode.** ``'pd'``: the paper's law (12). ``'pspm'``: the same law toward a set-position
-  that follows the peer's pose only as far as an energy tank pays (``pd_teleop.passivity``).
-* **Link.** Each sample the site sends a ``link.LinkPacket`` (``link_packet``: the echo for the
-  round trip of ``link.DelayEstimator`` and, in 'pspm', the tank's energy) and takes the
-  peer's with ``offer_link``.
+The coupling's condition is one ``State``, decided once per sample by ``_next_state`` (the
+one place its transitions are written, in the order they apply: device lost, own stall,
+failed measurement, disabled, held with a typed ``Cause``, peer pose missing or older than
+``peer_timeout``, ramping, coupled). The rules (docs/safety.md, "What a site accepts"):
+a stall longer than ``stall_threshold`` restarts the filter and drops the peer pose; a late
+sample steps the filter through the samples it missed on a linear hold; every peer pose
+passes ``plausibility.PoseCheck`` and its sender's ``pinning.SenderPin`` (another sender
+holds the coupling until ``release``, an explicit ~/engage); each coupling starts with the
+0.5 - 0.5 cos(pi s) ramp over ``engage_ramp`` s; k and d approach new values with
+``GAIN_TAU``; a failed law gives gravity compensation for that sample. ``mode`` 'pd' is the
+paper's law (12); 'pspm' couples to a set-position an energy tank pays for
+(``pd_teleop.passivity``). Each sample sends a ``link.LinkPacket`` (``link_packet``: the
+round trip's echo, the tank's energy) and takes the peer's (``offer_link``).
 
 State read by other threads (diagnostics) is replaced whole, never mutated in place.
 """

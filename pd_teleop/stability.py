@@ -242,7 +242,8 @@ class LoopConfig:
 
     k_* [N/m, N m], d_* [N s/m, N m s]; Lambda_* one value or 7 [1/s]; dt [s]; delay_lr,
     delay_rl [samples]: local -> remote and back; plants: ``ArmPlant``; substeps: None (exact
-    ZOH), 'rk4' (one RK4 step: the simulated devices') or n (MuJoCo implicitfast at dt/n); lag_l, lag_r [samples]: reading to torque (module docstring).
+    ZOH), 'rk4' (one RK4 step: the simulated devices') or n (MuJoCo implicitfast at dt/n);
+    lag_l, lag_r [samples]: reading to torque (module docstring).
     """
 
     k_l: float = PAPER_GAINS['local'][0]

@@ -24,8 +24,9 @@ class MujocoArm:
     """A MuJoCo scene holding one 6-DoF arm with motor actuators and an ``ee`` site.
 
     scene: file name under the package's models (``scene_local.xml``); timestep [s]: the
-    model's if None; integrator: MuJoCo's ('RK4', 'implicitfast', ...; None: the model's); friction: keep the joint damping and Coulomb friction; torque_limits:
-    keep the actuators' torque ranges (False: unlimited, for analysis).
+    model's if None; integrator: MuJoCo's ('RK4', 'implicitfast', ...; None: the model's);
+    friction: keep the joint damping and Coulomb friction; torque_limits: keep the actuators'
+    torque ranges (False: unlimited, for analysis).
     """
 
     def __init__(self, scene, timestep=None, friction=True, torque_limits=True, integrator=None):

@@ -96,7 +96,6 @@ class PhantomDevice(Device):
         self._in = ((ctypes.c_double * 3)(), (ctypes.c_double * 3)())    # joint, gimbal angles
         self._out = ((ctypes.c_double * 3)(), (ctypes.c_double * 3)())   # joint, gimbal torques
         self._transform = (ctypes.c_double * 16)()
-        self.commanded = np.zeros(6)  #: device torques sent in the last frame [N m]
 
     # --- Device --------------------------------------------------------------------------------
     def read_positions(self):
@@ -182,7 +181,6 @@ class PhantomDevice(Device):
         return failure
 
     def _send(self, tau):
-        self.commanded = tau
         mnm = tau * 1e3
         j, g = self._out
         j[:] = mnm[:3]
@@ -217,10 +215,6 @@ class HDServoLoop:
         hd.check(lib, 'hdStartScheduler')
         _schedulers['running'] += 1
         self._handle = lib.hdScheduleAsynchronous(self._callback, None, hd.HD_MAX_SCHEDULER_PRIORITY)
-
-    @property
-    def running(self):
-        return self._handle is not None and not self._stopped.is_set()
 
     def _run(self, data):
         """The HD callback: never lets an exception out (ctypes would return garbage)."""
