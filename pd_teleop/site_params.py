@@ -228,8 +228,9 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
         fixed('peer_link_topic', f'/{peer}/link', "the peer's link packets (in)", consumer='servo'),
         fixed('peer_model_topic', f'/{peer}/controller/model', "the peer's site model (String, "
               'JSON, latched; in)', consumer='guard'),
-        Row('guard_enabled', True, 'refuse a change of k, d or Lambda that the stability '
-            'analysis predicts unstable at the measured delay (false: warn only)',
+        Row('guard_enabled', True, 'refuse a raise of k, d or Lambda that the stability '
+            'analysis predicts unstable at the measured delay, or cannot predict (false: warn '
+            'only)',
             consumer='guard'),
     ]
     rules = [spin_below_period, stall_above_period]
