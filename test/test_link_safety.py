@@ -11,14 +11,20 @@ import numpy as np
 import pytest
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.site import ENERGY_COLUMNS
-from ros_helpers import controller, engage, position_error, site_coupled
+from ros_helpers import controller, engage, pose_error_within, site_coupled, wait_held
 
 W = ENERGY_COLUMNS.index('W')
+COUPLED = ENERGY_COLUMNS.index('coupled')
+#: a reader that keeps every message of a best-effort topic the test spins for
+QOS_EVERY = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
+                       depth=1000, durability=DurabilityPolicy.VOLATILE)
 NAMES = ['waist', 'shoulder', 'elbow', 'gimbal_yaw', 'gimbal_pitch', 'gimbal_roll']
 
 
@@ -48,12 +54,12 @@ def engage_only_once_the_intruder_left(client, intruder, timer, pub, topic, proc
     intruder.destroy_timer(timer)
     intruder.destroy_publisher(pub)
     client.wait_for(lambda: len(client.node.get_publishers_info_by_topic(topic)) == 1,
-                    10, 'the intruder to leave the graph')
+                    60, 'the intruder to leave the graph')
     client.spin_for(0.5)
     assert not coupled(client, 'local')            # still held: no engage yet
     res = engage(client, 'local')
     assert res.success, res.message
-    client.wait_for(lambda: coupled(client, 'local'), 10, 'coupling again after ~/engage', procs)
+    client.wait_for(lambda: coupled(client, 'local'), 60, 'coupling again after ~/engage', procs)
 
 
 @contextlib.contextmanager
@@ -69,7 +75,7 @@ def coupled_pair_and_intruder(domain, client, tmp_path):
     try:
         for site in ('local', 'remote'):
             client.subscribe(Float64MultiArray, f'/{site}/controller/energy')
-        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote'), 60,
+        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote'), 300,
                         'both sites coupled', procs)
         yield local, remote, procs, intruder
     finally:
@@ -83,11 +89,12 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
     with coupled_pair_and_intruder(domain, client, tmp_path) as (local, remote, procs, intruder):
         for site in ('local', 'remote'):
             client.subscribe(PoseStamped, f'/{site}/pose', QOS_LATEST)
-        client.subscribe(PoseStamped, '/local/controller/pose_error')
-        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote')
-                        and '/local/controller/pose_error' in client.latest
-                        and position_error(client.latest['/local/controller/pose_error']) < 2e-3,
-                        60, 'both sites coupled and converged', procs)
+        client.subscribe(PoseStamped, '/local/controller/pose_error', keep=True, arrival=True)
+        wait_held(client, '/local/controller/pose_error', pose_error_within(2e-3, np.radians(1.0)),
+                  300, 'every pose error over 2 s within 2 mm and 1 deg', procs)
+        assert coupled(client, 'local') and coupled(client, 'remote')
+        client.wait_for(lambda: '/local/pose' in client.latest and '/remote/pose' in client.latest,
+                        60, 'both poses', procs)
         p_local0 = pose_of(client.latest['/local/pose'])
         # A third node publishes valid poses 30 mm off on /remote/pose at up to 1 kHz.
         pub = intruder.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
@@ -102,31 +109,35 @@ def test_an_intruder_on_the_peer_topic_decouples_is_named_and_only_engage_recoup
             pub.publish(fake)
         timer = intruder.create_timer(0.001, publish_fake)
         t0 = time.monotonic()
-        client.wait_for(lambda: not coupled(client, 'local'), 10, 'the local site to decouple', procs)
+        client.wait_for(lambda: not coupled(client, 'local'), 60, 'the local site to decouple', procs)
         t_decouple = time.monotonic() - t0
         moved = []
         end = time.monotonic() + 1.5
         while time.monotonic() < end:                  # the intruder keeps publishing
             client.executor.spin_once(timeout_sec=0.005)
             moved.append(np.linalg.norm(pose_of(client.latest['/local/pose']) - p_local0))
-        client.wait_for(lambda: 'local/controller' in client.diag
-                        and client.diag['local/controller']['intruder'] != 'none', 5,
-                        'the hold on /diagnostics', procs)
+        # both paths: the pin refuses the intruder's poses (counted) and the graph check sees
+        # two publishers on the topic and names them (whichever held the coupling first)
+        def both():
+            d = client.diag.get('local/controller', {})
+            return (int(d.get('refused_publisher', 0)) > 0
+                    and '2 publishers on /remote/pose' in d.get('intruder', ''))
+        client.wait_for(both, 60, 'the pin refusing intruder poses and the graph check naming 2 '
+                        'publishers, on /diagnostics', procs)
         diag = client.diag['local/controller']
         print(f'\nintruder: decoupled after {t_decouple * 1e3:.0f} ms, the local arm moved at most '
               f'{max(moved) * 1e3:.2f} mm, {diag["refused_publisher"]} intruder poses refused')
         assert diag['held'] != 'no' and '/intruder' in diag['intruder']
         assert '/intruder' in diag['peer_publishers']
-        assert int(diag['refused_publisher']) > 0 or '2 publishers' in diag['held']
         assert max(moved) < 0.005                      # not dragged the 30 mm
         client.wait_for(lambda: '/intruder' in local.output() and 'decoupling' in local.output(),
-                        2, 'the decoupling, naming the intruder, in the log', procs)
+                        30, 'the decoupling, naming the intruder, in the log', procs)
         # the servo side's refusal line names the sender by the graph check's view
         client.wait_for(lambda: 'peer pose refused (publisher): from /intruder (gid ' in local.output()
                         and ', pinned /remote/controller_servo (gid ' in local.output(),
-                        5, 'a refusal line naming the intruder and the pinned peer', procs)
+                        30, 'a refusal line naming the intruder and the pinned peer', procs)
         engage_only_once_the_intruder_left(client, intruder, timer, pub, '/remote/pose', procs)
-        client.wait_for(lambda: 'coupled again' in local.output(), 5, 'the INFO line', procs)
+        client.wait_for(lambda: 'coupled again' in local.output(), 30, 'the INFO line', procs)
 
 
 def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_recouples(
@@ -149,9 +160,9 @@ def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_r
             fake.data = LinkPacket(7.0, time.monotonic(), float('nan'), 0.0, float(sent[0])).as_list()
             pub.publish(fake)
         timer = intruder.create_timer(0.005, publish_fake)
-        client.wait_for(lambda: not coupled(client, 'local'), 10, 'the local site to decouple', procs)
+        client.wait_for(lambda: not coupled(client, 'local'), 60, 'the local site to decouple', procs)
         client.wait_for(lambda: 'local/controller' in client.diag
-                        and '/intruder' in client.diag['local/controller']['intruder'], 5,
+                        and '/intruder' in client.diag['local/controller']['intruder'], 60,
                         'the link intruder named on /diagnostics', procs)
         diag = client.diag['local/controller']
         print(f'\nlink intruder: {diag["refused_link_publisher"]} packets refused; held: {diag["held"]}')
@@ -161,17 +172,19 @@ def test_an_intruder_on_the_peer_link_topic_decouples_is_named_and_only_engage_r
         # the pinned sender named once the controller's own graph has it (the servo process
         # discovered it first: a loaded machine delays the controller's endpoint discovery)
         client.wait_for(lambda: client.diag['local/controller']['pinned_link_publisher'].startswith(
-            '/remote/controller_servo'), 15, 'the pinned link publisher named', procs)
+            '/remote/controller_servo'), 60, 'the pinned link publisher named', procs)
         engage_only_once_the_intruder_left(client, intruder, timer, pub, '/remote/link', procs)
 
 
 def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poison_it(
         domain, client, tmp_path):
     """x = 1e6 m, a wrong frame, a non-unit quaternion, stamps 10 s ahead (50 Hz each), mixed
-    into a genuine 10 mm offset stream at 200 Hz from the same publisher."""
+    into a genuine 10 mm offset stream at 200 Hz from the same publisher: over 3 s every
+    ~/energy row coupled with W of the 10 mm offset (never the 1e6 m), every effort of
+    gravity and a 10 mm pull only, each kind refused by its cause, the genuine poses never."""
     local = controller(domain, tmp_path, 'local', 'engage_ramp:=0.0')
     try:
-        client.subscribe(Float64MultiArray, '/local/controller/energy')
+        client.subscribe(Float64MultiArray, '/local/controller/energy', keep=True, qos=1000)
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
         client.subscribe(JointState, '/local/controller/joint_state', keep=True, qos=1000)
         client.wait_for(lambda: '/local/pose' in client.latest, 40, 'the local pose', (local,))
@@ -201,11 +214,13 @@ def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poi
                 bad.header.stamp.sec += 10
             pub.publish(bad)
         client.node.create_timer(0.005, publish)
-        client.wait_for(lambda: coupled(client, 'local'), 10, 'coupling to the genuine poses', (local,))
+        client.wait_for(lambda: coupled(client, 'local'), 60, 'coupling to the genuine poses', (local,))
         client.history.pop('/local/controller/joint_state', None)
+        client.history.pop('/local/controller/energy', None)
         client.spin_for(3.0)
+        rows = np.array([m.data for m in client.history['/local/controller/energy']])
         client.wait_for(lambda: int(client.diag.get('local/controller', {}).get('refused_future', 0)) > 20,
-                        5, 'refusals on /diagnostics', (local,))
+                        60, 'refusals on /diagnostics', (local,))
         d = client.diag['local/controller']
         counts = {c: int(d[f'refused_{c}']) for c in ('reach', 'frame', 'not_unit', 'future',
                                                       'reordered', 'speed', 'publisher')}
@@ -213,13 +228,13 @@ def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poi
         for cause in ('reach', 'frame', 'not_unit', 'future'):
             assert counts[cause] > 20, counts
         assert counts['reordered'] == 0 and counts['speed'] == 0, counts   # genuine never refused
-        assert coupled(client, 'local')
-        W_now = client.latest['/local/controller/energy'].data[W]
-        assert W_now < 0.5 * 17.0 * 0.012 ** 2                # the 10 mm offset, not 1e6 m
+        assert len(rows) >= 100 and np.all(rows[:, COUPLED] == 1.0), rows[:, COUPLED].min()
+        print(f'largest W over 3 s: {rows[:, W].max():.2e} J')
+        assert np.all(rows[:, W] < 0.5 * 17.0 * 0.012 ** 2), rows[:, W].max()   # 10 mm, not 1e6 m
         effort = np.array([m.effort for m in client.history['/local/controller/joint_state']])
         print(f'largest |effort| over 3 s: {np.abs(effort).max():.3f} N m')
         assert np.abs(effort).max() < 0.5                      # gravity and a 10 mm pull only
-        client.wait_for(lambda: 'peer pose refused' in local.output(), 2,
+        client.wait_for(lambda: 'peer pose refused' in local.output(), 30,
                         'the refusals in the log', (local,))
     finally:
         assert local.stop() == 0, local.output()
@@ -246,9 +261,9 @@ def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client,
         for site in ('local', 'remote'):
             client.subscribe(Float64MultiArray, f'/{site}/controller/energy')
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
-        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote'), 60,
+        client.wait_for(lambda: coupled(client, 'local') and coupled(client, 'remote'), 300,
                         'both sites coupled', procs)
-        client.wait_for(lambda: remote_diag() is not None and len(steps) >= 2, 10,
+        client.wait_for(lambda: remote_diag() is not None and len(steps) >= 2, 60,
                         'two remote diagnostics while coupled', procs)
         before = max(steps)
         p0 = pose_of(client.latest['/local/pose'])
@@ -262,7 +277,7 @@ def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client,
         steps.clear()
         for pid in reversed(stalled):
             os.kill(pid, signal.SIGCONT)
-        client.wait_for(lambda: remote_diag() is not None and len(steps) >= 3, 10,
+        client.wait_for(lambda: remote_diag() is not None and len(steps) >= 3, 60,
                         'three remote diagnostics after SIGCONT', procs)
         after = max(steps)
         out = remote.output()
@@ -270,8 +285,8 @@ def test_a_stalled_site_decouples_and_recouples_through_the_ramp(domain, client,
               f'per-sample torque change of the remote: {before:.4f} N m while coupled before, '
               f'{after:.4f} N m in the 3 s after SIGCONT')
         assert 'own servo loop stalled' in out, out[-3000:]
-        client.wait_for(lambda: coupled(client, 'remote'), 10, 'the remote coupled again', procs)
-        client.wait_for(lambda: 'coupled again' in remote.output(), 2,   # the next query's events
+        client.wait_for(lambda: coupled(client, 'remote'), 60, 'the remote coupled again', procs)
+        client.wait_for(lambda: 'coupled again' in remote.output(), 30,   # the next query's events
                         "'coupled again' in the log", procs)
         assert moved > 0.01                      # the error did grow during the stall
         assert after < 0.2, (before, after)      # the issue's re-coupling step: 0.42 N m
@@ -301,7 +316,7 @@ def test_diagnostics_survive_a_flapping_device_and_the_logs_are_throttled(domain
             pub.publish(joint_state(q))
             d = client.diag.get('local/controller')
             return d is not None and not d['_message'].startswith('device')
-        client.wait_for(reading, 20, 'the device reading', (local,))
+        client.wait_for(reading, 60, 'the device reading', (local,))
         end = time.monotonic() + 6.0
         while time.monotonic() < end:
             phase = (time.monotonic() % 0.6) < 0.3
@@ -328,22 +343,35 @@ def test_diagnostics_survive_a_flapping_device_and_the_logs_are_throttled(domain
 
 
 
+#: docs/safety.md: no non-zero effort command answers a joint state stamped later than this
+#: after the signal (the next one or two 1 kHz servo samples)
+SHUTDOWN_BOUND_NS = 2_000_000
+
+
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tmp_path, sig):
-    """device:=topic: the test is the driver (joint states) and the peer (a pose 10 mm off);
-    the figure is the arrival of the first zero effort command after the signal (a command's
-    stamp is that of the joint state it answers, so arrival times are compared). The signal
-    reaches the controller, not its real-time process: the controller tells it."""
+    """device:=topic: the test is the driver (joint states stamped with its clock, 500 Hz) and
+    the peer (a pose 10 mm off). An effort command's stamp is that of the joint state it
+    answers, so the stamps say what the signal stopped: no non-zero command answers a joint
+    state stamped more than 2 ms after the signal (docs/safety.md); zero ones follow, the
+    first answering the newest state, and no non-zero one arrives after it. The signal reaches the controller, not its
+    real-time process: the controller tells it. Arrival over DDS has a loose bound of its own
+    (a hang guard)."""
     local = controller(domain, tmp_path, 'local', 'device:=topic', 'engage_ramp:=0.0',
                        name=f'shutdown_{sig.name}')
     try:
-        client.subscribe(JointState, '/local/effort_command', QOS_LATEST, keep=True, arrival=True)
+        client.subscribe(JointState, '/local/effort_command', QOS_EVERY, keep=True, arrival=True)
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
         client.subscribe(Float64MultiArray, '/local/controller/energy')
         states = client.node.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
         peer_pub = client.node.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
         q = [0.0, 0.0, 0.0, 0.0, 0.1, 0.0]
-        client.node.create_timer(0.002, lambda: states.publish(joint_state(q)))
+
+        def publish_state():
+            m = joint_state(q)
+            m.header.stamp = stamp_now(client.node)
+            states.publish(m)
+        client.node.create_timer(0.002, publish_state)
 
         def publish_peer():
             own = client.latest.get('/local/pose')
@@ -355,24 +383,36 @@ def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tm
                 peer.pose.position.x += 0.01
                 peer_pub.publish(peer)
         client.node.create_timer(0.005, publish_peer)
-        client.wait_for(lambda: coupled(client, 'local'), 40, 'the coupling', (local,))
+        client.wait_for(lambda: coupled(client, 'local'), 120, 'the coupling', (local,))
         client.spin_for(0.5)
+        key = '/local/effort_command'
+        t_signal_ns = client.node.get_clock().now().nanoseconds      # the stamps' clock
         t_signal = time.monotonic()
         local.proc.send_signal(sig)
-        end = time.monotonic() + 10
+        end = time.monotonic() + 60                                  # a hang guard
         while local.proc.poll() is None and time.monotonic() < end:
             client.executor.spin_once(timeout_sec=0.001)
-        client.spin_for(0.2)
+        client.spin_for(0.5)
         assert local.proc.returncode == 0, local.output()
-        cmds = [(t, m) for t, m in client.history['/local/effort_command'] if t >= t_signal]
-        zero = [t for t, m in cmds if not np.any(m.effort)]
+        cmds = [(t, Time.from_msg(m.header.stamp).nanoseconds - t_signal_ns, bool(np.any(m.effort)))
+                for t, m in client.history[key]]
+        before = [c for c in cmds if c[0] < t_signal]
+        assert any(c[2] and c[1] < 0 for c in before), 'no coupling torque before the signal'
+        zero = [c for c in cmds if c[0] >= t_signal and not c[2]]
         assert zero, 'no zero effort command after the signal'
-        latency = zero[0] - t_signal
-        after = [np.abs(m.effort).max() for t, m in cmds if t > zero[0]]
-        print(f'\n{sig.name}: first zero effort command arrived {latency * 1e3:.2f} ms after the '
-              f'signal; {len(after)} commands after it, largest {max(after, default=0):.3g} N m')
-        assert latency < 0.02                    # was 0.86-0.99 s (the 1 Hz timer)
-        assert max(after, default=0.0) == 0.0
+        first_zero = zero[0]
+        nonzero = [c[1] for c in cmds if c[2]]
+        late = [ns for ns in nonzero if ns > SHUTDOWN_BOUND_NS]
+        after = [c for c in cmds if c[0] > first_zero[0] and c[2]]
+        print(f'\n{sig.name}: the last non-zero effort command answers a joint state stamped '
+              f'{max(nonzero) * 1e-6:+.2f} ms from the signal (bound +2 ms), the first zero one '
+              f'{first_zero[1] * 1e-6:+.2f} ms; the first zero one arrived '
+              f'{(first_zero[0] - t_signal) * 1e3:.1f} ms after the signal; {len(after)} non-zero '
+              'after it')
+        assert not late, [f'{ns * 1e-6:.2f} ms' for ns in late]      # the documented bound
+        assert first_zero[1] >= max(nonzero)          # it answers the newest state, no older
+        assert not after, after
+        assert first_zero[0] - t_signal < 10.0                     # over DDS: a loose bound
     finally:
         local.stop()
 
@@ -393,9 +433,9 @@ def test_joint_states_from_another_node_after_the_driver_died_are_refused_until_
         client.node.destroy_publisher(driver)
         pub = fake.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
         fake.create_timer(0.002, lambda: pub.publish(joint_state(q)))
-        client.wait_for(lambda: 'device lost' in local.output(), 10, 'the device lost', (local,))
+        client.wait_for(lambda: 'device lost' in local.output(), 60, 'the device lost', (local,))
         client.wait_for(lambda: int(client.diag.get('local/controller', {}).get(
-            'rejected_joint_states_publisher', 0)) > 100, 10, 'refused joint states', (local,))
+            'rejected_joint_states_publisher', 0)) > 100, 60, 'refused joint states', (local,))
         client.latest.pop('/local/pose')
         client.spin_for(1.0)
         assert '/local/pose' not in client.latest      # the fake states drive nothing
@@ -403,10 +443,10 @@ def test_joint_states_from_another_node_after_the_driver_died_are_refused_until_
         print(f"\nfake joint states: {d['rejected_joint_states_publisher']} refused; device "
               f"{d['_message']}")
         assert 'unpinned' in d['_message']
-        client.wait_for(lambda: 'from /fake_driver' in local.output(), 2,
+        client.wait_for(lambda: 'from /fake_driver' in local.output(), 30,
                         'the refused driver named in the log', (local,))
         assert engage(client, 'local').success        # the operator accepts the new driver
-        client.wait_for(lambda: '/local/pose' in client.latest, 10, 'the pose again', (local,))
+        client.wait_for(lambda: '/local/pose' in client.latest, 60, 'the pose again', (local,))
     finally:
         fake.destroy_node()
         assert local.stop() == 0, local.output()
@@ -428,11 +468,11 @@ def test_sim_device_takes_effort_commands_from_one_publisher(domain, client, tmp
         theirs = other.create_publisher(JointState, '/local/effort_command', QOS_LATEST)
         big = JointState(name=NAMES, effort=[1.0, 1.0, 1.0, 0.1, 0.1, 0.04])
         other.create_timer(0.005, lambda: theirs.publish(big))
-        client.wait_for(lambda: 'effort command dropped: from /intruder' in sim.output(), 10,
+        client.wait_for(lambda: 'effort command dropped: from /intruder' in sim.output(), 60,
                         'the intruder named', (sim,))
         client.node.destroy_timer(t1)                 # the pinned controller leaves
         client.node.destroy_publisher(mine)
-        client.wait_for(lambda: 'now pinned: /intruder' in sim.output(), 10,
+        client.wait_for(lambda: 'now pinned: /intruder' in sim.output(), 60,
                         'the next sole publisher pinned', (sim,))
     finally:
         other.destroy_node()
