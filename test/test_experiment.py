@@ -43,9 +43,15 @@ def test_energy_balance_without_friction_converges_with_dt():
 
 
 def test_default_run_converges_below_1mm_and_1deg(default_run):
-    _, s = default_run
+    """Every sample of the last second (the arms free since the human let go) within 1 mm
+    and 1 deg, not only the final one."""
+    rec, s = default_run
     assert s['final_position_error_m'] < 1e-3
     assert np.degrees(s['final_orientation_error_rad']) < 1.0
+    last = ex.last_second(rec)
+    assert last.sum() == 1000
+    assert np.linalg.norm(rec['p_l'][last] - rec['p_r'][last], axis=1).max() < 1e-3
+    assert np.degrees(ex.orientation_error(rec)[last].max()) < 1.0
 
 
 def test_V_falls_and_rises_only_by_the_sampling_residual_under_the_proofs_conditions(default_run):
