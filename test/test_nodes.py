@@ -95,7 +95,7 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
     # One site, disengaged, with a peer pose published by the test 10 mm away.
     local = controller(domain, tmp_path, 'local', 'enabled:=false')
     try:
-        client.subscribe(Float64MultiArray, '/local/controller/energy')
+        client.subscribe(Float64MultiArray, '/local/controller/energy', keep=True, arrival=True)
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
         client.subscribe(JointState, '/local/controller/joint_state', keep=True, arrival=True)
         client.wait_for(lambda: '/local/pose' in client.latest, 40, 'the local pose', (local,))
@@ -180,8 +180,9 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
         assert engage.wait_for_service(timeout_sec=10)
         res = client.call(lambda: engage.call_async(SetBool.Request(data=True)))
         assert res.success, res.message
-        client.wait_for(lambda: energy(client)[W] < 0.05 * W1,
-                        HANG, 'the arm to follow the peer pose', (local,))
+        wait_held(client, '/local/controller/energy', lambda m: m.data[W] < 0.05 * W1, HANG,
+                  'every W over 2 s below 5 % of the 10 mm offset (the arm on the peer pose)',
+                  (local,))
     finally:
         assert local.stop() == 0, local.output()
 
