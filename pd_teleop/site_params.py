@@ -214,6 +214,18 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
             lo=0.002, hi=10.0),
         Row('diagnostics_rate_hz', 100.0, 'rate of ~/pose_error, ~/velocity_estimate, '
             '~/joint_state, ~/energy', 'Hz', consumer='servo', lo=1.0, hi=10000.0),
+        # --- an emulated link into this site (pd_teleop.delay_line; docs/delay.md) ---
+        Row('emulated_delay_ms', 0.0, "emulated link: each of the peer's poses and link packets "
+            'is released in the servo sample nearest its stamp plus this (on the half-sample grid '
+            'both ways while the remote locks its phase to it); a change is approached at 0.1 ms '
+            'per ms', 'ms', consumer='servo', lo=0.0, hi=1000.0),
+        Row('emulated_jitter_ms', 0.0, "emulated link: extra delay of each of the peer's "
+            'messages, uniform in [0, emulated_jitter_ms]', 'ms', consumer='servo', lo=0.0,
+            hi=1000.0),
+        Row('emulated_loss', 0.0, "emulated link: probability that a peer's message is dropped",
+            consumer='servo', lo=0.0, hi=1.0),
+        Row('emulated_seed', 0, 'emulated link: seed of the loss and jitter draws',
+            consumer='servo', lo=0, hi=2 ** 31 - 1),
         # --- the delay-robust mode, the link and the guard ---
         fixed('mode', 'pd', "coupling: pd (the paper's law) or pspm (passive set-position "
               'modulation, stable for any delay and loss; docs/delay.md)', choices=MODES),

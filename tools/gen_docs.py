@@ -34,11 +34,13 @@ def node_tables(role):
 
     c = controller_table(role, ArmKinematics(data_path('urdf', URDF[role])).effort_limit)
     sim = {r.name for r in simulation_rows(role)}
-    site = [n for n in c.rows if n not in sim and n not in LINK_ROWS]
+    emulated = [n for n in c.rows if n.startswith('emulated_')]
+    site = [n for n in c.rows if n not in sim and n not in LINK_ROWS and n not in emulated]
     return {
         'controller': (c, [n for n in site if not c.rows[n].live]),
         'controller-live': (c, [n for n in site if c.rows[n].live]),
         'controller-link': (c, list(LINK_ROWS)),
+        'controller-emulation': (c, emulated),
         'simulation': (c, [n for n in c.rows if n in sim]),
         'sim_device': (sim_device_table(role), [n for n in sim_device_table(role).rows
                                                 if n not in sim]),
