@@ -1,6 +1,7 @@
 """The live guard: round trips on the own clock, site models, the predicted margin, refusals."""
 import json
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import pytest
@@ -17,10 +18,24 @@ from pd_teleop.resources import data_path
 DT = 1e-3
 
 
+def both(k=None, d=None):
+    """The paper's scalar gains as the rows per axis (k_p = k_o = k, d_p = d_o = d)."""
+    return {**({} if k is None else dict(k_p=k, k_o=k)), **({} if d is None else dict(d_p=d, d_o=d))}
+
+
 def model(role, gains=SHIPPED_GAINS, Lambda=SHIPPED_LAMBDA, mode='pd'):
-    k, d = gains[role]
-    return SiteModel(role, URDF[role], urdf_digest(data_path('urdf', URDF[role])), k, d,
-                     [Lambda], 1000.0, mode)
+    """A site model with ``gains[role]``: the shipped ones per axis, or a paper (k, d)."""
+    g = gains[role]
+    g = dict(g) if isinstance(g, Mapping) else both(*g)
+    return SiteModel(role, URDF[role], urdf_digest(data_path('urdf', URDF[role])), **g,
+                     Lambda=[Lambda], rate_hz=1000.0, mode=mode)
+
+
+def loop(local, remote, **kw):
+    """The stability analysis's loop of two site models, written out here."""
+    return stability.LoopConfig(k_l=(local.k_p, local.k_o), d_l=(local.d_p, local.d_o),
+                                k_r=(remote.k_p, remote.k_o), d_r=(remote.d_p, remote.d_o),
+                                Lambda_l=SHIPPED_LAMBDA, Lambda_r=SHIPPED_LAMBDA, **kw).resolved()
 
 
 def exchange(delay_ab, delay_ba, offset_b, samples=400, period=DT):
@@ -70,7 +85,8 @@ def test_site_models_round_trip_and_bad_ones_are_refused_with_the_reason():
     m = model('local')
     assert SiteModel.from_json(m.to_json()) == m
     good = json.loads(m.to_json())
-    for change, word in (({'k': float('nan')}, 'k'), ({'d': -1.0}, 'd'), ({'k': True}, 'k'),
+    for change, word in (({'k_p': float('nan')}, 'k_p'), ({'d_o': -1.0}, 'd_o'), ({'k_o': True}, 'k_o'),
+                         ({'k': 10.0}, 'unknown'),
                          ({'Lambda': [1.0, 2.0]}, 'Lambda'), ({'role': 'middle'}, 'role'),
                          ({'mode': 'fast'}, 'mode'), ({'urdf_sha256': 'abc'}, 'urdf_sha256'),
                          ({'extra': 1}, 'unknown'), ({'lag': -1}, 'lag'), ({'lag': 1.5}, 'lag'),
@@ -84,8 +100,7 @@ def test_site_models_round_trip_and_bad_ones_are_refused_with_the_reason():
 def test_the_prediction_is_the_analysis_of_the_two_models():
     local, remote = model('local'), model('remote')
     m = predicted_margin(local, remote, 0.002, DT)
-    cfg = stability.LoopConfig(k_l=local.k, d_l=local.d, k_r=remote.k, d_r=remote.d,
-                               Lambda_l=SHIPPED_LAMBDA, Lambda_r=SHIPPED_LAMBDA).resolved()
+    cfg = loop(local, remote)
     assert m.rho == pytest.approx(stability.spectral_radius(cfg.with_delay(1, 1)), rel=1e-9)
     assert m.stable and 0 < m.margin < 1
     paper = predicted_margin(model('local', PAPER_GAINS, PAPER_LAMBDA),
@@ -100,9 +115,7 @@ def test_the_prediction_models_each_sites_device_lag():
     local, remote = replace(model('local'), lag=1), model('remote')
     assert SiteModel.from_json(local.to_json()) == local
     m = predicted_margin(local, remote, 0.002, DT)
-    cfg = stability.LoopConfig(k_l=local.k, d_l=local.d, k_r=remote.k, d_r=remote.d,
-                               Lambda_l=SHIPPED_LAMBDA, Lambda_r=SHIPPED_LAMBDA,
-                               lag_l=1).resolved()
+    cfg = loop(local, remote, lag_l=1)
     assert m.rho == pytest.approx(stability.spectral_radius(cfg.with_delay(1, 1)), rel=1e-9)
     assert m.stable and 'device lag 1 (local) and 0 (remote)' in m.text
     assert predicted_margin(replace(local, lag=2), remote, 0.002, DT).stable is False
@@ -115,16 +128,16 @@ def test_delay_in_samples_rounds_up_past_a_tenth_of_a_sample():
 def test_the_guard_refuses_a_change_predicted_unstable_and_says_why():
     g = Guard(model('local'), DT)
     # no peer, no delay: nothing known, so a raise is refused (fails closed), a lowering not
-    assert 'cannot be predicted: no peer model yet' in g.refusal(k=17.0, d=1.5)
-    assert g.refusal(k=5.0, d=1.5) is None
+    assert 'cannot be predicted: no peer model yet' in g.refusal(**both(17.0, 1.5))
+    assert g.refusal(**both(5.0, 1.5)) is None
     g.set_peer(model('remote'))
     g.set_delay(0.002)
     assert g.margin.stable is True
-    reason = g.refusal(k=17.0, d=1.5, Lambda=[1000.0])
+    reason = g.refusal(**both(17.0, 1.5), Lambda=[1000.0])
     assert reason is not None and 'predicted unstable' in reason and 'spectral radius' in reason
-    assert g.refusal(k=12.0) is None
+    assert g.refusal(**both(12.0)) is None
     g.enabled = False
-    assert g.refusal(k=17.0, d=1.5, Lambda=[1000.0]) is None
+    assert g.refusal(**both(17.0, 1.5), Lambda=[1000.0]) is None
 
 
 def test_in_pspm_the_guard_only_warns():
@@ -132,7 +145,7 @@ def test_in_pspm_the_guard_only_warns():
     g.set_peer(model('remote', PAPER_GAINS, PAPER_LAMBDA, mode='pspm'))
     g.set_delay(0.002)
     assert g.margin.stable is False                       # the law alone: unstable
-    assert g.refusal(k=17.0) is None
+    assert g.refusal(**both(17.0)) is None
 
 
 def test_mixed_modes_are_said():
@@ -158,7 +171,7 @@ def test_a_delay_change_re_evaluates_only_past_a_sample_and_ten_percent():
 
 def test_a_peer_urdf_that_differs_from_ours_is_not_predicted():
     g = Guard(model('local'), DT)
-    odd = SiteModel('remote', URDF['remote'], '0' * 64, 10.0, 64.0, [2000.0], 1000.0)
+    odd = SiteModel('remote', URDF['remote'], '0' * 64, **both(10.0, 64.0), Lambda=[2000.0], rate_hz=1000.0)
     m = g.set_peer(odd)
     assert m.stable is None and g.set_delay(0.002).stable is None
     assert 'differs' in g.margin.text
@@ -193,10 +206,10 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
     from pd_teleop.nodes.controller import Controller
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=99)
-    k, d = SHIPPED_GAINS['local']
+    gains = SHIPPED_GAINS['local']
     node = Controller(namespace='/local', context=ctx, parameter_overrides=[
         *in_process(), Parameter('enabled', value=False),
-        Parameter('k', value=k), Parameter('d', value=d),
+        *(Parameter(n, value=v) for n, v in gains.items()),
         Parameter('Lambda', value=[SHIPPED_LAMBDA] * 7)])
     guard = node.live_guard
     try:
@@ -206,13 +219,13 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
         while guard.guard.margin.stable is None and time.monotonic() < deadline:
             time.sleep(0.05)
         assert guard.guard.margin.stable is True, guard.guard.margin
-        res = node.set_parameters([Parameter('k', value=100.0)])   # rho 1.16 at 1 sample
+        res = node.set_parameters([Parameter('k_o', value=100.0)])   # the gimbals' roll unstable
         assert not res[0].successful and 'predicted unstable' in res[0].reason
-        assert node.get_parameter('k').value == k                     # nothing changed
-        assert node.params.snapshot.k == k
+        assert node.get_parameter('k_o').value == gains['k_o']        # nothing changed
+        assert node.params.snapshot.k_o == gains['k_o']
         assert node.set_parameters([Parameter('guard_enabled', value=False)])[0].successful
-        assert node.set_parameters([Parameter('k', value=100.0)])[0].successful
-        assert guard.guard.own.k == 100.0                # the own model, updated at once
+        assert node.set_parameters([Parameter('k_o', value=100.0)])[0].successful
+        assert guard.guard.own.k_o == 100.0                # the own model, updated at once
         deadline = time.monotonic() + 60                 # the worker predicts it again
         while guard.guard.margin.stable is not False and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -255,46 +268,47 @@ def test_the_peer_model_is_pinned_to_its_first_valid_sender_and_engage_repins_th
             executor.spin_once(timeout_sec=0.02)
 
     def publishers(n):
-        spin_until(lambda: len(node.get_publishers_info_by_topic(topic)) == n, 10,
+        spin_until(lambda: len(node.get_publishers_info_by_topic(topic)) == n, 60,
                    f'{n} publishers of the model')
 
     def engage():
         return node._on_engage(SetBool.Request(data=True), SetBool.Response())
 
     def remote_model(k):
-        return String(data=model('remote').with_settings(k=k).to_json())
+        return String(data=model('remote').with_settings(k_p=k).to_json())
     try:
         other = intruder.create_publisher(String, topic, QOS_MODEL)
         other.publish(String(data='{"role": "remote", "k": '))             # malformed
-        spin_until(lambda: peer_model.rejected >= 1, 20, 'the malformed model refused')
+        spin_until(lambda: peer_model.rejected >= 1, 60, 'the malformed model refused')
         assert peer_model.pin.pinned is None and node.live_guard.guard.peer is None
         first = genuine.create_publisher(String, topic, QOS_MODEL)
         first.publish(remote_model(11.0))
-        spin_until(lambda: node.live_guard.guard.peer is not None, 20, 'the first valid peer model')
-        assert node.live_guard.guard.peer.k == 11.0
+        spin_until(lambda: node.live_guard.guard.peer is not None, 60, 'the first valid peer model')
+        assert node.live_guard.guard.peer.k_p == 11.0
         rejected = peer_model.rejected
         for _ in range(3):
             other.publish(remote_model(33.0))
-        spin_until(lambda: peer_model.rejected >= rejected + 3, 10, 'the other models refused')
+        spin_until(lambda: peer_model.rejected >= rejected + 3, 60, 'the other models refused')
         executor.spin_once(timeout_sec=0.5)
         d = peer_model.diagnostics()
-        assert node.live_guard.guard.peer.k == 11.0 and d['peer_model_publisher'].startswith('/remote/controller (gid ')
+        assert node.live_guard.guard.peer.k_p == 11.0
+        assert d['peer_model_publisher'].startswith('/remote/controller (gid ')
         assert '/intruder' in d['peer_model_publishers'], d
         res = engage()
         assert not res.success and topic in res.message and '/intruder' in res.message
         genuine.destroy_publisher(first)
         publishers(1)
-        assert node.live_guard.guard.peer.k == 11.0                  # no engage yet: still the first one
+        assert node.live_guard.guard.peer.k_p == 11.0                  # no engage yet: still the first one
         res = engage()
         assert res.success, res.message
-        spin_until(lambda: node.live_guard.guard.peer.k == 33.0, 10, 'the kept model applied after engage')
+        spin_until(lambda: node.live_guard.guard.peer.k_p == 33.0, 60, 'the kept model applied after engage')
         assert peer_model.diagnostics()['peer_model_publisher'].startswith('/intruder (gid ')
         intruder.destroy_publisher(other)
         publishers(0)
         assert engage().success and peer_model.pin.pinned is None
         again = genuine.create_publisher(String, topic, QOS_MODEL)
         again.publish(remote_model(22.0))
-        spin_until(lambda: node.live_guard.guard.peer.k == 22.0, 10, 'the next valid sender pinned')
+        spin_until(lambda: node.live_guard.guard.peer.k_p == 22.0, 60, 'the next valid sender pinned')
     finally:
         node.close()
         for n in (node, genuine, intruder):
@@ -369,7 +383,7 @@ def test_the_analysis_process_gives_the_same_margin_in_another_process():
         assert pid != os.getpid() and int(ppid) == os.getpid() and state != 'Z', (pid, state, ppid)
         g = Guard(local, DT, analysis=proc)
         g.set_peer(remote)
-        assert g.set_delay(0.002) == m and g.refusal(k=200.0) is not None
+        assert g.set_delay(0.002) == m and g.refusal(k_o=200.0) is not None
     finally:
         proc.close()
     assert proc(local, remote, 0.002, DT).stable is None      # closed: predicts nothing
