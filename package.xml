@@ -22,6 +22,7 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>pinocchio</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
@@ -29,7 +30,13 @@
   <exec_depend>python3-yaml</exec_depend>
   <!-- No Ubuntu package behind a rosdep key: mujoco (import mujoco), mcap (import mcap) and
        mcap-ros2-support (import mcap_ros2) come from PyPI at the versions requirements.txt
-       pins (docs/install.md). -->
+       pins (docs/install.md). Nor foxglove-sdk (import foxglove, the viewer). -->
+  <!-- The launch files: launch/site.launch.py, launch/teleop.launch.py. -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>robot_state_publisher</exec_depend>
+  <exec_depend>tf2_ros</exec_depend>
+  <exec_depend>rviz2</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <!-- The tests also read recordings with rosbags (PyPI only, pinned in requirements.txt). -->

@@ -13,15 +13,18 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
-        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/config', glob('config/*.yaml') + glob('config/*.json')),
         ('share/' + PACKAGE + '/urdf', glob('urdf/*.urdf')),
         ('share/' + PACKAGE + '/models', glob('pd_teleop_sim/models/*.xml')),
+        ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
+        ('share/' + PACKAGE + '/rviz', glob('rviz/*.rviz')),
     ],
     # Only what every install has: ROS installs provide pinocchio under another name than
     # PyPI's `pin`, so the simulation stack is an extra (pinned in requirements.txt).
     install_requires=['setuptools', 'numpy'],
     extras_require={'test': ['pytest', 'pyyaml', 'rosbags'], 'sim': ['pin', 'mujoco', 'matplotlib'],
-                    'record': ['mcap', 'mcap-ros2-support', 'pyyaml', 'matplotlib']},
+                    'record': ['mcap', 'mcap-ros2-support', 'pyyaml', 'matplotlib'],
+                    'viewer': ['foxglove-sdk']},
     zip_safe=True,
     maintainer='pd_teleop maintainers',
     maintainer_email='maintainers@pd-teleop.invalid',
@@ -39,6 +42,7 @@ setup(
             'channel = pd_teleop.nodes.channel:main',
             'stability_map = pd_teleop.stability_map:main',
             'sweep = pd_teleop.sweep:main',
+            'viewer = pd_teleop.nodes.viewer:main',
         ],
     },
 )

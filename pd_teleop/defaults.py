@@ -45,6 +45,9 @@ Q0 = MappingProxyType({'local': (0.25, 0.15, 0.10, 0.30, -0.20, 0.10),
 URDF = MappingProxyType({'local': 'phantom_premium_1_5.urdf',
                          'remote': 'phantom_premium_1_5_high_force.urdf'})
 SCENE = MappingProxyType({'local': 'scene_local.xml', 'remote': 'scene_remote.xml'})
+#: per role: where the site's base_link (the frame of its poses) stands in the scene's ``world``
+#: frame [m]: side by side, 0.6 m apart (``pd_teleop.scene``; TF frames ``<role>/<link>``)
+BASE_IN_WORLD = MappingProxyType({'local': (0.0, 0.3, 0.0), 'remote': (0.0, -0.3, 0.0)})
 #: name of the end-effector frame (URDF link and MJCF site): the wrist point, stylus axes
 EE_FRAME = 'ee'
 #: start of a driver node's (sim_device, phantom_device) /diagnostics status name; the

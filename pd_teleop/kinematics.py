@@ -19,6 +19,14 @@ import numpy as np
 import pinocchio as pin
 
 
+def pose_of(M):
+    """[p; xi] (7,) of the placement M (``pinocchio.SE3``): p [m], xi = [eta, beta], eta >= 0."""
+    x, y, z, bx, by, bz, eta = pin.SE3ToXYZQUAT(M).tolist()
+    if eta < 0.0:
+        eta, bx, by, bz = -eta, -bx, -by, -bz
+    return np.array((x, y, z, eta, bx, by, bz))
+
+
 class ArmKinematics:
     """Pose, Jacobian and gravity torques of the arm of ``urdf`` (a path), end-effector frame
     ``ee_frame``."""
@@ -48,13 +56,6 @@ class ArmKinematics:
             raise ValueError(f'joint positions must be finite, got {q}')
         return q
 
-    def _pose_of(self, oMee):
-        """[p; xi] (7,) of the placement oMee: p [m], xi = [eta, beta] with eta >= 0."""
-        x, y, z, bx, by, bz, eta = pin.SE3ToXYZQUAT(oMee).tolist()
-        if eta < 0.0:
-            eta, bx, by, bz = -eta, -bx, -by, -bz
-        return np.array((x, y, z, eta, bx, by, bz))
-
     def pose_jacobian(self, q):
         """(p, xi, J) at q [rad]: p (3,) [m] and xi (4,) [eta, beta] of ``ee`` in the world frame
         (eta >= 0; the caller makes it sign-continuous), J (6, nq) world-aligned."""
@@ -66,14 +67,14 @@ class ArmKinematics:
         each a new array (p = x[:3] [m], xi = x[3:], eta >= 0)."""
         model, data, ee = self.model, self.data, self.ee_id
         pin.computeJointJacobians(model, data, q)          # forward kinematics + joint Jacobians
-        x = self._pose_of(pin.updateFramePlacement(model, data, ee))
+        x = pose_of(pin.updateFramePlacement(model, data, ee))
         return x, pin.getFrameJacobian(model, data, ee, pin.LOCAL_WORLD_ALIGNED)
 
     def pose(self, q):
         """End-effector position (3,) [m] and orientation xi (4,) in the world frame."""
         q = self.check_q(q)
         pin.forwardKinematics(self.model, self.data, q)
-        x = self._pose_of(pin.updateFramePlacement(self.model, self.data, self.ee_id))
+        x = pose_of(pin.updateFramePlacement(self.model, self.data, self.ee_id))
         return x[:3], x[3:]
 
     def jacobian(self, q):

@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / 'pd_teleop'
 MATH = ('quaternion', 'filter', 'limits', 'control', 'kinematics', 'phantom_model', 'defaults',
         'params', 'site_params', 'pinning', 'plausibility', 'link', 'passivity', 'guard',
-        'stability', 'site', 'experiment', 'servo', 'child')
+        'stability', 'site', 'experiment', 'servo', 'child', 'scene')
 
 
 def imported_modules(path):

@@ -14,7 +14,10 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 CONSOLE_SCRIPTS = ['controller', 'sim_device', 'phantom_device', 'demo', 'recorder',
-                   'plot_session', 'experiment', 'channel', 'stability_map', 'sweep']
+                   'plot_session', 'experiment', 'channel', 'stability_map', 'sweep', 'viewer']
+#: what the launch files, RViz and Foxglove read from share/pd_teleop
+VIEW_FILES = ('launch/site.launch.py', 'launch/teleop.launch.py', 'rviz/teleop.rviz',
+              'config/foxglove_layout.json')
 
 
 def colcon():
@@ -63,7 +66,8 @@ def test_share_layout(workspace):
     for rel in ('config/local.yaml', 'config/remote.yaml',
                 'urdf/phantom_premium_1_5.urdf', 'urdf/phantom_premium_1_5_high_force.urdf',
                 'models/scene_local.xml', 'models/scene_remote.xml',
-                'models/phantom_premium_1_5.xml', 'models/phantom_premium_1_5_high_force.xml'):
+                'models/phantom_premium_1_5.xml', 'models/phantom_premium_1_5_high_force.xml',
+                *VIEW_FILES):
         assert (pkg / rel).is_file(), rel
 
 
@@ -169,12 +173,13 @@ def test_docs_document_every_node_parameter_topic_and_service():
     from pd_teleop.nodes.channel import channel_table
     from pd_teleop.nodes.phantom_device import phantom_device_table
     from pd_teleop.nodes.sim_device import sim_device_table
+    from pd_teleop.nodes.viewer import viewer_table
     from pd_teleop.site_params import controller_table
     nodes = (ROOT / 'docs' / 'nodes.md').read_text()
     readme = (ROOT / 'README.md').read_text()
     install = (ROOT / 'docs' / 'install.md').read_text()
     tables = (controller_table('local', [1.0] * 6), sim_device_table('local'),
-              phantom_device_table('local'), channel_table())
+              phantom_device_table('local'), channel_table(), viewer_table())
     for name in [n for t in tables for n in t.rows]:
         assert f'| `{name}` |' in nodes, name
     for name in CONSOLE_SCRIPTS:
@@ -212,6 +217,7 @@ ROSDEP = {'rclpy': 'rclpy', 'ament_index_python': 'ament_index_python',
           'geometry_msgs': 'geometry_msgs', 'sensor_msgs': 'sensor_msgs', 'std_msgs': 'std_msgs',
           'std_srvs': 'std_srvs', 'diagnostic_msgs': 'diagnostic_msgs',
           'rcl_interfaces': 'rcl_interfaces', 'builtin_interfaces': 'builtin_interfaces',
+          'visualization_msgs': 'visualization_msgs', 'foxglove': None,
           'numpy': 'python3-numpy', 'pinocchio': 'pinocchio',
           'matplotlib': 'python3-matplotlib', 'yaml': 'python3-yaml',
           'mujoco': None, 'mcap': None, 'mcap_ros2': None}

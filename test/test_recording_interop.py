@@ -1,10 +1,13 @@
 """A live recording read by independent tools: Foxglove's parser, ``mcap doctor``, rosbag2's rules.
 
 The recording: two site stand-ins (every topic a site publishes, five of them at 1 kHz,
-from their own processes) with a parameter change, recorded while two CPU hogs load the
-machine, stopped with SIGINT.
+from their own processes, each with its URDF on ``robot_description`` and moving joints)
+with a parameter change, recorded while two CPU hogs load the machine, stopped with SIGINT;
+the recorder makes ``/tf``, ``/tf_static`` and the peer-pose markers from them.
 
-* Foxglove: ``test/interop/foxglove_decode.mjs`` with the npm packages Foxglove uses
+* Foxglove: ``test/interop/foxglove_decode.mjs`` (every channel and message decoded; the
+  transforms of every ``/tf`` message against Pinocchio's forward kinematics at the recorded
+  joint states) with the npm packages Foxglove uses
   (``@foxglove/rosmsg`` with ``ros2: true``, ``@foxglove/rosmsg2-serialization``,
   ``@mcap/core``), installed at pinned versions into ``$PD_TELEOP_NODE_MODULES`` (default
   ``~/.cache/pd_teleop-node``); skipped, saying why, without node/npm or the registry, or
@@ -31,6 +34,7 @@ import yaml
 
 from interop.sites import hogs, set_gain, site
 from pd_teleop.recording.msgdef import SEPARATOR, blocks, dependencies, msg_text
+from pd_teleop.ros.scene import MADE
 from ros_helpers import Client, recorder
 
 HERE = Path(__file__).resolve().parent
@@ -39,7 +43,8 @@ NPM_PACKAGES = ('@mcap/core@2.2.2', '@foxglove/rosmsg@5.0.5',
 NPM_TIMEOUT = 300                   # s, for four small packages: a hung npm is a skip, not an error
 TOPICS = [f'/{s}/{t}' for s in ('local', 'remote') for t in (
     'pose', 'joint_states', 'controller/pose_error', 'controller/velocity_estimate',
-    'controller/joint_state', 'controller/energy')] + ['/diagnostics', '/parameter_events']
+    'controller/joint_state', 'controller/energy', 'robot_description')] + [
+    '/diagnostics', '/parameter_events']
 
 
 @pytest.fixture(scope='module')
@@ -53,7 +58,7 @@ def recording(domain, tmp_path_factory):
     tmp = tmp_path_factory.mktemp('interop')
     path = tmp / 'session.mcap'
     load = hogs(2, 120, tmp)                   # bounds: all are stopped when recorded
-    sites = [site(domain, tmp, role, '--slow-rate', '1000', '--duration', '120')
+    sites = [site(domain, tmp, role, '--slow-rate', '1000', '--duration', '120', '--description')
              for role in ('local', 'remote')]
     rec = recorder(domain, tmp, path)
     client = Client(domain)
@@ -161,9 +166,9 @@ def test_a_hung_or_failing_npm_install_is_a_reason_to_skip(tmp_path):
         'npm could not be started:')
 
 
-def foxglove(node_modules, path):
+def foxglove(node_modules, path, dump=()):
     out = subprocess.run(['node', str(HERE / 'interop' / 'foxglove_decode.mjs'), str(node_modules),
-                          str(path)], capture_output=True, text=True, timeout=120)
+                          str(path), ','.join(dump)], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
 
@@ -173,11 +178,50 @@ def test_every_channel_and_message_decodes_in_foxglove(recording, node_modules):
     result = foxglove(node_modules, path)
     assert result['complete']
     assert {n for n, s in result['schemas'].items() if not s['ok']} == set(), result['schemas']
-    assert sorted(result['channels']) == sorted(TOPICS)
+    assert sorted(result['channels']) == sorted(TOPICS + list(MADE))
     for topic, ch in result['channels'].items():
         assert ch['ok'] and ch['messages'] > 0, (topic, ch)
         assert ch['decoded'] == ch['messages'] and ch['failed'] == 0, (topic, ch)
     assert result['channels']['/local/pose']['messages'] > 1000
+
+
+def test_every_tf_message_decodes_in_foxglove_and_is_the_forward_kinematics(recording,
+                                                                             node_modules):
+    """Decoded by Foxglove's parser: /tf_static (the last one: both sites' static frames) and
+    each /tf message (one site's six joints, stamped as one of its recorded joint states)
+    compose world -> <site>/ee to the base placement plus ArmKinematics' pose at that joint
+    state's angles, within 1e-9 m and 1e-9 (rotation matrix entries)."""
+    import numpy as np
+    from pd_teleop.defaults import BASE_IN_WORLD, ROLES, URDF
+    from pd_teleop.kinematics import ArmKinematics
+    from pd_teleop.quaternion import to_matrix
+    from pd_teleop.resources import data_path
+    from test_viewer import chain, matrix
+    joints = [f'/{s}/controller/joint_state' for s in ROLES]
+    result = foxglove(node_modules, recording[0], ['/tf', '/tf_static'] + joints)
+    assert result['channels']['/tf']['failed'] == 0
+    dump = result['dump']
+    def frames(msg):
+        return {t['child_frame_id']: (t['header']['frame_id'], matrix(
+            [t['transform']['translation'][a] for a in 'xyz'],
+            [t['transform']['rotation'][a] for a in 'xyzw'])) for t in msg['transforms']}
+    static = frames(dump['/tf_static'][-1])
+    assert len(dump['/tf']) == result['channels']['/tf']['messages'] > 1000
+    checked = {}
+    for role, topic in zip(ROLES, joints):
+        kin = ArmKinematics(data_path('urdf', URDF[role]))
+        q_at = {(m['header']['stamp']['sec'], m['header']['stamp']['nanosec']): m['position']
+                for m in dump[topic]}
+        for msg in dump['/tf']:
+            head = msg['transforms'][0]['header']
+            if not head['frame_id'].startswith(f'{role}/'):
+                continue
+            T = chain(static | frames(msg), f'{role}/ee')
+            p, xi = kin.pose(q_at[(head['stamp']['sec'], head['stamp']['nanosec'])])
+            np.testing.assert_allclose(T[:3, 3], np.add(BASE_IN_WORLD[role], p), rtol=0, atol=1e-9)
+            np.testing.assert_allclose(T[:3, :3], to_matrix(xi), rtol=0, atol=1e-9)
+            checked[role] = checked.get(role, 0) + 1
+    assert sum(checked.values()) == len(dump['/tf']) and min(checked.values()) > 500, checked
 
 
 def test_the_foxglove_check_rejects_the_old_schema_layout(node_modules, tmp_path):

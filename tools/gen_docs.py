@@ -29,6 +29,7 @@ def node_tables(role):
     from pd_teleop.nodes.channel import channel_table
     from pd_teleop.nodes.phantom_device import phantom_device_table
     from pd_teleop.nodes.sim_device import sim_device_table
+    from pd_teleop.nodes.viewer import viewer_table
     from pd_teleop.resources import data_path
     from pd_teleop.site_params import LINK_ROWS, controller_table, simulation_rows
 
@@ -46,6 +47,7 @@ def node_tables(role):
                                                 if n not in sim]),
         'phantom_device': (phantom_device_table(role), None),
         'channel': (channel_table(), None),
+        'viewer': (viewer_table(), None),
     }
 
 

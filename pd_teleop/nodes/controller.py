@@ -22,6 +22,7 @@ process publishes the pose, the link packets and the state topics under the same
     /diagnostics (DiagnosticArray)   loop timing, coupling state, device state, 1 Hz
     link (out), <peer_link_topic> (in)   ``link.LinkPacket`` (round-trip echo, tank energy)
     ~/model (out), <peer_model_topic> (in)   the sites' ``guard.SiteModel`` (``ros.live_guard``)
+    robot_description (String)       the URDF, latched (robot_state_publisher, RViz, Foxglove)
 
 Service: ~/engage (std_srvs/SetBool) sets ``enabled``; true also lifts a hold, pinning the
 sole publisher of each peer topic (refused while a topic has several).
@@ -33,9 +34,12 @@ in the log and on ``/diagnostics``, when a second publisher or a new one appears
 Shutdown: SIGINT/SIGTERM write zero torque from the next servo sample on, then the
 real-time process closes, leaving zero torque.
 """
+from pathlib import Path
+
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
 from pd_teleop.kinematics import ArmKinematics
@@ -45,6 +49,7 @@ from pd_teleop.ros.diagnostics import diagnostic_array
 from pd_teleop.ros.graph import intrusion, listing, publishers_by_gid
 from pd_teleop.ros.live_guard import LiveGuard
 from pd_teleop.ros.parameters import NodeParameters
+from pd_teleop.ros.qos import QOS_LATCHED
 from pd_teleop.ros.site_process import (Hold, PinsQuery, Release, SiteProcess, SiteProcessError,
                                         Start, StatusQuery, Wrench)
 from pd_teleop.ros.startup import (StartupError, command_line, process_ros_args,
@@ -123,6 +128,8 @@ class Controller(Node):
             WrenchInput(self, p.human_wrench_topic, lambda w: self._send(Wrench(tuple(w))))
         self.create_timer(1.0 / p.peer_graph_rate_hz, self._check_graph)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.pub_urdf = self.create_publisher(String, 'robot_description', QOS_LATCHED)
+        self.pub_urdf.publish(String(data=Path(urdf).read_text()))   # for robot_state_publisher
         self.create_service(SetBool, '~/engage', self._on_engage)
         self.create_timer(1.0, self._publish_diagnostics)
         if p.device == 'phantom' and p.servo_spin_us > 0:

@@ -26,7 +26,9 @@ Session metadata: ``rosbag2`` at the start and the end; ``pd_teleop.session`` (s
 package version, ROS distro, topics, host); ``pd_teleop.parameters <node>`` per controller
 or sim_device when first seen (its parameters, the SHA-256 of its URDF and MuJoCo model);
 at the end ``pd_teleop.parameter_changes`` (every change on ``/parameter_events``) and
-``pd_teleop.counts`` (``RecordingThread.counts``). The full description: ``docs/recording.md``.
+``pd_teleop.counts`` (``RecordingThread.counts``). Made from the sites' descriptions, joint
+states and poses (``ros.scene``): ``/tf``, ``/tf_static`` and ``/<site>/peer_pose_marker``, so
+that the file opens as a 3-D scene. The full description: ``docs/recording.md``.
 """
 import argparse
 import os
@@ -44,6 +46,7 @@ from pd_teleop.recording.mcap_session import SessionWriter
 from pd_teleop.recording.msgdef import DefinitionNotFound, definition
 from pd_teleop.ros.parameters import from_ros
 from pd_teleop.ros.rclpy_api import PolledSubscription
+from pd_teleop.ros.scene import MADE
 from pd_teleop.ros.recording import (FLUSH_PERIOD, PRIORITY, RecorderError, RecordingThread,
                                      file_identity, message_class, offered_qos, ros_distro,
                                      type_hash)
@@ -53,7 +56,7 @@ SITES = ROLES
 SITE_TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in (
     'pose', 'controller/pose_error', 'controller/velocity_estimate', 'controller/joint_state',
     'controller/energy', 'controller/model', 'link', 'joint_states', 'effort_command',
-    'human_wrench')) + ('/diagnostics', '/parameter_events')
+    'human_wrench', 'robot_description')) + ('/diagnostics', '/parameter_events')
 RECORDED_NODES = tuple(f'/{s}/{n}' for s in SITES for n in ('controller', 'sim_device'))
 
 
@@ -62,6 +65,9 @@ class Recorder(Node):
         super().__init__('recorder')
         self.explicit = list(topics or [])
         self.wanted = self.explicit or list(SITE_TOPICS)
+        if set(self.explicit) & set(MADE):
+            raise RecorderError(f'{sorted(set(self.explicit) & set(MADE))}: the recorder makes '
+                                'these from the sites\' topics itself; leave them out')
         self._asked, self._refused = set(), set()
         self._params = {}                    # node -> parameters at first sight (None: asked)
         if self.explicit:

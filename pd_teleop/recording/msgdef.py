@@ -19,8 +19,11 @@ rosbag2 (``rosbag2_cpp/.../local_message_definition_source.cpp``, Jazzy) builds 
 Where rosbag2 would find no ``.msg`` file for a type of the tree (it then falls back to
 ``ros2idl``, e.g. for ``wstring``), ``definition`` raises ``DefinitionNotFound``. The files
 are looked up in ``<prefix>/share/<pkg>/msg/`` for every prefix of ``AMENT_PREFIX_PATH`` and
-for ``sys.prefix`` (where the PyPI wheels install them).
+for ``sys.prefix`` (where the PyPI wheels install them); a type in ``BUNDLED`` that none of
+them has (``tf2_msgs``, which has no wheel) is read from its text there, a copy of the file
+of its Jazzy package.
 """
+import json
 import os
 import re
 import sys
@@ -34,6 +37,11 @@ PRIMITIVES = frozenset({'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'u
 MSG_FIELD_TYPE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+')
 #: rosbag2's PACKAGE_TYPENAME_REGEX for the names it looks up (``pkg/Type``, ``pkg/msg/Type``)
 PACKAGE_TYPENAME = re.compile(r'^([a-zA-Z0-9_]+)/(?:msg/|srv/)?([a-zA-Z0-9_]+)$')
+#: .msg texts of types without a wheel, byte for byte their Jazzy files (ros2/geometry2, jazzy)
+BUNDLED = {'tf2_msgs/TFMessage': 'geometry_msgs/TransformStamped[] transforms\n'}
+#: RIHS01 hashes of ``BUNDLED``'s types, as rosidl computes them (a Jazzy install's .json)
+BUNDLED_HASH = {'tf2_msgs/msg/TFMessage':
+                'RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087'}
 MAX_DEPTH = 50     # rosbag2's ROSBAG2_CPP_LOCAL_MESSAGE_DEFINITION_SOURCE_MAX_RECURSION_DEPTH
 
 
@@ -63,8 +71,26 @@ def msg_file(type_name):
 
 
 def msg_text(type_name):
-    """The .msg file's text exactly as on disk (no newline translation)."""
-    return msg_file(type_name).read_bytes().decode()
+    """The .msg file's text exactly as on disk (no newline translation), else ``BUNDLED``'s."""
+    try:
+        return msg_file(type_name).read_bytes().decode()
+    except DefinitionNotFound:
+        m = PACKAGE_TYPENAME.match(type_name)
+        text = m and BUNDLED.get('/'.join(m.groups()))
+        if not text:
+            raise
+        return text
+
+
+def type_hash(type_name):
+    """The RIHS01 hash of ``pkg/msg/Type`` from the .json rosidl installs beside its .msg, else
+    ``BUNDLED_HASH``'s, else "" (what rosbag2 writes for a type without one)."""
+    pkg, _, name = type_name.split('/')
+    for p in prefixes():
+        path = p / 'share' / pkg / 'msg' / f'{name}.json'
+        if path.is_file():
+            return json.loads(path.read_text())['type_hashes'][0]['hash_string']
+    return BUNDLED_HASH.get(type_name, '')
 
 
 def dependencies(text, pkg):

@@ -10,7 +10,8 @@ naming the field (nothing normalised silently); peer poses are judged by the sit
 The servo thread skips the message objects: ``PoseCdr`` packs a PoseStamped in CDR (which
 ``Publisher.publish`` also takes) and ``pose_from_cdr`` reads one, each well under a
 microsecond against about 20 and 30 µs with the Python message; a ``CdrTemplate`` packs its
-other messages in 2-3 µs against 20-60 µs. Tests check them byte for byte against
+other messages in 2-3 µs against 20-60 µs, and the transforms of ``tf2_msgs/TFMessage`` (no
+wheel has its Python class) for the recorder and the viewer. Tests check them byte for byte against
 ``rclpy.serialization``.
 """
 import struct
@@ -206,6 +207,35 @@ def float64_array_cdr(label, size):
     ``size``, stride ``size``, data_offset 0) and ``size`` values; no header, no stamp."""
     return (CdrTemplate().u32(1).string(label).u32(size).u32(size).u32(0).u32(size)
             .f64(size).finish())
+
+
+def tf_message_cdr(pairs):
+    """``CdrTemplate`` of ``tf2_msgs/TFMessage``: one ``TransformStamped`` per (parent, child)
+    of ``pairs``, all with the one stamp; values ``tf_values``."""
+    t = CdrTemplate().u32(len(pairs))
+    for parent, child in pairs:
+        t.stamp().string(parent).string(child).f64(7)
+    return t.finish()
+
+
+def tf_values(transforms):
+    """``tf_message_cdr``'s values of [(parent, child, [t; xi])]: per transform the
+    translation x, y, z [m] and the rotation x, y, z, w (xi = [eta, beta] reordered)."""
+    return [float(v) for _, _, x in transforms for v in (x[0], x[1], x[2], x[4], x[5], x[6], x[3])]
+
+
+def arrow_marker_cdr(p, xi, stamp_ns, frame_id, ns, rgba):
+    """CDR of a ``visualization_msgs/Marker``: an arrow (6 cm, along x) at the pose p (3,) [m],
+    xi = [eta, beta] in ``frame_id``, namespace ``ns``, colour rgba (4,) in [0, 1]."""
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import serialize_message
+    from visualization_msgs.msg import Marker
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    pose = pose_to_msg(p, xi, Time(sec=sec, nanosec=nanosec), frame_id)
+    m = Marker(header=pose.header, ns=ns, type=Marker.ARROW, action=Marker.ADD, pose=pose.pose)
+    m.scale.x, m.scale.y, m.scale.z = 0.06, 0.006, 0.012
+    m.color.r, m.color.g, m.color.b, m.color.a = (float(c) for c in rgba)
+    return serialize_message(m)
 
 
 def pose_from_cdr(data):

@@ -15,11 +15,10 @@ from std_msgs.msg import String
 
 from pd_teleop.guard import AnalysisProcess, Guard, SiteModel, urdf_digest
 from pd_teleop.ros.peer_model import PeerModelInput
+from pd_teleop.ros.qos import QOS_LATCHED
 from pd_teleop.servo import lower_this_thread
 
-#: the site model: reliable, the last one kept for late subscribers (latched)
-QOS_MODEL = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+QOS_MODEL = QOS_LATCHED    #: the site model, latched
 #: the peer model's subscription: ten kept between two takes (0.2 s), one history for all
 #: publishers (a flooding one pushes others' out: refused at ~/engage, named on /diagnostics)
 QOS_PEER_MODEL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,

@@ -4,7 +4,9 @@
 through a reorder buffer to the MCAP writer in reception order (``pd_teleop.nodes.recorder``),
 counts what it received, wrote and never received, the most taken in a round and the ingest
 latency, and keeps the changes seen on ``/parameter_events``. The executor hands it new
-channels and metadata records through ``pending`` (the writer is the thread's only).
+channels and metadata records through ``pending`` (the writer is the thread's only). What the
+sites' topics make for a 3-D view (``ros.scene.SceneFeed``: ``/tf``, ``/tf_static``, the
+peer-pose markers) is written beside the message it came from, at its log time.
 """
 import hashlib
 import importlib
@@ -20,7 +22,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from pd_teleop.recording.mcap_session import INFINITE, ReorderBuffer
 from pd_teleop.resources import data_path
+from pd_teleop.recording.msgdef import definition, type_hash as hash_of
 from pd_teleop.ros.parameters import from_ros
+from pd_teleop.ros.scene import MADE, SceneFeed
 from pd_teleop.ros.startup import StartupError
 
 DEPTH = 1000          #: transport history per topic: 1 s of a 1 kHz topic
@@ -93,6 +97,15 @@ def offered_qos(infos):
     return profiles, sub
 
 
+def made_qos(topic):
+    """The offered QoS recorded for a topic the recorder makes: tf2's (``/tf_static`` latched)."""
+    static = topic == '/tf_static'
+    return [{'history': 'keep_last', 'depth': 1 if static else 100, 'reliability': 'reliable',
+             'durability': 'transient_local' if static else 'volatile',
+             'deadline': dict(INFINITE), 'lifespan': dict(INFINITE), 'liveliness': 'automatic',
+             'liveliness_lease_duration': dict(INFINITE)}]
+
+
 def file_identity(kind, name):
     """{name, path, sha256} of a package data file (or the error if it cannot be found)."""
     try:
@@ -120,6 +133,7 @@ class RecordingThread:
         self.values = {}                     # node -> current parameter values
         self.changes = []
         self._buffer = ReorderBuffer()
+        self.scene = SceneFeed(log.warn)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._record, name='recorder', daemon=True)
         self._thread.start()
@@ -201,6 +215,11 @@ class RecordingThread:
                 if topic == '/parameter_events':
                     self._parameter_event(data, last)
                 push(last, topic, data, info.get('source_timestamp') or last, seq)
+                for made, cdr in self.scene.offer(topic, data, last):
+                    if made not in self.writer.channels:
+                        self.writer.add_channel(made, MADE[made], definition(MADE[made]),
+                                                made_qos(made), hash_of(MADE[made]))
+                    push(last, made, cdr, last, 0)
             if k:
                 if not self.received[topic]:
                     self.log.info(f'first message on {topic}')

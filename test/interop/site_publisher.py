@@ -1,7 +1,7 @@
 """A stand-in for one teleoperation site: the topics a site publishes, at its rates, from a process.
 
     python test/interop/site_publisher.py --role local [--rate 1000] [--slow-rate 100]
-        [--duration 30] [--change-at 2.0] [--stamps out.npy]
+        [--duration 30] [--change-at 2.0] [--stamps out.npy] [--description]
 
 Publishes on the site's topics with the site's types and QoS: ``/<role>/pose``
 (PoseStamped, best effort, depth 1) and ``/<role>/joint_states`` (JointState) at ``--rate``;
@@ -15,7 +15,9 @@ Every message of a tick carries the same header stamp (the tick's time); the ene
 message's first value is the tick number. The loop keeps absolute deadlines (no drift)
 and stops after ``--duration`` seconds or at SIGINT/SIGTERM; with ``--stamps`` it then
 saves the publication times [ns] of the poses it published (numpy .npy) and prints
-``published N``.
+``published N``. With ``--description`` it also publishes the role's URDF on
+``/<role>/robot_description`` (latched, as the controller) and ``~/joint_state`` carries the
+URDF's joint names, at q_j = 0.4 sin(t + j) [rad] (the recorder then makes ``/tf``).
 """
 import argparse
 import signal
@@ -44,6 +46,7 @@ def main(argv=None):
     ap.add_argument('--duration', type=float, default=30.0)
     ap.add_argument('--change-at', type=float, default=None)
     ap.add_argument('--stamps', default=None)
+    ap.add_argument('--description', action='store_true')
     args = ap.parse_args(argv)
     stop = []
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
@@ -63,6 +66,16 @@ def main(argv=None):
     for _, m in fast + slow:
         if isinstance(m, JointState):
             m.name, m.position, m.velocity, m.effort = JOINTS, [0.1] * 6, [0.0] * 6, [0.0] * 6
+    if args.description:
+        from pd_teleop.defaults import URDF
+        from pd_teleop.kinematics import ArmKinematics
+        from pd_teleop.resources import data_path
+        from pd_teleop.ros.qos import QOS_LATCHED
+        from std_msgs.msg import String
+        urdf = data_path('urdf', URDF[args.role])
+        described = node.create_publisher(String, 'robot_description', QOS_LATCHED)
+        described.publish(String(data=urdf.read_text()))
+        slow[2][1].name = list(ArmKinematics(urdf).joint_names)
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(node)                         # parameter services, between ticks
     period, every = 1.0 / args.rate, max(1, round(args.rate / args.slow_rate))
@@ -82,6 +95,8 @@ def main(argv=None):
                 m.pose.orientation.w = 1.0
             if isinstance(m, Float64MultiArray):
                 m.data = [float(n), 0.0, 0.0, 1.0, 0.0]
+            if args.description and m is slow[2][1]:
+                m.position = [0.4 * np.sin(n * period + j) for j in range(6)]
             pub.publish(m)
         stamps[n] = now
         n += 1
