@@ -6,7 +6,9 @@
 /local/controller:
   ros__parameters:
     role: local
-    k: 10.0          # stiffness gain k_l [N/m on position, N m on beta~]
-    d: 64.0           # damping gain d_l
+    k_p: 10.0        # stiffness gain of (12) on the position error [N/m]
+    k_o: 10.0        # stiffness gain on the orientation error beta~ [N m]
+    d_p: 64.0        # damping gain on the position rows of Psi y_dot [N s/m]
+    d_o: 64.0        # damping gain on the orientation rows [N m s]
     Lambda: [2000.0, 2000.0, 2000.0, 2000.0, 2000.0, 2000.0, 2000.0]  # filter (11) rates [1/s]
     urdf: phantom_premium_1_5.urdf

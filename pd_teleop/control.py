@@ -1,5 +1,16 @@
 """The P+d controller (12)-(13) of the paper and the energy V of its proof.
 
+Gains per axis
+--------------
+Each gain of (12) is a pair (position, orientation): k = (k_p [N/m], k_o [N m]) acts as
+K = diag(k_p I3, k_o I3) on e_ij, d = (d_p [N s/m], d_o [N m s]) as D = diag(d_p I3, d_o I3)
+on Psi y_dot (``gain_pair``; one value is the paper's scalar, k_p = k_o). The proof of
+Proposition 1 goes through term by term with V_i = 1/2 (x_dot^T M_i x_dot + y_dot^T D'_i
+y_dot), D'_i = diag(d_p I3, d_o I4) (``filter_weights``), for any d_p, d_o > 0; its cross
+terms cancel in V = V_l + a V_r + W only if one a serves both axes, a = k_p,l/k_p,r =
+k_o,l/k_o,r: the two sites' stiffnesses proportional (``lyapunov_V`` is NaN otherwise; the
+linearised analysis, ``pd_teleop.stability``, holds either way).
+
 Sign convention, derived from the paper's models
 ------------------------------------------------
 The paper writes the two sites with opposite signs because of how (1)/(5) place the
@@ -72,6 +83,31 @@ def law_error(p_i, xi_i, p_j, xi_j):
     return e
 
 
+def gain_pair(name, value):
+    """A gain of (12) per axis, (position, orientation) as two floats, from one value (the
+    paper's scalar: both) or two; ValueError unless each is finite and > 0."""
+    v = np.asarray(value, dtype=float).ravel()
+    if v.size not in (1, 2) or not np.all(np.isfinite(v) & (v > 0.0)):
+        raise ValueError(f'gain {name} must be one or two (position, orientation) finite values '
+                         f'> 0, got {value!r}')
+    return (float(v[0]), float(v[-1]))
+
+
+def as_pair(value):
+    """One value or a pair (position, orientation) as a pair (2,) array, unchecked."""
+    return np.broadcast_to(np.asarray(value, dtype=float).ravel(), (2,))
+
+
+def axis_gains(pair):
+    """(6,) diag of K or D from one value or a pair (position, orientation), on [p; beta]."""
+    return np.repeat(as_pair(pair), 3)
+
+
+def filter_weights(d):
+    """(7,) diag of D' = diag(d_p I3, d_o I4): the damping on the filter output y_dot (11)."""
+    return np.repeat(as_pair(d), (3, 4))
+
+
 def law_12(role, e_ij, y_dot, xi, k, d, g=None):
     """The controller (12) exactly as the paper writes it: u_i (6,) [N; N m].
 
@@ -79,8 +115,8 @@ def law_12(role, e_ij, y_dot, xi, k, d, g=None):
         u_r = -k_r e_rl - d_r Psi_r y_dot_r + g_r        (role 'remote')
 
     e_ij (6,) pose error (10) [m; -]; y_dot (7,) filter output (11); xi (4,) own orientation;
-    k > 0 [N/m, N m], d > 0 [N s/m, N m s]; g (6,) the operational-space gravity g_i of (5)
-    (None: zero). The actuators apply -u_l at the local site and +u_r at the remote one
+    k, d: gains (``gain_pair``) [N/m, N m], [N s/m, N m s]; g (6,) the operational-space
+    gravity g_i of (5) (None: zero). The actuators apply -u_l at the local site and +u_r at the remote one
     (module docstring), so both apply ``coupling_wrench`` when g = 0.
     """
     u = coupling_wrench(e_ij, y_dot, xi, k, d)
@@ -90,27 +126,20 @@ def law_12(role, e_ij, y_dot, xi, k, d, g=None):
 
 
 def coupling_wrench(e_ij, y_dot, xi, k, d):
-    """The wrench the actuators of either site apply, -k e_ij - d Psi(xi) y_dot (6,) [N; N m].
+    """The wrench the actuators of either site apply, -K e_ij - D Psi(xi) y_dot (6,) [N; N m].
 
-    The coupling part of (12) with the actuator sign (``law_12``); world frame, at ``ee``.
+    The coupling part of (12) with the actuator sign (``law_12``); world frame, at ``ee``;
+    k, d: gains per axis (``gain_pair``).
     """
-    return -k * e_ij - d * (Psi(xi) @ y_dot)
+    return -axis_gains(k) * e_ij - axis_gains(d) * (Psi(xi) @ y_dot)
 
 
 def coupling_torques(J, e_ij, y_dot, xi, k, d):
-    """Coupling part of the actuator torques (3), J^T(-k e_ij - d Psi(xi) y_dot) [N m], (n,).
+    """Coupling part of the actuator torques (3), J^T(-K e_ij - D Psi(xi) y_dot) [N m], (n,).
 
     J (6, n) world-aligned Jacobian of (2); the other arguments as in ``coupling_wrench``.
     """
     return J.T @ coupling_wrench(e_ij, y_dot, xi, k, d)
-
-
-def check_gain(name, value):
-    """A gain k or d as float; ValueError unless finite and > 0."""
-    value = float(value)
-    if not (np.isfinite(value) and value > 0.0):
-        raise ValueError(f'gain {name} must be finite and > 0, got {value}')
-    return value
 
 
 @dataclass(slots=True)
@@ -146,7 +175,8 @@ class SiteController:
     ----------
     arm : ``ArmKinematics`` (or anything with ``pose_jacobian(q)`` and ``gravity(q)``).
     role : 'local' or 'remote' (only names the site; both use the same law).
-    k, d : gains of (12). Lambda : filter rates (scalar or 7) [1/s]. dt : sample time [s].
+    k, d : gains of (12), per axis (``gain_pair``). Lambda : filter rates (scalar or 7) [1/s].
+    dt : sample time [s].
     tau_max : (n,) joint torque limits [N m]; see ``limit_torques``.
     gravity : callable q -> g_bar (n,); defaults to ``arm.gravity``.
     """
@@ -154,8 +184,8 @@ class SiteController:
     def __init__(self, arm, role, k, d, Lambda, dt, tau_max, gravity=None):
         self.arm = arm
         self.role = check_role(role)
-        self.k = check_gain('k', k)
-        self.d = check_gain('d', d)
+        self.k = gain_pair('k', k)        #: (k_p, k_o) [N/m, N m]
+        self.d = gain_pair('d', d)        #: (d_p, d_o) [N s/m, N m s]
         self.filter = VelocityFilter(Lambda, dt)
         self.set_tau_max(tau_max)
         self.gravity = gravity if gravity is not None else arm.gravity
@@ -179,8 +209,8 @@ class SiteController:
 
     def set_gains(self, k=None, d=None, Lambda=None):
         """Change k, d and/or Lambda; validated together, applied at the next step, no jump."""
-        new_k = self.k if k is None else check_gain('k', k)
-        new_d = self.d if d is None else check_gain('d', d)
+        new_k = self.k if k is None else gain_pair('k', k)
+        new_d = self.d if d is None else gain_pair('d', d)
         if Lambda is not None:
             self.filter.set_lambda(as_lambda(Lambda))
         self.k, self.d = new_k, new_d
@@ -233,14 +263,15 @@ class SiteController:
         self._sensed = (p, xi, J, y_dot, g_bar, xl)
         return p, xi
 
-    def act(self, p_peer=None, xi_peer=None, scale=1.0, k_scale=None):
+    def act(self, p_peer=None, xi_peer=None, scale=1.0, k=None):
         """The torque half of the sample ``sense`` measured: law (12)-(13) and limits.
 
         With ``p_peer=None`` (no peer pose, or coupling off) the torque is gravity
         compensation only. ``scale`` in [0, 1] multiplies the coupling torque (a soft engage
         ramps it from 0 to 1, so coupling starts without a torque step); 1 is the law as
-        written; ``k_scale`` (None: ``scale``) scales the stiffness alone (the delay-robust
-        mode's tank pays for the spring, ``pd_teleop.passivity``). Returns a ``StepResult``.
+        written; ``k`` (None: ``scale`` times the gain) is the stiffness pair the law applies
+        (the delay-robust mode's tank pays for the spring, ``pd_teleop.passivity``). Returns a
+        ``StepResult``.
         """
         if self._sensed is None:
             raise ValueError('act() needs a sense() of the same sample first')
@@ -257,8 +288,7 @@ class SiteController:
                 raise ValueError(f'peer position must be 3 finite values [m], got {p_peer!r}')
             xi_l = xl[3:]
             xi_peer = self._continuous_peer(xi_peer, xi_l)
-            e, u = self._coupling(xl[:3], xi_l, (qx, qy, qz), xi_peer, y_dot.tolist(), scale,
-                                  k_scale)
+            e, u = self._coupling(xl[:3], xi_l, (qx, qy, qz), xi_peer, y_dot.tolist(), scale, k)
             tau_c = np.array(u).dot(J)                  # J^T u (n,)
             e, xi_peer = np.array(e), np.array(xi_peer)
         else:
@@ -279,12 +309,11 @@ class SiteController:
         tau, alpha = limited(tau_c.tolist(), g_bar.tolist(), tau_max, total_l)
         return StepResult(np.array(tau), total, alpha, p, xi, xi_peer, e, y_dot, coupled)
 
-    def _coupling(self, p, xi, p_peer, xi_peer, y_dot, scale, k_scale=None):
-        """(e_ij (6 floats), u = scale (-k e_ij - d Psi(xi) y_dot) (6 floats)), the wrench whose
+    def _coupling(self, p, xi, p_peer, xi_peer, y_dot, scale, k=None):
+        """(e_ij (6 floats), u = -K e_ij - scale D Psi(xi) y_dot (6 floats)), the wrench whose
         J^T u is ``coupling_torques``: ``law_error`` and Psi y_dot evaluated on scalars (no Psi,
         U or S matrices built). p, p_peer: 3 floats [m]; xi, xi_peer: 4 floats; y_dot: 7
-        floats; k_scale: the stiffness's own scale (the delay-robust mode's tank), else
-        ``scale``."""
+        floats; k: the stiffness pair applied (the delay-robust mode's tank), else scale K."""
         px, py, pz = p
         qx, qy, qz = p_peer
         ei, bix, biy, biz = xi
@@ -301,10 +330,10 @@ class SiteController:
         ox = 0.5 * (-bix * w0 + ei * wx + (biy * wz - biz * wy))
         oy = 0.5 * (-biy * w0 + ei * wy + (biz * wx - bix * wz))
         oz = 0.5 * (-biz * w0 + ei * wz + (bix * wy - biy * wx))
-        k = -(scale if k_scale is None else k_scale) * self.k
-        d = -scale * self.d
-        return e, (k * e[0] + d * vx, k * e[1] + d * vy, k * e[2] + d * vz,
-                   k * e[3] + d * ox, k * e[4] + d * oy, k * e[5] + d * oz)
+        kp, ko = (-scale * self.k[0], -scale * self.k[1]) if k is None else (-k[0], -k[1])
+        dp, do = -scale * self.d[0], -scale * self.d[1]
+        return e, (kp * e[0] + dp * vx, kp * e[1] + dp * vy, kp * e[2] + dp * vz,
+                   ko * e[3] + do * ox, ko * e[4] + do * oy, ko * e[5] + do * oz)
 
     def step(self, q, p_peer=None, xi_peer=None, scale=1.0):
         """One whole servo sample, ``sense(q)`` then ``act(p_peer, xi_peer, scale)``."""
@@ -322,26 +351,46 @@ class SiteController:
         return np.zeros(self.arm.nq)
 
 
-def coupling_energy(k, p_i, xi_i, p_j, xi_j):
-    """W = 1/2 k |p_i - p_j|^2 + 2 k (1 - G(eta~)) [J], xi~ = xi_i (x) xi_j*.
+def spring_parts(p_i, xi_i, p_j, xi_j):
+    """(1/2 |p_i - p_j|^2, 2 (1 - G(eta~))): the coupling spring's energy per unit k_p and per
+    unit k_o [m^2, -], xi~ = xi_i (x) xi_j*.
 
-    The potential of the coupling spring of ``law_error``: the proof of Proposition 1's
-    k [(1 - eta~)^2 + |beta~|^2] = 2 k (1 - eta~) wherever eta~ >= ``HEMISPHERE_BAND``
-    (``quaternion.hemisphere_potential``), the same for either sign of xi_j (k = k_l in the
-    proof).
+    The orientation part is the proof of Proposition 1's (1 - eta~)^2 + |beta~|^2 = 2 (1 - eta~)
+    wherever eta~ >= ``HEMISPHERE_BAND`` (``quaternion.hemisphere_potential``), the same for
+    either sign of xi_j.
     """
     dp = np.asarray(p_i) - np.asarray(p_j)
     eta = float(np.dot(xi_i, xi_j))                       # eta~ = eta_i eta_j + b_i . b_j
-    return 0.5 * k * float(dp @ dp) + 2.0 * k * (1.0 - quat.hemisphere_potential(eta))
+    return 0.5 * float(dp @ dp), 2.0 * (1.0 - quat.hemisphere_potential(eta))
+
+
+def coupling_energy(k, p_i, xi_i, p_j, xi_j):
+    """W = 1/2 k_p |p_i - p_j|^2 + 2 k_o (1 - G(eta~)) [J]: the potential of the coupling
+    spring of ``law_error`` (``spring_parts``), k = (k_p, k_o) (``gain_pair``; k_l in the
+    proof; not checked: a tank's stiffness may be 0)."""
+    k_p, k_o = as_pair(k)
+    w_p, w_o = spring_parts(p_i, xi_i, p_j, xi_j)
+    return k_p * w_p + k_o * w_o
+
+
+def proof_ratio(k_l, k_r):
+    """a = k_p,l / k_p,r of V = V_l + a V_r + W, NaN unless k_o,l / k_o,r is the same (module
+    docstring: the stiffnesses of the two sites proportional)."""
+    (kpl, kol), (kpr, kor) = gain_pair('k_l', k_l), gain_pair('k_r', k_r)
+    a = kpl / kpr
+    return a if abs(kol / kor - a) <= 1e-9 * a else float('nan')
 
 
 def lyapunov_V(k_l, k_r, d_l, d_r, kinetic_l, kinetic_r, y_dot_l, y_dot_r, p_l, xi_l, p_r, xi_r):
-    """V = V_l + (k_l/k_r) V_r + W of the proof of Proposition 1 (with u_h = u_e = 0) [J].
+    """V = V_l + a V_r + W of the proof of Proposition 1 (with u_h = u_e = 0) [J], a = k_l / k_r.
 
-    V_i = 1/2 (x_dot^T M_i x_dot + d_i |y_dot_i|^2), where x_dot^T M_i x_dot = q_dot^T M_bar q_dot
-    is twice the kinetic energy (``kinetic_i`` is that kinetic energy, 1/2 q_dot^T M_bar q_dot,
-    known in simulation only); W = ``coupling_energy(k_l, p_l, xi_l, p_r, xi_r)``.
+    V_i = 1/2 (x_dot^T M_i x_dot + y_dot_i^T D'_i y_dot_i) (``filter_weights``), where
+    x_dot^T M_i x_dot = q_dot^T M_bar q_dot is twice the kinetic energy (``kinetic_i`` is that
+    kinetic energy, known in simulation only); W = ``coupling_energy(k_l, p_l, xi_l, p_r,
+    xi_r)``. Gains per axis (``gain_pair``); NaN unless the two sites' stiffnesses are
+    proportional (module docstring: no single a exists, V is no Lyapunov function).
     """
-    V_l = kinetic_l + 0.5 * d_l * (y_dot_l @ y_dot_l)
-    V_r = kinetic_r + 0.5 * d_r * (y_dot_r @ y_dot_r)
-    return V_l + (k_l / k_r) * V_r + coupling_energy(k_l, p_l, xi_l, p_r, xi_r)
+    a = proof_ratio(k_l, k_r)
+    V_l = kinetic_l + 0.5 * float(y_dot_l @ (filter_weights(d_l) * y_dot_l))
+    V_r = kinetic_r + 0.5 * float(y_dot_r @ (filter_weights(d_r) * y_dot_r))
+    return V_l + a * V_r + coupling_energy(k_l, p_l, xi_l, p_r, xi_r)

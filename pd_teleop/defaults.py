@@ -22,8 +22,13 @@ DEVICES = ('mujoco', 'topic', 'phantom')
 PAPER_GAINS = MappingProxyType({'local': (17.0, 1.5), 'remote': (20.0, 7.0)})
 #: filter (11) rate of every channel, both sites [1/s] (Lambda_i = 1000 I_7)
 PAPER_LAMBDA = 1000.0
-#: per role: (k, d) of (12) shipped (config/*.yaml, controller defaults, demo); see stability.py
-SHIPPED_GAINS = MappingProxyType({'local': (10.0, 64.0), 'remote': (10.0, 64.0)})
+#: the gains of (12) per axis, as the controller's rows name them: stiffness and damping on the
+#: position and on the orientation error (``control``'s module docstring)
+GAINS = ('k_p', 'k_o', 'd_p', 'd_o')
+#: per role: the gains of (12) shipped per axis (config/*.yaml, controller defaults, demo):
+#: stiffness k_p [N/m], k_o [N m] and damping d_p [N s/m], d_o [N m s]; see stability.py
+SHIPPED_GAINS = MappingProxyType({role: MappingProxyType(dict(k_p=10.0, k_o=10.0, d_p=64.0,
+                                                              d_o=64.0)) for role in ROLES})
 #: filter (11) rate of every channel, both sites, shipped [1/s]
 SHIPPED_LAMBDA = 2000.0
 

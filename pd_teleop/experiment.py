@@ -33,12 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from . import quaternion as quat
-from .control import lyapunov_V
+from .control import filter_weights, lyapunov_V
 from .defaults import PAPER_GAINS, PAPER_LAMBDA, PHYSICS_DT, ROLES, SHIPPED_GAINS, SHIPPED_LAMBDA
 from .kinematics import ArmKinematics
 from .resources import data_path
-from .site import SiteCore
-from .site_params import site_params
+from .site import SiteCore, gains, gains_text
+from .site_params import per_axis, site_params
 
 #: samples after the coupling's start outside which the torque-limited fraction is counted [s]
 SETTLE = 0.5
@@ -94,20 +94,19 @@ class ExperimentConfig:
     @classmethod
     def build(cls, gains='paper', **kw):
         """A run from keywords: the run's own fields (``RUN_FIELDS``); a site parameter for
-        both sites by its row name (``Lambda=2000.0``, ``mode='pspm'``, ``engage_ramp=0.5``),
-        for one site with the suffix _l or _r (``k_l=17.0``, ``wall_r=True``); ``dt`` [s] for
-        ``rate_hz``; gains: 'paper' or 'shipped' (``defaults``) before those."""
-        table = PAPER_GAINS if gains == 'paper' else SHIPPED_GAINS
-        lam = PAPER_LAMBDA if gains == 'paper' else SHIPPED_LAMBDA
+        both sites by its row name (``Lambda=2000.0``, ``mode='pspm'``, ``k_p=200.0``), for one
+        site with the suffix _l or _r (``k_l=17.0``, ``wall_r=True``), ``k``/``d`` for both
+        axes; ``dt`` [s] for ``rate_hz``; gains: 'paper' or 'shipped' (``defaults``) first."""
         run = {k: kw.pop(k) for k in RUN_FIELDS if k in kw}
         if 'dt' in kw:
             kw['rate_hz'] = 1.0 / kw.pop('dt')
         sites = {}
         for role, suffix in (('local', '_l'), ('remote', '_r')):
-            k, d = table[role]
-            values = dict(k=k, d=d, Lambda=lam)
-            values.update({n: v for n, v in kw.items() if not n.endswith(('_l', '_r'))})
-            values.update({n[:-2]: v for n, v in kw.items() if n.endswith(suffix)})
+            values = (dict(k=PAPER_GAINS[role][0], d=PAPER_GAINS[role][1], Lambda=PAPER_LAMBDA)
+                      if gains == 'paper' else dict(SHIPPED_GAINS[role], Lambda=SHIPPED_LAMBDA))
+            for part in ({n: v for n, v in kw.items() if not n.endswith(('_l', '_r'))},
+                         {n[:-2]: v for n, v in kw.items() if n.endswith(suffix)}):
+                values = {**per_axis(values), **per_axis(part)}
             sites[role] = _site(role, run.get('torque_limits', True), **values)
         return cls(local=sites['local'], remote=sites['remote'], **run)
 
@@ -323,9 +322,10 @@ def proof_conditions(rec, include_saturated=False):
 
     Coupled, u_h = u_e = 0, the law (12) applied as written (not torque-limited unless
     ``include_saturated``, not inside an engage ramp or a gain slew, when recorded) and no
-    joint at its range limit (the limit constraint stores energy that V does not count).
+    joint at its range limit (the limit constraint stores energy that V does not count); V
+    defined (the stiffnesses proportional, ``control.proof_ratio``).
     """
-    ok = rec['coupled'] & ~human_active(rec) & ~rec['at_limit']
+    ok = rec['coupled'] & ~human_active(rec) & ~rec['at_limit'] & np.isfinite(rec['V'])
     if 'ramping' in rec:
         ok &= ~rec['ramping']
     if not include_saturated:
@@ -346,11 +346,13 @@ def lyapunov_max_increase(rec, include_saturated=False):
 
 
 def dissipation(rec):
-    """The proof's dissipation rate d_l y_l'^T Lambda y_l' + (k_l/k_r) d_r y_r'^T Lambda y_r' [W]."""
+    """The proof's dissipation rate y_l'^T D'_l Lambda y_l' + a y_r'^T D'_r Lambda y_r' [W],
+    a = k_p,l / k_p,r (``control.lyapunov_V``)."""
     loc, rem = rec['config']['local'], rec['config']['remote']
-    return (loc['d'] * np.sum(np.asarray(loc['Lambda']) * rec['y_dot_l'] ** 2, axis=1)
-            + loc['k'] / rem['k'] * rem['d']
-            * np.sum(np.asarray(rem['Lambda']) * rec['y_dot_r'] ** 2, axis=1))
+    (k_l, _), d_l = gains(loc)
+    (k_r, _), d_r = gains(rem)
+    return sum(w * np.sum(filter_weights(d) * np.asarray(site['Lambda']) * rec[key] ** 2, axis=1)
+               for w, d, site, key in ((1.0, d_l, loc, 'y_dot_l'), (k_l / k_r, d_r, rem, 'y_dot_r')))
 
 
 def orientation_error(rec):
@@ -389,7 +391,7 @@ def predicted(cfg):
     from . import stability
     plants = stability.package_plants(q_l=loc['q0'], q_r=loc['q0'])
     lr = ExperimentConfig.from_dict(cfg).link_delays()
-    loop = stability.LoopConfig(loc['k'], loc['d'], rem['k'], rem['d'], list(loc['Lambda']),
+    loop = stability.LoopConfig(*gains(loc), *gains(rem), list(loc['Lambda']),
                                 list(rem['Lambda']), cfg['dt'], lr[0], lr[1], plants[0], plants[1],
                                 lag_l=cfg.get('lag_l', 0), lag_r=cfg.get('lag_r', 0))
     mode = stability.dominant_mode(loop)
@@ -492,8 +494,8 @@ def gimbal_torque_figure(rec, path):
         ax.grid(alpha=0.3)
     axes[0].legend(loc='upper right', fontsize=8, ncol=3)
     axes[1].set_xlabel('t [s]')
-    axes[0].set_title(f"gimbal torques: k_l={loc['k']:g}, d_l={loc['d']:g}, k_r={rem['k']:g}, "
-                      f"d_r={rem['d']:g}, Lambda={loc['Lambda'][0]:g}, delays "
+    axes[0].set_title(f"gimbal torques: local {gains_text(loc)}; remote {gains_text(rem)}; "
+                      f"Lambda={loc['Lambda'][0]:g}, delays "
                       f"{ExperimentConfig.from_dict(c).link_delays()} samples, "
                       f"physics_dt={loc['physics_dt'] * 1e3:g} ms")
     fig.savefig(path, dpi=110)
@@ -531,9 +533,8 @@ def main(argv=None):
     out = args.out or Path('runs') / time.strftime('experiment-%Y%m%d-%H%M%S')
     out.mkdir(parents=True, exist_ok=True)
     print(f'experiment: {cfg.t_end:.0f} s of simulated teleoperation at {1 / cfg.dt:.0f} Hz '
-          f'(k_l={cfg.local.k}, d_l={cfg.local.d}, k_r={cfg.remote.k}, d_r={cfg.remote.d}, '
-          f'Lambda={cfg.local.Lambda[0]})',
-          flush=True)
+          f'(local {gains_text(cfg.local)}; remote {gains_text(cfg.remote)}; '
+          f'Lambda={cfg.local.Lambda[0]:g})', flush=True)
 
     def progress(t):
         if t > 0 and abs(t % 5.0) < cfg.dt / 2:

@@ -11,6 +11,8 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .defaults import GAINS  # noqa: E402
+
 LOCAL, REMOTE = dict(color='tab:blue', label='local'), dict(color='tab:red', ls='--', label='remote')
 
 
@@ -74,17 +76,17 @@ def experiment_figures(rec, out):
     ax.semilogy(t, np.where(rec['V'] > 0, rec['V'], np.nan), lw=1, color='k')
     ax.set_ylabel('V [J]')
     ax.set_xlabel('t [s]')
-    ax.set_title('Energy V = V_l + (k_l/k_r) V_r + W of the proof')
+    ax.set_title('Energy V = V_l + a V_r + W of the proof (a = k_p,l / k_p,r)')
     _phases(ax, cfg)
     paths.append(_save(fig, out / 'energy_V.png'))
     return paths
 
 
 def gains_figure(rec, path):
-    """k, d and Lambda[0] of both sites over the session, from ``rec['timeline']``."""
+    """The gains per axis and Lambda[0] of both sites over the session, from ``rec['timeline']``."""
     t_end = float(rec['t'][-1])
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 5))
-    for ax, name in zip(axes, ('k', 'd', 'Lambda')):
+    fig, axes = plt.subplots(5, 1, sharex=True, figsize=(7, 7.5))
+    for ax, name in zip(axes, GAINS + ('Lambda',)):
         for site, style in (('local', LOCAL), ('remote', REMOTE)):
             ts, vs = [], []
             for t, changes in rec['timeline'].get(f'/{site}/controller', []):
@@ -121,4 +123,30 @@ def timing_figure(rec, path):
     axes[-1].set_xlabel('t [s]')
     for ax in axes:
         ax.grid(True, lw=0.3)
+    return _save(fig, path)
+
+
+def arms_figure(moments, path):
+    """Both arms as kinematic chains in 3-D at each of ``moments``: [(title, {site: segments
+    (k, 2, 3) [m], ``scene.ArmFrames.segments`` in world})], one panel each, same axes."""
+    fig = plt.figure(figsize=(3.4 * len(moments), 3.8))
+    every = np.concatenate([seg.reshape(-1, 3) for _, chains in moments for seg in chains.values()])
+    mid, half = every.mean(axis=0), np.ptp(every, axis=0).max() / 2 + 0.02
+    for i, (title, chains) in enumerate(moments):
+        ax = fig.add_subplot(1, len(moments), i + 1, projection='3d')
+        for site, seg in chains.items():
+            style = LOCAL if site == 'local' else REMOTE
+            for j, (a, b) in enumerate(seg):
+                ax.plot(*zip(a, b), color=style['color'], lw=2.5, label=site if j == 0 else None)
+            ax.scatter(*seg[:, 1].T, color=style['color'], s=6)
+        for lim, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), mid):
+            lim(c - half, c + half)
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=20, azim=-150)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel('x [m]', fontsize=7)
+        ax.set_ylabel('y [m]', fontsize=7)
+        ax.tick_params(labelsize=6)
+    fig.axes[0].legend(loc='upper left', fontsize=8)
+    fig.suptitle('Both arms (URDF chains, Pinocchio) at the moments of the timeline', fontsize=10)
     return _save(fig, path)

@@ -2,7 +2,7 @@
 
 The peer's model
 ----------------
-The analysis of the sampled loop needs both sites' models: URDF, gains k, d, Lambda, servo
+The analysis of the sampled loop needs both sites' models: URDF, gains per axis, Lambda, servo
 rate, the mode and the device lag (samples from a joint reading to its torque: 1 for a
 driver node over topics). Each site publishes its own as a ``SiteModel`` (JSON text, validated
 field by field on receipt) on a latched topic, again on each accepted change
@@ -17,7 +17,7 @@ spectral radius of the two-site loop at the measured delay; rho < 1 is stable an
 model, or the delay (by more than ``delay_step`` [s]), and ``refusal`` says why a candidate
 setting would be refused. It fails closed: where it cannot predict (no peer model or no
 round trip yet, a round trip beyond the analysed range, an estimate gone stale, the two
-sites in different modes) it refuses every change that raises k, d or Lambda, and says why;
+sites in different modes) it refuses every change that raises a gain or Lambda, and says why;
 a change that only lowers them is accepted. With both sites in ``mode='pspm'`` the energy
 tanks keep the loop passive whatever the linear prediction of the law, and each site's
 tank pays for a gain change itself (``pd_teleop.passivity``), so a predicted-unstable
@@ -41,7 +41,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from .defaults import check_role
+from .defaults import GAINS, check_role
 from .filter import as_lambda
 from .passivity import check_mode
 
@@ -61,8 +61,9 @@ def urdf_digest(path):
 class SiteModel:
     """What the stability analysis needs of one site; exchanged between the sites as JSON.
 
-    role 'local'/'remote'; urdf: file name; urdf_sha256: hex digest of its bytes; k [N/m,
-    N m], d [N s/m, N m s] of (12); Lambda: 7 filter rates [1/s]; rate_hz: servo rate [Hz];
+    role 'local'/'remote'; urdf: file name; urdf_sha256: hex digest of its bytes; k_p [N/m],
+    k_o [N m], d_p [N s/m], d_o [N m s]: the gains of (12) per axis (``GAINS``); Lambda: 7
+    filter rates [1/s]; rate_hz: servo rate [Hz];
     mode: 'pd' or 'pspm'; lag: samples from a joint reading to its torque (the device's
     ``loop_lag``: 0 in-process, 1 for a driver node).
     """
@@ -70,8 +71,10 @@ class SiteModel:
     role: str
     urdf: str
     urdf_sha256: str
-    k: float
-    d: float
+    k_p: float
+    k_o: float
+    d_p: float
+    d_o: float
     Lambda: tuple
     rate_hz: float
     mode: str = 'pd'
@@ -83,7 +86,7 @@ class SiteModel:
         if isinstance(self.lag, bool) or not isinstance(self.lag, int) or not 0 <= self.lag <= 10:
             raise ValueError(f'model lag must be a whole number of samples in [0, 10], '
                              f'got {self.lag!r}')
-        for name in ('k', 'd', 'rate_hz'):
+        for name in GAINS + ('rate_hz',):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
                 raise ValueError(f'model {name} must be a finite number > 0, got {v!r}')
@@ -171,7 +174,8 @@ def predicted_margin(local, remote, rtt, dt):
     """
     from . import stability
     n = delay_samples(rtt, dt)
-    cfg = stability.LoopConfig(k_l=local.k, d_l=local.d, k_r=remote.k, d_r=remote.d,
+    cfg = stability.LoopConfig(k_l=(local.k_p, local.k_o), d_l=(local.d_p, local.d_o),
+                               k_r=(remote.k_p, remote.k_o), d_r=(remote.d_p, remote.d_o),
                                Lambda_l=list(local.Lambda), Lambda_r=list(remote.Lambda), dt=dt,
                                plant_l=_plant(local), plant_r=_plant(remote),
                                lag_l=local.lag, lag_r=remote.lag)
@@ -358,11 +362,11 @@ class Guard:
         return self.evaluate()
 
     def refusal(self, **settings):
-        """Why the own settings changed by ``settings`` (k, d, Lambda) would be refused, or None.
+        """Why the own settings changed by ``settings`` (``GAINS``, Lambda) would be refused, or None.
 
         Nothing is refused with the guard off, or with both sites in 'pspm' (the tanks pay).
         Otherwise a setting the analysis predicts unstable is refused, and where it cannot
-        predict (module docstring) a setting that raises any of k, d, Lambda is.
+        predict (module docstring) a setting that raises any gain or Lambda is.
         """
         if not self.enabled:
             return None
@@ -379,12 +383,12 @@ class Guard:
             return (f'predicted unstable with the peer at the measured round trip: {m.text} '
                     f'(set guard_enabled:=false to apply anyway, or start both sites with mode:=pspm)')
         if m.stable is None and _raises(self.own, candidate):
-            return (f'a raise of k, d or Lambda that cannot be predicted: {m.text}; lowering is '
+            return (f'a raise of a gain or Lambda that cannot be predicted: {m.text}; lowering is '
                     'accepted (set guard_enabled:=false to apply anyway)')
         return None
 
 
 def _raises(own, candidate):
-    """True if ``candidate`` (a ``SiteModel``) has a larger k, d or any Lambda than ``own``."""
-    return (candidate.k > own.k or candidate.d > own.d
+    """True if ``candidate`` (a ``SiteModel``) has a larger gain or any Lambda than ``own``."""
+    return (any(getattr(candidate, g) > getattr(own, g) for g in GAINS)
             or any(b > a for a, b in zip(own.Lambda, candidate.Lambda)))

@@ -5,7 +5,8 @@ late, the spring at each site pulls its arm toward a *moving, old* set-position,
 moving set-position does work on the spring that nothing accounts for. Split the proof's
 storage per site, S_i = 1/2 x_dot^T M_i x_dot + 1/2 d_i |y_dot_i|^2 + W_i, with
 W_i = 1/2 k_i |p_i - p_bar|^2 + k_i [(1 - eta~)^2 + |beta~|^2] the spring to the set-position
-(p_bar, xi_bar) (``control.coupling_energy``). Along (14), as in the proof of Proposition 1,
+(p_bar, xi_bar) (``control.coupling_energy``; per axis, k_i and d_i are pairs: ``control``).
+Along (14), as in the proof of Proposition 1,
 
     dS_i/dt = -d_i y_dot^T Lambda_i y_dot  +  (dW_i/dt caused by the set-position moving)
               + (human or environment power),
@@ -33,9 +34,10 @@ torque spike from a late or jumping pose).
 
 The tank pays for every change of the spring's energy that the controller causes, not only
 for the set-position's moves: a change of the stiffness the law applies (a gain change
-slewed by the core, the engage ramp's rise) costs dK w, w the spring's energy per unit of
-stiffness at the own pose and the set-position; the stiffness rises only as far as the tank
-pays (``stiffness``). Each coupling starts with the set-position at the site's own pose,
+slewed by the core, the engage ramp's rise) costs dK_p w_p + dK_o w_o, w_* the spring's
+energy per unit of position and orientation stiffness at the own pose and the set-position
+(``control.spring_parts``); the stiffness pair moves toward the one asked for only as far as
+the tank pays (``stiffness``). Each coupling starts with the set-position at the site's own pose,
 so an engagement creates no spring energy either; the set-position then walks toward the
 peer as the tank pays. W is ``control.coupling_energy``: the law's own spring, the same for
 either sign of a quaternion, so the tank and the law price one hemisphere.
@@ -50,7 +52,7 @@ import math
 import numpy as np
 
 from . import quaternion as quat
-from .control import coupling_energy
+from .control import as_pair, coupling_energy, filter_weights, spring_parts
 
 MODES = ('pd', 'pspm')   #: SiteCore modes: the paper's law, or the law toward a modulated set-position
 TANK_MAX = 0.2           #: default tank capacity [J]
@@ -69,7 +71,7 @@ class SetPositionModulator:
     """One site's passive set-position modulation and energy tank (module docstring).
 
     Per coupled servo sample: ``set_position(k, p, xi, p_peer, xi_peer)`` gives the
-    set-position (p_bar (3,) [m], xi_bar (4,)) and the stiffness K <= k the law applies,
+    set-position (p_bar (3,) [m], xi_bar (4,)) and the stiffness pair K the law applies,
     then ``dissipated(d, Lambda, y_dot, dt)`` credits the filter's dissipation and ``send()``
     the cumulative energy for the outgoing packet; ``receive(session, energy)`` whenever a
     peer packet arrives; ``engage(p, xi)`` at each (re)coupling, at the own pose.
@@ -98,7 +100,7 @@ class SetPositionModulator:
         self.fraction = 1.0        #: how far the last step went toward the received pose
         self.limited = 0           #: samples where the set-position stopped short
         self.lag = 0.0             #: |received position - set-position| of the last sample [m]
-        self.stiffness = 0.0       #: the stiffness the spring has, paid for [N/m, N m]
+        self.stiffness = (0.0, 0.0)   #: (K_p, K_o) the spring has, paid for [N/m, N m]
         self._set = None           # (p_bar, xi_bar)
         self._peer_session = None
         self._peer_total = 0.0
@@ -107,7 +109,7 @@ class SetPositionModulator:
         """A new coupling at the own pose (p (3,) [m], xi (4,)): the set-position starts
         there and the spring at zero stiffness (no energy created)."""
         self._set = (np.array(p, dtype=float), np.array(xi, dtype=float))
-        self.stiffness, self.fraction = 0.0, 1.0
+        self.stiffness, self.fraction = (0.0, 0.0), 1.0
 
     def _pay(self, amount):
         """Take ``amount`` [J] from the tank (a negative amount is credited)."""
@@ -127,9 +129,10 @@ class SetPositionModulator:
     def set_position(self, k, p, xi, p_peer, xi_peer):
         """(p_bar, xi_bar, K): the set-position and the stiffness the law applies this sample.
 
-        Own pose (p, xi), received (p_peer, xi_peer); k [N/m, N m] the stiffness the law
-        asks for (its gain times the engage ramp). The stiffness first goes toward k as far
-        as the tank pays, then the set-position toward the received pose at that stiffness.
+        Own pose (p, xi), received (p_peer, xi_peer); k = (k_p, k_o) [N/m, N m] the stiffness
+        the law asks for (its gain times the engage ramp). The stiffness first goes toward k
+        as far as the tank pays, then the set-position toward the received pose at that
+        stiffness.
         """
         p_peer = np.asarray(p_peer, dtype=float)
         xi_peer = quat.continuous(np.asarray(xi_peer, dtype=float), xi)
@@ -137,13 +140,14 @@ class SetPositionModulator:
             self.engage(p, xi)
         p0, xi0 = self._set
         xi0 = quat.continuous(xi0, xi_peer)
-        w = coupling_energy(1.0, p, xi, p0, xi0)  # the spring's energy per unit stiffness
-        K, cost = k, (k - self.stiffness) * w
-        if cost > self.E:                         # the stiffness the tank pays for
-            K, cost = self.stiffness + self.E / w, self.E
-        self._pay(cost)
+        w = spring_parts(p, xi, p0, xi0)          # the spring's energy per unit stiffness
+        (K_p, K_o), (k_p, k_o) = self.stiffness, as_pair(k)
+        cost = (k_p - K_p) * w[0] + (k_o - K_o) * w[1]
+        f = 1.0 if cost <= self.E else self.E / cost    # the way toward k the tank pays for
+        K = (float(K_p + f * (k_p - K_p)), float(K_o + f * (k_o - K_o)))
+        self._pay(f * cost)
         self.stiffness = K
-        W0 = K * w
+        W0 = K[0] * w[0] + K[1] * w[1]
 
         def at(s):
             xs = (1.0 - s) * xi0 + s * xi_peer
@@ -170,9 +174,11 @@ class SetPositionModulator:
         return new[0], new[1], K
 
     def dissipated(self, d, Lambda, y_dot, dt):
-        """Credit ``credit`` d y_dot^T Lambda y_dot dt [J] of the filter (11) for one sample."""
+        """Credit ``credit`` y_dot^T D' Lambda y_dot dt [J] of the filter (11) for one sample,
+        d = (d_p, d_o) (``control.filter_weights``)."""
         y_dot = np.asarray(y_dot, dtype=float)
-        amount = self.credit * float(d) * float(y_dot @ (np.asarray(Lambda) * y_dot)) * float(dt)
+        w = filter_weights(d) * np.asarray(Lambda)
+        amount = self.credit * float(y_dot @ (w * y_dot)) * float(dt)
         if math.isfinite(amount) and amount > 0.0:
             accepted = self._add(amount)
             self.credited += accepted

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import quaternion as quat
-from .control import SiteController, coupling_energy
+from .control import SiteController, coupling_energy, filter_weights
 from .defaults import check_role
 from .devices.base import DeviceError
 from .link import DelayEstimator, LinkPacket
@@ -87,6 +87,19 @@ def engage_scale(phase):
     return 0.5 - 0.5 * math.cos(math.pi * phase)
 
 
+def gains(params):
+    """((k_p, k_o), (d_p, d_o)): the gains of (12) per axis (``control``) of a snapshot or of
+    its dict (a run's recorded config)."""
+    get = params.get if isinstance(params, dict) else params.__getattribute__
+    return (float(get('k_p')), float(get('k_o'))), (float(get('d_p')), float(get('d_o')))
+
+
+def gains_text(params):
+    """'k_p=.., k_o=.., d_p=.., d_o=..' of ``gains(params)``, for logs and titles."""
+    (k_p, k_o), (d_p, d_o) = gains(params)
+    return f'k_p={k_p:g}, k_o={k_o:g}, d_p={d_p:g}, d_o={d_o:g}'
+
+
 def gravity_model(kin, role, which):
     """The gravity compensation g_bar(q) (n,) [N m] of a site: 'urdf' (Pinocchio) or 'paper' (16)."""
     if which == 'urdf':
@@ -124,7 +137,7 @@ class SiteCore:
         self.role = check_role(params.role)
         self.dt = 1.0 / params.rate_hz
         self.mode = params.mode
-        self.ctrl = SiteController(kin, self.role, params.k, params.d, params.Lambda, self.dt,
+        self.ctrl = SiteController(kin, self.role, *gains(params), params.Lambda, self.dt,
                                    params.tau_max, gravity=gravity_model(kin, self.role,
                                                                          params.gravity))
         self.log = log or _quiet
@@ -172,8 +185,8 @@ class SiteCore:
     def configure(self, params):
         """The whole new snapshot (validated by its table); the fixed rows stay as built."""
         old, self.params = self.params, params
-        if (params.k, params.d) != (old.k, old.d):     # approached over GAIN_TAU: no step
-            self._gain_target = (float(params.k), float(params.d))
+        if gains(params) != gains(old):     # approached over GAIN_TAU: no step
+            self._gain_target = gains(params)
         if params.Lambda != old.Lambda:
             self.ctrl.set_gains(Lambda=params.Lambda)
         if params.tau_max != old.tau_max:
@@ -361,12 +374,12 @@ class SiteCore:
                 # the coupling's scale this sample: the spring and the damping the law applies
                 # are scale k and scale d, and the tank accounts for exactly those
                 scale = engage_scale(self._phase)
-                p_set, xi_set, k_scale = self._set_position(self.peer, scale)
-                res = self.ctrl.act(p_set, xi_set, scale, k_scale)
+                p_set, xi_set, K = self._set_position(self.peer, scale)
+                res = self.ctrl.act(p_set, xi_set, scale, K)
                 self._phase = min(1.0, self._phase + self._rate)
                 if self.tank is not None:
-                    self.tank.dissipated(scale * self.ctrl.d, self.ctrl.filter.Lambda, res.y_dot,
-                                         self.dt)
+                    self.tank.dissipated(scale * np.asarray(self.ctrl.d), self.ctrl.filter.Lambda,
+                                         res.y_dot, self.dt)
             else:
                 res = self.ctrl.act()
         except (ValueError, FloatingPointError) as exc:
@@ -423,15 +436,15 @@ class SiteCore:
 
     # --- delay-robust mode and link ----------------------------------------------------------
     def _set_position(self, peer, scale):
-        """(p_set, xi_set, k_scale): the pose the law couples to and its stiffness's scale:
-        the peer's and ``scale`` ('pd'), or the modulated ones ('pspm': the tank pays for the
-        set-position's moves and for every change of the stiffness scale k, the gain's slew
-        and the engage ramp included)."""
+        """(p_set, xi_set, K): the pose the law couples to and the stiffness pair it applies:
+        the peer's and None (``scale`` times the gains, 'pd'), or the modulated ones ('pspm':
+        the tank pays for the set-position's moves and for every change of the stiffness,
+        the gain's slew and the engage ramp included)."""
         if self.tank is None:
-            return peer.p, peer.xi, scale
-        p_set, xi_set, K = self.tank.set_position(scale * self.ctrl.k, self._pose[0],
-                                                  self._pose[1], peer.p, peer.xi)
-        return p_set, xi_set, K / self.ctrl.k
+            return peer.p, peer.xi, None
+        k_p, k_o = self.ctrl.k
+        return self.tank.set_position((scale * k_p, scale * k_o), self._pose[0], self._pose[1],
+                                      peer.p, peer.xi)
 
     def link_packet(self, t):
         """The ``LinkPacket`` to send with this sample's pose (own time t [s]); any number of
@@ -468,14 +481,13 @@ class SiteCore:
         return None
 
     def _approach_gains(self):
-        k_t, d_t = self._gain_target
-        k, d = self.ctrl.k, self.ctrl.d
-        if k != k_t or d != d_t:
+        target, now = self._gain_target, (self.ctrl.k, self.ctrl.d)
+        if now != target:
             a = min(1.0, self.dt / GAIN_TAU)
-            k, d = k + a * (k_t - k), d + a * (d_t - d)
-            if abs(k - k_t) <= 1e-9 * k_t and abs(d - d_t) <= 1e-9 * d_t:
-                k, d = k_t, d_t
-            self.ctrl.set_gains(k=k, d=d)
+            new = tuple(tuple(g + a * (t - g) for g, t in zip(*pair)) for pair in zip(now, target))
+            if all(abs(g - t) <= 1e-9 * t for pair in zip(new, target) for g, t in zip(*pair)):
+                new = target
+            self.ctrl.set_gains(k=new[0], d=new[1])
 
     def _device_lost(self, exc):
         if self.device_error is None:
@@ -509,14 +521,14 @@ class SiteCore:
         """[kinetic, filter, W, coupled, saturated] (``ENERGY_COLUMNS``) of ``res`` [J, J, J, -, -].
 
         kinetic: 1/2 q_dot^T M q_dot where the device knows it (NaN otherwise); filter:
-        1/2 d |y_dot|^2; W: the coupling potential of the proof with the live k (NaN
+        1/2 y_dot^T D' y_dot (``control.filter_weights``); W: the coupling potential of the proof with the live k (NaN
         without a peer pose).
         """
         xi_peer = self.peer_orientation(res)
         W = (coupling_energy(self.ctrl.k, res.p, res.xi, self.peer.p, xi_peer)
              if xi_peer is not None else float('nan'))
         return [float(self.device.kinetic_energy()),
-                float(0.5 * self.ctrl.d * res.y_dot @ res.y_dot), float(W),
+                float(0.5 * res.y_dot @ (filter_weights(self.ctrl.d) * res.y_dot)), float(W),
                 float(res.coupled), float(res.saturated)]
 
     def kinematics_mismatch(self):

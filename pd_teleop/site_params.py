@@ -147,7 +147,7 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
     (``tau_max``'s default and bound) and ``device`` (the simulation's rows with 'mujoco');
     namespace: the node's, for the role's default (None: ``role``)."""
     peer = peer_of(role)
-    k, d = SHIPPED_GAINS[role]
+    gains = SHIPPED_GAINS[role]
     tau_limit = tuple(float(x) for x in tau_limit)
     def fixed(*args, **kw):            # a row fixed at start-up
         return Row(*args, live=False, **kw)
@@ -197,8 +197,10 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
               consumer='device', lo=0.0, hi=10.0),
         *phantom_rows(),
         # --- live: applied at the next servo sample ---
-        Row('k', k, 'stiffness gain k_i of (12)', 'N/m, N m', positive=True, hi=1e4),
-        Row('d', d, 'damping gain d_i of (12)', 'N s/m, N m s', positive=True, hi=1e4),
+        *(Row(name, gains[name], f'{what} gain of (12) on the {axis} error', unit, positive=True,
+              hi=1e4) for name, what, axis, unit in (
+                  ('k_p', 'stiffness', 'position', 'N/m'), ('k_o', 'stiffness', 'orientation', 'N m'),
+                  ('d_p', 'damping', 'position', 'N s/m'), ('d_o', 'damping', 'orientation', 'N m s'))),
         Row('Lambda', (SHIPPED_LAMBDA,) * 7, 'filter (11) rates: 7 values [p; xi] or one for all',
             '1/s', size=(1, 7), scalar_ok=True, positive=True),
         Row('tau_max', tau_limit, "joint torque limits, at most the URDF's effort limits", 'N m',
@@ -240,7 +242,7 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
         fixed('peer_link_topic', f'/{peer}/link', "the peer's link packets (in)", consumer='servo'),
         fixed('peer_model_topic', f'/{peer}/controller/model', "the peer's site model (String, "
               'JSON, latched; in)', consumer='guard'),
-        Row('guard_enabled', True, 'refuse a raise of k, d or Lambda that the stability '
+        Row('guard_enabled', True, 'refuse a raise of a gain or of Lambda that the stability '
             'analysis predicts unstable at the measured delay, or cannot predict (false: warn '
             'only)',
             consumer='guard'),
@@ -252,9 +254,19 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
     return Table('SiteParams', rows, rules)
 
 
+def per_axis(values):
+    """``values`` with ``k`` and ``d`` (the paper's scalars) as both axes' gains (k_p = k_o = k,
+    d_p = d_o = d); a row named for one axis wins."""
+    out = {f'{g}_{a}': values[g] for g in ('k', 'd') if g in values for a in ('p', 'o')}
+    out.update({n: v for n, v in values.items() if n not in ('k', 'd')})
+    return out
+
+
 def site_params(role, tau_limit=None, /, **values):
     """The controller's snapshot for ``role`` with ``values`` (the offline experiment's and the
-    tests' sites); tau_limit: the torque limits' bound (None: the role's URDF's effort limits)."""
+    tests' sites; ``k``, ``d``: ``per_axis``); tau_limit: the torque limits' bound (None: the
+    role's URDF's effort limits)."""
+    values = per_axis(values)
     if tau_limit is None:
         from .kinematics import ArmKinematics
         from .resources import data_path

@@ -20,7 +20,7 @@ Model (both sites i, j in {l, r}, i != j; joint space, SI units, world frame of 
 * Filter (11), exact ZOH as ``filter.VelocityFilter``: y[k+1] = a y[k] + b G dq[k] with
   a = exp(-Lambda dt), b = (1 - a)/Lambda; output y_dot[k] = -Lambda y[k] + G dq[k].
 * Law (12) with the actuator sign (``control.coupling_torques``):
-  tau_i[k] = J_i^T (-k_i e_ij[k] - d_i Psi(xi0) y_dot_i[k]), with the pose error (10)
+  tau_i[k] = J_i^T (-K_i e_ij[k] - D_i Psi(xi0) y_dot_i[k]), with the pose error (10)
   linearised, beta~_ij = (phi_i - phi_j)/2 (half the relative rotation vector), so
   e_ij[k] = E (J_i dq_i[k] - J_j dq_j[k - delay_ji]),  E = diag(I3, I3/2).
 * Transport: the pose of site j reaches site i ``delay_ji`` samples after it was measured
@@ -45,7 +45,8 @@ import numpy as np
 import pinocchio as pin
 
 from . import quaternion as quat
-from .defaults import PAPER_GAINS, PAPER_LAMBDA, Q0, URDF
+from .control import axis_gains, gain_pair
+from .defaults import PAPER_GAINS, PAPER_LAMBDA, Q0, ROLES, SHIPPED_GAINS, SHIPPED_LAMBDA, URDF
 from .filter import as_lambda
 from .phantom_model import JOINT_NAMES
 from .resources import data_path
@@ -240,7 +241,8 @@ def package_plants(q_l=None, q_r=None, damping_l=None, damping_r=None):
 class LoopConfig:
     """The sampled two-site loop: gains of (12), filter rates (11), period, transport, arms.
 
-    k_* [N/m, N m], d_* [N s/m, N m s]; Lambda_* one value or 7 [1/s]; dt [s]; delay_lr,
+    k_*, d_*: gains per axis (``control.gain_pair``: one value or (position, orientation))
+    [N/m, N m], [N s/m, N m s]; Lambda_* one value or 7 [1/s]; dt [s]; delay_lr,
     delay_rl [samples]: local -> remote and back; plants: ``ArmPlant``; substeps: None (exact
     ZOH), 'rk4' (one RK4 step: the simulated devices') or n (MuJoCo implicitfast at dt/n);
     lag_l, lag_r [samples]: reading to torque (module docstring).
@@ -261,9 +263,17 @@ class LoopConfig:
     lag_l: int = 0
     lag_r: int = 0
 
+    @classmethod
+    def shipped(cls, **kw):
+        """The loop with the package's shipped gains per axis and Lambda (``defaults``)."""
+        g = {f'{x}_{r[0]}': (SHIPPED_GAINS[r][f'{x}_p'], SHIPPED_GAINS[r][f'{x}_o'])
+             for r in ROLES for x in 'kd'}
+        return cls(**g, Lambda_l=SHIPPED_LAMBDA, Lambda_r=SHIPPED_LAMBDA, **kw)
+
     def scaled(self, s):
-        """The same loop with k and d of both sites multiplied by s."""
-        return replace(self, k_l=s * self.k_l, d_l=s * self.d_l, k_r=s * self.k_r, d_r=s * self.d_r)
+        """The same loop with every gain of both sites multiplied by s."""
+        return replace(self, **{n: tuple(s * g for g in gain_pair(n, getattr(self, n)))
+                                for n in ('k_l', 'd_l', 'k_r', 'd_r')})
 
     def with_delay(self, delay_lr, delay_rl=None):
         return replace(self, delay_lr=int(delay_lr),
@@ -278,10 +288,10 @@ class LoopConfig:
 
 
 def _check(cfg):
-    for name in ('k_l', 'd_l', 'k_r', 'd_r', 'dt'):
-        v = getattr(cfg, name)
-        if not (np.isfinite(v) and v > 0):
-            raise ValueError(f'{name} must be finite and > 0, got {v}')
+    for name in ('k_l', 'd_l', 'k_r', 'd_r'):
+        gain_pair(name, getattr(cfg, name))
+    if not (np.isfinite(cfg.dt) and cfg.dt > 0):
+        raise ValueError(f'dt must be finite and > 0, got {cfg.dt}')
     for name in ('delay_lr', 'delay_rl', 'lag_l', 'lag_r'):
         v = getattr(cfg, name)
         if int(v) != v or v < 0:
@@ -331,7 +341,8 @@ def transition_matrix(cfg):
     _check(cfg)
     P = (cfg.plant_l, cfg.plant_r)
     n, delay, lag, ox, oy, ob, ot, N = _layout(cfg)
-    k, d = (cfg.k_l, cfg.k_r), (cfg.d_l, cfg.d_r)
+    k = (np.diag(axis_gains(cfg.k_l)), np.diag(axis_gains(cfg.k_r)))     # K_i (6, 6)
+    d = (np.diag(axis_gains(cfg.d_l)), np.diag(axis_gains(cfg.d_r)))     # D_i (6, 6)
     lam = (as_lambda(cfg.Lambda_l), as_lambda(cfg.Lambda_r))
     A = np.zeros((N, N))
     for i in (0, 1):
@@ -345,10 +356,10 @@ def transition_matrix(cfg):
         JT = Pi.J.T
         # torque rows: tau_i = T z; the peer's pose is its oldest one in flight
         T = np.zeros((n[i], N))
-        T[:, ox[i]:ox[i] + n[i]] = -JT @ (k[i] * E_POSE @ Pi.J + d[i] * Psi @ Gi)
-        T[:, oy[i]:oy[i] + 7] = d[i] * JT @ Psi @ np.diag(lam[i])
+        T[:, ox[i]:ox[i] + n[i]] = -JT @ (k[i] @ E_POSE @ Pi.J + d[i] @ Psi @ Gi)
+        T[:, oy[i]:oy[i] + 7] = JT @ d[i] @ Psi @ np.diag(lam[i])
         c = ox[j] if delay[j] == 0 else ob[j] + (delay[j] - 1) * n[j]
-        T[:, c:c + n[j]] += k[i] * JT @ E_POSE @ Pj.J
+        T[:, c:c + n[j]] += JT @ k[i] @ E_POSE @ Pj.J
         rows = slice(ox[i], ox[i] + 2 * n[i])
         A[rows, ox[i]:ox[i] + 2 * n[i]] += Phi
         if lag[i] == 0:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .control import gain_pair
 from .defaults import PAPER_GAINS, PAPER_LAMBDA
 from .stability import (LoopConfig, critical_damping, margin, package_plants, spectral_radius,
                         split_round_trip)
@@ -43,7 +44,6 @@ def report(cfg, rtts=(0, 1, 2, 3, 4, 5, 6, 8, 10)):
 
 def main(argv=None):
     """``stability_map``: maps and margins of the sampled loop; writes stability_map.json + figure."""
-    from .defaults import SHIPPED_GAINS, SHIPPED_LAMBDA
     parser = argparse.ArgumentParser(prog='stability_map', description=main.__doc__)
     parser.add_argument('--out', type=Path, default=Path('.'), help='output folder (default .)')
     parser.add_argument('--max-rtt', type=int, default=10, help='largest round trip [samples]')
@@ -54,8 +54,7 @@ def main(argv=None):
     plants = package_plants()
     sets = {'paper': LoopConfig(*PAPER_GAINS['local'], *PAPER_GAINS['remote'], PAPER_LAMBDA,
                                 PAPER_LAMBDA, plant_l=plants[0], plant_r=plants[1]),
-            'shipped': LoopConfig(*SHIPPED_GAINS['local'], *SHIPPED_GAINS['remote'], SHIPPED_LAMBDA,
-                                  SHIPPED_LAMBDA, plant_l=plants[0], plant_r=plants[1])}
+            'shipped': LoopConfig.shipped(plant_l=plants[0], plant_r=plants[1])}
     rtts = list(range(0, args.max_rtt + 1))
     out = {'dt': 1e-3, 'configuration_q': plants[0].q0.tolist(), 'sets': {}}
     for name, cfg in sets.items():
@@ -69,7 +68,7 @@ def main(argv=None):
                              'critical_gimbal_damping_no_delay': crit_D,
                              'critical_gimbal_damping_rtt_2': crit_D1,
                              'rho_mujoco_physics_dt_half': mujoco_half}
-        print(f'{name}: k_l={cfg.k_l:g} d_l={cfg.d_l:g} k_r={cfg.k_r:g} d_r={cfg.d_r:g} '
+        print(f'{name}: k_l={cfg.k_l} d_l={cfg.d_l} k_r={cfg.k_r} d_r={cfg.d_r} '
               f'Lambda={cfg.Lambda_l:g}')
         print(f'  critical gimbal damping: {crit_D * 1e3:.2f} mN m s/rad (no delay), '
               f'{crit_D1 * 1e3:.2f} (round trip 2 samples); rho with MuJoCo at dt/2: {mujoco_half:.4f}')
@@ -116,8 +115,8 @@ def _figure(out, path, sets):
         ax.set_ylabel(ylabel)
         ax.set_title(f'{title}: rho < 1 green')
     axes[0].axhline(1.0, color='b', ls='--', lw=1, label='paper')
-    s_ship = sets['shipped'].k_l / sets['paper'].k_l
-    axes[0].axhline(s_ship, color='m', ls=':', lw=1, label='shipped k_l / paper k_l')
+    s_ship = gain_pair('k', sets['shipped'].k_l)[1] / sets['paper'].k_l
+    axes[0].axhline(s_ship, color='m', ls=':', lw=1, label='shipped k_o,l / paper k_l')
     axes[0].legend(loc='upper right', fontsize=8)
     axes[1].axhline(sets['paper'].Lambda_l, color='b', ls='--', lw=1)
     axes[2].axhline(sets['shipped'].Lambda_l, color='m', ls=':', lw=1)

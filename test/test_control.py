@@ -53,6 +53,10 @@ def test_coupling_torques_hand_value():
     tau = coupling_torques(J, e, y_dot, xi, k=20.0, d=7.0) + g
     # u = -k e - d Psi y_dot = [-0.2 - 0.007, 0, 0, 0, 0, -2.0]; tau = J^T u + g.
     assert_allclose(tau, [-0.207, 0.2, 0, 0, 0, -2.0], atol=1e-12)
+    # per axis, k = (k_p, k_o) = (20, 5), d = (7, 2): the orientation row -k_o e_z = -0.5
+    y_dot[5] = 0.01                                    # Psi's omega_y row: 1/2 eta w_y = 0.005
+    tau = coupling_torques(J, e, y_dot, xi, k=(20.0, 5.0), d=(7.0, 2.0))
+    assert_allclose(tau, [-0.207, 0, 0, 0, -0.01, -0.5], atol=1e-12)
 
 
 def test_coupling_pulls_each_site_toward_the_other():
@@ -155,14 +159,15 @@ def test_bad_peer_pose_is_refused(p_peer, xi_peer, match):
         c.step(np.zeros(6), p_peer, xi_peer)
 
 
-@pytest.mark.parametrize('kwargs', [dict(k=0.0), dict(d=-1.0), dict(k=np.nan), dict(Lambda=[1.0] * 3),
+@pytest.mark.parametrize('kwargs', [dict(k=0.0), dict(d=-1.0), dict(k=np.nan), dict(k=(1.0, 0.0)),
+                                    dict(d=(1.0, 2.0, 3.0)), dict(Lambda=[1.0] * 3),
                                     dict(Lambda=-5.0)])
 def test_bad_gains_are_refused_and_change_nothing(kwargs):
-    c = SiteController(PoseArm(), 'local', k=17.0, d=1.5, Lambda=1000.0, dt=1e-3,
+    c = SiteController(PoseArm(), 'local', k=(17.0, 5.0), d=1.5, Lambda=1000.0, dt=1e-3,
                        tau_max=np.full(6, 1.0))
     with pytest.raises(ValueError):
         c.set_gains(**kwargs)
-    assert (c.k, c.d) == (17.0, 1.5)
+    assert (c.k, c.d) == ((17.0, 5.0), (1.5, 1.5))
     assert_allclose(c.filter.Lambda, 1000.0)
 
 
@@ -183,8 +188,13 @@ def test_lambda_change_does_not_jump_the_torque():
 
 
 def test_storage_rate_cancels_the_coupling_power(rng):
-    """dW/dt = k_l [p~^T (v_l - v_r) + beta~^T (omega_l - omega_r)]: the identity behind V_dot <= 0."""
-    k_l, k_r = 17.0, 20.0
+    """dW/dt = k_p,l p~^T (v_l - v_r) + k_o,l beta~^T (omega_l - omega_r): the identity behind
+    V_dot <= 0, with gains per axis proportional between the sites (a = 1/2); V is NaN when
+    they are not (no single a)."""
+    k_l, k_r = (17.0, 4.0), (34.0, 8.0)
+    assert np.isnan(lyapunov_V(k_l, (34.0, 9.0), 1.0, 1.0, 0.0, 0.0, np.zeros(7), np.zeros(7),
+                               np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3),
+                               np.array([1.0, 0, 0, 0])))
     for _ in range(10):
         xi_l0, xi_r0 = random_unit_quaternion(rng), random_unit_quaternion(rng)
         p_l0, p_r0 = rng.normal(size=3), rng.normal(size=3)
@@ -198,7 +208,8 @@ def test_storage_rate_cancels_the_coupling_power(rng):
         h = 1e-6
         dW = (V_at(h) - V_at(-h)) / (2 * h)
         e = law_error(p_l0, xi_l0, p_r0, xi_r0)     # (10) in one hemisphere: g(eta~) beta~
-        assert_allclose(dW, k_l * (e[:3] @ (v_l - v_r) + e[3:] @ (w_l - w_r)), rtol=1e-6, atol=1e-8)
+        assert_allclose(dW, k_l[0] * e[:3] @ (v_l - v_r) + k_l[1] * e[3:] @ (w_l - w_r),
+                        rtol=1e-6, atol=1e-8)
 
 
 def test_role_is_checked():
@@ -229,7 +240,8 @@ def test_servo_path_equals_the_reference_law_on_a_real_arm(rng):
     from pd_teleop.filter import VelocityFilter
     arm = ArmKinematics(data_path('urdf', 'phantom_premium_1_5.urdf'))
     ref_arm = ArmKinematics(data_path('urdf', 'phantom_premium_1_5.urdf'))
-    c = SiteController(arm, 'remote', k=20.0, d=7.0, Lambda=300.0, dt=1e-3, tau_max=arm.effort_limit)
+    c = SiteController(arm, 'remote', k=(20.0, 3.0), d=(7.0, 0.5), Lambda=300.0, dt=1e-3,
+                       tau_max=arm.effort_limit)
     f = VelocityFilter(300.0, 1e-3)
     q0 = rng.uniform(0.3 * arm.lower, 0.3 * arm.upper)
     limited = 0
@@ -247,7 +259,7 @@ def test_servo_path_equals_the_reference_law_on_a_real_arm(rng):
         assert_allclose(r.y_dot, y_dot, atol=1e-9)
         e = law_error(p, r.xi, p_peer, r.xi_peer)
         assert_allclose(r.e, e, atol=1e-14)
-        tau_c = scale * coupling_torques(J, e, y_dot, r.xi, 20.0, 7.0)
+        tau_c = scale * coupling_torques(J, e, y_dot, r.xi, (20.0, 3.0), (7.0, 0.5))
         tau, alpha = limit_torques(tau_c, ref_arm.gravity(q), arm.effort_limit)
         assert_allclose(r.tau, tau, atol=1e-9)
         assert r.alpha == pytest.approx(alpha, abs=1e-9)

@@ -178,13 +178,13 @@ def test_the_guard_refuses_a_gain_raise_it_cannot_predict():
     g = Guard(model('local'), DT)
     g.set_peer(model('remote'))
     g.set_delay(MAX_ANALYSED_RTT * 1.2)                # a genuine 60 ms link in mode pd
-    reason = g.refusal(k=500.0)
+    reason = g.refusal(k_p=500.0)
     assert reason is not None and 'cannot be predicted' in reason and 'beyond' in reason
-    assert g.refusal(k=5.0) is None                    # lowering is accepted
+    assert g.refusal(k_o=5.0) is None                    # lowering is accepted
     g2 = Guard(model('local'), DT)
-    assert 'cannot be predicted' in g2.refusal(k=500.0)   # no peer model yet
+    assert 'cannot be predicted' in g2.refusal(k_p=500.0)   # no peer model yet
     g2.set_peer(model('remote', mode='pspm'))
-    assert 'mixed modes' in (g2.refusal(k=500.0) or '')
+    assert 'mixed modes' in (g2.refusal(k_p=500.0) or '')
 
 
 # --- 5. a stamp that cannot open the checks ---------------------------------------------------
@@ -303,13 +303,15 @@ def ledger_run(seed, samples=120):
             if r < 0.02:                                          # engage or disengage
                 core.configure(site_params(role, **params, enabled=not core.params.enabled))
                 events += 1
-            elif r < 0.04:                                        # a new k (slewed)
+            elif r < 0.04:                                        # new stiffnesses (slewed)
                 core.configure(site_params(role, **params, enabled=core.params.enabled,
-                                           k=float(rng.uniform(1.0, 200.0))))
+                                           k_p=float(rng.uniform(1.0, 200.0)),
+                                           k_o=float(rng.uniform(1.0, 50.0))))
                 events += 1
             elif r < 0.05:                                        # a new Lambda
                 core.configure(site_params(role, **params, enabled=core.params.enabled,
-                                           k=core.params.k, Lambda=float(rng.uniform(200, 3000))))
+                                           k_p=core.params.k_p, k_o=core.params.k_o,
+                                           Lambda=float(rng.uniform(200, 3000))))
                 events += 1
             elif r < 0.06:                                        # an outage starts or ends
                 dev.fail = not dev.fail

@@ -113,23 +113,25 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
         client.node.create_timer(0.005, publish_peer)
         client.wait_for(lambda: not math.isnan(energy(client)[W]),
                         60, 'W with the peer pose', (local,))
-        k0 = SHIPPED_GAINS['local'][0]                               # the controller's default
-        W1 = 0.5 * k0 * 0.01 ** 2                                    # 1/2 k |p~|^2
+        k0 = SHIPPED_GAINS['local']['k_p']                           # the controller's default
+        W1 = 0.5 * k0 * 0.01 ** 2                                    # 1/2 k_p |p~|^2
         client.wait_for(lambda: energy(client)[W] == pytest.approx(W1, rel=0.02), 60,
                         f'W = {W1} J', (local,))
 
         pc = client.params('/local/controller')
         # no peer: the guard cannot predict, so it refuses a raise (fails closed), saying why
-        res = set_param(client, pc, 'k', 2 * k0)
+        res = set_param(client, pc, 'k_p', 2 * k0)
         assert not res.successful and 'cannot be predicted: no peer model yet' in res.reason
         assert set_param(client, pc, 'guard_enabled', False).successful
-        assert set_param(client, pc, 'k', 2 * k0).successful
-        # k approaches 2 k0 with a 50 ms time constant: W doubles
+        assert set_param(client, pc, 'k_p', 2 * k0).successful
+        # k_p approaches 2 k0 with a 50 ms time constant: W doubles
         client.wait_for(lambda: energy(client)[W] == pytest.approx(2 * W1, rel=0.02), 60,
-                        f'W = {2 * W1} J after k = {2 * k0}', (local,))
+                        f'W = {2 * W1} J after k_p = {2 * k0}', (local,))
 
-        for name, value, words in (('k', -1.0, 'out of range'), ('k', float('nan'), 'Parameter k'),
-                                   ('d', 0.0, 'd must be > 0'), ('Lambda', [1.0, 2.0], '1 or 7 values'),
+        for name, value, words in (('k_p', -1.0, 'out of range'), ('k_o', float('nan'), 'Parameter k_o'),
+                                   ('d_p', 0.0, 'd_p must be > 0'),
+                                   ('k', 10.0, "unknown parameter 'k' (did you mean 'k_p' or 'k_o'?)"),
+                                   ('Lambda', [1.0, 2.0], '1 or 7 values'),
                                    ('Lambda', [1000.0] * 6 + [-1.0], '> 0'),
                                    ('tau_max', [100.0] * 6, '<='), ('peer_timeout', 0.0, 'out of range'),
                                    ('role', 'remote', 'read-only'), ('device', 'topic', 'read-only'),
@@ -137,22 +139,22 @@ def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
             res = set_param(client, pc, name, value)
             assert not res.successful, (name, value)
             assert words in res.reason and name in res.reason, (name, value, res.reason)
-        got = client.call(lambda: pc.get_parameters(['k', 'role', 'device'])).values
+        got = client.call(lambda: pc.get_parameters(['k_p', 'role', 'device'])).values
         assert [parameter_value_to_python(v) for v in got] == [2 * k0, 'local', 'mujoco']
 
         # A one-value Lambda is accepted; the dump/load round trip restores what was set.
         assert set_param(client, pc, 'Lambda', [500.0]).successful
-        assert set_param(client, pc, 'd', 2.5).successful
+        assert set_param(client, pc, 'd_o', 2.5).successful
         path = tmp_path / 'local_dump.yaml'
         path.write_text(yaml.safe_dump(dump(client, '/local/controller')))
-        assert set_param(client, pc, 'k', 10.0).successful
+        assert set_param(client, pc, 'k_p', 10.0).successful
         assert set_param(client, pc, 'Lambda', [800.0] * 7).successful
         loaded = parameter_dict_from_yaml_file(str(path))
         results = client.call(lambda: pc.set_parameters(list(loaded.values()))).results
         by_name = dict(zip(loaded, results))
-        assert all(by_name[n].successful for n in ('k', 'd', 'Lambda', 'tau_max', 'enabled'))
+        assert all(by_name[n].successful for n in ('k_p', 'd_o', 'Lambda', 'tau_max', 'enabled'))
         assert not by_name['role'].successful and not by_name['device'].successful
-        got = client.call(lambda: pc.get_parameters(['k', 'd', 'Lambda'])).values
+        got = client.call(lambda: pc.get_parameters(['k_p', 'd_o', 'Lambda'])).values
         assert [parameter_value_to_python(v) for v in got][:2] == [2 * k0, 2.5]
         assert list(parameter_value_to_python(got[2])) == [500.0]
 
@@ -295,9 +297,9 @@ def test_without_real_time_permission_the_dds_reception_threads_stay_normal_sayi
 
 
 def test_bad_start_up_parameters_are_refused_with_a_reason(domain, tmp_path):
-    for params, words in ((('k:=-2.0',), 'k out of range'),
+    for params, words in ((('k_p:=-2.0',), 'k_p out of range'),
                           (('Lambda:=[1.0, 2.0]',), '7 values'), (('urdf:=nope.urdf',), 'nope.urdf'),
-                          (('k:=20',), 'k'), (('rate_hz:=300.0',), 'not a multiple of physics_dt'),
+                          (('k_o:=20',), 'k_o'), (('rate_hz:=300.0',), 'not a multiple of physics_dt'),
                           (('model:=nope.xml',), 'nope.xml'),
                           (('rate_hz:=2000.0', 'servo_spin_us:=600.0'),
                            'servo_spin_us 600 µs must be below the servo period'),
@@ -318,7 +320,7 @@ def test_start_up_errors_are_one_line_naming_the_value(domain, tmp_path):
     cases = (
         (['-r', '__ns:=/local', '--params-file', 'config/nowhere.yaml'], 'params file config/nowhere.yaml not found'),
         (['-r', '__ns:=/local', '--params-file', str(bad)], 'is not YAML'),
-        (['-r', '__ns:=/local', '-p', 'kk:=3.0'], "unknown parameter 'kk' (did you mean 'k'?)"),
+        (['-r', '__ns:=/local', '-p', 'kp:=3.0'], "unknown parameter 'kp' (did you mean 'k_p'?)"),
         (['-r', '__ns:=/local', '-p', 'Lambda:=[1000, 1000, 1000, 1000, 1000, 1000, 1000]'],
          'write 1000.0, not 1000'),
         ([], "the namespace '/' is not /local or /remote"),

@@ -152,18 +152,20 @@ def test_package_xml_declares_run_and_test_dependencies():
         assert dep in deps, dep
 
 
-def test_config_files_hold_the_papers_gains():
-    """config/*.yaml hold the shipped gains of defaults.py (the controller's defaults too)."""
+def test_config_files_hold_the_shipped_gains():
+    """config/*.yaml hold the shipped gains per axis of defaults.py (the controller's defaults
+    too)."""
     from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA
     from pd_teleop.site_params import controller_table
     for site in ('local', 'remote'):
-        k, d = SHIPPED_GAINS[site]
+        gains = dict(SHIPPED_GAINS[site])
+        assert set(gains) == {'k_p', 'k_o', 'd_p', 'd_o'}
         params = yaml.safe_load((ROOT / 'config' / f'{site}.yaml').read_text())
         p = params[f'/{site}/controller']['ros__parameters']
-        assert (p['role'], p['k'], p['d']) == (site, k, d)
+        assert p['role'] == site and {g: p[g] for g in gains} == gains
         assert p['Lambda'] == [SHIPPED_LAMBDA] * 7
         rows = {n: r.default for n, r in controller_table(site, [1.0] * 6).rows.items()}
-        assert (rows['k'], rows['d'], rows['Lambda']) == (k, d, (SHIPPED_LAMBDA,) * 7)
+        assert {g: rows[g] for g in gains} == gains and rows['Lambda'] == (SHIPPED_LAMBDA,) * 7
 
 
 def test_docs_document_every_node_parameter_topic_and_service():

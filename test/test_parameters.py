@@ -26,8 +26,8 @@ def test_defaults_pass_their_own_checks_and_have_descriptions():
 
 
 @pytest.mark.parametrize('name, value, words', [
-    ('k', 0.0, 'k must be > 0'), ('k', math.nan, 'finite'),
-    ('d', -1.0, 'd must be > 0'), ('d', 2e4, 'd must be <= 10000.0'),
+    ('k_p', 0.0, 'k_p must be > 0'), ('k_o', math.nan, 'finite'),
+    ('d_p', -1.0, 'd_p must be > 0'), ('d_o', 2e4, 'd_o must be <= 10000.0'),
     ('Lambda', [1.0, 2.0], '1 or 7 values'),
     ('Lambda', 'fast', 'numbers'), ('Lambda', [0.0] * 7, '> 0'),
     ('Lambda', [1000] * 7, 'write 1000.0, not 1000'), ('Lambda', 2, 'integers'),
@@ -51,7 +51,7 @@ def test_good_values_take_the_snapshot_form():
     assert t.check('Lambda', [500.0]) == (500.0,) * 7
     assert t.check('Lambda', [100.0] * 7) == (100.0,) * 7
     assert t.check('tau_max', [0.5] * 3 + [0.01] * 3) == (0.5,) * 3 + (0.01,) * 3
-    assert t.check('k', 25) == 25.0 and isinstance(t.check('k', 25), float)
+    assert t.check('k_p', 25) == 25.0 and isinstance(t.check('k_p', 25), float)
 
 
 def test_rules_across_rows_refuse_a_snapshot():
@@ -64,16 +64,16 @@ def test_rules_across_rows_refuse_a_snapshot():
         t.replace(snap, servo_spin_us=600.0, rate_hz=2000.0)
     with pytest.raises(ValueError, match='is not a multiple of physics_dt'):
         t.replace(snap, physics_dt=3e-4)
-    assert t.replace(snap, k=20.0).k == 20.0 and snap.k == 10.0          # frozen: a new one
+    assert t.replace(snap, k_p=20.0).k_p == 20.0 and snap.k_p == 10.0          # frozen: a new one
 
 
 def test_a_snapshot_is_frozen_and_typed():
     from dataclasses import FrozenInstanceError, fields
     snap = table().snapshot()
     with pytest.raises(FrozenInstanceError):
-        snap.k = 1.0
+        snap.k_p = 1.0
     types = {f.name: f.type for f in fields(snap)}
-    assert types['k'] is float and types['enabled'] is bool and types['Lambda'] is tuple
+    assert types['k_o'] is float and types['enabled'] is bool and types['Lambda'] is tuple
     assert table().snapshot() == snap                # equal tables: equal snapshots
 
 
@@ -123,10 +123,10 @@ def test_structural_rows_are_read_only_and_gains_are_live():
     r = table().rows
     for name in ('device', 'urdf', 'rate_hz', 'gravity', 'model', 'pose_topic'):
         assert descriptor(r[name]).read_only, name
-    for name in ('k', 'd', 'Lambda', 'tau_max', 'enabled', 'peer_timeout', 'human', 'wall'):
+    for name in ('k_p', 'k_o', 'd_p', 'd_o', 'Lambda', 'tau_max', 'enabled', 'peer_timeout', 'human', 'wall'):
         assert not descriptor(r[name]).read_only, name
     assert descriptor(r['Lambda']).dynamic_typing
-    rng = descriptor(r['k']).floating_point_range[0]
+    rng = descriptor(r['k_p']).floating_point_range[0]
     assert (rng.from_value, rng.to_value) == (0.0, 1e4)
 
 
@@ -176,7 +176,7 @@ def test_a_row_added_in_one_place_reaches_the_core_through_set_parameters(monkey
         while node.realtime.query(StatusQuery()).params['test_gain'] != 2.5:
             assert time.monotonic() < deadline, 'the core never ran with the new value'
             time.sleep(0.01)
-        assert node.realtime.query(StatusQuery()).params['k'] == 10.0        # the rest as it was
+        assert node.realtime.query(StatusQuery()).params['k_p'] == 10.0        # the rest as it was
     finally:
         node.close()
         node.destroy_node()

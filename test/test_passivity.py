@@ -8,7 +8,7 @@ import pytest
 from pd_teleop.link import LinkPacket
 from pd_teleop.passivity import SetPositionModulator, check_mode
 
-K = 20.0
+K = (20.0, 8.0)           # (K_p [N/m], K_o [N m]): the stiffness per axis
 XI0 = np.array([1.0, 0.0, 0.0, 0.0])
 
 
@@ -17,10 +17,11 @@ def rot_x(theta):
 
 
 def spring(k, dx=0.0, theta=0.0):
-    """The coupling spring's energy by hand [J]: 1/2 k dx^2 for positions dx [m] apart, plus
-    2 k (1 - cos(theta / 2)) for orientations theta [rad] apart about one axis (eta~ =
-    cos(theta / 2); the law's one-hemisphere potential 2 k (1 - eta~) holds below 174 deg)."""
-    return 0.5 * k * dx ** 2 + 2.0 * k * (1.0 - np.cos(theta / 2))
+    """The coupling spring's energy by hand [J], k = (k_p, k_o): 1/2 k_p dx^2 for positions dx
+    [m] apart, plus 2 k_o (1 - cos(theta / 2)) for orientations theta [rad] apart about one
+    axis (eta~ = cos(theta / 2); the law's one-hemisphere potential 2 k_o (1 - eta~) holds
+    below 174 deg)."""
+    return 0.5 * k[0] * dx ** 2 + 2.0 * k[1] * (1.0 - np.cos(theta / 2))
 
 
 def engaged(p_peer, **kw):
@@ -45,15 +46,18 @@ def test_a_coupling_starts_at_the_own_pose_and_creates_no_energy():
 
 
 def test_a_stiffness_rise_is_paid_and_stops_where_the_tank_does():
-    """Held 2 cm from the set-position: raising K 20 -> 200 costs (200 - 20) w, w = W per unit
-    stiffness; a tank of half that takes K half way, and a lowering is credited."""
+    """Held 2 cm and 0.3 rad from the set-position: raising (K_p, K_o) (20, 8) -> (200, 20)
+    costs 180 w_p + 12 w_o, w_* = W per unit stiffness of each axis; a tank of half that takes
+    both half way, and a lowering is credited."""
     m = engaged([0.02, 0.0, 0.0])
-    w = spring(1.0, 0.02)                                 # 2e-4 J per N/m
-    m.E = 0.5 * (200.0 - K) * w
-    _, _, k = m.set_position(200.0, np.zeros(3), XI0, [0.02, 0.0, 0.0], XI0)
-    assert k == pytest.approx(K + 0.5 * (200.0 - K)) and m.E == pytest.approx(0.0, abs=1e-12)
-    _, _, k2 = m.set_position(K, np.zeros(3), XI0, [0.02, 0.0, 0.0], XI0)
-    assert k2 == K and m.E == pytest.approx((k - K) * w)
+    m.E = spring(K, theta=0.3)
+    m.set_position(K, np.zeros(3), XI0, [0.02, 0.0, 0.0], rot_x(0.3))      # paid: rotated too
+    w_p, w_o = spring((1.0, 0.0), 0.02), spring((0.0, 1.0), theta=0.3)    # 2e-4 J/(N/m), 0.0224 J/(N m)
+    m.E = 0.5 * (180.0 * w_p + 12.0 * w_o)
+    _, _, k = m.set_position((200.0, 20.0), np.zeros(3), XI0, [0.02, 0.0, 0.0], rot_x(0.3))
+    assert k == pytest.approx((110.0, 14.0)) and m.E == pytest.approx(0.0, abs=1e-12)
+    _, _, k2 = m.set_position(K, np.zeros(3), XI0, [0.02, 0.0, 0.0], rot_x(0.3))
+    assert k2 == K and m.E == pytest.approx(90.0 * w_p + 6.0 * w_o)
 
 
 def test_a_move_the_tank_pays_for_is_taken_whole_and_costs_its_energy():
@@ -68,7 +72,7 @@ def test_a_move_the_tank_pays_for_is_taken_whole_and_costs_its_energy():
 
 def test_a_short_tank_stops_the_set_position_on_the_way_and_empties():
     m = engaged([0.01, 0.0, 0.0])
-    m.E = 0.5 * K * (0.015 ** 2 - 0.01 ** 2)              # pays for 0.01 -> 0.015 m only
+    m.E = 0.5 * K[0] * (0.015 ** 2 - 0.01 ** 2)           # pays for 0.01 -> 0.015 m only
     p, _, _ = m.set_position(K, np.zeros(3), XI0, [0.05, 0.0, 0.0], XI0)
     assert 0.0149 < p[0] <= 0.015 + 1e-12 and m.E >= 0.0 and m.E < 1e-5
     assert m.limited == 1 and 0 < m.fraction < 0.2
@@ -81,28 +85,28 @@ def test_a_move_that_relaxes_the_spring_is_free_and_credited():
     m = engaged([0.03, 0.0, 0.0])
     p, _, _ = m.set_position(K, np.zeros(3), XI0, [0.01, 0.0, 0.0], XI0)
     np.testing.assert_allclose(p, [0.01, 0.0, 0.0])
-    assert m.E == pytest.approx(0.5 * K * (0.03 ** 2 - 0.01 ** 2))
+    assert m.E == pytest.approx(0.5 * K[0] * (0.03 ** 2 - 0.01 ** 2))
 
 
 @pytest.mark.parametrize('theta', [0.5, 3.0])
 def test_orientation_moves_are_paid_too(theta):
-    """A rotation of the received pose by theta about x: 2 K (1 - cos(theta / 2)), 1.24 J at
-    0.5 rad and 37.2 J at 3 rad (172 deg, still on the law's hemisphere)."""
+    """A rotation of the received pose by theta about x: 2 K_o (1 - cos(theta / 2)), 0.50 J at
+    0.5 rad and 14.9 J at 3 rad (172 deg, still on the law's hemisphere)."""
     m = engaged([0.0, 0.0, 0.0], tank_max=100.0)
     _, xi, _ = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(theta))
     assert np.allclose(xi, XI0, atol=1e-3)                # an empty tank: no rotation
     m.E = 50.0
     _, xi, _ = m.set_position(K, np.zeros(3), XI0, np.zeros(3), rot_x(theta))
     np.testing.assert_allclose(xi, rot_x(theta))
-    assert m.E == pytest.approx(50.0 - 2.0 * K * (1.0 - np.cos(theta / 2)), rel=1e-12)
+    assert m.E == pytest.approx(50.0 - 2.0 * K[1] * (1.0 - np.cos(theta / 2)), rel=1e-12)
     assert m.spent == pytest.approx(spring(K, theta=theta), rel=1e-12)
 
 
 def test_the_filter_dissipation_is_credited_in_part_and_the_tank_is_capped():
     m = SetPositionModulator(tank_max=0.01, credit=0.5)
     y_dot = np.full(7, 0.01)
-    m.dissipated(2.0, np.full(7, 1000.0), y_dot, 1e-3)
-    assert m.E == pytest.approx(0.5 * 2.0 * 1000.0 * 7e-4 * 1e-3)
+    m.dissipated((2.0, 3.0), np.full(7, 1000.0), y_dot, 1e-3)    # d_p on 3 rows, d_o on 4
+    assert m.E == pytest.approx(0.5 * (3 * 2.0 + 4 * 3.0) * 1000.0 * 1e-4 * 1e-3)
     for _ in range(10000):
         m.dissipated(2.0, np.full(7, 1000.0), np.ones(7), 1e-3)
     assert m.E == 0.01 and m.discarded > 0

@@ -145,7 +145,7 @@ def test_session_metadata_and_the_parameter_change(session):
     path, _, _, _ = session
     _, metadata, _ = read_session(path, topics=[])
     params = json.loads(metadata['pd_teleop.parameters /local/controller']['parameters'])
-    assert (params['k'], params['role']) == (17.0, 'local')
+    assert (params['k_p'], params['role']) == (17.0, 'local')
     files = json.loads(metadata['pd_teleop.parameters /remote/controller']['files'])
     assert files['urdf']['name'] == 'phantom_premium_1_5_high_force.urdf'
     assert len(files['urdf']['sha256']) == 64
@@ -153,7 +153,7 @@ def test_session_metadata_and_the_parameter_change(session):
     assert session_md['ros_distro'] and session_md['package_version'] and session_md['start_time']
     changes = json.loads(metadata['pd_teleop.parameter_changes']['changes'])
     assert [(c['node'], c['name'], c['old'], c['new']) for c in changes] == [
-        ('/local/controller', 'k', 17.0, 25.0)]
+        ('/local/controller', 'k_p', 17.0, 25.0)]
 
 
 def test_plot_session_without_a_human_phase(session, capsys):
@@ -170,8 +170,8 @@ def test_plot_session_without_a_human_phase(session, capsys):
     summary = json.loads((out / 'summary.json').read_text())
     assert summary['max_position_error_m'] is None and summary['max_orientation_error_rad'] is None
     assert [(c['node'], c['name'], c['old'], c['new']) for c in summary['parameter_changes']] == [
-        ('/local/controller', 'k', 17.0, 25.0)]
-    assert summary['gains_final']['local']['k'] == 25.0
+        ('/local/controller', 'k_p', 17.0, 25.0)]
+    assert summary['gains_final']['local']['k_p'] == 25.0
     assert summary['recorder_counts']['written'] == summary['recorder_counts']['received']
 
 

@@ -54,14 +54,18 @@ def test_record_builds_the_experiments_arrays():
                               te >= 1.0, np.zeros(te.size)])
     rows_r = np.column_stack([np.full(te.size, 0.3), np.full(te.size, 0.4), np.full(te.size, 0.5),
                               te >= 1.0, np.zeros(te.size)])
-    cfg = dict(local={'k': 10.0}, remote={'k': 20.0}, t_on=1.0, human=False, human_t_on=4.0, human_t_off=22.0)
+    cfg = dict(local={'k_p': 10.0, 'k_o': 5.0}, remote={'k_p': 20.0, 'k_o': 10.0}, t_on=1.0, human=False,
+               human_t_on=4.0, human_t_off=22.0)
     rec = experiment_record((t, p_l, xi), (t + 5e-4, p_r, xi), (te, rows_l), (te, rows_r), cfg, 1e-3)
     assert rec['t'][0] == pytest.approx(5e-4) and rec['p_l'].shape == (rec['t'].size, 3)
     np.testing.assert_allclose(rec['e'][:, 0], 0.01)
     assert not rec['coupled'][rec['t'] < 0.99].any() and rec['coupled'][rec['t'] > 1.01].all()
     V = rec['V'][rec['coupled']]
-    np.testing.assert_allclose(V, 0.1 + 0.2 + 0.5 * (0.3 + 0.4) + 0.5)
+    np.testing.assert_allclose(V, 0.1 + 0.2 + 0.5 * (0.3 + 0.4) + 0.5)   # a = k_p,l / k_p,r
     assert np.isnan(rec['V'][~rec['coupled']]).all()
+    cfg['remote']['k_o'] = 20.0                     # not proportional: V is not the proof's
+    rec = experiment_record((t, p_l, xi), (t + 5e-4, p_r, xi), (te, rows_l), (te, rows_r), cfg, 1e-3)
+    assert np.isnan(rec['V']).all()
 
 
 def test_the_engagement_is_timed_per_site_with_the_offset_it_started_from():
@@ -78,7 +82,8 @@ def test_the_engagement_is_timed_per_site_with_the_offset_it_started_from():
     def rows(t_on):
         return np.column_stack([np.zeros(te.size), np.zeros(te.size), np.zeros(te.size),
                                 te >= t_on - 1e-9, np.zeros(te.size)])
-    cfg = dict(local={'k': 10.0}, remote={'k': 10.0}, t_on=1.0, human=False, human_t_on=4.0, human_t_off=22.0)
+    cfg = dict(local={'k_p': 10.0, 'k_o': 10.0}, remote={'k_p': 10.0, 'k_o': 10.0}, t_on=1.0, human=False,
+               human_t_on=4.0, human_t_off=22.0)
     rec = experiment_record((t, p_l, xi_l), (t, np.zeros((t.size, 3)), xi_r), (te, rows(1.0)),
                             (te, rows(1.2)), cfg, 1e-3)
     e = engagement(rec)

@@ -10,7 +10,6 @@ from numpy.testing import assert_allclose
 from pd_teleop import experiment as ex
 from pd_teleop import stability as st
 from pd_teleop import stability_map
-from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA
 from pd_teleop_sim.models import model_path
 
 
@@ -26,8 +25,7 @@ def paper(plants):
 
 @pytest.fixture(scope='module')
 def shipped(plants):
-    return st.LoopConfig(*SHIPPED_GAINS['local'], *SHIPPED_GAINS['remote'], SHIPPED_LAMBDA,
-                         SHIPPED_LAMBDA, plant_l=plants[0], plant_r=plants[1])
+    return st.LoopConfig.shipped(plant_l=plants[0], plant_r=plants[1])
 
 
 def test_expm_matches_closed_forms():

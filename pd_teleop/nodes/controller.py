@@ -55,7 +55,7 @@ from pd_teleop.ros.site_process import (Hold, PinsQuery, Release, SiteProcess, S
 from pd_teleop.ros.startup import (StartupError, command_line, process_ros_args,
                                    raise_dds_threads, refuse_unknown, spin)
 from pd_teleop.servo import raise_this_thread
-from pd_teleop.site import Cause
+from pd_teleop.site import Cause, gains_text
 from pd_teleop.site_params import controller_table
 
 #: the rows whose change the real-time process needs (the others are this node's)
@@ -138,7 +138,7 @@ class Controller(Node):
             self.get_logger().warn(f"servo thread: {info['scheduling']}; running with normal "
                                    'scheduling (more period jitter)')
         self.get_logger().info(
-            f"{self.role} site: device {p.device}, {p.rate_hz:.0f} Hz, k={p.k}, d={p.d}, "
+            f"{self.role} site: device {p.device}, {p.rate_hz:.0f} Hz, {gains_text(p)}, "
             f"Lambda={list(p.Lambda)}, peer {p.peer_pose_topic}, "
             f"{'enabled' if p.enabled else 'disabled'}, real-time process pid {info['pid']}"
             f"{', phase-locked to the peer' if info['phase_lock'] else ''}")

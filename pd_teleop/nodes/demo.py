@@ -38,7 +38,7 @@ from pd_teleop.experiment import ExperimentConfig
 from pd_teleop.recording.plot_session import report
 from pd_teleop.resources import data_path
 from pd_teleop.ros.qos import QOS_LATEST
-from pd_teleop.defaults import DRIVER_STATUS_PREFIX, ROLES
+from pd_teleop.defaults import DRIVER_STATUS_PREFIX, GAINS, ROLES
 from pd_teleop.ros.startup import handle_signals
 
 SITES = ROLES
@@ -152,10 +152,9 @@ class Demo(Node):
 def _paper_config(args):
     gains = {s: yaml.safe_load(data_path('config', f'{s}.yaml').read_text())[f'/{s}/controller']
              ['ros__parameters'] for s in SITES}
-    return ExperimentConfig.build(k_l=gains['local']['k'], d_l=gains['local']['d'],
-                                  k_r=gains['remote']['k'], d_r=gains['remote']['d'],
-                                  Lambda_l=tuple(gains['local']['Lambda']),
-                                  Lambda_r=tuple(gains['remote']['Lambda']), t_end=args.t_end,
+    return ExperimentConfig.build(**{f'{n}_{s[0]}': tuple(v) if n == 'Lambda' else v
+                                     for s in SITES for n, v in gains[s].items()
+                                     if n in GAINS + ('Lambda',)}, t_end=args.t_end,
                                   human=not args.no_human)
 
 

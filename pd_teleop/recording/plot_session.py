@@ -32,14 +32,14 @@ import numpy as np
 
 from pd_teleop import quaternion as quat
 from pd_teleop.experiment import print_table, summarize
-from pd_teleop.defaults import DRIVER_STATUS_PREFIX, ROLES
+from pd_teleop.defaults import DRIVER_STATUS_PREFIX, GAINS, ROLES
 from pd_teleop.recording.session_arrays import experiment_record
 
 SITES = ROLES
 #: what plot_session reads (anything else in the recording is skipped, not decoded)
 TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in ('pose', 'controller/energy')) + (
     '/diagnostics', '/parameter_events')
-GAIN_NAMES = ('k', 'd', 'Lambda')
+GAIN_NAMES = GAINS + ('Lambda',)
 # rcl_interfaces/ParameterValue type codes -> field
 _PARAM_FIELDS = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
                  5: 'byte_array_value', 6: 'bool_array_value', 7: 'integer_array_value',
@@ -153,14 +153,14 @@ def session_record(messages, metadata, dt=1e-3):
         return {s: {g: value_at(timeline, f'/{s}/controller', g, t) for g in GAIN_NAMES}
                 for s in SITES}
     gains, start = gains_at(np.inf), gains_at(t0)
-    if start['local']['k'] is None or start['remote']['k'] is None:
+    if any(start[s][g] is None for s in SITES for g in GAINS):
         print('plot_session: the recording does not say the gains (no recorder metadata and '
               'no /parameter_events); V is not computed', file=sys.stderr)
     windows = [(a - t0, b - t0) for a, b in human_windows(timeline)]
     def site(role):                                  # the gains V needs, as a run's config
         g = start[role]
         lam = g['Lambda']
-        return {'k': g['k'] or float('nan'), 'd': g['d'] or float('nan'),
+        return {**{n: g[n] or float('nan') for n in GAINS},
                 'Lambda': tuple(np.atleast_1d(lam)) if lam is not None else (float('nan'),) * 7}
     cfg = {'local': site('local'), 'remote': site('remote'), 'human': bool(windows),
            'human_t_on': windows[0][0] if windows else 0.0,

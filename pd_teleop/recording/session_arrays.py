@@ -13,6 +13,7 @@ measure them): v = dp/dt and omega = 2 U(xi)^T dxi/dt (world frame, from (8)).
 import numpy as np
 
 from pd_teleop import quaternion as quat
+from pd_teleop.control import proof_ratio
 from pd_teleop.site import ENERGY_COLUMNS
 
 
@@ -52,10 +53,10 @@ def experiment_record(pose_l, pose_r, energy_l, energy_r, config, dt, external=N
     sites' poses cover (the stamps' own origin).
 
     pose_* = (t, p, xi); energy_* = (t, rows (m, 5)); config: the experiment's config keys
-    (local and remote {k, d, Lambda}, t_on, human, human_t_on, human_t_off); dt: grid step [s];
+    (local and remote {k_p, k_o, d_p, d_o, Lambda}, t_on, human, human_t_on, human_t_off); dt: grid step [s];
     external: callable(grid) -> bool mask of samples with a human or environment wrench.
-    V = V_l + (k_l/k_r) V_r + W, V_i = kinetic_i + filter_i, W the local site's (NaN where a
-    site could not tell)."""
+    V = V_l + a V_r + W (``control.proof_ratio``), V_i = kinetic_i + filter_i, W the local
+    site's (NaN where a site could not tell, or the stiffnesses are not proportional)."""
     t0 = max(pose_l[0][0], pose_r[0][0])
     t1 = min(pose_l[0][-1], pose_r[0][-1])
     if not t1 > t0:
@@ -81,7 +82,8 @@ def experiment_record(pose_l, pose_r, energy_l, energy_r, config, dt, external=N
     coupled_l = column(energy_l, 'coupled', 'previous') > 0.5
     coupled_r = column(energy_r, 'coupled', 'previous') > 0.5
     coupled = coupled_l & coupled_r
-    ratio = config['local']['k'] / config['remote']['k']
+    k = [(config[s]['k_p'], config[s]['k_o']) for s in ('local', 'remote')]
+    ratio = proof_ratio(*k) if np.isfinite(k).all() else float('nan')    # NaN: not recorded
     V = np.where(coupled, V_l + ratio * V_r + column(energy_l, 'W'), np.nan)
     return {
         't': grid, 'p_l': p_l, 'xi_l': xi_l, 'p_r': p_r, 'xi_r': xi_r, 'e': e,

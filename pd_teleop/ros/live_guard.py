@@ -1,7 +1,7 @@
 """The controller's guard: its site model out, the peer's in, a prediction for every change.
 
 ``LiveGuard`` publishes this site's ``guard.SiteModel`` (``~/model``, latched, again on
-each accepted change of k, d or Lambda), takes the peer's (``peer_model.PeerModelInput``)
+each accepted change of a gain or Lambda), takes the peer's (``peer_model.PeerModelInput``)
 and keeps ``guard.Guard``'s prediction current: the analysis runs in a process of its own
 (``guard.AnalysisProcess``: off the servo thread's interpreter lock), waited on by one
 worker thread. ``veto``, the on-set check, refuses a change predicted unstable while
@@ -13,6 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
+from pd_teleop.defaults import GAINS
 from pd_teleop.guard import AnalysisProcess, Guard, SiteModel, urdf_digest
 from pd_teleop.ros.peer_model import PeerModelInput
 from pd_teleop.ros.qos import QOS_LATCHED
@@ -24,7 +25,7 @@ QOS_MODEL = QOS_LATCHED    #: the site model, latched
 QOS_PEER_MODEL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: the parameters the analysis depends on
-ANALYSED = ('k', 'd', 'Lambda')
+ANALYSED = GAINS + ('Lambda',)
 
 
 class LiveGuard:
@@ -33,8 +34,8 @@ class LiveGuard:
 
     def __init__(self, node, p, urdf, lag, analysis=None):
         self.node, self.mode = node, p.mode
-        model = SiteModel(p.role, p.urdf, urdf_digest(urdf), p.k, p.d, p.Lambda, p.rate_hz,
-                          p.mode, lag=lag)
+        model = SiteModel(p.role, p.urdf, urdf_digest(urdf), *(getattr(p, g) for g in GAINS),
+                          p.Lambda, p.rate_hz, p.mode, lag=lag)
         self.guard = Guard(model, 1.0 / p.rate_hz, enabled=p.guard_enabled,
                            analysis=analysis or AnalysisProcess())
         self._pool = ThreadPoolExecutor(1, thread_name_prefix=f'{p.role}-guard',
@@ -60,7 +61,7 @@ class LiveGuard:
         self._pool.submit(fn, *args).add_done_callback(done)
 
     def veto(self, candidate, changes):
-        """On-set: why a change of k, d or Lambda is refused (None: accepted)."""
+        """On-set: why a change of a gain or Lambda is refused (None: accepted)."""
         settings = {n: getattr(candidate, n) for n in ANALYSED if n in changes}
         if not settings or not candidate.guard_enabled:
             return None

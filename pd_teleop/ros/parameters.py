@@ -7,12 +7,25 @@ then rules) and by the node's vetoes (the guard); a refused change leaves every 
 as it was, with the reason. After an accepted change ``snapshot`` is the new snapshot, and
 each ``on_change`` listener gets it with the changed names.
 """
+import difflib
 from array import array
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 
+from rclpy.exceptions import ParameterNotDeclaredException
+
 from pd_teleop.params import values_of
+
+
+def unknown_text(node, names):
+    """'unknown parameter 'k' (did you mean 'k_p' or 'k_o'?)' for the undeclared ``names``."""
+    known = list(node.get_parameters_by_prefix(''))
+    hints = []
+    for n in names:
+        near = difflib.get_close_matches(n, known, n=2, cutoff=0.5)
+        hints.append(f"'{n}'" + (f" (did you mean {' or '.join(map(repr, near))}?)" if near else ''))
+    return f'{node.get_name()}: unknown parameter ' + ', '.join(hints)
 
 
 def from_ros(value):
@@ -47,6 +60,14 @@ class NodeParameters:
         self._listeners, self._vetoes = [], []
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
+        atomically = node.set_parameters_atomically     # the parameter service's path
+
+        def named(parameters):                           # rclpy's refusal names nothing
+            unknown = [p.name for p in parameters if not node.has_parameter(p.name)]
+            if unknown:
+                raise ParameterNotDeclaredException(unknown_text(node, unknown))
+            return atomically(parameters)
+        node.set_parameters_atomically = named
 
     def declare(self, table=None, names=None):
         """Declare the rows of ``table`` (default: this one; it becomes this one) not declared

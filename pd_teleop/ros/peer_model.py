@@ -21,6 +21,7 @@ from std_msgs.msg import String
 
 from pd_teleop.guard import SiteModel
 from pd_teleop.pinning import SenderPin, gid_label
+from pd_teleop.site import gains_text
 from pd_teleop.ros.graph import publishers_by_gid
 from pd_teleop.ros.rclpy_api import PolledSubscription
 
@@ -74,7 +75,7 @@ class PeerModelInput:
             self._log.warn(f'peer model ignored: {exc}', throttle_duration_sec=1.0)
             return
         self.pin.pin(gid)                    # the first valid sender is pinned
-        self._log.info(f'peer model: {peer.role} {peer.urdf}, k={peer.k}, d={peer.d}, '
+        self._log.info(f'peer model: {peer.role} {peer.urdf}, {gains_text(vars(peer))}, '
                        f'mode {peer.mode}, device lag {peer.lag}')
         self.apply(peer)
 

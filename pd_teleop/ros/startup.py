@@ -8,7 +8,6 @@ up to a second later); the spin ends and ``close`` brings the device to rest. A 
 signal during the shutdown is ignored.
 """
 import contextlib
-import difflib
 import os
 import signal
 import sys
@@ -198,14 +197,10 @@ def refuse_unknown(node):
     """StartupError naming a parameter given to ``node`` (``-p``, ``--params-file``) that it
     does not declare, with the nearest declared name."""
     from pd_teleop.ros.rclpy_api import parameter_overrides
+    from pd_teleop.ros.parameters import unknown_text
     unknown = sorted(n for n in parameter_overrides(node) if not node.has_parameter(n))
     if unknown:
-        known = list(node.get_parameters_by_prefix(''))
-        hints = []
-        for n in unknown:
-            near = difflib.get_close_matches(n, known, n=1, cutoff=0.5)
-            hints.append(f"'{n}'" + (f" (did you mean '{near[0]}'?)" if near else ''))
-        raise StartupError(f'{node.get_name()}: unknown parameter ' + ', '.join(hints))
+        raise StartupError(unknown_text(node, unknown))
 
 
 def spin(node_factory, args=None):

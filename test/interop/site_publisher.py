@@ -54,7 +54,7 @@ def main(argv=None):
     rclpy.init(args=['--ros-args', '-r', f'__ns:=/{args.role}'],
                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     node = rclpy.create_node('controller', parameter_overrides=[
-        Parameter('role', value=args.role), Parameter('k', value=17.0),
+        Parameter('role', value=args.role), Parameter('k_p', value=17.0),
         Parameter('urdf', value='phantom_premium_1_5_high_force.urdf')],
         automatically_declare_parameters_from_overrides=True)
     fast = [(node.create_publisher(PoseStamped, f'/{args.role}/pose', LATEST), PoseStamped()),
@@ -107,7 +107,7 @@ def main(argv=None):
                                          values=[KeyValue(key='rate_hz', value=f'{args.rate:.1f}')])]
             diag.publish(d)
         if not changed and time.monotonic() - start >= args.change_at:
-            node.set_parameters([Parameter('k', value=25.0)])
+            node.set_parameters([Parameter('k_p', value=25.0)])
             changed = True
         if time.monotonic() - start >= args.duration:
             break

@@ -30,12 +30,12 @@ def hogs(n, seconds, log_dir):
 
 
 def set_gain(client, node, k):
-    """Set ``k`` of ``node`` and wait until the change is seen on /parameter_events."""
+    """Set ``k_p`` of ``node`` and wait until the change is seen on /parameter_events."""
     from rcl_interfaces.msg import ParameterEvent
     from rclpy.parameter import Parameter
     client.subscribe(ParameterEvent, '/parameter_events', keep=True)
     params = client.params(node)
-    assert client.call(lambda: params.set_parameters([Parameter('k', value=k)])).results[0].successful
+    assert client.call(lambda: params.set_parameters([Parameter('k_p', value=k)])).results[0].successful
     client.wait_for(lambda: any(ev.node == node and ev.changed_parameters
                                 for ev in client.history.get('/parameter_events', [])),
                     30, f'the change of k on {node}')
