@@ -348,21 +348,17 @@ def test_diagnostics_survive_a_flapping_device_and_the_logs_are_throttled(domain
 SHUTDOWN_BOUND_NS = 2_000_000
 
 
-@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
-def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tmp_path, sig):
-    """device:=topic: the test is the driver (joint states stamped with its clock, 500 Hz) and
-    the peer (a pose 10 mm off). An effort command's stamp is that of the joint state it
-    answers, so the stamps say what the signal stopped: no non-zero command answers a joint
-    state stamped more than 2 ms after the signal (docs/safety.md); zero ones follow, the
-    first answering the newest state, and no non-zero one arrives after it. The signal reaches the controller, not its
-    real-time process: the controller tells it. Arrival over DDS has a loose bound of its own
-    (a hang guard)."""
-    local = controller(domain, tmp_path, 'local', 'device:=topic', 'engage_ramp:=0.0',
-                       name=f'shutdown_{sig.name}')
+def shutdown_once(client, domain, tmp_path, sig, name):
+    """One coupled controller (device:=topic, the test its driver and peer) stopped by ``sig``.
+
+    Returns (the effort commands [(arrival [s, monotonic], stamp - signal [ns], non-zero)] in
+    the order published, the stamps of the joint states published after the signal [ns from
+    it], the signal's monotonic time)."""
+    local = controller(domain, tmp_path, 'local', 'device:=topic', 'engage_ramp:=0.0', name=name)
+    key = '/local/effort_command'
+    timers = []
     try:
-        client.subscribe(JointState, '/local/effort_command', QOS_EVERY, keep=True, arrival=True)
-        client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
-        client.subscribe(Float64MultiArray, '/local/controller/energy')
+        client.history.pop(key, None)
         states = client.node.create_publisher(JointState, '/local/joint_states', QOS_LATEST)
         peer_pub = client.node.create_publisher(PoseStamped, '/remote/pose', QOS_LATEST)
         q = [0.0, 0.0, 0.0, 0.0, 0.1, 0.0]
@@ -371,7 +367,7 @@ def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tm
             m = joint_state(q)
             m.header.stamp = stamp_now(client.node)
             states.publish(m)
-        client.node.create_timer(0.002, publish_state)
+            return Time.from_msg(m.header.stamp).nanoseconds
 
         def publish_peer():
             own = client.latest.get('/local/pose')
@@ -382,39 +378,74 @@ def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tm
                 peer.pose = own.pose
                 peer.pose.position.x += 0.01
                 peer_pub.publish(peer)
-        client.node.create_timer(0.005, publish_peer)
+        timers += [client.node.create_timer(0.002, publish_state),
+                   client.node.create_timer(0.005, publish_peer)]
         client.wait_for(lambda: coupled(client, 'local'), 120, 'the coupling', (local,))
         client.spin_for(0.5)
-        key = '/local/effort_command'
+        # from the signal on, joint states as fast as the test can publish them (not the
+        # timer): a coupling torque after the bound would answer one of them
+        client.node.destroy_timer(timers.pop(0))
+        publish_state()
         t_signal_ns = client.node.get_clock().now().nanoseconds      # the stamps' clock
         t_signal = time.monotonic()
         local.proc.send_signal(sig)
+        published = []
         end = time.monotonic() + 60                                  # a hang guard
         while local.proc.poll() is None and time.monotonic() < end:
-            client.executor.spin_once(timeout_sec=0.001)
+            published.append(publish_state() - t_signal_ns)
+            client.executor.spin_once(timeout_sec=0.0005)
         client.spin_for(0.5)
         assert local.proc.returncode == 0, local.output()
         cmds = [(t, Time.from_msg(m.header.stamp).nanoseconds - t_signal_ns, bool(np.any(m.effort)))
-                for t, m in client.history[key]]
-        before = [c for c in cmds if c[0] < t_signal]
-        assert any(c[2] and c[1] < 0 for c in before), 'no coupling torque before the signal'
-        zero = [c for c in cmds if c[0] >= t_signal and not c[2]]
-        assert zero, 'no zero effort command after the signal'
-        first_zero = zero[0]
+                for t, m in client.history.get(key, [])]
+        return cmds, published, t_signal
+    finally:
+        for t in timers:
+            client.node.destroy_timer(t)
+        local.stop()
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_shutdown_stops_the_coupling_within_two_servo_periods(domain, client, tmp_path, sig):
+    """device:=topic: the test is the driver (joint states stamped with its clock, 500 Hz) and
+    the peer (a pose 10 mm off); from the signal on it publishes joint states as fast as it
+    can. An effort command's stamp is that of the joint state it answers, so the stamps say
+    what the signal stopped: no non-zero command answers a joint state stamped more than 2 ms
+    after the signal (docs/safety.md); zero ones end the stream, the first answering the
+    newest state. The signal reaches the controller, not its real-time process: the
+    controller tells it. Arrival over DDS has a loose bound of its own (a hang guard).
+
+    The bound is observed only if the test did send states stamped 2-10 ms after the signal;
+    a run in which a starved test process sent none is done again (at most three times),
+    its commands still checked against the bound."""
+    client.subscribe(JointState, '/local/effort_command', QOS_EVERY, keep=True, arrival=True)
+    client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)
+    client.subscribe(Float64MultiArray, '/local/controller/energy')
+    for attempt in range(1, 4):
+        cmds, published, t_signal = shutdown_once(client, domain, tmp_path, sig,
+                                                  f'shutdown_{sig.name}_{attempt}')
+        # in the order published (one publisher, in order); a zero command can also be an
+        # older one (a joint-state gap on a loaded machine reads as a lost device), so the
+        # shutdown's zero-torque sequence is the run of zero commands that ends the stream
+        assert any(c[2] and c[1] < 0 for c in cmds), 'no coupling torque before the signal'
+        tail = next((i for i, c in enumerate(reversed(cmds)) if c[2]), len(cmds))
+        assert tail >= 1, 'the stream did not end with a zero effort command'
+        final_zero = cmds[len(cmds) - tail]
         nonzero = [c[1] for c in cmds if c[2]]
         late = [ns for ns in nonzero if ns > SHUTDOWN_BOUND_NS]
-        after = [c for c in cmds if c[0] > first_zero[0] and c[2]]
-        print(f'\n{sig.name}: the last non-zero effort command answers a joint state stamped '
-              f'{max(nonzero) * 1e-6:+.2f} ms from the signal (bound +2 ms), the first zero one '
-              f'{first_zero[1] * 1e-6:+.2f} ms; the first zero one arrived '
-              f'{(first_zero[0] - t_signal) * 1e3:.1f} ms after the signal; {len(after)} non-zero '
-              'after it')
+        observed = any(SHUTDOWN_BOUND_NS < ns <= 5 * SHUTDOWN_BOUND_NS for ns in published)
+        print(f'\n{sig.name} (run {attempt}): the last non-zero effort command answers a joint '
+              f'state stamped {nonzero[-1] * 1e-6:+.2f} ms from the signal (bound +2 ms); '
+              f'{tail} zero ones end the stream, the first stamped {final_zero[1] * 1e-6:+.2f} '
+              f'ms, arrived {(final_zero[0] - t_signal) * 1e3:.1f} ms after the signal'
+              + ('' if observed else '; no state sent 2-10 ms after the signal: again'))
         assert not late, [f'{ns * 1e-6:.2f} ms' for ns in late]      # the documented bound
-        assert first_zero[1] >= max(nonzero)          # it answers the newest state, no older
-        assert not after, after
-        assert first_zero[0] - t_signal < 10.0                     # over DDS: a loose bound
-    finally:
-        local.stop()
+        assert final_zero[1] >= nonzero[-1]           # it answers the newest state, no older
+        assert cmds[-1][0] - t_signal < 10.0                       # over DDS: a loose bound
+        if observed:
+            return
+    raise AssertionError('in three runs the test sent no joint state stamped 2-10 ms after the '
+                         f'signal (a starved test process): {[round(ns * 1e-6, 2) for ns in published[:10]]} ms')
 
 
 def test_joint_states_from_another_node_after_the_driver_died_are_refused_until_engage(
