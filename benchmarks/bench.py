@@ -14,6 +14,9 @@ alone     one controller (``config/local.yaml``, MuJoCo, its real-time process) 
           core 0, its peer replayed at 1 kHz by ``peer_replay.py`` pinned to core 1; period
           figures from its ``/diagnostics``. spin (only with ``--spin SECONDS``): the same with
           ``servo_spin_us:=150.0``.
+viewer    the same site for ``--viewer`` seconds (20) with a ``viewer`` (on core 1) and a
+          Foxglove WebSocket client in this process subscribed to all it serves: the servo
+          periods against ``alone``'s, and what the client received per second.
 pair      both controllers and the recorder, as in the demo; in this process, in the same
           run, a plain rclpy 1 kHz timer (SingleThreadedExecutor) that also sends a
           PoseStamped to ``echo.py`` and back (the round-trip baseline) and receives both
@@ -33,13 +36,17 @@ is the page's own. Timing depends on what else runs on the machine: the load ave
 before the run is recorded with the figures.
 """
 import argparse
+import asyncio
 import gc
 import json
 import os
+import re
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -486,19 +493,76 @@ def measure_sites(watcher, procs, roles, seconds, startup=90.0):
     return {r: window(watcher, r, t0 - 1.5, time.monotonic()) for r in roles}
 
 
-def bench_alone(domain, seconds, log_dir, device_topic=False, params=()):
+def bench_alone(domain, seconds, log_dir, device_topic=False, params=(), viewer=False):
+    """One site with its peer replayed; ``viewer``: with a viewer and a WebSocket client
+    subscribed to all it serves (``viewer_client``), their counts added."""
     procs = Processes(domain, log_dir)
     watcher = Watcher(domain)
+    client = None
     try:
         if device_topic:
             procs.start('sim_device', ['-m', 'pd_teleop.nodes.sim_device', '--ros-args',
                                        '-r', '__ns:=/local', '-p', 'role:=local'], cpu=1)
         procs.controller('local', *(['device:=topic'] if device_topic else []), *params, cpu=0)
         procs.start('peer', [str(ROOT / 'benchmarks' / 'peer_replay.py'), '--role', 'remote'], cpu=1)
-        return measure_sites(watcher, procs, ('local',), seconds)['local']
+        if viewer:
+            procs.start('viewer', ['-m', 'pd_teleop.nodes.viewer', '--ros-args', '-p', 'port:=0'],
+                        cpu=1)
+            client = ViewerClient(Path(log_dir) / 'viewer.log')
+        out = measure_sites(watcher, procs, ('local',), seconds)['local']
+        if client is not None:
+            out.update(client.counts())
+        return out
     finally:
+        if client is not None:
+            client.stop()
         procs.stop_all()
         watcher.close()
+
+
+class ViewerClient:
+    """A Foxglove WebSocket client of the viewer (its address from the viewer's log) in a
+    thread: subscribes to every channel, counts what arrives per second."""
+
+    def __init__(self, log, timeout=60.0):
+        end = time.monotonic() + timeout
+        while not re.search(r'serving (ws://\S+)', log.read_text()):
+            if time.monotonic() > end:
+                raise RuntimeError(f'the viewer did not serve within {timeout:.0f} s: {log.read_text()[-500:]}')
+            time.sleep(0.1)
+        self.url = re.search(r'serving (ws://\S+)', log.read_text()).group(1)
+        self.messages, self.tf, self._stop, self._t0 = 0, 0, threading.Event(), None
+        self.thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
+        self.thread.start()
+
+    async def _run(self):
+        import websockets
+        async with websockets.connect(self.url, subprotocols=['foxglove.sdk.v1'], max_size=None) as ws:
+            tf = set()
+            while not self._stop.is_set():
+                try:
+                    frame = await asyncio.wait_for(ws.recv(), 0.2)
+                except asyncio.TimeoutError:
+                    continue
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg['op'] == 'advertise':
+                        tf |= {c['id'] for c in msg['channels'] if c['topic'] == '/tf'}
+                        await ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [
+                            {'id': c['id'], 'channelId': c['id']} for c in msg['channels']]}))
+                    continue
+                self._t0 = self._t0 or time.monotonic()
+                self.messages += 1
+                self.tf += struct.unpack_from('<I', frame, 1)[0] in tf
+
+    def counts(self):
+        seconds = time.monotonic() - (self._t0 or time.monotonic())
+        return {'viewer_client_msgs_per_s': self.messages / seconds if seconds else float('nan'),
+                'viewer_client_tf_per_s': self.tf / seconds if seconds else float('nan')}
+
+    def stop(self):
+        self._stop.set()
+        self.thread.join(5.0)
 
 
 def recorder_counts(path):
@@ -613,6 +677,11 @@ ROWS = (  # (section, label, key, unit)
     ('spin', 'periods > 2 ms', 'alone_spin_over_2ms_per_min', '/min'),
     ('spin', 'missed deadlines', 'alone_spin_missed_per_min', '/min'),
     ('spin', "servo thread's CPU time per wall time", 'alone_spin_servo_cpu_share', '%'),
+    ('viewer', 'period p99', 'viewer_period_ms_p99', 'ms'),
+    ('viewer', 'period max (window)', 'viewer_period_ms_max', 'ms'),
+    ('viewer', 'missed deadlines', 'viewer_missed_per_min', '/min'),
+    ('viewer', 'messages the client received per second', 'viewer_client_msgs_per_s', '1/s'),
+    ('viewer', '/tf messages the client received per second', 'viewer_client_tf_per_s', '1/s'),
     ('pair', 'servo period p50 (worse site)', 'pair_period_ms_p50', 'ms'),
     ('pair', 'servo period p99 (worse site)', 'pair_period_ms_p99', 'ms'),
     ('pair', 'servo period max (worse site, window)', 'pair_period_ms_max', 'ms'),
@@ -644,6 +713,8 @@ SECTIONS = {'step': 'Step cost (in-process)',
             'alone': 'One site alone (peer replayed on the other core)',
             'spin': 'One site alone, the last 150 µs before each deadline waited busy '
                     '(servo_spin_us:=150.0)',
+            'viewer': 'One site alone, with a viewer and a Foxglove WebSocket client subscribed '
+                      'to all it serves (viewer and peer on the other core)',
             'pair': 'Both sites and the recorder (as the demo), baselines in the same run',
             'latency': 'Cross-site latency (same clock, loopback)', 'topic': 'device:=topic',
             'hd': 'HD servo callback', 'lockstep': 'Lock-step experiment', 'recorder': 'Recorder'}
@@ -758,6 +829,8 @@ def main(argv=None):
     ap.add_argument('--alone', type=float, default=60.0, help='seconds of the one-site run')
     ap.add_argument('--pair', type=float, default=45.0, help='seconds of the two-site run')
     ap.add_argument('--topic', type=float, default=5.0, help='seconds of the device:=topic run')
+    ap.add_argument('--viewer', type=float, default=20.0,
+                    help='seconds of the one-site run with a viewer and a Foxglove client')
     ap.add_argument('--spin', type=float, default=0.0,
                     help='seconds of the one-site run with servo_spin_us:=150.0 (a busy wait; '
                     'default 0: not run)')
@@ -773,7 +846,8 @@ def main(argv=None):
     smoke = args.smoke
     seconds = {'alone': 2.0 if smoke else args.alone, 'pair': 2.0 if smoke else args.pair,
                'topic': 2.0 if smoke else args.topic, 'hd': 1.0 if smoke else 5.0,
-               'lockstep': 0.5 if smoke else 5.0, 'spin': 2.0 if smoke else args.spin}
+               'lockstep': 0.5 if smoke else 5.0, 'spin': 2.0 if smoke else args.spin,
+               'viewer': 2.0 if smoke else args.viewer}
     res = {'machine': machine(), 'smoke': smoke, 'seconds': seconds}
     domain = 150 + os.getpid() % 80
     t_start = time.monotonic()
@@ -798,7 +872,13 @@ def main(argv=None):
             return {f'alone_spin_{k}': r[k] for k in ('period_ms_p99', 'period_ms_max',
                                                      'over_2ms_per_min', 'missed_per_min',
                                                      'servo_cpu_share')}
+        def viewer():
+            r = bench_alone(domain, seconds['viewer'], tmp, viewer=True)
+            return {'viewer_period_ms_p99': r['period_ms_p99'], 'viewer_period_ms_max': r['period_ms_max'],
+                    'viewer_missed_per_min': r['missed_per_min'],
+                    **{k: v for k, v in r.items() if k.startswith('viewer_client')}}
         run_part(res, 'alone', alone)
+        run_part(res, 'viewer', viewer)
         if seconds['spin'] > 0:
             run_part(res, 'spin', spin)
         run_part(res, 'pair', bench_pair, domain, seconds['pair'], tmp)

@@ -18,7 +18,8 @@ KEYS = ('step_us_median', 'step_us_p99', 'tick_us_median', 'tick_us_p99', 'alone
         'cross_site_latency_ms_p99', 'cross_site_latency_ms_max', 'topic_device_period_ms_p99',
         'hd_callback_period_ms_p99', 'lockstep_realtime_factor', 'recorder_msgs_per_s',
         'recorder_dropped', 'tick_physics_us_median', 'step_paced_us_median', 'alone_servo_cpu_share',
-        'pair_servo_cpu_share', 'alone_spin_period_ms_p99', 'alone_spin_missed_per_min')
+        'pair_servo_cpu_share', 'alone_spin_period_ms_p99', 'alone_spin_missed_per_min',
+        'viewer_period_ms_p99', 'viewer_missed_per_min', 'viewer_client_tf_per_s')
 
 
 @pytest.fixture(scope='module')

@@ -171,3 +171,33 @@ def test_the_feed_makes_tf_static_tf_and_markers_and_refuses_what_it_cannot_read
     assert feed.refused == {'/local/controller/joint_state': 2, '/remote/robot_description': 1}
     assert len(logged) == 2 and 'missing' in logged[0] and 'not a URDF' in logged[1]
     assert feed.offer('/local/controller/energy', b'', 15) == []
+
+
+def test_plot_session_draws_both_arms_at_the_moments_of_the_timeline(tmp_path):
+    """arm_moments: each site's recorded joint state nearest each moment, drawn with the
+    recorded URDF (segments as ArmFrames gives them); arms.png written; [] without them."""
+    from types import SimpleNamespace as NS
+    from pd_teleop.figures import arms_figure
+    from pd_teleop.recording.plot_session import arm_moments
+    t0 = 100.0
+    msgs, q_of = {}, {}
+    for role in ROLES:
+        names = ArmKinematics(data_path('urdf', URDF[role])).joint_names
+        q_of[role] = lambda t: [0.2 * np.sin(t + j) for j in range(6)]
+        msgs[f'/{role}/robot_description'] = [(0, 0, NS(data=text(role)))]
+        msgs[f'/{role}/controller/joint_state'] = [
+            (0, 0, NS(header=NS(stamp=NS(sec=int(t0 + t), nanosec=int(round((t % 1) * 1e9)))),
+                      name=list(reversed(names)), position=list(reversed(q_of[role](t)))))
+            for t in np.arange(0.0, 30.0, 0.01)]
+    rec = {'config': {'t_on': 1.5, 'human': True, 'human_t_on': 4.0, 'human_t_off': 22.0},
+           't': np.arange(0.0, 25.0, 0.001)}
+    moments = arm_moments(msgs, rec, t0)
+    assert [m[0] for m in moments] == ['apart, t = 0.5 s', 'coupled, t = 2.5 s',
+                                       'under the human, t = 13.0 s', 'end, t = 25.0 s']
+    for (_, chains), when in zip(moments, (0.5, 2.5, 13.0, 24.999)):
+        for role in ROLES:
+            frames = ArmFrames(text(role), f'{role}/', BASE_IN_WORLD[role])
+            np.testing.assert_allclose(chains[role], frames.segments(q_of[role](round(when, 2))),
+                                       atol=1e-9)
+    assert arms_figure(moments, tmp_path / 'arms.png').stat().st_size > 10_000
+    assert arm_moments({k: v for k, v in msgs.items() if 'remote/robot' not in k}, rec, t0) == []

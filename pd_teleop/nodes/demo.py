@@ -13,7 +13,9 @@ summarises what was recorded.
 ``--delay-ms D --jitter-ms J --loss P`` put a ``channel`` between the sites (D ms each way,
 jitter uniform in [0, J] ms, loss probability P; docs/delay.md) and point each site's
 ``peer_pose_topic`` and ``peer_link_topic`` at the relayed topics; ``--mode pspm`` starts
-both sites in the delay-robust mode.
+both sites in the delay-robust mode. The ``viewer`` serves both arms live to Foxglove on
+``--viewer-port`` (8765); the demo prints the address to open (a port in use: the reason,
+and the demo goes on without it).
 """
 import argparse
 import signal
@@ -172,6 +174,8 @@ def main(argv=None):
                         help='channel jitter, uniform in [0, J] [ms] (default 0)')
     parser.add_argument('--loss', type=float, default=0.0,
                         help='channel loss probability in [0, 1] (default 0)')
+    parser.add_argument('--viewer-port', type=int, default=8765,
+                        help='the viewer\'s Foxglove WebSocket port (default 8765; 0: a free one)')
     parser.add_argument('--mode', choices=('pd', 'pspm'), default='pd',
                         help="coupling mode of both sites (default pd, the paper's law)")
     args, _ = parser.parse_known_args(argv)
@@ -184,6 +188,8 @@ def main(argv=None):
     print(f'demo: two sites over DDS, {cfg.t_end:.0f} s in real time; recording to {session}, '
           f'logs in {out}/', flush=True)
     recorder = start('pd_teleop.nodes.recorder', ['-o', str(session)], out / 'recorder.log')
+    viewer = start('pd_teleop.nodes.viewer', ['--ros-args', '-p', f'port:={args.viewer_port}'],
+                   out / 'viewer.log')
     procs = {s: start_site(s, out, site_parameters(s, args)) for s in SITES}
     if _with_channel(args):
         print(f'  channel between the sites: {args.delay_ms:g} ms each way, jitter '
@@ -198,6 +204,7 @@ def main(argv=None):
     status = 0
     try:
         t0 = _wait_for_sites(node, {**procs, 'recorder': recorder}, args.startup_timeout)
+        _print_viewer(viewer, out / 'viewer.log')
         _run_timeline(node, procs, cfg, t0)
     except KeyboardInterrupt:
         print('\ndemo: interrupted, stopping the sites and the recorder', flush=True)
@@ -208,6 +215,7 @@ def main(argv=None):
     finally:
         _stop({'recorder': recorder})          # the sites are still publishing: nothing cut
         _stop(procs)
+        _stop({'viewer': viewer})
         diagnostics = dict(node.diagnostics)
         node.destroy_node()
         rclpy.try_shutdown()
@@ -233,6 +241,21 @@ def _wait_for_sites(node, procs, timeout):
         rclpy.spin_once(node, timeout_sec=0.05)
     print('  both sites are up and publishing their poses, and recorded', flush=True)
     return node.get_clock().now().nanoseconds * 1e-9
+
+
+def _print_viewer(viewer, log, timeout=10.0):
+    """The viewer's address to open in Foxglove, or why it is not serving."""
+    end = time.monotonic() + timeout
+    while 'serving ws://' not in log.read_text() and viewer.poll() is None and time.monotonic() < end:
+        time.sleep(0.1)
+    text = log.read_text()
+    if 'serving ws://' in text:
+        url = text.split('serving ')[1].split()[0]
+        print(f'  viewer: open {url} in Foxglove (Open connection, Foxglove WebSocket), layout '
+              'config/foxglove_layout.json', flush=True)
+    else:
+        print(f'  viewer: not serving ({(text.strip().splitlines() or ["no output"])[-1]}); '
+              f'see {log}', flush=True)
 
 
 def _run_timeline(node, procs, cfg, t0):

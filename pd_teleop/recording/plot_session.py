@@ -12,6 +12,8 @@ the recording, ``<name>_figures/``):
 * ``gains.png``: k, d and Lambda of both sites over the session (start values from the
   recorder's metadata, changes from ``/parameter_events``);
 * ``loop_timing.png``: servo rate and period percentiles from ``/diagnostics``;
+* ``arms.png``: both arms as kinematic chains in 3-D (the recorded URDFs, ``~/joint_state``)
+  before the coupling, once coupled, under the human and at the end;
 * ``summary.json`` with the experiment's keys, plus the parameter changes and the timing.
 
 The time origin is the first sample both sites' poses cover, the coupling time the first
@@ -37,7 +39,8 @@ from pd_teleop.recording.session_arrays import experiment_record
 
 SITES = ROLES
 #: what plot_session reads (anything else in the recording is skipped, not decoded)
-TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in ('pose', 'controller/energy')) + (
+TOPICS = tuple(f'/{s}/{t}' for s in SITES for t in (
+    'pose', 'controller/energy', 'controller/joint_state', 'robot_description')) + (
     '/diagnostics', '/parameter_events')
 GAIN_NAMES = GAINS + ('Lambda',)
 # rcl_interfaces/ParameterValue type codes -> field
@@ -183,7 +186,32 @@ def session_record(messages, metadata, dt=1e-3):
                       for t, node, name, old, new in parameter_changes(messages, timeline)]
     rec['gains_final'] = gains
     rec['diagnostics'] = diagnostics_series(messages.get('/diagnostics', []), t0)
+    rec['arms'] = arm_moments(messages, rec, t0)
     return rec
+
+
+def arm_moments(messages, rec, t0):
+    """``figures.arms_figure``'s moments: the joint state of each site nearest 1 s before the
+    coupling, 1 s after it, the middle of the human's grasp and the end, drawn with the
+    recorded URDFs ([] without a description or joint states of both sites)."""
+    from pd_teleop.defaults import BASE_IN_WORLD
+    from pd_teleop.scene import ArmFrames
+    series = {}
+    for s in SITES:
+        desc, states = (messages.get(f'/{s}/{t}') for t in ('robot_description', 'controller/joint_state'))
+        if not desc or not states:
+            return []
+        frames = ArmFrames(desc[-1][2].data, f'{s}/', BASE_IN_WORLD[s])
+        t = np.array([stamp_seconds(m.header) for _, _, m in states]) - t0
+        q = [[dict(zip(m.name, m.position))[n] for n in frames.joint_names] for _, _, m in states]
+        series[s] = frames, t, q
+    cfg = rec['config']
+    times = [('apart', cfg['t_on'] - 1.0), ('coupled', cfg['t_on'] + 1.0)] + (
+        [('under the human', 0.5 * (cfg['human_t_on'] + cfg['human_t_off']))] if cfg['human'] else []) + [
+        ('end', float(rec['t'][-1]))]
+    return [(f'{name}, t = {when:.1f} s', {s: f.segments(q[int(np.argmin(abs(t - when)))])
+                                            for s, (f, t, q) in series.items()})
+            for name, when in times]
 
 
 def diagnostics_series(msgs, t0):
@@ -275,7 +303,7 @@ def print_engagement(summary):
 
 def write_results(rec, out, metadata, complete=True):
     """summary.json and every figure of a session record into ``out``; returns the summary."""
-    from pd_teleop.figures import experiment_figures, gains_figure, timing_figure
+    from pd_teleop.figures import arms_figure, experiment_figures, gains_figure, timing_figure
     summary = summarize(rec)
     summary['recording_complete'] = complete
     summary['parameter_changes'] = [
@@ -294,6 +322,8 @@ def write_results(rec, out, metadata, complete=True):
     experiment_figures(rec, out)
     gains_figure(rec, out / 'gains.png')
     timing_figure(rec, out / 'loop_timing.png')
+    if rec['arms']:
+        arms_figure(rec['arms'], out / 'arms.png')
     return summary
 
 
