@@ -165,37 +165,48 @@ def test_phase_lock_brings_the_peer_age_to_half_a_period():
 
 
 def test_shift_moves_the_following_ticks():
-    ticks = []
+    """A virtual clock (sleeps exact, ticks free): tick 20 asks for half a period later, and
+    every following tick starts on the grid shifted by exactly that; the earlier ones on the
+    old grid. (On the real clock a loaded machine moves the ticks, not the grid.)"""
+    T, vt, ticks = 2_000_000, [1_000_000_000], []
+
+    def sleep(s):
+        vt[0] += int(round(s * 1e9))
 
     def tick(n, t_ns):
         ticks.append(t_ns)
         if n == 20:
             loop.shift(500_000)                 # half a period later from now on
-    loop = ServoLoop(0.002, tick)
-    loop.start()
-    wait_until(lambda: len(ticks) >= 60, 10.0, '60 ticks')
-    loop.stop()
-    t = np.array(ticks[:60], dtype=np.int64) - ticks[0]
-    before = np.median((t[5:20] % 2_000_000))
-    after = np.median(((t[25:60] - 500_000) % 2_000_000))
-    d = (after - before + 1_000_000) % 2_000_000 - 1_000_000     # circular difference
-    assert abs(d) < 300_000                        # on the shifted grid, not the old one
+        if n == 59:
+            loop.stop()
+    loop = ServoLoop(T * 1e-9, tick, clock=lambda: vt[0], sleep=sleep)
+    loop._run()                                  # on this thread: the clock is virtual
+    k = np.arange(60)
+    expected = 1_000_000_000 + k * T + 500_000 * (k > 20)
+    assert loop.error is None and ticks == expected.tolist(), np.array(ticks) - expected
 
 
 def test_cpu_share_tells_a_busy_thread_from_a_sleeping_one():
+    """The share is this thread's CPU time over the wall time between two samples, as the test
+    measures them itself around the samples: a busy wait (until it had 50 ms of CPU, however
+    long a loaded machine takes to give it) and a 50 ms sleep."""
     from pd_teleop.servo import PeriodStats
     st = PeriodStats(1_000_000)
     assert math.isnan(st.summary()['cpu_share'])
-    st.sample_cpu(time.monotonic_ns())
-    end = time.monotonic() + 0.05
-    while time.monotonic() < end:                # busy
+    w0, c0 = time.monotonic_ns(), time.thread_time_ns()
+    st.sample_cpu(w0)
+    while time.thread_time_ns() - c0 < 50_000_000:      # busy
         pass
-    st.sample_cpu(time.monotonic_ns())
+    w1, c1 = time.monotonic_ns(), time.thread_time_ns()
+    st.sample_cpu(w1)
     busy = st.summary()['cpu_share']
-    time.sleep(0.05)                             # idle
-    st.sample_cpu(time.monotonic_ns())
+    time.sleep(0.05)                                    # idle
+    w2, c2 = time.monotonic_ns(), time.thread_time_ns()
+    st.sample_cpu(w2)
     idle = st.summary()['cpu_share']
-    assert busy > 0.3 and idle < 0.1, (busy, idle)
+    assert busy == pytest.approx((c1 - c0) / (w1 - w0), abs=0.01), (busy, c1 - c0, w1 - w0)
+    assert idle == pytest.approx((c2 - c1) / (w2 - w1), abs=0.01), (idle, c2 - c1, w2 - w1)
+    assert idle < 0.05 and busy > 10 * idle, (busy, idle)
 
 
 def test_loop_lag_counts_each_sample_by_the_age_of_the_reading_behind_its_torque():
