@@ -6,8 +6,9 @@
 * ``SHIPPED_GAINS``, ``SHIPPED_LAMBDA``: the gains the package ships (``config/local.yaml``,
   ``config/remote.yaml``, the controller node's defaults, the demo; ``test/test_packaging.py``
   keeps them equal). The paper's gains are unstable on a continuous plant held over 1 ms
-  samples (the gimbals' relative roll mode); these are stable with a gain margin of at least
-  2 for round trips up to 10 ms (``pd_teleop.stability``; docs/stability.md).
+  samples (the gimbals' relative roll mode); these, per axis (k_p = 200 N/m, d_p = 600 N s/m;
+  k_o = 10 N m, d_o = 64 N m s; Lambda = 2000), are predicted stable for round trips up to 8 ms,
+  with a gain margin of 3 up to 6 ms (``pd_teleop.stability``; docs/stability.md).
 * ``URDF`` and ``SCENE``: the model files of each role's device (``urdf/`` and
   ``pd_teleop_sim/models/``): local = PHANTOM Premium 1.5, remote = PHANTOM Premium 1.5
   High Force.
@@ -27,7 +28,7 @@ PAPER_LAMBDA = 1000.0
 GAINS = ('k_p', 'k_o', 'd_p', 'd_o')
 #: per role: the gains of (12) shipped per axis (config/*.yaml, controller defaults, demo):
 #: stiffness k_p [N/m], k_o [N m] and damping d_p [N s/m], d_o [N m s]; see stability.py
-SHIPPED_GAINS = MappingProxyType({role: MappingProxyType(dict(k_p=10.0, k_o=10.0, d_p=64.0,
+SHIPPED_GAINS = MappingProxyType({role: MappingProxyType(dict(k_p=200.0, k_o=10.0, d_p=600.0,
                                                               d_o=64.0)) for role in ROLES})
 #: filter (11) rate of every channel, both sites, shipped [1/s]
 SHIPPED_LAMBDA = 2000.0

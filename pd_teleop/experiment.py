@@ -53,7 +53,7 @@ def _site(role, torque_limits=True, **values):
     """A site's parameters for a run: the controller's snapshot (``site_params``), disabled
     until the timeline's t_on, the paper's step at engagement (engage_ramp 0), and without
     torque limits (bound 1e6 N m) when ``torque_limits`` is false."""
-    values = dict(enabled=False, engage_ramp=0.0, **values)
+    values = {'enabled': False, 'engage_ramp': 0.0, **values}
     if not torque_limits:
         values.setdefault('tau_max', (1e6,) * 6)
     return site_params(role, None if torque_limits else (1e6,) * 6, **values)

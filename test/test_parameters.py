@@ -6,6 +6,7 @@ import time
 import pytest
 from ros_helpers import in_process
 
+from pd_teleop.defaults import SHIPPED_GAINS
 from pd_teleop.params import Row, Table
 from pd_teleop.site import engage_scale
 from pd_teleop.site_params import controller_table, role_row
@@ -64,7 +65,7 @@ def test_rules_across_rows_refuse_a_snapshot():
         t.replace(snap, servo_spin_us=600.0, rate_hz=2000.0)
     with pytest.raises(ValueError, match='is not a multiple of physics_dt'):
         t.replace(snap, physics_dt=3e-4)
-    assert t.replace(snap, k_p=20.0).k_p == 20.0 and snap.k_p == 10.0          # frozen: a new one
+    assert t.replace(snap, k_p=20.0).k_p == 20.0 and snap.k_p == SHIPPED_GAINS['local']['k_p']          # frozen: a new one
 
 
 def test_a_snapshot_is_frozen_and_typed():
@@ -176,7 +177,7 @@ def test_a_row_added_in_one_place_reaches_the_core_through_set_parameters(monkey
         while node.realtime.query(StatusQuery()).params['test_gain'] != 2.5:
             assert time.monotonic() < deadline, 'the core never ran with the new value'
             time.sleep(0.01)
-        assert node.realtime.query(StatusQuery()).params['k_p'] == 10.0        # the rest as it was
+        assert node.realtime.query(StatusQuery()).params['k_p'] == SHIPPED_GAINS['local']['k_p']
     finally:
         node.close()
         node.destroy_node()

@@ -84,13 +84,13 @@ def test_a_gain_change_reaches_the_new_value_without_a_torque_step(node):
     tick(node, 5, peer)
     assert node.core.coupled
     taus = []
-    node.set(k_p=200.0, k_o=50.0)
+    node.set(k_p=400.0, k_o=50.0)
     for _ in range(int(5 * GAIN_TAU / node.dt)):
         tick(node, 1, peer)
         taus.append(node.core.last.tau_raw)
     steps = np.abs(np.diff(taus, axis=0)).max()
     total = np.abs(taus[-1] - taus[0]).max()
-    assert node.core.ctrl.k == pytest.approx((200.0, 50.0), rel=0.01)
+    assert node.core.ctrl.k == pytest.approx((400.0, 50.0), rel=0.01)
     assert total > 0.1 and steps < 0.025 * total      # dt / GAIN_TAU = 1/50 of it per sample
 
 

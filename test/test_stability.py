@@ -105,19 +105,18 @@ def test_common_pose_is_an_equilibrium_and_is_factored_out(paper):
     assert st.spectral_radius(cfg) == pytest.approx(nontrivial_radius(A), rel=1e-9)
 
 
-def growth_rate(A, steps=20000, seed=3):
-    """The loop's growth rate per sample by iterating it: z[k+1] = A z[k] from a random state's
-    step (A - I) z (no component along the common poses, which A keeps), normalised each
-    sample; the mean log growth over the second half. It converges to the largest |eigenvalue|
-    apart from the equilibria's, at the rate of its gap to the next (about 2e-4 a sample here:
-    a few 1e-5 after 20000 samples; past about 50000, rounding feeds the kept common-pose
-    component back in and a decaying loop reads 1)."""
-    z = np.random.default_rng(seed).normal(size=A.shape[0])
-    w = A @ z - z
-    w /= np.linalg.norm(w)
+def growth_rate(A, Q, steps=20000, seed=3):
+    """The loop's growth rate per sample by iterating it: z[k+1] = A z[k] from a random state,
+    its component along the common poses Q (which A keeps) taken out each sample, normalised;
+    the mean log growth over the second half. It converges to the largest |eigenvalue| apart
+    from the equilibria's, at the rate of its gap to the next (a few 1e-5 after 20000 samples).
+    Without the projection, rounding feeds the kept common-pose component back in, and a loop
+    decaying faster than about 1e-16 over the run (0.996 a sample) reads 1."""
+    w = np.random.default_rng(seed).normal(size=A.shape[0])
     logs = np.empty(steps)
     for k in range(steps):
         w = A @ w
+        w -= Q @ (Q.T @ w)
         logs[k] = np.log(np.linalg.norm(w))
         w /= np.exp(logs[k])
     return float(np.exp(logs[steps // 2:].mean()))
@@ -128,13 +127,14 @@ def growth_rate(A, steps=20000, seed=3):
 def test_spectral_radius_is_the_growth_rate_of_the_iterated_loop(paper, shipped, which):
     """rho, independently of the eigenvalue route: the growth per sample of the iterated loop
     (``growth_rate``), on both sides of 1 (the paper's gains 1.030 and 1.111 with a 3-sample
-    round trip, 0.9994 at 0.45 of them; the shipped ones 0.9989, and 1.043 with two samples
-    of device lag)."""
+    round trip, 0.9994 at 0.45 of them; the shipped ones 0.9962 and 0.9972 with a 2-sample
+    round trip, and 1.043 with two samples of device lag)."""
     cfg = {'paper': paper, 'paper 2+1': paper.with_delay(2, 1), 'paper x 0.45': paper.scaled(0.45),
            'shipped': shipped, 'shipped 1+1': shipped.with_delay(1, 1),
            'shipped lag 2': replace(shipped, lag_l=2)}[which]
     rho = st.spectral_radius(cfg)
-    assert rho == pytest.approx(growth_rate(st.transition_matrix(cfg)), rel=1e-4)
+    Q, A = st.equilibrium_basis(cfg)
+    assert rho == pytest.approx(growth_rate(A, Q), rel=1e-4)
 
 
 def test_papers_gains_relative_roll_mode_unstable_on_exact_zoh_stable_at_mujoco_half_step(paper):
@@ -226,13 +226,14 @@ def test_device_lag_matches_an_independent_construction(shipped, lag, rtt, site)
 def test_shipped_gains_tolerate_one_sample_of_device_lag_not_two(shipped, lag):
     """device:=topic (a driver node) delays the torque by a sample or more: the shipped gains
     are predicted stable with one and unstable with two (the gimbal roll), and the nonlinear
-    experiment on the continuous plant, its torques held back as many samples, agrees."""
+    experiment on the continuous plant, its torques held back as many samples, agrees (quiet
+    in its last second, 6 s after the stiff pull from 119 mm apart, or not)."""
     cfg = replace(shipped, lag_l=lag)
     m = st.dominant_mode(cfg)
     assert (m.rho < 1.0) == (lag == 1), m.describe()
     if lag == 2:
         assert m.joints[0][1] == 'gimbal_roll', m.describe()
-    rec = ex.run(ex.ExperimentConfig.shipped(human=False, t_end=3.5, lag_l=lag))
+    rec = ex.run(ex.ExperimentConfig.shipped(human=False, t_end=6.0, lag_l=lag))
     s = ex.summarize(rec)
     assert s['stable'] == (lag == 1), (s['last_second_saturated_fraction'],
                                        s['last_second_gimbal_torque_std_Nm'])
