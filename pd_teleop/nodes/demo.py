@@ -10,12 +10,11 @@ from 4 s for 18 s, free until 25 s. It ends with ``plot_session`` on the recordi
 and figures in the run folder, with the logs). Ctrl-C stops the sites and the recorder and
 summarises what was recorded.
 
-``--delay-ms D --jitter-ms J --loss P`` put a ``channel`` between the sites (D ms each way,
-jitter uniform in [0, J] ms, loss probability P; docs/delay.md) and point each site's
-``peer_pose_topic`` and ``peer_link_topic`` at the relayed topics; ``--mode pspm`` starts
-both sites in the delay-robust mode. The ``viewer`` serves both arms live to Foxglove on
-``--viewer-port`` (8765); the demo prints the address to open (a port in use: the reason,
-and the demo goes on without it).
+``--delay-ms D --jitter-ms J --loss P`` emulate a link at each receiving site (D ms each way,
+jitter uniform in [0, J] ms, loss probability P, seed 1: the rows ``emulated_*``;
+docs/delay.md); ``--mode pspm`` starts both sites in the delay-robust mode. The ``viewer``
+serves both arms live to Foxglove on ``--viewer-port`` (8765); the demo prints the address
+to open (a port in use: the reason, and the demo goes on without it).
 """
 import argparse
 import signal
@@ -63,17 +62,11 @@ def start_site(role, out, extra=()):
                  out / f'{role}.log')
 
 
-def site_parameters(role, args):
-    """The extra parameters of a site: relayed peer topics with a channel, and the mode."""
-    extra = [f'mode:={args.mode}']
-    if _with_channel(args):
-        peer = SITES[1 - SITES.index(role)]
-        extra += [f'peer_pose_topic:=/{peer}/pose_delayed', f'peer_link_topic:=/{peer}/link_delayed']
-    return extra
-
-
-def _with_channel(args):
-    return args.delay_ms > 0 or args.jitter_ms > 0 or args.loss > 0
+def site_parameters(args):
+    """The extra parameters of a site: the mode and the emulated link into it."""
+    return [f'mode:={args.mode}', f'emulated_delay_ms:={float(args.delay_ms)}',
+            f'emulated_jitter_ms:={float(args.jitter_ms)}', f'emulated_loss:={float(args.loss)}',
+            'emulated_seed:=1']
 
 
 class Demo(Node):
@@ -169,11 +162,11 @@ def main(argv=None):
     parser.add_argument('--startup-timeout', type=float, default=60.0,
                         help='seconds to wait for both sites to publish (default 60)')
     parser.add_argument('--delay-ms', type=float, default=0.0,
-                        help='channel delay each way [ms] (default 0: no channel)')
+                        help='emulated delay each way [ms] (default 0: none)')
     parser.add_argument('--jitter-ms', type=float, default=0.0,
-                        help='channel jitter, uniform in [0, J] [ms] (default 0)')
+                        help='emulated jitter, uniform in [0, J] [ms] (default 0)')
     parser.add_argument('--loss', type=float, default=0.0,
-                        help='channel loss probability in [0, 1] (default 0)')
+                        help='emulated loss probability in [0, 1] (default 0)')
     parser.add_argument('--viewer-port', type=int, default=8765,
                         help='the viewer\'s Foxglove WebSocket port (default 8765; 0: a free one)')
     parser.add_argument('--mode', choices=('pd', 'pspm'), default='pd',
@@ -190,14 +183,10 @@ def main(argv=None):
     recorder = start('pd_teleop.nodes.recorder', ['-o', str(session)], out / 'recorder.log')
     viewer = start('pd_teleop.nodes.viewer', ['--ros-args', '-p', f'port:={args.viewer_port}'],
                    out / 'viewer.log')
-    procs = {s: start_site(s, out, site_parameters(s, args)) for s in SITES}
-    if _with_channel(args):
-        print(f'  channel between the sites: {args.delay_ms:g} ms each way, jitter '
+    procs = {s: start_site(s, out, site_parameters(args)) for s in SITES}
+    if args.delay_ms > 0 or args.jitter_ms > 0 or args.loss > 0:
+        print(f'  emulated link at each site: {args.delay_ms:g} ms each way, jitter '
               f'{args.jitter_ms:g} ms, loss {args.loss:g}; mode {args.mode}', flush=True)
-        procs['channel'] = start('pd_teleop.nodes.channel', [
-            '--ros-args', '-p', f'delay_ms:={float(args.delay_ms)}',
-            '-p', f'jitter_ms:={float(args.jitter_ms)}', '-p', f'loss:={float(args.loss)}',
-            '-p', 'seed:=1'], out / 'channel.log')
     rclpy.init(args=None, signal_handler_options=SignalHandlerOptions.NO)
     handle_signals()
     node = Demo()

@@ -356,6 +356,13 @@ def report(session, out, diagnostics):
             print(f"  {s} servo loop: {d['rate_hz']} Hz, period p50 {d['period_p50_ms']} ms, "
                   f"p99 {d['period_p99_ms']} ms, max {d['period_max_ms']} ms, "
                   f"{d['overruns']} overruns")
+        if d and 'delivered_delay_p50_ms' in d:      # the emulated link into this site
+            print(f"  delay delivered {SITES[1 - SITES.index(s)]} -> {s}: p50 "
+                  f"{d['delivered_delay_p50_ms']}, p99 {d['delivered_delay_p99_ms']}, max "
+                  f"{d['delivered_delay_max_ms']} ms (min {d['delivered_delay_min_ms']}; set "
+                  f"{d['emulated_delay_ms']}, error p99 {d['delivered_error_p99_ms']} ms; "
+                  f"{d['delivered_poses']} poses, {d['delivered_late']} late, "
+                  f"{d['emulated_lost_poses']} lost)")
     counts = summary.get('recorder_counts', {})
     if counts:
         print(f"  recorder: {sum(counts['received'].values())} messages received, "

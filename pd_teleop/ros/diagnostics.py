@@ -12,6 +12,8 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+from pd_teleop.delay_line import grid_delay
+from pd_teleop.servo import sorted_percentile
 from pd_teleop.site import REFUSAL_CAUSES, State
 
 TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
@@ -75,6 +77,20 @@ def status_values(io, label):
         'round_trip_samples': str(delay.count),
         'rejected_link_packets': str(core.rejected_link + delay.rejected),
     }
+    line = io.pose_line
+    if line.active:                     # the emulated link: the peer poses' delay as delivered
+        d, e = line.delivered, line.error
+        values.update({
+            'emulated_delay_ms': _ms(line.delay_ns * 1e-9),
+            'emulated_delay_grid_ms': _ms(grid_delay(line.delay_ns, line.period_ns) * 1e-9),
+            'emulated_jitter_ms': _ms(line.jitter_ns * 1e-9), 'emulated_loss': f'{line.loss:g}',
+            'delivered_delay_min_ms': _ms(d.min_ns * 1e-9) if d.n else 'none',
+            'delivered_delay_p50_ms': _ms(d.percentile(50)),
+            'delivered_delay_p99_ms': _ms(d.percentile(99)), 'delivered_delay_max_ms': _ms(d.max_ns * 1e-9),
+            'delivered_error_p99_ms': _ms(e.percentile(99)),
+            'delivered_error_p99_last_1000_ms': _ms(sorted_percentile(sorted(line.recent_error), 99) * 1e-9),
+            'delivered_poses': str(d.n), 'delivered_late': str(line.late),
+            'emulated_lost_poses': str(line.lost), 'emulated_lost_link_packets': str(io.link_line.lost)})
     if tank is not None:
         values.update({'tank_J': f'{tank.E:.5f}', 'set_position_lag_mm': f'{tank.lag * 1e3:.2f}',
                        'tank_limited_samples': str(tank.limited)})

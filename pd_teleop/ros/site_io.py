@@ -4,8 +4,9 @@
 sample of its servo loop (``ServoLoop``, or the PHANTOM's HD scheduler):
 
     configure the core with the newest snapshot -> core.sense -> publish the own pose (and,
-    decimated, a link packet) -> take the newest peer pose and link packet -> core.act ->
-    (decimated) a state topic -> core.sync
+    decimated, a link packet) -> take the newest peer pose and link packet (with an emulated
+    link, into its ``DelayLine`` s, then offer what they release) -> core.act -> (decimated) a
+    state topic -> core.sync
 
 The controller reaches it only through ``site_process``'s messages: ``configure``, a hold,
 a release, a wrench, applied by the servo thread at the start of its next sample; and the
@@ -19,11 +20,13 @@ from dataclasses import dataclass
 from typing import Optional
 
 from geometry_msgs.msg import PoseStamped, TwistStamped
+from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from pd_teleop import quaternion as quat
 from pd_teleop.defaults import peer_of
+from pd_teleop.delay_line import DelayLine, grid_delay
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.link import LinkPacket
 from pd_teleop.params import values_of
@@ -44,6 +47,10 @@ THROTTLE = 1.0   #: a repeated warning of one kind at most once in this long [s]
 #: heartbeat period, so a sample a reader lost (over UDP, its socket buffer full while its
 #: threads wait for a core) can still be sent again when the reader asks for it
 STATE_DEPTH = 1000
+#: the peer's poses with an emulated link: the pose exchange's QoS, the last 16 kept (a stall
+#: of this site's servo loop up to 16 ms loses none)
+QOS_QUEUED = QoSProfile(reliability=QOS_LATEST.reliability, durability=QOS_LATEST.durability,
+                        history=QOS_LATEST.history, depth=16)
 
 
 def decimation_for(rate_hz, dt):
@@ -95,12 +102,19 @@ class SiteIO:
         self.peer_latency = LatencyStats()    # peer pose stamp -> taken for this sample [ns]
         self.peer_age_max = None             # the largest of those since the last status
         self._peer_age, self.phase_lock = None, None
+        period_ns = int(round(self.dt * 1e9))
+        #: the emulated link into this site (rows emulated_*): the peer's poses, its link packets
+        self.pose_line, self.link_line = DelayLine(period_ns, 0), DelayLine(period_ns, 1)
+        self._emulate(p)
         self.servo, self.dds_scheduling = None, 'not started'
 
         self.pub_pose = node.create_publisher(PoseStamped, topics['pose'], QOS_LATEST)
         self._pose_cdr = PoseCdr(p.frame_id)  # the servo thread publishes CDR bytes
+        # with an emulated link from start-up, the peer's poses are queued: sampled in phase with
+        # ours, two can arrive between two of our samples (the newest only would lose one)
         self.sub_peer = PolledSubscription(node, PoseStamped, topics['peer_pose'], self._on_peer,
-                                           QOS_LATEST, raw=True, sender=True)
+                                           QOS_QUEUED if self.pose_line.active else QOS_LATEST,
+                                           raw=True, sender=True)
         self.pub_error = node.create_publisher(PoseStamped, topics['error'], STATE_DEPTH)
         self.pub_twist = node.create_publisher(TwistStamped, topics['twist'], STATE_DEPTH)
         self.pub_joint = node.create_publisher(JointState, topics['joint'], STATE_DEPTH)
@@ -134,6 +148,7 @@ class SiteIO:
         self.dds_scheduling = raise_dds_threads(self.node, p.dds_priority)
         if self.role == 'remote' and callable(getattr(self.servo, 'shift', None)):  # not HD
             self.phase_lock = PhaseLock(int(round(self.dt * 1e9)))   # samples T/2 after the local's
+            self._emulate(p)                 # or on the grid of the emulated delay
 
     def stop_coupling(self):
         """Shutdown signalled: zero torque from the next sample on."""
@@ -161,12 +176,23 @@ class SiteIO:
 
     def _configure(self, params):
         self.core.configure(params)
+        self._emulate(params)
         self.decimation = decimation_for(params.diagnostics_rate_hz, self.dt)
         if self.surroundings is not None:
             run = self.surroundings.apply(params)
             if run is not None:
                 run()
         self.params = params
+
+    def _emulate(self, p):
+        """The emulated link's setting: both lines, and the phase the remote locks to (its
+        delay's on the half-sample grid, ``delay_line.grid_delay``; T/2 without one)."""
+        for line in (self.pose_line, self.link_line):
+            line.set(p.emulated_delay_ms * 1e6, p.emulated_jitter_ms * 1e6, p.emulated_loss,
+                     p.emulated_seed)
+        if self.phase_lock is not None:
+            T = self.phase_lock.period_ns
+            self.phase_lock.target_ns = grid_delay(p.emulated_delay_ms * 1e6, T) % T
 
     def hold(self, cause, detail):
         self._pending.put(lambda: self.core.hold(cause, detail))
@@ -176,7 +202,8 @@ class SiteIO:
         release = getattr(self.device, 'release', None)
         if release is not None:
             release()                          # a graph query: here, not in the servo thread
-        self._pending.put(lambda: self.core.release(pin=pin, link_pin=link_pin))
+        self._pending.put(lambda: (self.core.release(pin=pin, link_pin=link_pin),
+                                   self.pose_line.restart()))   # its figures: from the engagement
 
     def wrench(self, w):
         if self.surroundings is None:
@@ -209,23 +236,35 @@ class SiteIO:
 
     def _on_peer(self, data, info=None):
         """A peer pose, CDR bytes taken by the servo thread with its message info: decoded,
-        offered to the core, which checks it (plausibility, pinned sender)."""
-        sender = None if info is None else info['publisher_gid']
+        then offered to the core (``_offer_peer``), or put into the emulated link."""
         try:
             stamp, frame_id, p, xi = pose_from_cdr(data)
         except ValueError as exc:
             self.core.refuse_malformed(str(exc))
             self._warn('malformed', f'peer pose refused (malformed): {exc}')
             return
+        pose = (stamp, frame_id, p, xi) + ((None, 0) if info is None else
+                                           (info['publisher_gid'], info['received_timestamp']))
+        if self.pose_line.active:
+            self.pose_line.put(stamp, pose)
+        else:
+            self._offer_peer(*pose)
+
+    def _offer_peer(self, stamp, frame_id, p, xi, sender, received, due=0, sample_ns=None):
+        """A peer pose to the core, which checks it (plausibility, pinned sender); received:
+        when this computer's DDS received it, due: when the emulated link delivered it,
+        sample_ns: the time of the sample it was released in, its age's reference [ns, the
+        wall clock; 0, None: not known]."""
         now_ns, t = time.time_ns(), time.monotonic()
-        if info is not None and info['received_timestamp'] > 0:
+        received = max(received, due)
+        if received > 0:
             # the age since this computer's DDS received it (both on the local wall clock):
             # a pose that waited through our own stall is as old as it is, not fresh
-            t -= max(0.0, (now_ns - info['received_timestamp']) * 1e-9)
+            t -= max(0.0, (now_ns - received) * 1e-9)
         cause = self.core.offer_peer(p, xi, stamp, t, frame_id=frame_id, now_ns=now_ns,
                                      sender=sender)
         if cause is None:                            # accepted: its age steers the phase lock
-            self._peer_age = now_ns - stamp          # same clock as get_clock() (no sim time)
+            self._peer_age = (sample_ns or now_ns) - stamp   # the clock of get_clock() (no sim time)
             if self.core.coupled:                    # used by the law: its age
                 self.peer_latency.add(self._peer_age)
                 if self.peer_age_max is None or self._peer_age > self.peer_age_max:
@@ -235,12 +274,20 @@ class SiteIO:
 
     def _on_link(self, msg, info=None):
         """A peer link packet (servo thread) with its message info: the sender's label, then
-        the core's checks (its sender pinned as the poses')."""
+        the core's checks (its sender pinned as the poses'), or first the emulated link
+        (stamped by the sender's DDS writer)."""
         label = msg.layout.dim[0].label if msg.layout.dim else ''
-        sender = None if info is None else info['publisher_gid']
-        reason = (f'label {label!r}, expected {self._peer_link_label!r}'
-                  if label != self._peer_link_label else
-                  self.core.offer_link(list(msg.data), time.monotonic(), sender=sender))
+        packet = (list(msg.data), None if info is None else info['publisher_gid'])
+        if label != self._peer_link_label:
+            self._warn('link', f'peer link packet ignored: label {label!r}, expected '
+                       f'{self._peer_link_label!r}')
+        elif self.link_line.active:
+            self.link_line.put(time.time_ns() if info is None else info['source_timestamp'], packet)
+        else:
+            self._offer_link(*packet)
+
+    def _offer_link(self, values, sender):
+        reason = self.core.offer_link(values, time.monotonic(), sender=sender)
         if reason is not None:
             self._warn('link', f'peer link packet ignored: {reason}')
 
@@ -253,12 +300,17 @@ class SiteIO:
             self._pending.get_nowait()()
         now = time.monotonic()
         pose = core.sense(now)
-        if pose is not None:              # stamped with the sample time (the system clock)
-            self.pub_pose.publish(self._pose_cdr.pack(pose[0], pose[1], time.time_ns()))
+        sample_ns = time.time_ns()        # the sample time (the system clock): the pose's stamp
+        if pose is not None:
+            self.pub_pose.publish(self._pose_cdr.pack(pose[0], pose[1], sample_ns))
         if pose is not None and n % self._link_decimation == 0:
             self.pub_link.publish(self._link_cdr.pack(core.link_packet(now).as_list()))
         self.sub_peer.take()
         self.sub_link.take()
+        for packet, _ in self.link_line.take(sample_ns):   # the emulated link: what is due
+            self._offer_link(*packet)
+        for pose, due in self.pose_line.take(sample_ns):
+            self._offer_peer(*pose, due=due, sample_ns=sample_ns)
         if self.phase_lock is not None and self._peer_age is not None:
             self.servo.shift(self.phase_lock.update(self._peer_age))
             self._peer_age = None
