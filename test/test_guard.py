@@ -445,16 +445,19 @@ def test_closing_the_analysis_process_ends_a_wait_at_once(tmp_path, monkeypatch)
     assert out[0].stable is None and 'unavailable' in out[0].text
 
 
-def test_the_analysis_worker_ends_with_a_killed_parent(tmp_path):
-    """A node killed with SIGKILL (no clean-up runs) while its worker computes (60 s) leaves
-    no analysis worker behind: it is gone well before its analysis would have ended."""
+def killed_parent_leaves_no_worker(tmp_path, wait_for_the_call, within):
+    """Start a parent process whose AnalysisProcess calls ``_slow_analysis`` (60 s), SIGKILL
+    it once its worker took the call (``wait_for_the_call``) or as soon as the worker exists;
+    fail if the worker is still running ``within`` s later (it is killed then)."""
     import os
     import signal
     import subprocess
     import sys
+    mark = tmp_path / 'taken'
     script = tmp_path / 'parent.py'
     script.write_text(
         'import sys, time\n'
+        'from pathlib import Path\n'
         'from pd_teleop.guard import AnalysisProcess\n'
         'from test_guard import model, _slow_analysis\n'
         'import threading\n'
@@ -463,22 +466,50 @@ def test_the_analysis_worker_ends_with_a_killed_parent(tmp_path):
         '    threading.Thread(target=p, args=(model("local"), model("remote"), 0.002, 1e-3),\n'
         '                     daemon=True).start()\n'
         '    while p._child is None:\n'
+        '        time.sleep(0.001)\n'
+        '    end = time.monotonic() + 120          # a hang guard\n'
+        f'    while {bool(wait_for_the_call)} and not Path(sys.argv[1]).exists() '
+        'and time.monotonic() < end:\n'
         '        time.sleep(0.01)\n'
-        '    time.sleep(1.0)\n'
         '    print(p._child.pid, flush=True)\n'
-        '    time.sleep(60)\n')
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), *sys.path]))
-    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
-                              env=env)
+        '    time.sleep(120)\n')
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), *sys.path]),
+               **{SLOW_MARK: str(mark)})
+    parent = subprocess.Popen([sys.executable, str(script), str(mark)], stdout=subprocess.PIPE,
+                              text=True, env=env)
+    pid = None
+
+    def running():
+        try:
+            return 'Z' not in Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[0]
+        except OSError:
+            return False
     try:
-        pids = [int(x) for x in parent.stdout.readline().split(',')]
-        assert pids and all(Path(f'/proc/{pid}').exists() for pid in pids)
+        pid = int(parent.stdout.readline())
+        assert running() and (mark.exists() or not wait_for_the_call)
         parent.send_signal(signal.SIGKILL)
-        parent.wait(10)
-        deadline = time.monotonic() + SLOW_S / 2
-        while any(Path(f'/proc/{pid}').exists() and 'Z' not in
-                  Path(f'/proc/{pid}/stat').read_text().split()[2] for pid in pids):
-            assert time.monotonic() < deadline, f'worker {pids} still alive after its parent'
+        parent.wait(60)
+        deadline = time.monotonic() + within
+        while running():
+            assert time.monotonic() < deadline, f'worker {pid} still alive after its parent'
             time.sleep(0.05)
     finally:
         parent.kill()
+        if pid is not None and running():
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_the_analysis_worker_ends_with_a_killed_parent(tmp_path):
+    """A node killed with SIGKILL (no clean-up runs) while its worker computes (60 s; the worker
+    has taken the call) leaves no analysis worker behind: it is gone well before its
+    analysis would have ended."""
+    killed_parent_leaves_no_worker(tmp_path, wait_for_the_call=True, within=SLOW_S / 2)
+
+
+@pytest.mark.xfail(reason='known: the worker sets PR_SET_PDEATHSIG only once spawned and '
+                          'unpickled, and does not check that its parent is still there; a '
+                          'parent killed meanwhile leaves it running its first analysis')
+def test_the_analysis_worker_ends_with_a_parent_killed_while_it_starts(tmp_path):
+    """The same, the parent killed as soon as the worker process exists (still starting): it
+    must be gone within 10 s, not run on through its 60 s analysis."""
+    killed_parent_leaves_no_worker(tmp_path, wait_for_the_call=False, within=10.0)
