@@ -16,6 +16,7 @@ from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from pd_teleop.defaults import SHIPPED_GAINS
 from pd_teleop.ros.qos import QOS_LATEST
 from pd_teleop.site import ENERGY_COLUMNS
 from ros_helpers import controller, engage, pose_error_within, site_coupled, wait_held
@@ -230,10 +231,20 @@ def test_implausible_poses_of_the_pinned_peer_are_refused_by_cause_and_never_poi
         assert counts['reordered'] == 0 and counts['speed'] == 0, counts   # genuine never refused
         assert len(rows) >= 100 and np.all(rows[:, COUPLED] == 1.0), rows[:, COUPLED].min()
         print(f'largest W over 3 s: {rows[:, W].max():.2e} J')
-        assert np.all(rows[:, W] < 0.5 * 17.0 * 0.012 ** 2), rows[:, W].max()   # 10 mm, not 1e6 m
+        # W of a 12 mm offset at the site's stiffness, 1/2 k_p |p~|^2: the 10 mm offset, not 1e6 m
+        bound = 0.5 * SHIPPED_GAINS['local']['k_p'] * 0.012 ** 2
+        assert np.all(rows[:, W] < bound), (rows[:, W].max(), bound)
         effort = np.array([m.effort for m in client.history['/local/controller/joint_state']])
-        print(f'largest |effort| over 3 s: {np.abs(effort).max():.3f} N m')
-        assert np.abs(effort).max() < 0.5                      # gravity and a 10 mm pull only
+        # gravity and a 10 mm pull only: no joint near its torque limit (the URDF's effort
+        # limits, tau_max's default), where a pull toward x = 1e6 m would hold them all
+        from pd_teleop.defaults import URDF
+        from pd_teleop.kinematics import ArmKinematics
+        from pd_teleop.resources import data_path
+        limit = ArmKinematics(data_path('urdf', URDF['local'])).effort_limit
+        share = np.abs(effort) / limit
+        print(f'largest |effort| over 3 s: {np.abs(effort).max():.3f} N m, '
+              f'{share.max():.0%} of its joint\'s limit')
+        assert len(effort) >= 100 and share.max() < 0.8, share.max(axis=0)
         client.wait_for(lambda: 'peer pose refused' in local.output(), 30,
                         'the refusals in the log', (local,))
     finally:
