@@ -39,7 +39,6 @@ setup(
             'recorder = pd_teleop.nodes.recorder:main',
             'plot_session = pd_teleop.recording.plot_session:main',
             'experiment = pd_teleop.experiment:main',
-            'channel = pd_teleop.nodes.channel:main',
             'stability_map = pd_teleop.stability_map:main',
             'sweep = pd_teleop.sweep:main',
             'viewer = pd_teleop.nodes.viewer:main',

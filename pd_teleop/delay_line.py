@@ -26,7 +26,7 @@ from collections import deque
 
 import numpy as np
 
-from .servo import LatencyStats
+from .servo import LatencyStats, sorted_percentile
 
 SLEW = 0.1        #: a new delay is approached at this many ns per ns of stamps (0.1 ms/ms)
 WINDOW = 1000     #: releases kept for the recent error (1 s of poses at 1 kHz)
@@ -55,7 +55,10 @@ class DelayLine:
 
     def restart(self):
         """The figures from now on (a new setting, an engagement)."""
-        self.delivered, self.error = LatencyStats(), LatencyStats()   #: [ns], since the setting
+        #: the delivered delay [ns] less ``base_ns`` (a histogram spans 50 ms: it starts a sample
+        #: below the set delay), and |release - due| [ns], since the setting
+        self.base_ns = max(0, self.delay_ns - self.period_ns)
+        self.delivered, self.error = LatencyStats(), LatencyStats()
         self.recent_error = deque(maxlen=WINDOW)                    #: |release - due| [ns]
         self.late = 0        #: released more than half a period after due (arrived late, or
         #                      the receiver's samples were)
@@ -63,9 +66,10 @@ class DelayLine:
 
     def set(self, delay_ns, jitter_ns, loss, seed):
         """A new setting, for the messages put from now on (the figures restart)."""
-        if (int(delay_ns), int(jitter_ns), float(loss)) != (self.delay_ns, self.jitter_ns, self.loss):
+        new = (int(delay_ns), int(jitter_ns), float(loss))
+        old, (self.delay_ns, self.jitter_ns, self.loss) = (self.delay_ns, self.jitter_ns, self.loss), new
+        if new != old:
             self.restart()
-        self.delay_ns, self.jitter_ns, self.loss = int(delay_ns), int(jitter_ns), float(loss)
         if seed != self.seed:
             self.seed, self.rng = seed, np.random.default_rng([int(seed), self.stream])
 
@@ -101,8 +105,19 @@ class DelayLine:
             out.append((stamp, due, item))
             err = abs(now_ns - due)
             self.late += now_ns - due > half
-            self.delivered.add(now_ns - stamp)
+            self.delivered.add(now_ns - stamp - self.base_ns)
             self.error.add(err)
             self.recent_error.append(err)
         out.sort(key=lambda e: e[0])
         return [(item, due) for _, due, item in out]
+
+    def figures(self):
+        """{min, p50, p99, max} of the delivered delay and {error_p99, recent_error_p99} [s]
+        since the figures restarted (percentiles to 10 µs; more than 49 ms above the set delay:
+        the max); None before a release."""
+        d, b = self.delivered, self.base_ns * 1e-9
+        if not d.n:
+            return None
+        return {'min': d.min_ns * 1e-9 + b, 'p50': d.percentile(50) + b, 'p99': d.percentile(99) + b,
+                'max': d.max_ns * 1e-9 + b, 'error_p99': self.error.percentile(99),
+                'recent_error_p99': sorted_percentile(sorted(self.recent_error), 99) * 1e-9}

@@ -53,7 +53,8 @@ def test_each_message_is_released_in_the_sample_nearest_its_due_instant(phase, d
                or s + delay_ms * MS - t == T / 2]
         assert got == due, (t, got, due)
     assert dl.delivered.n == len(stamps) and dl.late == 0
-    assert dl.delivered.min_ns == dl.delivered.max_ns == round(delivered_ms * MS)
+    f = dl.figures()
+    assert round(f['min'] * 1e9) == round(f['max'] * 1e9) == round(delivered_ms * MS)
     assert dl.error.max_ns == round(abs(delivered_ms - delay_ms) * MS) <= T / 2
 
 
@@ -86,7 +87,7 @@ def test_jitter_and_loss_are_the_seeded_draws_and_a_jittered_message_can_overtak
     for t, got in out.items():
         assert got == sorted(got) and all(abs(due[s] - t) <= T / 2 for s in got)
     assert released != kept                        # jitter reordered some
-    assert dl.error.max_ns <= T / 2 and dl.delivered.max_ns <= 6.5 * MS
+    assert dl.error.max_ns <= T / 2 and dl.figures()['max'] <= 6.5e-3
     again = run(line(2.0, 4.0, 0.3, seed=7, stream=1), stamps, [k * T for k in range(2010)])
     other = run(line(2.0, 4.0, 0.3, seed=7, stream=0), stamps, [k * T for k in range(2010)])
     assert again == out and other != out
@@ -121,3 +122,17 @@ def test_the_recent_error_keeps_the_last_window_and_inactive_is_empty():
         dl.put(k * T, k)
         dl.take(k * T + T + (k % 3) * 1000)
     assert len(dl.recent_error) == WINDOW and max(dl.recent_error) == 2000
+
+
+def test_the_figures_of_a_delay_beyond_the_histograms_span():
+    """200 ms (its histogram spans 50 ms from a sample below the set delay), jitter 20 ms: the
+    delivered percentiles are the released messages' own to the bin (10 µs)."""
+    dl = line(200.0, 20.0, seed=3)
+    stamps = [k * T for k in range(3000)]
+    out = run(dl, stamps, [k * T for k in range(3300)])
+    ages = np.array([t - s for t, got in out.items() for s in got]) * 1e-9
+    f = dl.figures()
+    assert (f['min'], f['max']) == pytest.approx((ages.min(), ages.max()), abs=1e-12)
+    for q in (50, 99):
+        assert 0 <= f[f'p{q}'] - np.percentile(ages, q, method='inverted_cdf') <= 10e-6
+    assert 0.2 <= f['min'] and f['max'] <= 0.2205 and f['error_p99'] <= T / 2 * 1e-9

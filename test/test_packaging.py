@@ -14,7 +14,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 CONSOLE_SCRIPTS = ['controller', 'sim_device', 'phantom_device', 'demo', 'recorder',
-                   'plot_session', 'experiment', 'channel', 'stability_map', 'sweep', 'viewer']
+                   'plot_session', 'experiment', 'stability_map', 'sweep', 'viewer']
 #: what the launch files, RViz and Foxglove read from share/pd_teleop
 VIEW_FILES = ('launch/site.launch.py', 'launch/teleop.launch.py', 'rviz/teleop.rviz',
               'config/foxglove_layout.json')
@@ -172,7 +172,6 @@ def test_docs_document_every_node_parameter_topic_and_service():
     """docs/nodes.md names every executable, parameter row, topic and service; the README
     names every executable; docs/install.md gives the commands of the ROS-native path.
     (test_docs.py checks the tables' content against the rows and the live nodes.)"""
-    from pd_teleop.nodes.channel import channel_table
     from pd_teleop.nodes.phantom_device import phantom_device_table
     from pd_teleop.nodes.sim_device import sim_device_table
     from pd_teleop.nodes.viewer import viewer_table
@@ -181,7 +180,7 @@ def test_docs_document_every_node_parameter_topic_and_service():
     readme = (ROOT / 'README.md').read_text()
     install = (ROOT / 'docs' / 'install.md').read_text()
     tables = (controller_table('local', [1.0] * 6), sim_device_table('local'),
-              phantom_device_table('local'), channel_table(), viewer_table())
+              phantom_device_table('local'), viewer_table())
     for name in [n for t in tables for n in t.rows]:
         assert f'| `{name}` |' in nodes, name
     for name in CONSOLE_SCRIPTS:

@@ -26,7 +26,6 @@ def node_tables(role):
     """{block name: (table, row names or None for all)} of every node, for ``role``."""
     from pd_teleop.defaults import URDF
     from pd_teleop.kinematics import ArmKinematics
-    from pd_teleop.nodes.channel import channel_table
     from pd_teleop.nodes.phantom_device import phantom_device_table
     from pd_teleop.nodes.sim_device import sim_device_table
     from pd_teleop.nodes.viewer import viewer_table
@@ -46,7 +45,6 @@ def node_tables(role):
         'sim_device': (sim_device_table(role), [n for n in sim_device_table(role).rows
                                                 if n not in sim]),
         'phantom_device': (phantom_device_table(role), None),
-        'channel': (channel_table(), None),
         'viewer': (viewer_table(), None),
     }
 

@@ -13,7 +13,6 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from pd_teleop.delay_line import grid_delay
-from pd_teleop.servo import sorted_percentile
 from pd_teleop.site import REFUSAL_CAUSES, State
 
 TRANSFORM_TOLERANCE = 0.005   #: HD transform vs URDF displacement that warns [m]
@@ -23,6 +22,16 @@ LEVEL = {State.COUPLED: DiagnosticStatus.OK, State.RAMPING: DiagnosticStatus.OK,
 
 def _ms(seconds):
     return f'{seconds * 1e3:.3f}'
+
+
+def gain_schedule_text(scheduled):
+    """The gain schedule's entry in use, as /diagnostics says it ('off' when not followed)."""
+    if scheduled is None:
+        return 'off'
+    scale, rho, rtt = scheduled
+    at = f'at a round trip of {rtt * 1e3:.2f} ms'
+    return (f'delay-robust mode {at}' if scale is None else
+            f'{scale:g} x the shipped gains {at}, predicted rho {rho:.5f}')
 
 
 def status_values(io, label):
@@ -76,20 +85,20 @@ def status_values(io, label):
         'round_trip_median_ms': _ms(delay.median(now)) if rtt is not None else 'none',
         'round_trip_samples': str(delay.count),
         'rejected_link_packets': str(core.rejected_link + delay.rejected),
+        **dict(zip(('k_p', 'k_o', 'd_p', 'd_o'), (f'{g:.4g}' for g in (*core.ctrl.k, *core.ctrl.d)))),
+        'gain_schedule': gain_schedule_text(core.scheduled),
     }
     line = io.pose_line
     if line.active:                     # the emulated link: the peer poses' delay as delivered
-        d, e = line.delivered, line.error
+        f = line.figures() or {}
         values.update({
             'emulated_delay_ms': _ms(line.delay_ns * 1e-9),
             'emulated_delay_grid_ms': _ms(grid_delay(line.delay_ns, line.period_ns) * 1e-9),
             'emulated_jitter_ms': _ms(line.jitter_ns * 1e-9), 'emulated_loss': f'{line.loss:g}',
-            'delivered_delay_min_ms': _ms(d.min_ns * 1e-9) if d.n else 'none',
-            'delivered_delay_p50_ms': _ms(d.percentile(50)),
-            'delivered_delay_p99_ms': _ms(d.percentile(99)), 'delivered_delay_max_ms': _ms(d.max_ns * 1e-9),
-            'delivered_error_p99_ms': _ms(e.percentile(99)),
-            'delivered_error_p99_last_1000_ms': _ms(sorted_percentile(sorted(line.recent_error), 99) * 1e-9),
-            'delivered_poses': str(d.n), 'delivered_late': str(line.late),
+            **{f'delivered_{k}_ms': _ms(f[key]) if f else 'none' for k, key in (
+                ('delay_min', 'min'), ('delay_p50', 'p50'), ('delay_p99', 'p99'), ('delay_max', 'max'),
+                ('error_p99', 'error_p99'), ('error_p99_last_1000', 'recent_error_p99'))},
+            'delivered_poses': str(line.delivered.n), 'delivered_late': str(line.late),
             'emulated_lost_poses': str(line.lost), 'emulated_lost_link_packets': str(io.link_line.lost)})
     if tank is not None:
         values.update({'tank_J': f'{tank.E:.5f}', 'set_position_lag_mm': f'{tank.lag * 1e3:.2f}',
