@@ -161,12 +161,9 @@ def main(argv=None):
     parser.add_argument('--no-human', action='store_true', help='no simulated human')
     parser.add_argument('--startup-timeout', type=float, default=60.0,
                         help='seconds to wait for both sites to publish (default 60)')
-    parser.add_argument('--delay-ms', type=float, default=0.0,
-                        help='emulated delay each way [ms] (default 0: none)')
-    parser.add_argument('--jitter-ms', type=float, default=0.0,
-                        help='emulated jitter, uniform in [0, J] [ms] (default 0)')
-    parser.add_argument('--loss', type=float, default=0.0,
-                        help='emulated loss probability in [0, 1] (default 0)')
+    for option, what in (('--delay-ms', 'delay each way [ms]'), ('--loss', 'loss probability'),
+                         ('--jitter-ms', 'jitter, uniform in [0, J] [ms]')):
+        parser.add_argument(option, type=float, default=0.0, help=f'emulated {what} (default 0)')
     parser.add_argument('--viewer-port', type=int, default=8765,
                         help='the viewer\'s Foxglove WebSocket port (default 8765; 0: a free one)')
     parser.add_argument('--mode', choices=('pd', 'pspm'), default='pd',
@@ -184,9 +181,8 @@ def main(argv=None):
     viewer = start('pd_teleop.nodes.viewer', ['--ros-args', '-p', f'port:={args.viewer_port}'],
                    out / 'viewer.log')
     procs = {s: start_site(s, out, site_parameters(args)) for s in SITES}
-    if args.delay_ms > 0 or args.jitter_ms > 0 or args.loss > 0:
-        print(f'  emulated link at each site: {args.delay_ms:g} ms each way, jitter '
-              f'{args.jitter_ms:g} ms, loss {args.loss:g}; mode {args.mode}', flush=True)
+    print(f'  mode {args.mode}; emulated link: {args.delay_ms:g} ms each way, jitter '
+          f'{args.jitter_ms:g} ms, loss {args.loss:g}', flush=True)
     rclpy.init(args=None, signal_handler_options=SignalHandlerOptions.NO)
     handle_signals()
     node = Demo()
