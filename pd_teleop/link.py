@@ -164,10 +164,12 @@ class DelayEstimator:
     def count(self):
         return len(self._rtts)
 
-    def round_trip(self, now=None, quantile=QUANTILE):
-        """The ``quantile`` of the recent round trips [s]; None before any, and when the
-        newest is more than ``STALE`` older than own time ``now`` [s] (None: not checked)."""
-        rtts, last = list(self._rtts), self.last_rtt_time   # one copy: the servo thread appends
+    def round_trip(self, now=None, quantile=QUANTILE, last=None):
+        """The ``quantile`` of the recent round trips [s] (of the ``last`` ones only, if given);
+        None before any, and when the newest is more than ``STALE`` older than own time
+        ``now`` [s] (None: not checked)."""
+        rtts = list(self._rtts)                         # one copy: the servo thread appends
+        rtts, last = rtts[-last:] if last else rtts, self.last_rtt_time
         if not rtts or (now is not None and last is not None and now - last > STALE):
             return None
         return float(np.quantile(rtts, quantile))

@@ -105,11 +105,13 @@ class SetPositionModulator:
         self._peer_session = None
         self._peer_total = 0.0
 
-    def engage(self, p, xi):
+    def engage(self, p, xi, stiffness=(0.0, 0.0)):
         """A new coupling at the own pose (p (3,) [m], xi (4,)): the set-position starts
-        there and the spring at zero stiffness (no energy created)."""
+        there and the spring at zero stiffness (no energy created). Or, taking over a coupling
+        of mode pd, at its set-position (the peer's pose) with its stiffness: the spring's
+        energy is the P+d coupling's, none created, none paid."""
         self._set = (np.array(p, dtype=float), np.array(xi, dtype=float))
-        self.stiffness, self.fraction = (0.0, 0.0), 1.0
+        self.stiffness, self.fraction = tuple(map(float, stiffness)), 1.0
 
     def _pay(self, amount):
         """Take ``amount`` [J] from the tank (a negative amount is credited)."""

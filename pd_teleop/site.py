@@ -42,6 +42,7 @@ from .passivity import SetPositionModulator
 from .phantom_model import TABLE_I_LOCAL, TABLE_I_REMOTE, gravity_eq16_urdf
 from .pinning import SenderPin, gid_label
 from .plausibility import CAUSES, PoseCheck
+from .schedule import GainSchedule
 
 #: columns of the energy row (``SiteCore.energy_row``, the node's ``~/energy``)
 ENERGY_COLUMNS = ('kinetic', 'filter', 'W', 'coupled', 'saturated')
@@ -49,6 +50,10 @@ GAIN_TAU = 0.05   #: time constant with which k and d approach a new value [s]
 #: refusal causes of peer poses counted in ``SiteCore.refused``
 REFUSAL_CAUSES = CAUSES + ('publisher', 'malformed')
 MAX_CATCH_UP = 10000     #: most filter samples stepped for one late sample
+SCHEDULE_PERIOD = 0.1    #: how often a site looks its round trip up in the gain schedule [s]
+#: the round trips of this last stretch decide the schedule's entry [s]: a longer round trip
+#: shows in its 95th percentile after 5 % of it, a shorter one after 95 %
+SCHEDULE_WINDOW = 0.5
 
 
 class State(enum.Enum):
@@ -136,7 +141,6 @@ class SiteCore:
         self.device, self.kin, self.params = device, kin, params
         self.role = check_role(params.role)
         self.dt = 1.0 / params.rate_hz
-        self.mode = params.mode
         self.ctrl = SiteController(kin, self.role, *gains(params), params.Lambda, self.dt,
                                    params.tau_max, gravity=gravity_model(kin, self.role,
                                                                          params.gravity))
@@ -174,19 +178,36 @@ class SiteCore:
         self._sensed = False
         self._stalled_gap = None      # a stall found by sense, for this sample's state
         self._reference = None        # (device reference position, model position) at start
-        self.tank = (SetPositionModulator(params.tank_max, params.tank_share, params.tank_credit)
-                     if self.mode == 'pspm' else None)
+        self.tank = self._new_tank() if params.mode == 'pspm' else None
+        self._schedule = None         # the ``GainSchedule`` (loaded when first followed)
+        #: (scale, rho, round trip [s]) of the gain schedule's entry in use; None: not followed
+        self.scheduled = None
+        self._t_schedule = -math.inf
         self._pose = None
         self.delay = DelayEstimator()
         self.rejected_link = 0        #: peer link packets dropped (implausible, other sender)
         self._link_sample = None      # ``samples`` at the last link packet
 
+    @property
+    def mode(self):
+        """'pspm' while the tank modulates the set-position (the row, or the gain schedule where
+        no P+d gains are stable), else 'pd'."""
+        return 'pd' if self.tank is None else 'pspm'
+
+    def _new_tank(self):
+        p = self.params
+        return SetPositionModulator(p.tank_max, p.tank_share, p.tank_credit)
+
     # --- configuration (owner's thread, between samples) ---------------------------------------
     def configure(self, params):
         """The whole new snapshot (validated by its table); the fixed rows stay as built."""
         old, self.params = self.params, params
-        if gains(params) != gains(old):     # approached over GAIN_TAU: no step
+        if (gains(params) != gains(old) or params.gain_schedule != old.gain_schedule) \
+                and not params.gain_schedule:       # approached over GAIN_TAU: no step
             self._gain_target = gains(params)
+        if not params.gain_schedule:
+            self.scheduled = None
+        self._t_schedule = -math.inf                 # the schedule looked up at the next sample
         if params.Lambda != old.Lambda:
             self.ctrl.set_gains(Lambda=params.Lambda)
         if params.tau_max != old.tau_max:
@@ -368,12 +389,15 @@ class SiteCore:
             self.device.write_torques(self.ctrl.gravity_only(self.q))
             return None
         self._sensed = False
+        self._follow_schedule(t)
         self._approach_gains()
         try:
+            # the coupling's scale this sample: the spring and the damping the law applies
+            # are scale k and scale d, and the tank accounts for exactly those
+            scale = engage_scale(self._phase) if state.coupled else None
+            if self._tank_wanted() != (self.tank is not None):
+                self._switch_mode(scale)
             if state.coupled:
-                # the coupling's scale this sample: the spring and the damping the law applies
-                # are scale k and scale d, and the tank accounts for exactly those
-                scale = engage_scale(self._phase)
                 p_set, xi_set, K = self._set_position(self.peer, scale)
                 res = self.ctrl.act(p_set, xi_set, scale, K)
                 self._phase = min(1.0, self._phase + self._rate)
@@ -479,6 +503,50 @@ class SiteCore:
         if self.cause is None:
             self.link_pin.pin(sender)                  # the first sender of a valid packet
         return None
+
+    def _tank_wanted(self):
+        return self.params.mode == 'pspm' or (self.scheduled is not None
+                                              and self.scheduled[0] is None)
+
+    def _follow_schedule(self, t):
+        """Every ``SCHEDULE_PERIOD``, with ``gain_schedule``: the entry of the round trip measured
+        over the last ``SCHEDULE_WINDOW`` (``schedule.GainSchedule``), its gains the slew's
+        target, none the delay-robust mode's cue. Without a round trip (none yet, or stale)
+        the gains stay."""
+        p = self.params
+        if not p.gain_schedule or t - self._t_schedule < SCHEDULE_PERIOD:
+            return
+        self._t_schedule = t
+        rtt = self.delay.round_trip(t, last=int(SCHEDULE_WINDOW * p.link_rate_hz))
+        if rtt is None:
+            return
+        self._schedule = self._schedule or GainSchedule.load(self.role)
+        (scale, rho), old = self._schedule.at(rtt), self.scheduled
+        if scale is not None:
+            self._gain_target = self._schedule.gains(scale)
+        self.scheduled = (scale, rho, rtt)
+        if old is None or old[0] != scale:
+            self.log('info', f'gain schedule at a round trip of {rtt * 1e3:.1f} ms: ' + (
+                'no P+d gains predicted stable, the delay-robust mode' if scale is None else
+                f'{scale:g} x the shipped gains, predicted rho {rho:.4f}'))
+
+    def _switch_mode(self, scale):
+        """Into or out of the tank's set-position modulation (``_tank_wanted``), without a
+        torque step: coupled, the tank starts at the pose and the stiffness the law couples to
+        now (no energy made, none spent), and ends only in a sample whose set-position reached
+        the peer's pose at the full stiffness (the law's torque the same either way)."""
+        if self.tank is None:
+            self.tank = self._new_tank()
+            if scale is not None:
+                k_p, k_o = self.ctrl.k
+                self.tank.engage(self.peer.p, self.peer.xi, (scale * k_p, scale * k_o))
+        elif scale is not None and not (self.tank.fraction == 1.0 and np.allclose(
+                self.tank.stiffness, np.multiply(scale, self.ctrl.k), rtol=1e-9, atol=0.0)):
+            return
+        else:
+            self.tank = None
+        self.log('info', f'mode {self.mode}' + (' (coupled: no torque step)' if scale is not None
+                                                else ''))
 
     def _approach_gains(self):
         target, now = self._gain_target, (self.ctrl.k, self.ctrl.d)

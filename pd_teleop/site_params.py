@@ -23,7 +23,7 @@ DEVICE_TIMEOUT = 0.15
 DEVICE_RECOVERY = 0.05
 #: the controller's rows of the delay-robust mode, the link packets and the guard
 LINK_ROWS = ('mode', 'tank_max', 'tank_share', 'tank_credit', 'link_topic', 'link_rate_hz',
-             'peer_link_topic', 'peer_model_topic', 'guard_enabled')
+             'peer_link_topic', 'peer_model_topic', 'gain_schedule', 'guard_enabled')
 
 
 def role_row(namespace=''):
@@ -197,8 +197,8 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
               consumer='device', lo=0.0, hi=10.0),
         *phantom_rows(),
         # --- live: applied at the next servo sample ---
-        *(Row(name, gains[name], f'{what} gain of (12) on the {axis} error', unit, positive=True,
-              hi=1e4) for name, what, axis, unit in (
+        *(Row(name, gains[name], f'{what} gain of (12) on the {axis} error (in use with '
+              'gain_schedule false)', unit, positive=True, hi=1e4) for name, what, axis, unit in (
                   ('k_p', 'stiffness', 'position', 'N/m'), ('k_o', 'stiffness', 'orientation', 'N m'),
                   ('d_p', 'damping', 'position', 'N s/m'), ('d_o', 'damping', 'orientation', 'N m s'))),
         Row('Lambda', (SHIPPED_LAMBDA,) * 7, 'filter (11) rates: 7 values [p; xi] or one for all',
@@ -242,6 +242,10 @@ def controller_table(role, tau_limit, device='mujoco', namespace=None):
         fixed('peer_link_topic', f'/{peer}/link', "the peer's link packets (in)", consumer='servo'),
         fixed('peer_model_topic', f'/{peer}/controller/model', "the peer's site model (String, "
               'JSON, latched; in)', consumer='guard'),
+        Row('gain_schedule', True, 'the gains in use follow the round trip measured over the last '
+            '0.5 s: the stiffest of the shipped gains times a scale predicted stable with a '
+            '6 dB gain margin, the delay-robust mode where none is (config/gain_schedule.json, '
+            'docs/stability.md); false: the rows k_p, k_o, d_p, d_o', consumer='core'),
         Row('guard_enabled', True, 'refuse a raise of a gain or of Lambda that the stability '
             'analysis predicts unstable at the measured delay, or cannot predict (false: warn '
             'only)',
@@ -264,9 +268,9 @@ def per_axis(values):
 
 def site_params(role, tau_limit=None, /, **values):
     """The controller's snapshot for ``role`` with ``values`` (the offline experiment's and the
-    tests' sites; ``k``, ``d``: ``per_axis``); tau_limit: the torque limits' bound (None: the
-    role's URDF's effort limits)."""
-    values = per_axis(values)
+    tests' sites; ``k``, ``d``: ``per_axis``; the gains as given: ``gain_schedule`` false unless
+    given); tau_limit: the torque limits' bound (None: the role's URDF's effort limits)."""
+    values = {'gain_schedule': False, **per_axis(values)}
     if tau_limit is None:
         from .kinematics import ArmKinematics
         from .resources import data_path
