@@ -65,7 +65,8 @@ def test_rules_across_rows_refuse_a_snapshot():
         t.replace(snap, servo_spin_us=600.0, rate_hz=2000.0)
     with pytest.raises(ValueError, match='is not a multiple of physics_dt'):
         t.replace(snap, physics_dt=3e-4)
-    assert t.replace(snap, k_p=20.0).k_p == 20.0 and snap.k_p == SHIPPED_GAINS['local']['k_p']          # frozen: a new one
+    new = t.replace(snap, k_p=20.0)                                        # frozen: a new one
+    assert new.k_p == 20.0 and snap.k_p == SHIPPED_GAINS['local']['k_p']
 
 
 def test_a_snapshot_is_frozen_and_typed():
