@@ -46,11 +46,12 @@ def test_a_round_trip_takes_the_softer_entry_of_its_sample_and_the_next(schedule
 
 def test_a_site_follows_its_round_trip_through_slews_and_modes_without_a_torque_step(schedule):
     """Two sites in lock step, the simulated human moving the local arm, the link's delay
-    changed every 3 s: round trips of 2, 10, 30 and again 2 ms. Within 1 s of each change both
-    sites use that entry's gains (the delay-robust mode at 30 ms, back to P+d at 2 ms). Around
-    each switch of mode the torque changes per sample no more than twice as much as in the steady stretch before the first change
-    (about 1 mN m), and through each slew (from 20 ms after the link's change: there the pose
-    stream itself stops or bursts) no more than ten times (a step would be about 200 times)."""
+    changed every 3 s: round trips of 2, 10, 30 and again 2 ms. Within 1 s of each change
+    both sites use that entry's gains (the delay-robust mode at 30 ms, back to P+d at 2 ms).
+    Around each switch of mode the torque changes per sample no more than twice as much as
+    in the steady stretch before the first change (about 1 mN m), and through each slew
+    (from 20 ms after the link's change: there the pose stream itself stops or bursts) no
+    more than ten times (a step would be about 200 times)."""
     cfg = ex.ExperimentConfig.shipped(engage_ramp=0.5, gain_schedule=True, q0_r=Q0['local'],
                                       t_on=0.2)
     (dev_l, core_l), (_, core_r) = ex._site_of('local', cfg), ex._site_of('remote', cfg)
