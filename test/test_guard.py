@@ -197,8 +197,10 @@ def test_a_long_round_trip_is_not_predicted():
 def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason():
     """The controller's on-set veto (real rclpy, its real-time process running): with the peer's
     model and a round trip of 1.5 ms (its measurement from the link echoes: the estimator's
-    tests above), a k the analysis predicts unstable is refused with the reason and nothing
-    changes; with guard_enabled false it is applied, and the own model follows at once."""
+    tests above), with the gain schedule on, a k_o the analysis predicts unstable only waits
+    (the gains in use are the schedule's), and turning the schedule off is refused with the
+    reason; with the gains fixed, the same k_o is refused and nothing changes; with
+    guard_enabled false it is applied, and the own model follows at once."""
     import rclpy
     from rclpy.parameter import Parameter
     from std_msgs.msg import String
@@ -219,6 +221,13 @@ def test_the_node_refuses_a_predicted_unstable_parameter_change_with_the_reason(
         while guard.guard.margin.stable is None and time.monotonic() < deadline:
             time.sleep(0.05)
         assert guard.guard.margin.stable is True, guard.guard.margin
+        assert node.params.snapshot.gain_schedule                    # the default
+        assert node.set_parameters([Parameter('k_o', value=100.0)])[0].successful
+        assert guard.guard.own.k_o == gains['k_o']                   # not in use
+        res = node.set_parameters([Parameter('gain_schedule', value=False)])
+        assert not res[0].successful and 'predicted unstable' in res[0].reason
+        assert node.set_parameters([Parameter('k_o', value=gains['k_o'])])[0].successful
+        assert node.set_parameters([Parameter('gain_schedule', value=False)])[0].successful
         res = node.set_parameters([Parameter('k_o', value=100.0)])   # the gimbals' roll unstable
         assert not res[0].successful and 'predicted unstable' in res[0].reason
         assert node.get_parameter('k_o').value == gains['k_o']        # nothing changed

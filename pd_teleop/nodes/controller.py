@@ -246,6 +246,8 @@ class Controller(Node):
             'peer_publishers': ', '.join(self._graph.values()) or 'none',
             'link_publishers': ', '.join(self._link_graph.values()) or 'none',
             **self.live_guard.values(st.round_trip)})
+        if self.params.snapshot.gain_schedule:
+            self.live_guard.follow(values)
         m = self.live_guard.guard.margin
         if m.stable is False and level == DiagnosticStatus.OK:
             level, message = DiagnosticStatus.WARN, 'predicted unstable: ' + m.text

@@ -61,23 +61,43 @@ class LiveGuard:
         self._pool.submit(fn, *args).add_done_callback(done)
 
     def veto(self, candidate, changes):
-        """On-set: why a change of a gain or Lambda is refused (None: accepted)."""
-        settings = {n: getattr(candidate, n) for n in ANALYSED if n in changes}
+        """On-set: why a change of a gain or Lambda, or fixed gains in place of the schedule,
+        is refused (None: accepted). With the schedule on, the gain rows only wait."""
+        settings = self._settings(candidate, changes)
         if not settings or not candidate.guard_enabled:
             return None
         return self.guard.refusal(**settings)
 
+    @staticmethod
+    def _settings(p, changes):
+        """The analysed settings a change of ``changes`` puts in use: every row when the
+        schedule goes off, none when it comes on (``follow`` then), Lambda alone under it."""
+        if 'gain_schedule' in changes:
+            return {} if p.gain_schedule else {n: getattr(p, n) for n in ANALYSED}
+        return {n: getattr(p, n) for n in (('Lambda',) if p.gain_schedule else ANALYSED)
+                if n in changes}
+
+    def follow(self, values):
+        """With the gain schedule on: the gains and the mode in use (the real-time side's
+        /diagnostics ``values``) become this site's model, to the peer and predicted again."""
+        use = {**{g: float(values[g]) for g in GAINS}, 'mode': values['mode']}
+        if any(getattr(self.guard.own, n) != v for n, v in use.items()):
+            self._publish_own(use)
+
+    def _publish_own(self, settings):
+        # the own model is updated here, in the executor, at once (a reference replaced whole):
+        # the next change and its check build on it even while the worker is still busy
+        # with an earlier evaluation; the worker only re-evaluates
+        own = self.guard.own = self.guard.own.with_settings(**settings)
+        self.pub_model.publish(String(data=own.to_json()))
+        self.submit(self.guard.evaluate)
+
     def changed(self, snapshot, changes):
         """Accepted changes: the new model to the peer, the margin predicted again."""
         self.guard.enabled = snapshot.guard_enabled
-        settings = {n: getattr(snapshot, n) for n in ANALYSED if n in changes}
+        settings = self._settings(snapshot, changes)
         if settings:
-            # the own model is updated here, in the executor, at once (a reference replaced
-            # whole): the next change and its check build on it even while the worker is
-            # still busy with an earlier evaluation; the worker only re-evaluates
-            own = self.guard.own = self.guard.own.with_settings(**settings)
-            self.pub_model.publish(String(data=own.to_json()))
-            self.submit(self.guard.evaluate)
+            self._publish_own(settings)
 
     def values(self, round_trip):
         """Its ``/diagnostics`` values; re-evaluates on a change of the round trip [s]."""
