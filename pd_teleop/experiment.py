@@ -384,13 +384,19 @@ def quiet(summary):
 
 def predicted(cfg):
     """The linear analysis of this run's loop (``stability.margin``) as a dict, or None when
-    a site runs a mode the analysis does not model (``pspm``)."""
+    a site runs a mode the analysis does not model (``pspm``); with the gain schedule, its
+    entry at the run's round trip (None where that is the delay-robust mode)."""
     loc, rem = cfg['local'], cfg['remote']
     if loc['mode'] != 'pd' or rem['mode'] != 'pd':
         return None
+    lr = ExperimentConfig.from_dict(cfg).link_delays()
+    if loc.get('gain_schedule'):
+        from .schedule import GainSchedule
+        scale, rho = GainSchedule.load('local').at(sum(lr) * cfg['dt'])
+        return None if scale is None else {'rho': rho, 'stable': rho < 1.0, 'gain_scale': None,
+                                           'mode': f'the schedule: {scale:g} x the shipped gains'}
     from . import stability
     plants = stability.package_plants(q_l=loc['q0'], q_r=loc['q0'])
-    lr = ExperimentConfig.from_dict(cfg).link_delays()
     loop = stability.LoopConfig(*gains(loc), *gains(rem), list(loc['Lambda']),
                                 list(rem['Lambda']), cfg['dt'], lr[0], lr[1], plants[0], plants[1],
                                 lag_l=cfg.get('lag_l', 0), lag_r=cfg.get('lag_r', 0))

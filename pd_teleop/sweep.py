@@ -5,7 +5,8 @@
 For round-trip delays 0, 2, 5, 10, 20, 50, 100 ms (the odd sample local -> remote) and pose
 loss 0 and 10 % each way, one ``experiment`` run (the paper's timeline, seed 0) per gain
 set: the paper's, the shipped, and any extra one given with ``--site-option`` (a parameter
-of both sites: ``--site-option mode=pspm --label pspm``). Per run: stable or not
+of both sites: ``--site-option mode=pspm --label pspm``), the shipped ones also scheduled by
+the round trip (``schedule``). Per run: stable or not
 (``experiment.quiet``: in the last second < 1 % torque-limited and gimbal torque spread
 < 5 mN m), the final errors, the largest error under the human, the torque-limited share of
 the coupled samples after 0.5 s, and the linear analysis' spectral radius. Writes
@@ -26,10 +27,14 @@ LOSS = (0.0, 0.1)                      #: pose loss each way
 
 
 def configurations(extra=None, label='extra'):
-    """name -> (ExperimentConfig factory keyword args) of the gain sets to sweep."""
-    out = {'paper': {}, 'shipped': {'shipped': True}}
+    """name -> (ExperimentConfig factory keyword args) of the gain sets to sweep: the paper's
+    (its step at engagement), and with the product's 0.5 s engage ramp the shipped gains
+    fixed, scheduled by the round trip (``gain_schedule``), and any extra set."""
+    ramp = {'engage_ramp': 0.5}
+    out = {'paper': {}, 'shipped': {'shipped': True, 'sites': ramp},
+           'scheduled': {'shipped': True, 'sites': {**ramp, 'gain_schedule': True}}}
     if extra:
-        out[label] = {'shipped': True, 'sites': dict(extra)}
+        out[label] = {'shipped': True, 'sites': {**ramp, **dict(extra)}}
     return out
 
 
