@@ -6,11 +6,11 @@ import math
 
 import numpy as np
 import pytest
+import test_site
 
 from pd_teleop import quaternion as quat
 from pd_teleop.control import coupling_energy
 from pd_teleop.defaults import URDF
-from pd_teleop.devices.base import DeviceError
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.plausibility import PoseCheck
 from pd_teleop.resources import data_path
@@ -22,31 +22,10 @@ DT = 1e-3
 ROLL = 5                        #: the gimbal roll joint (the stylus axis)
 
 
-class HeldDevice:
-    """A device whose joint positions the test sets (a hand holding it: no dynamics);
-    ``fail`` makes reads raise DeviceError."""
+class HeldDevice(test_site.HeldDevice):
+    """test_site's held device, at rest: no kinetic energy."""
 
-    def __init__(self, q):
-        self.q = np.array(q, dtype=float)
-        self.tau = None
-        self.fail = False
-
-    def read_positions(self):
-        if self.fail:
-            raise DeviceError('unplugged')
-        return self.q.copy()
-
-    def write_torques(self, tau):
-        self.tau = np.array(tau)
-
-    def sync(self, dt):
-        pass
-
-    def kinetic_energy(self):
-        return 0.0
-
-    def reference_position(self):
-        return None
+    kinetic = 0.0
 
 
 def held_core(role, q, **params):
@@ -208,15 +187,20 @@ def test_a_future_stamp_within_the_tolerance_opens_neither_the_speed_nor_the_ord
 
 
 # --- smaller ones -----------------------------------------------------------------------------
+def run_samples(core, t, n):
+    """n samples of ``core`` from time t [s]; the time after them."""
+    for _ in range(n):
+        t += DT
+        core.sense(t)
+        core.act(t)
+    return t
+
+
 def test_a_device_outage_restarts_the_filter():
     """The device fails for 50 samples while the arm moves 3 cm; back, the filter restarts
     from the pose it reads: no estimate of the whole displacement over one sample."""
     core, dev = held_core('local', Q0['local'])
-    t = 0.0
-    for _ in range(20):
-        t += DT
-        core.sense(t)
-        core.act(t)
+    t = run_samples(core, 0.0, 20)
     dev.fail = True
     for _ in range(50):
         t += DT
@@ -234,11 +218,7 @@ def test_a_read_that_cannot_be_measured_restarts_the_filter_too():
     """The device returns non-finite angles for 50 samples (a glitch, not a DeviceError) while
     the arm moves: back, the filter restarts from the pose it reads (no damping kick)."""
     core, dev = held_core('local', Q0['local'])
-    t = 0.0
-    for _ in range(20):
-        t += DT
-        core.sense(t)
-        core.act(t)
+    t = run_samples(core, 0.0, 20)
     good = dev.q.copy()
     dev.q[:] = np.nan
     for _ in range(50):

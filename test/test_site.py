@@ -5,6 +5,7 @@ import pytest
 
 from pd_teleop import quaternion as quat
 from pd_teleop.defaults import URDF
+from pd_teleop.devices.base import DeviceError
 from pd_teleop.devices.mujoco_sim import MujocoDevice
 from pd_teleop.kinematics import ArmKinematics
 from pd_teleop.plausibility import CAUSES, PoseCheck, reach_of, turn_angle
@@ -216,13 +217,19 @@ def test_a_stall_between_sense_and_act_decouples_too():
 
 
 class HeldDevice:
-    """A device whose joint positions the test sets (no dynamics)."""
+    """A device whose joint positions the test sets (a hand holding it: no dynamics);
+    ``fail`` makes reads raise DeviceError; its kinetic energy is ``kinetic``."""
+
+    kinetic = float('nan')
 
     def __init__(self, q):
         self.q = np.array(q, dtype=float)
         self.tau = None
+        self.fail = False
 
     def read_positions(self):
+        if self.fail:
+            raise DeviceError('unplugged')
         return self.q.copy()
 
     def write_torques(self, tau):
@@ -232,7 +239,7 @@ class HeldDevice:
         pass
 
     def kinetic_energy(self):
-        return float('nan')
+        return self.kinetic
 
     def reference_position(self):
         return None
