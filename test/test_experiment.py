@@ -167,10 +167,11 @@ def test_halving_the_physics_step_changes_no_reported_figure_materially():
     assert abs(a - b) < 0.25 * a and abs(fa - fb) < 0.05
     half, _ = roll_chatter(physics_dt=5e-4, physics_integrator='implicitfast')
     assert half < 1e-3                                    # what hid the instability
-    # The shipped gains at PHYSICS_DT / 2: no torque-limited sample once settled and no roll
-    # chatter (the yaw still converges on the slow 2 Hz common mode 1.5 s after coupling, so
-    # the run is too short for the summary's 'quiet at the end' verdict).
-    rec = ex.run(ex.ExperimentConfig.shipped(human=False, t_end=3.0, physics_dt=ex.PHYSICS_DT / 2))
+    # The shipped gains at PHYSICS_DT / 2, the arms starting at one pose (from 119 mm apart
+    # their stiff first pull is torque-limited for a while): no torque-limited sample once
+    # coupled and no roll chatter.
+    rec = ex.run(ex.ExperimentConfig.shipped(human=False, t_end=3.0, physics_dt=ex.PHYSICS_DT / 2,
+                                             q0_r=ex.ExperimentConfig().local.q0))
     s = ex.summarize(rec)
     assert s['settled_saturated_fraction'] < 0.01
     assert max(rec[key][-1000:, 5].std() for key in ('tau_l', 'tau_r')) < 1e-3 < 0.05 < a

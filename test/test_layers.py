@@ -59,9 +59,8 @@ def test_the_hardware_path_does_not_import_the_simulation():
             'from pd_teleop.defaults import SHIPPED_GAINS, SHIPPED_LAMBDA, URDF\n'
             'from pd_teleop.resources import data_path\n'
             'for role in ("local", "remote"):\n'
-            '    k, d = SHIPPED_GAINS[role]\n'
             '    guard._plant(guard.SiteModel(role, URDF[role], guard.urdf_digest(data_path("urdf", '
-            'URDF[role])), k, d, [SHIPPED_LAMBDA] * 7, 1000.0, "pd"))\n'
+            'URDF[role])), **SHIPPED_GAINS[role], Lambda=[SHIPPED_LAMBDA] * 7, rate_hz=1000.0))\n'
             "print(sorted(m for m in sys.modules if m.split('.')[0] in "
             "('pd_teleop_sim', 'mujoco', 'matplotlib')))\n")
     out = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True, text=True,
