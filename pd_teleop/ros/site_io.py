@@ -47,8 +47,10 @@ THROTTLE = 1.0   #: a repeated warning of one kind at most once in this long [s]
 #: heartbeat period, so a sample a reader lost (over UDP, its socket buffer full while its
 #: threads wait for a core) can still be sent again when the reader asks for it
 STATE_DEPTH = 1000
-#: the peer's poses with an emulated link: the pose exchange's QoS, the last 16 kept (a stall
-#: of this site's servo loop up to 16 ms loses none)
+#: the peer's poses: the pose exchange's QoS, the last 16 kept. The servo thread takes them
+#: all each sample and uses the newest; with an emulated link it puts each into the link,
+#: for the sites then sample in phase and two can arrive between two samples (a stall of up
+#: to 16 ms loses none)
 QOS_QUEUED = QoSProfile(reliability=QOS_LATEST.reliability, durability=QOS_LATEST.durability,
                         history=QOS_LATEST.history, depth=16)
 
@@ -110,11 +112,9 @@ class SiteIO:
 
         self.pub_pose = node.create_publisher(PoseStamped, topics['pose'], QOS_LATEST)
         self._pose_cdr = PoseCdr(p.frame_id)  # the servo thread publishes CDR bytes
-        # with an emulated link from start-up, the peer's poses are queued: sampled in phase with
-        # ours, two can arrive between two of our samples (the newest only would lose one)
         self.sub_peer = PolledSubscription(node, PoseStamped, topics['peer_pose'], self._on_peer,
-                                           QOS_QUEUED if self.pose_line.active else QOS_LATEST,
-                                           raw=True, sender=True)
+                                           QOS_QUEUED, raw=True, sender=True)
+        self._newest = None                  # (CDR bytes, info) of the newest waiting peer pose
         self.pub_error = node.create_publisher(PoseStamped, topics['error'], STATE_DEPTH)
         self.pub_twist = node.create_publisher(TwistStamped, topics['twist'], STATE_DEPTH)
         self.pub_joint = node.create_publisher(JointState, topics['joint'], STATE_DEPTH)
@@ -234,6 +234,9 @@ class SiteIO:
             self._warned[kind] = now
             self.log('warn', text)
 
+    def _keep_newest(self, data, info):
+        self._newest = (data, info)
+
     def _on_peer(self, data, info=None):
         """A peer pose, CDR bytes taken by the servo thread with its message info: decoded,
         then offered to the core (``_offer_peer``), or put into the emulated link."""
@@ -305,7 +308,13 @@ class SiteIO:
             self.pub_pose.publish(self._pose_cdr.pack(pose[0], pose[1], sample_ns))
         if pose is not None and n % self._link_decimation == 0:
             self.pub_link.publish(self._link_cdr.pack(core.link_packet(now).as_list()))
-        self.sub_peer.take()
+        if self.pose_line.active:
+            self.sub_peer.take()                  # every waiting pose, into the emulated link
+        else:
+            self._newest = None                   # the newest only (a keep-last-1 queue's)
+            self.sub_peer.take(self._keep_newest)
+            if self._newest is not None:
+                self._on_peer(*self._newest)
         self.sub_link.take()
         for packet, _ in self.link_line.take(sample_ns):   # the emulated link: what is due
             self._offer_link(*packet)
