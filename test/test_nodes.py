@@ -92,8 +92,9 @@ def set_param(client, pc, name, value):
 
 
 def test_parameters_live_refused_and_round_trip(domain, client, tmp_path):
-    # One site, disengaged, with a peer pose published by the test 10 mm away.
-    local = controller(domain, tmp_path, 'local', 'enabled:=false')
+    # One site, disengaged, its gains fixed (the rows), with a peer pose published by the test
+    # 10 mm away.
+    local = controller(domain, tmp_path, 'local', 'enabled:=false', 'gain_schedule:=false')
     try:
         client.subscribe(Float64MultiArray, '/local/controller/energy', keep=True, arrival=True)
         client.subscribe(PoseStamped, '/local/pose', QOS_LATEST)

@@ -37,8 +37,9 @@ class Site:
         urdf = str(data_path('urdf', URDF['local']))
         self.table = controller_table('local', ArmKinematics(urdf).effort_limit)
         self.node = rclpy.create_node('controller_servo', namespace='/local', context=ctx)
-        self.io = SiteIO(self.node, self.table, self.table.snapshot(servo_priority=0), TOPICS,
-                         urdf, str(data_path('urdf', URDF['remote'])), lambda level, text: None)
+        fixed = self.table.snapshot(servo_priority=0, gain_schedule=False)    # the rows: the gains
+        self.io = SiteIO(self.node, self.table, fixed, TOPICS, urdf,
+                         str(data_path('urdf', URDF['remote'])), lambda level, text: None)
         self.io.device.start()
         self.io.device.sync = lambda dt: None        # the arm held still: only the law changes tau
         self.core = self.io.core
