@@ -11,8 +11,8 @@ d the set delay (a later change of it approached at ``SLEW`` ns per ns of stamps
 the peer's motion never jumps). ``take(now_ns)``, once per servo sample, returns the
 messages due within half a period of now, in stamp order: each is released in the sample
 nearest its due instant (a jittered one can overtake an older one, which the site then
-drops as reordered). The draws come from ``numpy.random.default_rng([seed, stream])``, one per
-message in the order put (loss, then jitter), so a run is deterministic for its messages.
+drops as reordered). The draws come from ``numpy.random.default_rng([seed, stream])``, one
+per message in the order put (loss, then jitter), so a run is deterministic for its messages.
 
 The delay as delivered is release - stamp, on the receiver's clock (``delivered``, for
 every message taken), and its error release - due (``error``, ``recent_error``: the last
@@ -56,7 +56,7 @@ class DelayLine:
     def restart(self):
         """The figures from now on (a new setting, an engagement)."""
         #: the delivered delay [ns] less ``base_ns`` (a histogram spans 50 ms: it starts a sample
-        #: below the set delay), and |release - due| [ns], since the setting
+        #: below the set delay), and |release - due| [ns]
         self.base_ns = max(0, self.delay_ns - self.period_ns)
         self.delivered, self.error = LatencyStats(), LatencyStats()
         self.recent_error = deque(maxlen=WINDOW)                    #: |release - due| [ns]
