@@ -97,6 +97,8 @@ class SignalThread:
                 data = os.read(self._r, 16)
             except OSError:
                 return
+            if not data:                                # the write end closed
+                return
             if self.received is not None or not any(b in SHUTDOWN_SIGNALS for b in data):
                 continue
             self.received = data[0]
@@ -109,8 +111,17 @@ class SignalThread:
                     self.wake.trigger()                 # the executor runs _end_spin at once
 
     def attach(self, node):
-        """The node to notify; a guard condition on it ends the spin when a signal came."""
+        """The node to notify; a guard condition on it ends the spin when a signal came. The
+        thread runs one SCHED_FIFO step above the node's executor (``executor_priority``,
+        where it has one and real-time permission): on a busy machine the signal reaches the
+        servo loop without waiting behind the executor."""
         self.node = node
+        priority = getattr(getattr(node, 'params', None), 'snapshot', None)
+        priority = getattr(priority, 'executor_priority', 0)
+        if priority > 0:
+            with contextlib.suppress(PermissionError, OSError):
+                os.sched_setscheduler(self.thread.native_id, os.SCHED_FIFO,
+                                      os.sched_param(priority + 1))
         self.wake = node.create_guard_condition(self._end_spin)
         if self.received is not None:
             self.wake.trigger()
